@@ -1,0 +1,149 @@
+r"""Bellman operators on the factored grid model, one reference step at a time.
+
+For the discounted problem with stage cost :math:`\ell(e, u)`, collision cost
+:math:`\lambda` and the transition kernel :math:`p(\cdot \mid k, e, u)` of
+:mod:`gpi_jax.transitions`,
+
+.. math::
+
+    Q_k[V](e, u) = \ell(e, u) + \sum_{e'} p(e' \mid k, e, u)\,
+                   \big(\lambda\, \mathbb{1}[e' + r_{k+1} \notin F] + \gamma V_{k+1}(e')\big),
+
+    (T V)_k(e) = \min_{u \in U_h} Q_k[V](e, u), \qquad
+    (T_\pi V)_k(e) = Q_k[V](e, \pi_k(e)).
+
+Both operators are monotone and :math:`\gamma`-contractions in the sup norm.
+Step ``k`` reads only :math:`V_{k+1}` (``k + 1`` modulo ``T``), which the solver
+exploits with backward sweeps (see :mod:`gpi_jax.solver`).
+
+Evaluation order per step: the ``eth`` kernel depends on ``w`` only and the
+``(ex, ey)`` kernels on ``(eth, v)`` only, so the continuation is first
+filtered along ``eth`` for every ``w``, then, for each ``(eth, v)``, a window of
+the ``(ex, ey)`` plane is filtered with the separable x and y kernels for all
+``w`` at once, and the minimum over controls is taken on the fly.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from gpi_jax.transitions import TransitionModel
+
+__all__ = ["continuation", "improve_step", "evaluate_step", "q_values_step"]
+
+
+def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
+    """Padded continuation ``lambda * occupancy + gamma * V_{k+1}``.
+
+    Args:
+        v_next: ``[X, Y, H]`` value at step ``k + 1``.
+        k_next: scalar int, the step ``k + 1`` (mod T).
+
+    Returns:
+        ``[X + 2 Px, Y + 2 Py, H + 2 Pt]``: edge-padded in x, y (the edge rule),
+        periodically padded in eth.
+    """
+    px, py, pt = model.pad
+    occ = model.occupancy[k_next]
+    val = jnp.pad(v_next, ((px, px), (py, py), (0, 0)), mode="edge")
+    if model.edge_rule == "penalty":
+        occ = jnp.pad(occ, ((px, px), (py, py)), constant_values=1.0)
+    else:
+        occ = jnp.pad(occ, ((px, px), (py, py)), mode="edge")
+    cont = model.gamma * val + model.collision_cost * occ[:, :, None]
+    return jnp.pad(cont, ((0, 0), (0, 0), (pt, pt)), mode="wrap")
+
+
+def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array) -> jax.Array:
+    """``[H, W, X + 2Px, Y + 2Py]``: the continuation filtered along eth for every w."""
+    H = model.state_cost.shape[2]
+    pt = model.pad[2]
+    st, kt = model.st[k], model.kt[k]
+
+    def one_w(s, kern):
+        return sum(kern[c] * lax.dynamic_slice_in_dim(cont, pt + s + c, H, axis=2) for c in range(kern.shape[0]))
+
+    z = jax.vmap(one_w)(st, kt)  # [W, Xp, Yp, H]
+    return jnp.transpose(z, (3, 0, 1, 2))
+
+
+def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) -> jax.Array:
+    """``[W, X, Y]`` expected continuation for source heading node ``l`` and one ``v``."""
+    X, Y, _ = model.state_cost.shape
+    px, py, _ = model.pad
+    Wx, Wy = kx.shape[0], ky.shape[0]
+    nw = z.shape[1]
+    win = lax.dynamic_slice(z, (l, 0, px + sx, py + sy), (1, nw, X + Wx - 1, Y + Wy - 1))[0]
+    e1 = sum(kx[a] * win[:, a:a + X, :] for a in range(Wx))
+    return sum(ky[b] * e1[:, :, b:b + Y] for b in range(Wy))
+
+
+def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: bool):
+    H = model.state_cost.shape[2]
+    cu = model.control_cost  # [V, W]
+
+    def per_l(l):
+        def per_v(sx, kx, sy, ky, cu_v):
+            q = cu_v[:, None, None] + _plane_expectation(model, z, l, sx, kx, sy, ky)  # [W, X, Y]
+            return (q.min(0), q.argmin(0)) if reduce else q
+
+        out = jax.vmap(per_v)(model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l], cu)
+        if not reduce:
+            return out  # [V, W, X, Y]
+        qmin, warg = out  # [V, X, Y]
+        varg = qmin.argmin(0)
+        best = jnp.take_along_axis(qmin, varg[None], 0)[0]
+        warg = jnp.take_along_axis(warg, varg[None], 0)[0]
+        return best, (varg * cu.shape[1] + warg).astype(jnp.int32)
+
+    # lax.map keeps one heading's working set (~W (X+Wx)(Y+Wy) floats per v) in cache.
+    return lax.map(per_l, jnp.arange(H))
+
+
+def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
+    """Bellman optimality backup at step ``k``.
+
+    Args:
+        v_next: ``[X, Y, H]`` value at step ``k + 1``.
+        k: scalar int step.
+
+    Returns:
+        ``(value [X, Y, H] float32, policy [X, Y, H] int32)``: ``(T V)_k`` and its
+        greedy control index (first minimiser).
+    """
+    T = model.occupancy.shape[0]
+    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k)
+    best, arg = _per_heading(model, z, k, reduce=True)  # [H, X, Y]
+    value = model.state_cost + jnp.transpose(best, (1, 2, 0))
+    return value, jnp.transpose(arg, (1, 2, 0))
+
+
+def q_values_step(model: TransitionModel, v_next: jax.Array, k: jax.Array) -> jax.Array:
+    """All state-action values at step ``k``: ``[X, Y, H, V, W]`` (small grids)."""
+    T = model.occupancy.shape[0]
+    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k)
+    q = _per_heading(model, z, k, reduce=False)  # [H, V, W, X, Y]
+    return model.state_cost[..., None, None] + jnp.transpose(q, (3, 4, 0, 1, 2))
+
+
+def evaluate_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, policy: jax.Array) -> jax.Array:
+    """Policy backup ``(T_pi V)_k``: ``[X, Y, H]`` for control indices ``policy [X, Y, H]``."""
+    T = model.occupancy.shape[0]
+    X, Y, H = model.state_cost.shape
+    nw = model.control_cost.shape[1]
+    px, py, _ = model.pad
+    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k)  # [H, W, Xp, Yp]
+    iv, iw = policy // nw, policy % nw
+    ll = jnp.arange(H)[None, None, :]
+    sx, kx = model.sx[k][ll, iv], model.kx[k][ll, iv]  # [X, Y, H], [X, Y, H, Wx]
+    sy, ky = model.sy[k][ll, iv], model.ky[k][ll, iv]
+    xi = jnp.arange(X)[:, None, None] + px + sx  # [X, Y, H]
+    yj = jnp.arange(Y)[None, :, None] + py + sy
+    Wx, Wy = kx.shape[-1], ky.shape[-1]
+    xa = xi[..., None, None] + jnp.arange(Wx)[:, None]  # [X, Y, H, Wx, 1]
+    yb = yj[..., None, None] + jnp.arange(Wy)[None, :]  # [X, Y, H, 1, Wy]
+    vals = z[ll[..., None, None], iw[..., None, None], xa, yb]  # [X, Y, H, Wx, Wy]
+    expect = jnp.einsum("xyhab,xyha,xyhb->xyh", vals, kx, ky)
+    return model.state_cost + model.control_cost[iv, iw] + expect

@@ -1,0 +1,229 @@
+"""The tracking problem: one definition of world, reference, dynamics and cost.
+
+Everything physical lives here and is shared by the GPI core, the CasADi CEC
+controller and the simulator. Functions are written once against an array
+namespace ``xp`` (``numpy``, ``jax.numpy`` or ``casadi``), so the same formula
+serves numeric arrays and symbolic expressions. States and controls are passed
+as separate components (``ex, ey, eth``), which works for all three namespaces.
+
+Conventions (see ``shared/PROBLEM.md``):
+    world state ``x = (px, py, theta)``, control ``u = (v, w)``,
+    error state ``e = (ex, ey, eth)`` with ``eth = wrap(theta - alpha_k)``,
+    motion ``x' = x + dt [v cos theta, v sin theta, w] + noise``,
+    noise ``~ N(0, diag(sigma)^2)`` (``sigma`` are standard deviations).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Problem",
+    "wrap_angle",
+    "reference",
+    "motion",
+    "error_step",
+    "stage_cost",
+    "state_cost",
+    "control_cost",
+    "collides",
+]
+
+Pair = tuple[float, float]
+
+
+def _as_matrix(value: Any, name: str) -> tuple[Pair, Pair]:
+    """Normalises a scalar (times identity), a diagonal pair or a 2x2 matrix."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = float(arr) * np.eye(2)
+    elif arr.shape == (2,):
+        arr = np.diag(arr)
+    if arr.shape != (2, 2):
+        raise ValueError(f"{name} must be a scalar, a pair or a 2x2 matrix, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    if not np.allclose(arr, arr.T):
+        raise ValueError(f"{name} must be symmetric, got {arr.tolist()}")
+    if np.linalg.eigvalsh(arr).min() < 0:
+        raise ValueError(f"{name} must be positive semi-definite, got {arr.tolist()}")
+    return ((float(arr[0, 0]), float(arr[0, 1])), (float(arr[1, 0]), float(arr[1, 1])))
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Frozen, hashable description of the tracking problem.
+
+    Defaults are the values of ``shared/PROBLEM.md``; the cost weights default
+    to the seed report's tuned CEC set (``Q = 10 I, R = 15 I, q = 10,
+    gamma = 0.9``). ``Q`` and ``R`` accept a scalar (times identity), a
+    diagonal pair or a 2x2 matrix and are stored as 2x2 tuples.
+
+    Attributes:
+        dt: time step [s].
+        sigma: motion-noise standard deviations ``(x [m], y [m], theta [rad])``.
+        Q: position-error weight, 2x2.
+        R: control weight, 2x2.
+        q: heading-error weight on ``(1 - cos eth)^2``.
+        gamma: discount factor in (0, 1).
+        v_bounds: ``(v_min, v_max)`` [m/s].
+        w_bounds: ``(w_min, w_max)`` [rad/s].
+        map_bounds: ``(x_min, x_max, y_min, y_max)`` [m].
+        obstacles: discs ``((cx, cy, radius), ...)`` [m].
+        ref_amplitude: Lissajous amplitudes ``(Ax, Ay)`` [m].
+        ref_period: reference period in steps (the time index is periodic).
+        ref_ratio: frequency ratio ``b / a`` of the y to the x component.
+        ref_phase: phase of the x component [rad].
+        collision_cost: cost paid by each transition whose successor lies
+            outside the free space (obstacle or map), weighted by its probability.
+    """
+
+    dt: float = 0.5
+    sigma: tuple[float, float, float] = (0.04, 0.04, 0.004)
+    Q: Any = ((10.0, 0.0), (0.0, 10.0))
+    R: Any = ((15.0, 0.0), (0.0, 15.0))
+    q: float = 10.0
+    gamma: float = 0.9
+    v_bounds: Pair = (0.0, 1.0)
+    w_bounds: Pair = (-1.0, 1.0)
+    map_bounds: tuple[float, float, float, float] = (-3.0, 3.0, -3.0, 3.0)
+    obstacles: tuple[tuple[float, float, float], ...] = ((-2.0, -2.0, 0.5), (1.0, 2.0, 0.5))
+    ref_amplitude: Pair = (2.0, 2.0)
+    ref_period: int = 100
+    ref_ratio: float = 3.0
+    ref_phase: float = math.pi / 2
+    collision_cost: float = 200.0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "Q", _as_matrix(self.Q, "Q"))
+        set_(self, "R", _as_matrix(self.R, "R"))
+        sigma = tuple(float(s) for s in np.ravel(self.sigma))
+        if len(sigma) != 3 or not all(math.isfinite(s) and s >= 0 for s in sigma):
+            raise ValueError(f"sigma must be three finite standard deviations >= 0, got {self.sigma}")
+        set_(self, "sigma", sigma)
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+        if not (0.0 < self.gamma < 1.0):
+            raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
+        if not (math.isfinite(self.q) and self.q >= 0):
+            raise ValueError(f"q must be >= 0, got {self.q}")
+        if not (math.isfinite(self.collision_cost) and self.collision_cost >= 0):
+            raise ValueError(f"collision_cost must be >= 0, got {self.collision_cost}")
+        for name in ("v_bounds", "w_bounds"):
+            lo, hi = (float(b) for b in getattr(self, name))
+            if not lo < hi:
+                raise ValueError(f"{name} must be (low, high) with low < high, got {(lo, hi)}")
+            set_(self, name, (lo, hi))
+        xmin, xmax, ymin, ymax = (float(b) for b in self.map_bounds)
+        if not (xmin < xmax and ymin < ymax):
+            raise ValueError(f"map_bounds must be (x_min, x_max, y_min, y_max), got {self.map_bounds}")
+        set_(self, "map_bounds", (xmin, xmax, ymin, ymax))
+        obstacles = tuple(tuple(float(c) for c in ob) for ob in self.obstacles)
+        if any(len(ob) != 3 or ob[2] <= 0 for ob in obstacles):
+            raise ValueError(f"obstacles must be (cx, cy, radius > 0) triples, got {self.obstacles}")
+        set_(self, "obstacles", obstacles)
+        if int(self.ref_period) != self.ref_period or self.ref_period < 2:
+            raise ValueError(f"ref_period must be an integer >= 2, got {self.ref_period}")
+        set_(self, "ref_period", int(self.ref_period))
+        set_(self, "ref_amplitude", tuple(float(a) for a in self.ref_amplitude))
+
+    def replace(self, **changes: Any) -> Problem:
+        """Returns a copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def as_attrs(self) -> dict[str, Any]:
+        """Flat dict of every parameter, as stored in HDF5 attributes."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            out[f.name] = np.asarray(getattr(self, f.name), dtype=float if f.name != "ref_period" else int)
+        return out
+
+    @property
+    def omega(self) -> float:
+        """Angular frequency ``a`` of the reference's x component [rad/s]."""
+        return 2.0 * math.pi / (self.ref_period * self.dt)
+
+
+def wrap_angle(a: Any, xp: Any = np) -> Any:
+    """Wraps angles to ``[-pi, pi)``; works for numpy, jax.numpy and casadi."""
+    two_pi = 2.0 * math.pi
+    return a - two_pi * xp.floor((a + math.pi) / two_pi)
+
+
+def reference(problem: Problem, k: Any, xp: Any = np) -> tuple[Any, Any, Any]:
+    """Reference pose ``(rx, ry, alpha)`` at step ``k`` (any integer, periodic).
+
+    ``alpha`` is the heading of the reference velocity, in ``(-pi, pi]``.
+    """
+    a = problem.omega
+    b = problem.ref_ratio * a
+    # The reference is periodic in k, so reducing k first keeps tau small (and
+    # float32-accurate) for arbitrarily long runs; casadi has no mod, and CEC
+    # passes numeric k anyway.
+    if hasattr(xp, "mod"):
+        k = xp.mod(k, problem.ref_period)
+    tau = k * problem.dt
+    ax, ay = problem.ref_amplitude
+    rx = ax * xp.sin(a * tau + problem.ref_phase)
+    ry = ay * xp.sin(b * tau)
+    alpha = xp.arctan2(ay * b * xp.cos(b * tau), ax * a * xp.cos(a * tau + problem.ref_phase))
+    return rx, ry, alpha
+
+
+def motion(problem: Problem, px: Any, py: Any, th: Any, v: Any, w: Any, xp: Any = np,
+           noise: tuple[Any, Any, Any] = (0.0, 0.0, 0.0)) -> tuple[Any, Any, Any]:
+    """World motion model ``x' = x + dt [v cos th, v sin th, w] + noise``; angle not wrapped."""
+    dt = problem.dt
+    return (px + dt * v * xp.cos(th) + noise[0],
+            py + dt * v * xp.sin(th) + noise[1],
+            th + dt * w + noise[2])
+
+
+def error_step(problem: Problem, k: Any, ex: Any, ey: Any, eth: Any, v: Any, w: Any, xp: Any = np,
+               noise: tuple[Any, Any, Any] = (0.0, 0.0, 0.0)) -> tuple[Any, Any, Any]:
+    """Error dynamics from step ``k`` to ``k + 1``.
+
+    ``e' = e + dt [v cos(eth + alpha_k), v sin(eth + alpha_k), w] + (r_k - r_{k+1}) + noise``,
+    with the angle part wrapped. The displacement depends on ``(k, eth, u)`` only.
+    """
+    rx0, ry0, a0 = reference(problem, k, xp)
+    rx1, ry1, a1 = reference(problem, k + 1, xp)
+    heading = eth + a0
+    px, py, th = motion(problem, ex, ey, heading, v, w, xp, noise)
+    return px + rx0 - rx1, py + ry0 - ry1, wrap_angle(th - a1, xp)
+
+
+def state_cost(problem: Problem, ex: Any, ey: Any, eth: Any, xp: Any = np) -> Any:
+    """``ep' Q ep + q (1 - cos eth)^2``."""
+    (q00, q01), (_, q11) = problem.Q
+    return q00 * ex * ex + 2.0 * q01 * ex * ey + q11 * ey * ey + problem.q * (1.0 - xp.cos(eth)) ** 2
+
+
+def control_cost(problem: Problem, v: Any, w: Any) -> Any:
+    """``u' R u``."""
+    (r00, r01), (_, r11) = problem.R
+    return r00 * v * v + 2.0 * r01 * v * w + r11 * w * w
+
+
+def stage_cost(problem: Problem, ex: Any, ey: Any, eth: Any, v: Any, w: Any, xp: Any = np) -> Any:
+    """Stage cost ``ep' Q ep + q (1 - cos eth)^2 + u' R u``."""
+    return state_cost(problem, ex, ey, eth, xp) + control_cost(problem, v, w)
+
+
+def collides(problem: Problem, px: Any, py: Any, margin: float = 0.0) -> Any:
+    """True where a world position is outside the free space ``F`` (numpy/jax arrays).
+
+    Args:
+        px, py: world positions [m], any broadcastable shapes.
+        margin: extra clearance [m] added to obstacle radii and map borders.
+    """
+    xmin, xmax, ymin, ymax = problem.map_bounds
+    hit = (px < xmin + margin) | (px > xmax - margin) | (py < ymin + margin) | (py > ymax - margin)
+    for cx, cy, r in problem.obstacles:
+        hit = hit | ((px - cx) ** 2 + (py - cy) ** 2 < (r + margin) ** 2)
+    return hit

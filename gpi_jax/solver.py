@@ -1,0 +1,256 @@
+r"""Generalized policy iteration over the periodic error grid.
+
+One *improvement pass* applies the Bellman optimality operator :math:`T` to
+every step ``k``; one *evaluation sweep* applies :math:`T_\pi` for the current
+greedy policy. GPI alternates one improvement pass with ``eval_sweeps``
+evaluation sweeps; ``eval_sweeps=0`` is value iteration.
+
+Sweep order. Step ``k`` reads only :math:`V_{k+1}` and ``k`` only moves
+forward (mod ``T``), so a *backward* (Gauss-Seidel) sweep ``k = T-1, ..., 0``
+uses the value it has just computed: after one pass
+:math:`V_k = T_k V_{k+1}` holds exactly for every ``k < T-1``, and one pass
+composes ``T`` backups, contracting the error by :math:`\gamma^T` instead of
+:math:`\gamma`. A *synchronous* (Jacobi) sweep computes every
+:math:`V_k = T_k V^{\mathrm{old}}_{k+1}` and contracts by :math:`\gamma` per
+pass. ``benchmarks/grid_sizes.py`` measures both; backward is the default.
+
+Stopping rule. The residual is the sup-norm Bellman residual
+:math:`r = \|T V - V\|_\infty`, computed exactly:
+
+* backward sweeps: only step ``T-1`` can be inconsistent after an
+  improvement pass, so :math:`r = \|T_{T-1} V_0 - V_{T-1}\|_\infty` (one extra
+  step backup); the returned ``V`` satisfies
+  :math:`\|V - V^*\|_\infty \le r / (1 - \gamma^T)`;
+* synchronous sweeps: :math:`r = \|T V^{\mathrm{old}} - V^{\mathrm{old}}\|_\infty`
+  and the returned :math:`V = T V^{\mathrm{old}}` satisfies
+  :math:`\|V - V^*\|_\infty \le \gamma r / (1 - \gamma)`.
+
+The solver stops at the first improvement pass with ``r <= tol`` (default
+``1e-3``, in cost units) or after exactly ``max_iter`` improvement passes, and
+the returned policy is greedy with respect to the returned value. Since the
+values are float32, a ``tol`` below about ``1e-6`` times the largest value
+cannot be reached.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from gpi_jax.bellman import evaluate_step, improve_step
+from gpi_jax.transitions import TransitionModel
+
+__all__ = ["SolverSettings", "SolveResult", "solve", "SWEEPS"]
+
+SWEEPS = ("backward", "synchronous")
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverSettings:
+    """Frozen solver knobs.
+
+    Attributes:
+        tol: stop when the sup-norm Bellman residual is ``<= tol``.
+        max_iter: most improvement passes (honoured exactly).
+        eval_sweeps: evaluation sweeps between improvement passes (0: value iteration).
+        sweep: ``"backward"`` (Gauss-Seidel over k) or ``"synchronous"``.
+        chunk: steps per compiled call (progress granularity); a divisor of T is used.
+    """
+
+    tol: float = 1e-3
+    max_iter: int = 50
+    eval_sweeps: int = 0
+    sweep: str = "backward"
+    chunk: int = 10
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tol) and self.tol > 0):
+            raise ValueError(f"tol must be a finite number > 0, got {self.tol}")
+        for name in ("max_iter", "chunk"):
+            val = getattr(self, name)
+            if isinstance(val, bool) or int(val) != val or val < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {val!r}")
+        if isinstance(self.eval_sweeps, bool) or int(self.eval_sweeps) != self.eval_sweeps or self.eval_sweeps < 0:
+            raise ValueError(f"eval_sweeps must be an integer >= 0, got {self.eval_sweeps!r}")
+        if self.sweep not in SWEEPS:
+            raise ValueError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
+
+    @property
+    def method(self) -> str:
+        return "value_iteration" if self.eval_sweeps == 0 else f"gpi(m={self.eval_sweeps})"
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveResult:
+    """What a solve returns.
+
+    Attributes:
+        value: ``[T, X, Y, H]`` float32, V(k, ex, ey, eth).
+        policy: ``[T, X, Y, H]`` int32, greedy control index into ``Grid.controls``.
+        converged: whether ``residual <= tol``.
+        residual: sup-norm Bellman residual of the last improvement pass.
+        residual_history: residual after each improvement pass.
+        error_bound: bound on ``||V - V*||_inf`` implied by ``residual``.
+        passes: improvement passes run.
+        eval_sweeps: evaluation sweeps run in total.
+        compile_seconds: time spent compiling.
+        pass_seconds: wall time of each improvement pass (compile excluded).
+        wall_seconds: total solver wall time, compile included.
+        settings: the settings used.
+    """
+
+    value: np.ndarray  # [T, X, Y, H]
+    policy: np.ndarray  # [T, X, Y, H]
+    converged: bool
+    residual: float
+    residual_history: tuple[float, ...]
+    error_bound: float
+    passes: int
+    eval_sweeps: int
+    compile_seconds: float
+    pass_seconds: tuple[float, ...]
+    wall_seconds: float
+    settings: SolverSettings
+
+
+def _block(value, k_lo, length):
+    return lax.dynamic_slice_in_dim(value, k_lo, length, axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel"), donate_argnames=("value", "policy"))
+def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
+    """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
+
+    Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
+    Returns the updated ``(value, policy)`` and ``max |new - old|`` over the block.
+    """
+    T = value.shape[0]
+    k_lo = k_hi - length + 1
+    old_tab = value if gauss_seidel else src
+
+    def body(v_next, k):
+        if not gauss_seidel:
+            v_next = src[(k + 1) % T]
+        vk, pk = improve_step(model, v_next, k)
+        return vk, (vk, pk)
+
+    init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
+    _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length))
+    vs, ps = vs[::-1], ps[::-1]
+    delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)))
+    value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
+    policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
+    return value, policy, delta
+
+
+@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel"), donate_argnames=("value",))
+def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
+    """Policy-evaluation backups, same order and reading rule as :func:`_improve_chunk`."""
+    T = value.shape[0]
+    k_lo = k_hi - length + 1
+
+    def body(v_next, k):
+        if not gauss_seidel:
+            v_next = src[(k + 1) % T]
+        vk = evaluate_step(model, v_next, k, policy[k])
+        return vk, vk
+
+    init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
+    _, vs = lax.scan(body, init, k_hi - jnp.arange(length))
+    return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
+
+
+@functools.partial(jax.jit, donate_argnames=("policy",))
+def _last_step_check(model, value, policy):
+    """Bellman residual after a backward pass, and the greedy policy at ``T-1`` for the final V."""
+    T = value.shape[0]
+    vk, pk = improve_step(model, value[0], T - 1)
+    return jnp.max(jnp.abs(vk - value[T - 1])), policy.at[T - 1].set(pk)
+
+
+def _chunk_length(T: int, chunk: int) -> int:
+    return max(d for d in range(1, min(T, chunk) + 1) if T % d == 0)
+
+
+def solve(model: TransitionModel, settings: SolverSettings | None = None, *, progress: bool = True) -> SolveResult:
+    """Solves the discounted problem on the grid by GPI (value iteration when ``eval_sweeps == 0``).
+
+    Args:
+        model: from :func:`gpi_jax.build_model`.
+        settings: solver knobs (defaults: backward value iteration, tol 1e-3).
+        progress: show a progress bar (pass, residual, elapsed) on stderr.
+    """
+    from tqdm.auto import tqdm
+
+    settings = settings or SolverSettings()
+    t_start = time.perf_counter()
+    T = model.occupancy.shape[0]
+    X, Y, H = model.state_cost.shape
+    gs = settings.sweep == "backward"
+    length = _chunk_length(T, settings.chunk)
+    his = list(range(T - 1, -1, -length))  # top step of each block, backward order
+    value = jnp.zeros((T, X, Y, H), jnp.float32)
+    policy = jnp.zeros((T, X, Y, H), jnp.int32)
+    src = None if gs else jnp.zeros_like(value)
+
+    t0 = time.perf_counter()
+    k0 = jnp.int32(T - 1)
+    improve = _improve_chunk.lower(model, value, policy, src, k0, length=length, gauss_seidel=gs).compile()
+    evaluate = None
+    if settings.eval_sweeps:
+        evaluate = _evaluate_chunk.lower(model, value, policy, src, k0, length=length, gauss_seidel=gs).compile()
+    check = _last_step_check.lower(model, value, policy).compile() if gs else None
+    compile_seconds = time.perf_counter() - t0
+
+    history: list[float] = []
+    pass_seconds: list[float] = []
+    n_eval = 0
+    residual = math.inf
+    bar = tqdm(total=None, unit="step", desc="gpi", disable=not progress, dynamic_ncols=True, leave=False)
+    try:
+        for it in range(settings.max_iter):
+            tp = time.perf_counter()
+            bar.set_description(f"pass {it + 1}/{settings.max_iter} improve")
+            delta = 0.0
+            if not gs:
+                src, value = value, jnp.empty_like(value)
+            for k_hi in his:
+                value, policy, d = improve(model, value, policy, src, jnp.int32(k_hi))
+                delta = max(delta, float(d)) if not gs else delta
+                bar.update(length)
+            if gs:
+                r, policy = check(model, value, policy)
+                residual = float(r)
+            else:
+                residual = delta
+            pass_seconds.append(time.perf_counter() - tp)
+            history.append(residual)
+            bar.set_postfix(residual=f"{residual:.3g}")
+            if residual <= settings.tol or it + 1 == settings.max_iter:
+                break
+            for m in range(settings.eval_sweeps):
+                bar.set_description(f"pass {it + 1}/{settings.max_iter} evaluate {m + 1}/{settings.eval_sweeps}")
+                if not gs:
+                    src, value = value, jnp.empty_like(value)
+                for k_hi in his:
+                    value = evaluate(model, value, policy, src, jnp.int32(k_hi))
+                    bar.update(length)
+                n_eval += 1
+        value.block_until_ready()
+    finally:
+        bar.close()
+    gamma = model.gamma
+    bound = residual / (1 - gamma**T) if gs else gamma * residual / (1 - gamma)
+    return SolveResult(
+        value=np.asarray(value), policy=np.asarray(policy), converged=bool(residual <= settings.tol),
+        residual=residual, residual_history=tuple(history), error_bound=float(bound), passes=len(history),
+        eval_sweeps=n_eval, compile_seconds=compile_seconds, pass_seconds=tuple(pass_seconds),
+        wall_seconds=time.perf_counter() - t_start, settings=settings,
+    )

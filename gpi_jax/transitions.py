@@ -1,0 +1,234 @@
+"""Sparse Gaussian transition model between grid nodes.
+
+The successor of error ``e`` under control ``u`` at step ``k`` is
+``e' = e + d(k, eth, u) + n`` with ``n ~ N(0, diag(sigma)^2)``. Its law is
+replaced by a discrete one on the grid in two steps, per dimension:
+
+1. Gauss-Hermite quadrature: ``n`` takes ``quad_nodes`` values
+   ``sigma * z_i`` with probabilities ``w_i`` (exact for polynomials of degree
+   ``< 2 * quad_nodes``; mean and variance are reproduced exactly).
+2. Linear interpolation: each quadrature point splits its probability between
+   the two neighbouring nodes (``eth`` periodically), which keeps the mean and
+   adds at most ``h^2 / 4`` of variance per dimension (``h`` the node spacing).
+
+Because the noise is diagonal and the interpolation multilinear, the result is
+a product of three 1-D kernels. The displacement does not depend on
+``(ex, ey)``, so the x and y kernels depend on ``(k, eth, v)`` only and the
+``eth`` kernel on ``(k, w)`` only: the model is stored per ``(k, eth, u)`` and
+applied across the whole ``(ex, ey)`` plane as a shift-invariant filter, in
+``O(T H V W_x)`` memory instead of ``O(states x controls x width^3)``.
+
+Each 1-D kernel has a fixed width (the widest support any row needs, so no mass
+is dropped unless the caller caps it with ``max_width``; dropped mass is
+renormalised away and recorded in ``truncated_mass``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gpi_jax import problem as pb
+from gpi_jax.grid import Grid
+from gpi_jax.problem import Problem
+
+__all__ = ["TransitionModel", "build_model", "kernel_1d", "to_csr", "MDPMatrices"]
+
+
+def kernel_1d(mu: np.ndarray, s: float, quad_nodes: int, max_width: int | None = None):
+    """1-D kernel of ``mu + s * z`` (``z`` standard normal) linearly interpolated on integer nodes.
+
+    Args:
+        mu: [...] mean positions, in units of node spacing.
+        s: standard deviation, in units of node spacing (>= 0).
+        quad_nodes: Gauss-Hermite nodes (>= 1).
+        max_width: optional cap on the kernel width.
+
+    Returns:
+        ``(base [...] int, weights [..., W] float64, truncated [...] float64)``: the
+        probability of node ``base + a`` is ``weights[..., a]``; rows sum to 1.
+    """
+    z, wq = np.polynomial.hermite_e.hermegauss(quad_nodes)
+    wq = wq / wq.sum()
+    if s == 0:
+        z, wq = np.zeros(1), np.ones(1)
+    pos = mu[..., None] + s * z  # [..., n]
+    base = np.floor(pos.min(-1)).astype(np.int64)
+    rel = pos - base[..., None]
+    i0 = np.floor(rel).astype(np.int64)
+    f = rel - i0
+    width = int(i0.max()) + 2
+    cols = np.arange(width)
+    weights = ((wq * (1 - f))[..., None] * (i0[..., None] == cols)).sum(-2) + (
+        (wq * f)[..., None] * (i0[..., None] + 1 == cols)
+    ).sum(-2)
+    # Trailing columns that carry no mass in any row (f == 0 there) are dropped.
+    while weights.shape[-1] > 1 and not np.any(weights[..., -1] > 0):
+        weights = weights[..., :-1]
+    truncated = np.zeros(mu.shape)
+    if max_width is not None and weights.shape[-1] > max_width:
+        # Keep the most massive contiguous window of max_width nodes per row.
+        win = np.stack([weights[..., a:a + max_width].sum(-1)
+                        for a in range(weights.shape[-1] - max_width + 1)], -1)
+        start = win.argmax(-1)
+        idx = start[..., None] + np.arange(max_width)
+        kept = np.take_along_axis(weights, idx, -1)
+        truncated = 1.0 - kept.sum(-1)
+        weights = kept / kept.sum(-1, keepdims=True)
+        base = base + start
+    return base, weights, truncated
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TransitionModel:
+    """Factored transition model and costs on a grid (a JAX pytree).
+
+    Successor probability of node ``(i + sx + a, j + sy + b, l + st + c)`` from
+    node ``(i, j, l)`` under control ``(iv, iw)`` at step ``k`` is
+    ``kx[k, l, iv, a] * ky[k, l, iv, b] * kt[k, iw, c]`` (x, y indices clamped
+    to the grid, ``l`` modulo ``H``).
+    """
+
+    sx: jax.Array  # [T, H, V] int32, base x offset in nodes
+    kx: jax.Array  # [T, H, V, Wx] float32
+    sy: jax.Array  # [T, H, V] int32
+    ky: jax.Array  # [T, H, V, Wy] float32
+    st: jax.Array  # [T, W] int32, base eth offset in nodes
+    kt: jax.Array  # [T, W, Wt] float32
+    occupancy: jax.Array  # [T, X, Y] float32, 1 where the node's world position is outside F
+    state_cost: jax.Array  # [X, Y, H] float32
+    control_cost: jax.Array  # [V, W] float32
+    pad: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))  # (Px, Py, Pt)
+    gamma: float = dataclasses.field(metadata=dict(static=True))
+    collision_cost: float = dataclasses.field(metadata=dict(static=True))
+    edge_rule: str = dataclasses.field(metadata=dict(static=True))
+    truncated_mass: float = dataclasses.field(metadata=dict(static=True))  # largest mass dropped by a row
+
+    @property
+    def widths(self) -> tuple[int, int, int]:
+        return (self.kx.shape[-1], self.ky.shape[-1], self.kt.shape[-1])
+
+    @property
+    def nbytes(self) -> int:
+        return sum(int(np.prod(a.shape)) * a.dtype.itemsize for a in jax.tree_util.tree_leaves(self))
+
+
+def displacements(problem: Problem, grid: Grid):
+    """Mean displacement of the error state.
+
+    Returns:
+        ``(dx [T, H, V], dy [T, H, V], dth [T, W])`` in metres and radians.
+    """
+    t, _, _, th = grid.axes()
+    v, w = grid.control_axes(problem)
+    rx0, ry0, a0 = pb.reference(problem, t)
+    rx1, ry1, a1 = pb.reference(problem, t + 1)
+    heading = th[None, :, None] + a0[:, None, None]  # [T, H, 1]
+    px, py, _ = pb.motion(problem, 0.0, 0.0, heading, v[None, None, :], 0.0)
+    dx = px + (rx0 - rx1)[:, None, None]
+    dy = py + (ry0 - ry1)[:, None, None]
+    dth = problem.dt * w[None, :] + pb.wrap_angle(a0 - a1)[:, None]
+    return dx, dy, dth
+
+
+def occupancy(problem: Problem, grid: Grid) -> np.ndarray:
+    """``[T, X, Y]``: 1.0 where node ``(ex, ey)`` at step ``k`` has its world position outside F."""
+    t, x, y, _ = grid.axes()
+    rx, ry, _ = pb.reference(problem, t)
+    px = x[None, :, None] + rx[:, None, None]
+    py = y[None, None, :] + ry[:, None, None]
+    return pb.collides(problem, px, py).astype(np.float32)
+
+
+def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
+                max_width: int | None = None) -> TransitionModel:
+    """Builds the factored transition model (NumPy, float64, then float32)."""
+    grid.check(problem)
+    if int(quad_nodes) != quad_nodes or quad_nodes < 1:
+        raise ValueError(f"quad_nodes must be an integer >= 1, got {quad_nodes}")
+    hx, hy, ht = grid.spacing
+    dx, dy, dth = displacements(problem, grid)
+    sx, kx, tx = kernel_1d(dx / hx, problem.sigma[0] / hx, quad_nodes, max_width)
+    sy, ky, ty = kernel_1d(dy / hy, problem.sigma[1] / hy, quad_nodes, max_width)
+    st, kt, tt = kernel_1d(dth / ht, problem.sigma[2] / ht, quad_nodes, max_width)
+    # A row whose three kernels drop m1, m2, m3 keeps (1-m1)(1-m2)(1-m3).
+    truncated = float(1 - (1 - tx.max()) * (1 - ty.max()) * (1 - tt.max()))
+    px = max(0, -int(sx.min()), int(sx.max()) + kx.shape[-1] - 1)
+    py = max(0, -int(sy.min()), int(sy.max()) + ky.shape[-1] - 1)
+    pt = max(0, -int(st.min()), int(st.max()) + kt.shape[-1] - 1)
+    _, x, y, th = grid.axes()
+    v, w = grid.control_axes(problem)
+    cs = pb.state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :])
+    cu = pb.control_cost(problem, v[:, None], w[None, :])
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
+    return TransitionModel(
+        sx=i32(sx), kx=f32(kx), sy=i32(sy), ky=f32(ky), st=i32(st), kt=f32(kt),
+        occupancy=f32(occupancy(problem, grid)), state_cost=f32(cs), control_cost=f32(cu),
+        pad=(px, py, pt), gamma=float(problem.gamma), collision_cost=float(problem.collision_cost),
+        edge_rule=grid.edge_rule, truncated_mass=truncated,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class MDPMatrices:
+    """The same MDP in state-action-pair form (for QuantEcon, pymdptoolbox, ...).
+
+    States are flattened C-order over ``[T, X, Y, H]``; controls as in
+    :meth:`Grid.controls`. Pair ``p`` is ``(s_indices[p], a_indices[p])``.
+    """
+
+    P: object  # scipy.sparse.csr_matrix [S*A, S], rows sum to 1
+    cost: np.ndarray  # [S*A] expected one-step cost, collision cost included
+    s_indices: np.ndarray  # [S*A]
+    a_indices: np.ndarray  # [S*A]
+    gamma: float
+
+
+def to_csr(problem: Problem, grid: Grid, model: TransitionModel, *, max_states: int = 2_000_000) -> MDPMatrices:
+    """Exports the model as an explicit sparse matrix (small grids only).
+
+    Edge-rule semantics are kept: clamped successors merge into edge nodes and,
+    under ``"penalty"``, mass beyond the extent adds the collision cost.
+    """
+    import scipy.sparse as sp
+
+    T, X, Y, H = grid.shape
+    V, W = grid.nv, grid.nw
+    S, A = grid.n_states, grid.n_controls
+    if S * A > max_states:
+        raise ValueError(f"grid has {S} states x {A} controls = {S * A} pairs; to_csr allows at most {max_states}")
+    sx, kx, sy, ky = (np.asarray(a) for a in (model.sx, model.kx, model.sy, model.ky))
+    st, kt, occ = np.asarray(model.st), np.asarray(model.kt), np.asarray(model.occupancy)
+    Wx, Wy, Wt = model.widths
+    k, i, j, l, iv, iw = np.meshgrid(*(np.arange(n) for n in (T, X, Y, H, V, W)), indexing="ij")
+    k, i, j, l, iv, iw = (a.ravel() for a in (k, i, j, l, iv, iw))  # pair order: state-major, then v, w
+    a_, b_, c_ = (np.arange(n) for n in (Wx, Wy, Wt))
+    xi = i[:, None] + sx[k, l, iv][:, None] + a_  # [P, Wx] unclamped
+    yj = j[:, None] + sy[k, l, iv][:, None] + b_
+    tl = (l[:, None] + st[k, iw][:, None] + c_) % H
+    px, py, pt = kx[k, l, iv], ky[k, l, iv], kt[k, iw]
+    out_x = (xi < 0) | (xi >= X)
+    out_y = (yj < 0) | (yj >= Y)
+    xi, yj = np.clip(xi, 0, X - 1), np.clip(yj, 0, Y - 1)
+    kn = (k + 1) % T
+    prob = px[:, :, None, None] * py[:, None, :, None] * pt[:, None, None, :]  # [P, Wx, Wy, Wt]
+    cols = ((kn[:, None, None, None] * X + xi[:, :, None, None]) * Y + yj[:, None, :, None]) * H + tl[:, None, None, :]
+    hit = occ[kn[:, None, None], xi[:, :, None], yj[:, None, :]]  # [P, Wx, Wy]
+    if model.edge_rule == "penalty":
+        hit = np.maximum(hit, out_x[:, :, None] | out_y[:, None, :])
+    p_hit = (prob.sum(-1) * hit).sum((1, 2))
+    n_pairs = S * A
+    rows = np.repeat(np.arange(n_pairs), Wx * Wy * Wt)
+    P = sp.csr_matrix((prob.ravel(), (rows, cols.ravel())), shape=(n_pairs, S))
+    P.sum_duplicates()
+    cost = (np.asarray(model.state_cost)[i, j, l] + np.asarray(model.control_cost)[iv, iw]
+            + model.collision_cost * p_hit)
+    s_idx = ((k * X + i) * Y + j) * H + l
+    a_idx = iv * W + iw
+    return MDPMatrices(P=P, cost=cost.astype(np.float64), s_indices=s_idx, a_indices=a_idx, gamma=model.gamma)
