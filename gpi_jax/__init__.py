@@ -2,7 +2,7 @@
 
 from gpi_jax.grid import EDGE_RULES, Grid
 from gpi_jax.problem import Problem
-from gpi_jax.solver import SolveResult, SolverSettings, solve
+from gpi_jax.solver import SolveResult, SolverSettings, solve_model
 from gpi_jax.transitions import MDPMatrices, TransitionModel, build_model, to_csr
 
 __version__ = "0.1.0"
@@ -16,7 +16,7 @@ __all__ = [
     "SolverSettings",
     "TransitionModel",
     "build_model",
-    "solve",
+    "solve_model",
     "to_csr",
     "__version__",
 ]

@@ -47,7 +47,7 @@ from jax import lax
 from gpi_jax.bellman import evaluate_step, improve_step
 from gpi_jax.transitions import TransitionModel
 
-__all__ = ["SolverSettings", "SolveResult", "solve", "SWEEPS"]
+__all__ = ["SolverSettings", "SolveResult", "solve_model", "SWEEPS"]
 
 SWEEPS = ("backward", "synchronous")
 
@@ -179,7 +179,8 @@ def _chunk_length(T: int, chunk: int) -> int:
     return max(d for d in range(1, min(T, chunk) + 1) if T % d == 0)
 
 
-def solve(model: TransitionModel, settings: SolverSettings | None = None, *, progress: bool = True) -> SolveResult:
+def solve_model(model: TransitionModel, settings: SolverSettings | None = None, *,
+                progress: bool = True) -> SolveResult:
     """Solves the discounted problem on the grid by GPI (value iteration when ``eval_sweeps == 0``).
 
     Args:

@@ -26,7 +26,6 @@ renormalised away and recorded in ``truncated_mass``).
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp

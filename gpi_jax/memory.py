@@ -1,0 +1,49 @@
+"""Memory estimates, so that a grid too large for the machine is refused before allocating."""
+
+from __future__ import annotations
+
+import os
+import resource
+
+from gpi_jax.grid import Grid
+from gpi_jax.problem import Problem
+
+__all__ = ["estimate_solve_bytes", "available_bytes", "peak_rss_bytes"]
+
+_RUNTIME_BYTES = 400 * 2**20  # JAX/XLA runtime, compiled code, Python
+
+
+def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward") -> int:
+    """Rough upper estimate of the peak memory of building, solving and saving a table [bytes]."""
+    T, X, Y, H = grid.shape
+    S = grid.n_states
+    A = grid.n_controls
+    hx, hy, _ = grid.spacing
+    # Padding reaches the largest displacement plus the kernel support.
+    reach_x = (problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8) / hx + 6 * problem.sigma[0] / hx + 4
+    reach_y = (problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8) / hy + 6 * problem.sigma[1] / hy + 4
+    xp, yp = X + 2 * reach_x, Y + 2 * reach_y
+    tables = S * (4 + 4) * (2 if sweep == "synchronous" else 1)  # value + policy index on the device
+    step = 4 * H * grid.nw * xp * yp * 3  # eth-filtered continuation and its transposed copy
+    per_heading = 4 * A * X * Y * 3  # one heading's Q-values and reductions
+    evaluate = 4 * X * Y * H * 25 * 3 if eval_sweeps else 0  # gathered neighbours, indices, weights
+    host = S * (4 + 8 + 4) + S * 8  # numpy copies written to HDF5 (value, policy, index) + result copies
+    model = 4 * T * H * grid.nv * 16 + 4 * T * X * Y
+    return int(tables + step + per_heading + evaluate + host + model + _RUNTIME_BYTES)
+
+
+def available_bytes() -> int:
+    """Memory available to this process now (MemAvailable, else physical memory) [bytes]."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def peak_rss_bytes() -> int:
+    """Peak resident memory of this process so far [bytes] (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024

@@ -1,0 +1,157 @@
+"""Command line: solve the tracking problem on a grid and write an HDF5 table.
+
+    python -m gpi_jax.solve --nx 41
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+DEFAULTS = dict(nx=41, nv=11, nw=21, extent=1.5, tol=1e-3, max_iter=50, quad_nodes=3)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit code 2, no usage dump
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _positive_int(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            val = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if val < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {val}")
+        return val
+    return parse
+
+
+def _float(check, what: str):
+    def parse(text: str) -> float:
+        try:
+            val = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (math.isfinite(val) and check(val)):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text}")
+        return val
+    return parse
+
+
+def _floats(n: int, check, what: str):
+    one = _float(check, what)
+
+    def parse(text: str) -> tuple[float, ...]:
+        parts = [p for p in text.replace(",", " ").split() if p]
+        if len(parts) not in (1, n):
+            raise argparse.ArgumentTypeError(f"expected 1 or {n} comma-separated numbers, got {text!r}")
+        vals = tuple(one(p) for p in parts)
+        return vals * n if len(vals) == 1 else vals
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from gpi_jax.grid import EDGE_RULES
+    from gpi_jax.problem import Problem
+    from gpi_jax.solver import SWEEPS
+
+    p0 = Problem()
+    ap = _Parser(prog="python -m gpi_jax.solve",
+                 description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
+                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    g = ap.add_argument_group("grid")
+    g.add_argument("--nx", type=_positive_int(3), default=DEFAULTS["nx"], help="nodes along ex (>= 3)")
+    g.add_argument("--ny", type=_positive_int(3), default=None, help="nodes along ey (default: --nx)")
+    g.add_argument("--nth", type=_positive_int(3), default=None, help="nodes along eth (default: --nx)")
+    g.add_argument("--nv", type=_positive_int(2), default=DEFAULTS["nv"], help="control nodes along v")
+    g.add_argument("--nw", type=_positive_int(2), default=DEFAULTS["nw"], help="control nodes along w")
+    g.add_argument("--extent", type=_floats(2, lambda v: v > 0, "> 0"), default=(DEFAULTS["extent"],) * 2,
+                   help="half-width of the (ex, ey) box [m]; one value or 'EX,EY'")
+    g.add_argument("--edge-rule", choices=EDGE_RULES, default="clamp",
+                   help="successors beyond the extent: clamp to the edge node, or also pay the collision cost")
+    g.add_argument("--quad-nodes", type=_positive_int(1), default=DEFAULTS["quad_nodes"],
+                   help="Gauss-Hermite nodes per noise dimension")
+    c = ap.add_argument_group("problem")
+    c.add_argument("--gamma", type=_float(lambda v: 0 < v < 1, "in (0, 1)"), default=p0.gamma, help="discount")
+    c.add_argument("--Q", type=_floats(2, lambda v: v >= 0, ">= 0"), default=(p0.Q[0][0], p0.Q[1][1]),
+                   help="position weight: scalar (times I) or 'QX,QY' diagonal")
+    c.add_argument("--R", type=_floats(2, lambda v: v >= 0, ">= 0"), default=(p0.R[0][0], p0.R[1][1]),
+                   help="control weight: scalar (times I) or 'RV,RW' diagonal")
+    c.add_argument("--q", type=_float(lambda v: v >= 0, ">= 0"), default=p0.q, help="heading weight")
+    c.add_argument("--sigma", type=_floats(3, lambda v: v >= 0, ">= 0"), default=p0.sigma,
+                   help="noise standard deviations 'SX,SY,STH' (one value applies to all three)")
+    c.add_argument("--collision-cost", type=_float(lambda v: v >= 0, ">= 0"), default=p0.collision_cost,
+                   help="cost per unit probability of a successor outside the free space")
+    s = ap.add_argument_group("solver")
+    s.add_argument("--tol", type=_float(lambda v: v > 0, "> 0"), default=DEFAULTS["tol"],
+                   help="stop when the sup-norm Bellman residual is <= tol")
+    s.add_argument("--max-iter", type=_positive_int(1), default=DEFAULTS["max_iter"], help="most improvement passes")
+    s.add_argument("--eval-sweeps", type=_positive_int(0), default=0,
+                   help="policy-evaluation sweeps between improvements (0: value iteration)")
+    s.add_argument("--sweep", choices=SWEEPS, default="backward", help="order of the k sweep")
+    s.add_argument("--max-memory-gb", type=_float(lambda v: v > 0, "> 0"), default=None,
+                   help="refuse grids whose estimated peak memory exceeds this (default: memory available now)")
+    o = ap.add_argument_group("output")
+    o.add_argument("--out", type=Path, default=None, help="output file (default: tables/gpi_<grid>.h5)")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+
+    from gpi_jax.grid import Grid
+    from gpi_jax.memory import available_bytes, estimate_solve_bytes, peak_rss_bytes
+    from gpi_jax.problem import Problem
+
+    try:
+        problem = Problem(gamma=args.gamma, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
+                          collision_cost=args.collision_cost)
+        grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny or args.nx, nth=args.nth or args.nx,
+                                nv=args.nv, nw=args.nw, extent=args.extent, edge_rule=args.edge_rule)
+    except (ValueError, TypeError) as exc:
+        ap.error(str(exc))
+    need = estimate_solve_bytes(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep)
+    limit = args.max_memory_gb * 2**30 if args.max_memory_gb else available_bytes()
+    if need > limit:
+        ap.exit(2, f"{ap.prog}: error: grid {grid.shape} x {grid.n_controls} controls needs about "
+                   f"{need / 2**30:.1f} GiB, more than the {limit / 2**30:.1f} GiB allowed; use a smaller grid\n")
+    out = args.out or Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_th{grid.nth}_v{grid.nv}_w{grid.nw}.h5"
+
+    from gpi_jax.solver import SolverSettings, solve_model
+    from gpi_jax.tables import save_table
+    from gpi_jax.transitions import build_model
+
+    settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps, sweep=args.sweep)
+    t0 = time.perf_counter()
+    model = build_model(problem, grid, quad_nodes=args.quad_nodes)
+    build_s = time.perf_counter() - t0
+    result = solve_model(model, settings, progress=not args.no_progress)
+    t0 = time.perf_counter()
+    path = save_table(out, problem, grid, result,
+                      extra_solver_attrs={"quad_nodes": args.quad_nodes, "truncated_mass": model.truncated_mass,
+                                          "model_build_seconds": build_s})
+    write_s = time.perf_counter() - t0
+    total = time.perf_counter() - t_start
+    status = "converged" if result.converged else f"NOT converged after max_iter={settings.max_iter}"
+    print(f"states      {grid.n_states:,} ({grid.nt} x {grid.nx} x {grid.ny} x {grid.nth})")
+    print(f"controls    {grid.n_controls} ({grid.nv} x {grid.nw})")
+    print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.passes} improvement passes, "
+          f"{result.eval_sweeps} evaluation sweeps: {status}")
+    print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g})")
+    print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "
+          f"passes {sum(result.pass_seconds):.1f} s, write {write_s:.1f} s")
+    print(f"peak memory {peak_rss_bytes() / 2**30:.2f} GiB (estimate was {need / 2**30:.2f} GiB)")
+    print(f"table       {path}")
+    return 0 if result.converged else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
