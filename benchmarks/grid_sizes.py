@@ -120,7 +120,8 @@ def main() -> int:
         rows.append(r)
         print(f"{r['label']:>22}: states {r['states']:>11,}  build {r['build_s']:5.1f}s  compile {r['compile_s']:4.1f}s"
               f"  pass {r['median_pass_s']:6.2f}s x {r['passes']:>3}  write {r['write_s']:4.1f}s"
-              f"  total {r['total_s']:6.1f}s  peak {r['peak_gib']:5.2f} GiB  {r['backups_per_s'] / 1e9:5.3f} G backups/s"
+              f"  total {r['total_s']:6.1f}s  peak {r['peak_gib']:5.2f} GiB"
+              f"  {r['backups_per_s'] / 1e9:5.3f} G backups/s"
               f"  residual {r['residual']:.2g}", flush=True)
     meta = dict(machine=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
                 python=sys.version.split()[0], time=time.strftime("%Y-%m-%d %H:%M:%S"))

@@ -152,7 +152,13 @@ class Problem:
 def wrap_angle(a: Any, xp: Any = np) -> Any:
     """Wraps angles to ``[-pi, pi)``; works for numpy, jax.numpy and casadi."""
     two_pi = 2.0 * math.pi
-    return a - two_pi * xp.floor((a + math.pi) / two_pi)
+    r = a - two_pi * xp.floor((a + math.pi) / two_pi)
+    if hasattr(xp, "where"):
+        # (a + pi) / 2pi can round up to the next integer just below pi, which
+        # would land one ulp under -pi; fold that back (symbolic casadi skips it).
+        r = xp.where(r < -math.pi, r + two_pi, r)
+        r = xp.where(r >= math.pi, r - two_pi, r)
+    return r
 
 
 def reference(problem: Problem, k: Any, xp: Any = np) -> tuple[Any, Any, Any]:

@@ -21,9 +21,9 @@ Stopping rule. The residual is the sup-norm Bellman residual
   improvement pass, so :math:`r = \|T_{T-1} V_0 - V_{T-1}\|_\infty` (one extra
   step backup); the returned ``V`` satisfies
   :math:`\|V - V^*\|_\infty \le r / (1 - \gamma^T)`;
-* synchronous sweeps: :math:`r = \|T V^{\mathrm{old}} - V^{\mathrm{old}}\|_\infty`
-  and the returned :math:`V = T V^{\mathrm{old}}` satisfies
-  :math:`\|V - V^*\|_\infty \le \gamma r / (1 - \gamma)`.
+* synchronous sweeps: :math:`r = \|T V - V\|_\infty` for the value ``V``
+  the pass started from, which is the one returned, and
+  :math:`\|V - V^*\|_\infty \le r / (1 - \gamma)`.
 
 The solver stops at the first improvement pass with ``r <= tol`` (default
 ``1e-3``, in cost units) or after exactly ``max_iter`` improvement passes, and
@@ -231,6 +231,10 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
                 residual = float(r)
             else:
                 residual = delta
+                if residual <= settings.tol or it + 1 == settings.max_iter:
+                    # Return the value the pass started from: its residual is r and
+                    # the policy just computed is greedy with respect to it.
+                    value = src
             pass_seconds.append(time.perf_counter() - tp)
             history.append(residual)
             bar.set_postfix(residual=f"{residual:.3g}")
@@ -248,7 +252,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     finally:
         bar.close()
     gamma = model.gamma
-    bound = residual / (1 - gamma**T) if gs else gamma * residual / (1 - gamma)
+    bound = residual / (1 - gamma**T) if gs else residual / (1 - gamma)
     return SolveResult(
         value=np.asarray(value), policy=np.asarray(policy), converged=bool(residual <= settings.tol),
         residual=residual, residual_history=tuple(history), error_bound=float(bound), passes=len(history),

@@ -44,7 +44,8 @@ def kernel_1d(mu: np.ndarray, s: float, quad_nodes: int, max_width: int | None =
     Args:
         mu: [...] mean positions, in units of node spacing.
         s: standard deviation, in units of node spacing (>= 0).
-        quad_nodes: Gauss-Hermite nodes (>= 1).
+        quad_nodes: Gauss-Hermite nodes (>= 1); with 1 node the noise collapses to
+            its mean and only the interpolation spread remains.
         max_width: optional cap on the kernel width.
 
     Returns:

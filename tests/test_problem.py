@@ -123,8 +123,6 @@ def test_wrap_angle_endpoints_and_namespaces():
                                pb.wrap_angle(x), atol=1e-5)
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: wrap_angle(nextafter(pi, 0)) = -pi - 4.4e-16 < -pi "
-                                       "((a + pi) / 2pi rounds up to 1.0)")
 def test_wrap_angle_just_below_pi():
     a = np.nextafter(math.pi, 0.0)
     r = float(pb.wrap_angle(np.float64(a)))

@@ -52,7 +52,7 @@ def test_kernel_1d_rows_mean_variance(mu, s, quad):
 def test_kernel_1d_exact_on_nodes_and_midpoints():
     base, w, _ = kernel_1d(np.array([3.0, -2.0, 0.5]), 0.0, 3)
     nodes = base[:, None] + np.arange(w.shape[-1])
-    dense = {(r, int(n)): p for r in range(3) for n, p in zip(nodes[r], w[r]) if p > 0}
+    dense = {(r, int(n)): p for r in range(3) for n, p in zip(nodes[r], w[r], strict=True) if p > 0}
     assert dense == {(0, 3): 1.0, (1, -2): 1.0, (2, 0): 0.5, (2, 1): 0.5}
 
 

@@ -1,0 +1,311 @@
+"""Solver and Bellman operators against an independent dense value iteration on a tiny grid."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_GRID_KW, brute_force_mdp, dense_value_iteration, solve
+from hypothesis import given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
+
+from gpi_jax import Grid, SolverSettings, build_model
+from gpi_jax.bellman import evaluate_step, improve_step, q_values_step
+
+_improve = jax.jit(improve_step)
+_evaluate = jax.jit(evaluate_step)
+_q_values = jax.jit(q_values_step)
+
+
+@pytest.fixture(scope="module")
+def solved(tiny_model):
+    """Memoised ``solve(tiny_model, settings)`` (the tiny clamp model)."""
+    cache = {}
+
+    def run(**kw):
+        s = SolverSettings(**kw)
+        if s not in cache:
+            cache[s] = solve(tiny_model, s, progress=False)
+        return cache[s]
+
+    return run
+
+
+def _greedy_gap(Q, policy):
+    """``Q(s, pi(s)) - min_a Q(s, a)`` per state."""
+    a = np.asarray(policy).reshape(-1)
+    return Q[np.arange(Q.shape[0]), a] - Q.min(1)
+
+
+# --------------------------------------------------------------------------- #
+# Against brute force
+# --------------------------------------------------------------------------- #
+
+@pytest.fixture(scope="module", params=["clamp", "penalty"])
+def brute_case(request, tiny_problem, tiny_model, tiny_brute):
+    if request.param == "clamp":
+        return tiny_problem, tiny_model, tiny_brute
+    g = Grid.for_problem(tiny_problem, **TINY_GRID_KW, edge_rule="penalty")
+    m = build_model(tiny_problem, g)
+    P, cost, occ = brute_force_mdp(tiny_problem, g, m)
+    V, Q = dense_value_iteration(P, cost, tiny_problem.gamma, g.n_states, g.n_controls)
+    return tiny_problem, m, dict(P=P, cost=cost, occ=occ, V=V, Q=Q)
+
+
+def test_solve_matches_brute_force_value_iteration(brute_case):
+    problem, model, bf = brute_case
+    res = solve(model, SolverSettings(tol=1e-6, max_iter=200), progress=False)
+    V_star = bf["V"]
+    scale = np.abs(V_star).max()
+    assert scale > 100  # collisions and the control cost make this a non-trivial problem
+    err = np.abs(res.value.reshape(-1).astype(np.float64) - V_star).max()
+    # The solver works in float32 with values up to ~6e2 (one ulp ~6e-5, and rounding accumulates
+    # over ~1/(1-gamma) backups), so an absolute 1e-5 is impossible; compare relative to the scale.
+    assert err <= 1e-5 * scale
+    # Greedy policy: if ||V - V*|| <= eps then the solver's action is 2 gamma eps-optimal for Q*.
+    gap = _greedy_gap(bf["Q"], res.policy)
+    assert gap.max() <= 2 * problem.gamma * err + 1e-4
+    assert res.value.shape == res.policy.shape == (4, 5, 5, 6)
+    assert res.policy.min() >= 0 and res.policy.max() < 9
+
+
+@pytest.mark.parametrize("sweep", ["backward", "synchronous"])
+@pytest.mark.parametrize("n", [1, 2, 3, 8])
+def test_error_bound_and_residual(tiny_problem, tiny_brute, solved, sweep, n):
+    res = solved(tol=1e-6, max_iter=n, sweep=sweep)
+    gamma, T = tiny_problem.gamma, 4
+    assert res.passes == n == len(res.residual_history) == len(res.pass_seconds)
+    assert res.residual == res.residual_history[-1]
+    assert not res.converged
+    if sweep == "backward":
+        assert res.error_bound == pytest.approx(res.residual / (1 - gamma**T), rel=1e-6)
+    else:
+        assert res.error_bound == pytest.approx(res.residual / (1 - gamma), rel=1e-6)
+    V = res.value.reshape(-1).astype(np.float64)
+    err = np.abs(V - tiny_brute["V"]).max()
+    assert err <= res.error_bound * (1 + 1e-5) + 1e-3
+    # the residual is the exact sup-norm Bellman residual ||T V - V|| of the returned V (both sweeps)
+    Q = (tiny_brute["cost"] + gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
+    bellman_residual = np.abs(Q.min(1) - V).max()
+    assert res.residual == pytest.approx(bellman_residual, rel=1e-5, abs=1e-3)
+
+
+@pytest.mark.parametrize("sweep", ["backward", "synchronous"])
+def test_policy_greedy_for_returned_value(tiny_problem, tiny_brute, solved, sweep):
+    """solver docstring: 'the returned policy is greedy with respect to the returned value'."""
+    for n in (1, 3):
+        res = solved(tol=1e-6, max_iter=n, sweep=sweep)
+        V = res.value.reshape(-1).astype(np.float64)
+        Q = (tiny_brute["cost"] + tiny_problem.gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
+        assert _greedy_gap(Q, res.policy).max() <= 1e-5 * np.abs(V).max()
+
+
+def test_max_iter_one(solved):
+    for kw in (dict(), dict(eval_sweeps=3), dict(sweep="synchronous")):
+        res = solved(tol=1e-6, max_iter=1, **kw)
+        assert res.passes == 1
+        assert len(res.residual_history) == 1
+        assert res.converged is False
+        assert res.eval_sweeps == 0  # no evaluation after the last improvement pass
+        assert res.residual > 1.0
+        assert res.settings.max_iter == 1
+
+
+def test_max_iter_large_tol_converges_in_one_pass(solved):
+    res = solved(tol=1e6, max_iter=50)
+    assert res.passes == 1 and res.converged is True and res.residual <= 1e6
+
+
+def test_backward_and_synchronous_agree(solved, tiny_brute):
+    b = solved(tol=1e-3, max_iter=500, sweep="backward")
+    s = solved(tol=1e-3, max_iter=500, sweep="synchronous")
+    assert b.converged and s.converged
+    assert b.residual <= 1e-3 and s.residual <= 1e-3
+    scale = np.abs(tiny_brute["V"]).max()
+    diff = np.abs(b.value.astype(np.float64) - s.value).max()
+    assert diff <= b.error_bound + s.error_bound + 1e-5 * scale
+    # each within its own bound of V*
+    for r in (b, s):
+        assert np.abs(r.value.reshape(-1) - tiny_brute["V"]).max() <= r.error_bound + 1e-5 * scale
+    # backward contracts by gamma^T = 0.66 per pass, synchronous by gamma = 0.9
+    assert 2 * b.passes <= s.passes
+
+
+@pytest.mark.parametrize("sweep", ["backward", "synchronous"])
+def test_value_iteration_and_gpi_agree(tiny_problem, tiny_brute, solved, sweep):
+    vi = solved(tol=1e-3, max_iter=500, sweep=sweep)
+    gpi = solved(tol=1e-3, max_iter=500, sweep=sweep, eval_sweeps=3)
+    assert vi.converged and gpi.converged
+    assert gpi.eval_sweeps == 3 * (gpi.passes - 1)
+    assert gpi.passes <= vi.passes
+    scale = np.abs(tiny_brute["V"]).max()
+    diff = np.abs(vi.value.astype(np.float64) - gpi.value).max()
+    assert diff <= vi.error_bound + gpi.error_bound + 1e-5 * scale
+    # same greedy policy up to ties: both are near-optimal for Q* within 2 gamma (bound + rounding)
+    for r in (vi, gpi):
+        eps = np.abs(r.value.reshape(-1) - tiny_brute["V"]).max()
+        assert eps <= r.error_bound + 1e-5 * scale
+        if sweep == "backward":
+            gap = _greedy_gap(tiny_brute["Q"], r.policy)
+            assert gap.max() <= 2 * tiny_problem.gamma * eps + 1e-4
+    if sweep == "backward":
+        differ = vi.policy != gpi.policy
+        Q = tiny_brute["Q"].reshape(*vi.policy.shape, -1)
+        tie = np.abs(np.take_along_axis(Q, vi.policy[..., None], -1)
+                     - np.take_along_axis(Q, gpi.policy[..., None], -1))[..., 0]
+        assert np.all(tie[differ] <= 2 * tiny_problem.gamma * (vi.error_bound + gpi.error_bound) + 1e-3)
+
+
+def test_chunking_does_not_change_results(tiny_model):
+    for sweep in ("backward", "synchronous"):
+        ref = solve(tiny_model, SolverSettings(tol=1e-6, max_iter=5, sweep=sweep, chunk=10), progress=False)
+        for chunk in (1, 2, 3):
+            got = solve(tiny_model, SolverSettings(tol=1e-6, max_iter=5, sweep=sweep, chunk=chunk),
+                        progress=False)
+            np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-3)
+            assert got.residual_history == pytest.approx(ref.residual_history, rel=1e-5, abs=1e-3)
+            np.testing.assert_array_equal(got.policy, ref.policy)
+
+
+# --------------------------------------------------------------------------- #
+# Bellman operators
+# --------------------------------------------------------------------------- #
+
+@pytest.fixture(scope="module")
+def models(tiny_problem):
+    out = {}
+    for rule in ("clamp", "penalty"):
+        g = Grid.for_problem(tiny_problem, **TINY_GRID_KW, edge_rule=rule)
+        out[rule] = (g, build_model(tiny_problem, g))
+    return out
+
+
+def _float_tol(*arrays):
+    # float32 backups of values up to ~1e3 are good to a few ulps: 1e-4 absolute plus 1e-6 relative
+    return 1e-4 + 1e-6 * max(float(np.abs(a).max()) for a in arrays)
+
+
+SHAPE = (5, 5, 6)
+seeds = st.integers(0, 2**31 - 1)
+ks = st.integers(0, 3)
+rules = st.sampled_from(["clamp", "penalty"])
+
+
+@hsettings(max_examples=12)
+@given(seed=seeds, k=ks, rule=rules, scale=st.sampled_from([1.0, 50.0, 500.0]))
+def test_bellman_monotone(models, seed, k, rule, scale):
+    _, m = models[rule]
+    rng = np.random.default_rng(seed)
+    v1 = rng.uniform(-scale, scale, SHAPE)
+    v2 = v1 + rng.uniform(0, scale, SHAPE) * (rng.random(SHAPE) < 0.5)
+    t1, p1 = _improve(m, jnp.asarray(v1, jnp.float32), jnp.int32(k))
+    t2, _ = _improve(m, jnp.asarray(v2, jnp.float32), jnp.int32(k))
+    t1, t2 = np.asarray(t1, np.float64), np.asarray(t2, np.float64)
+    assert np.all(t1 <= t2 + _float_tol(t1, t2))
+    # the policy operator is monotone too (fixed policy)
+    e1 = np.asarray(_evaluate(m, jnp.asarray(v1, jnp.float32), jnp.int32(k), p1), np.float64)
+    e2 = np.asarray(_evaluate(m, jnp.asarray(v2, jnp.float32), jnp.int32(k), p1), np.float64)
+    assert np.all(e1 <= e2 + _float_tol(e1, e2))
+    assert np.all(t2 <= e2 + _float_tol(t2, e2))  # T V <= T_pi V for any pi
+
+
+@hsettings(max_examples=12)
+@given(seed=seeds, k=ks, rule=rules, scale=st.sampled_from([1.0, 50.0, 500.0]))
+def test_bellman_contraction(tiny_problem, models, seed, k, rule, scale):
+    _, m = models[rule]
+    rng = np.random.default_rng(seed)
+    v1 = rng.uniform(-scale, scale, SHAPE)
+    v2 = rng.uniform(-scale, scale, SHAPE)
+    v1, v2 = (np.asarray(jnp.asarray(v, jnp.float32), np.float64) for v in (v1, v2))
+    t1, _ = _improve(m, jnp.asarray(v1, jnp.float32), jnp.int32(k))
+    t2, _ = _improve(m, jnp.asarray(v2, jnp.float32), jnp.int32(k))
+    t1, t2 = np.asarray(t1, np.float64), np.asarray(t2, np.float64)
+    assert np.abs(t1 - t2).max() <= tiny_problem.gamma * np.abs(v1 - v2).max() + _float_tol(t1, t2)
+
+
+@hsettings(max_examples=12)
+@given(seed=seeds, k=ks, rule=rules, c=st.floats(-300, 300))
+def test_bellman_constant_shift(tiny_problem, models, seed, k, rule, c):
+    _, m = models[rule]
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(0, 300, SHAPE)
+    t0, p0 = _improve(m, jnp.asarray(v, jnp.float32), jnp.int32(k))
+    t1, _ = _improve(m, jnp.asarray(v + c, jnp.float32), jnp.int32(k))
+    t0, t1 = np.asarray(t0, np.float64), np.asarray(t1, np.float64)
+    np.testing.assert_allclose(t1 - t0, tiny_problem.gamma * c, atol=_float_tol(t0, t1))
+    e0 = np.asarray(_evaluate(m, jnp.asarray(v, jnp.float32), jnp.int32(k), p0), np.float64)
+    e1 = np.asarray(_evaluate(m, jnp.asarray(v + c, jnp.float32), jnp.int32(k), p0), np.float64)
+    np.testing.assert_allclose(e1 - e0, tiny_problem.gamma * c, atol=_float_tol(e0, e1))
+
+
+@pytest.mark.parametrize("rule", ["clamp", "penalty"])
+def test_step_operators_match_brute_force(tiny_problem, models, rule):
+    g, m = models[rule]
+    P, cost, _ = brute_force_mdp(tiny_problem, g, m)
+    T, X, Y, H = g.shape
+    A = g.n_controls
+    rng = np.random.default_rng(3)
+    for k in range(T):
+        v_next = rng.uniform(0, 400, (X, Y, H)).astype(np.float32)
+        V_full = np.zeros((T, X, Y, H))
+        V_full[(k + 1) % T] = v_next
+        rows = slice(k * X * Y * H * A, (k + 1) * X * Y * H * A)
+        Q_bf = (cost[rows] + tiny_problem.gamma * P[rows] @ V_full.reshape(-1)).reshape(X, Y, H, g.nv, g.nw)
+        tol = _float_tol(Q_bf)
+        q = np.asarray(_q_values(m, jnp.asarray(v_next), jnp.int32(k)), np.float64)
+        np.testing.assert_allclose(q, Q_bf, atol=tol)
+        val, pol = _improve(m, jnp.asarray(v_next), jnp.int32(k))
+        val, pol = np.asarray(val, np.float64), np.asarray(pol)
+        np.testing.assert_allclose(val, Q_bf.reshape(X, Y, H, A).min(-1), atol=tol)
+        # the policy is a minimiser of the (float32) Q-values, the first one at exact ties
+        qf = q.reshape(X, Y, H, A)
+        np.testing.assert_allclose(np.take_along_axis(qf, pol[..., None], -1)[..., 0], qf.min(-1), atol=tol)
+        # evaluate_step with the greedy policy reproduces improve_step's value
+        ev = np.asarray(_evaluate(m, jnp.asarray(v_next), jnp.int32(k), jnp.asarray(pol)), np.float64)
+        np.testing.assert_allclose(ev, val, atol=tol)
+        # and with an arbitrary policy it picks that policy's Q-value
+        rand_pol = rng.integers(0, A, (X, Y, H)).astype(np.int32)
+        ev = np.asarray(_evaluate(m, jnp.asarray(v_next), jnp.int32(k), jnp.asarray(rand_pol)), np.float64)
+        np.testing.assert_allclose(ev, np.take_along_axis(Q_bf.reshape(X, Y, H, A), rand_pol[..., None], -1)[..., 0],
+                                   atol=tol)
+
+
+@hsettings(max_examples=10)
+@given(seed=seeds, k=ks, rule=rules)
+def test_evaluate_greedy_equals_improve(models, seed, k, rule):
+    _, m = models[rule]
+    v = np.random.default_rng(seed).uniform(-200, 800, SHAPE)
+    val, pol = _improve(m, jnp.asarray(v, jnp.float32), jnp.int32(k))
+    ev = _evaluate(m, jnp.asarray(v, jnp.float32), jnp.int32(k), pol)
+    val, ev = np.asarray(val, np.float64), np.asarray(ev, np.float64)
+    np.testing.assert_allclose(ev, val, atol=_float_tol(val))
+
+
+# --------------------------------------------------------------------------- #
+# Settings validation
+# --------------------------------------------------------------------------- #
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(tol=0.0), r"tol.*0\.0"),
+    (dict(tol=-1e-3), r"tol.*-0\.001"),
+    (dict(tol=math.nan), r"tol.*nan"),
+    (dict(tol=math.inf), r"tol.*inf"),
+    (dict(max_iter=0), r"max_iter.*0"),
+    (dict(max_iter=2.5), r"max_iter.*2\.5"),
+    (dict(max_iter=True), r"max_iter.*True"),
+    (dict(eval_sweeps=-1), r"eval_sweeps.*-1"),
+    (dict(sweep="sideways"), r"sweep.*'sideways'"),
+    (dict(chunk=0), r"chunk.*0"),
+])
+def test_bad_settings(kw, match):
+    with pytest.raises(ValueError, match=match):
+        SolverSettings(**kw)
+
+
+def test_settings_method_names():
+    assert SolverSettings().method == "value_iteration"
+    assert SolverSettings(eval_sweeps=3).method == "gpi(m=3)"
