@@ -72,7 +72,7 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    main = [r for r in rows if r["label"].startswith("nx=")]
+    main = [r for r in rows if r["label"] == f"nx={r['nx']}"]
     s = np.array([r["states"] for r in main], float)
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     for ax, key, label in ((axes[0], "total_s", "total wall time [s]"), (axes[1], "peak_gib", "peak memory [GiB]"),
@@ -102,8 +102,12 @@ def main() -> int:
     ap.add_argument("--no-sweeps", action="store_true", help="skip the backward-vs-synchronous comparison")
     ap.add_argument("--extent", type=float, default=1.5)
     ap.add_argument("--out", type=Path, default=HERE / "out")
+    ap.add_argument("--replot", action="store_true", help="only redraw the PNG from an existing JSON")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.replot:
+        plot(json.loads((args.out / "grid_sizes.json").read_text())["rows"], args.out / "grid_sizes.png")
+        return 0
     base = dict(nv=11, nw=21, extent=args.extent, sweep="backward", max_iter=50)
     cfgs = [dict(base, nx=n, label=f"nx={n}") for n in args.sizes]
     if not args.no_seed:
