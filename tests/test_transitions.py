@@ -205,21 +205,8 @@ def test_penalty_rule_charges_mass_beyond_extent():
     g, m, clamp = out["clamp"]
     _, _, pen = out["penalty"]
     np.testing.assert_allclose(pen.P.toarray(), clamp.P.toarray(), atol=0)  # same transitions
-    # mass beyond the extent, from the kernel fields
-    T, X, Y, H = g.shape
-    sx, kx = np.asarray(m.sx), np.asarray(m.kx, np.float64)
-    sy, ky = np.asarray(m.sy), np.asarray(m.ky, np.float64)
-    beyond = np.zeros((T, X, Y, H, g.nv, g.nw))
-    for k in range(T):
-        for i in range(X):
-            for j in range(Y):
-                for l in range(H):
-                    for iv in range(g.nv):
-                        xi = i + sx[k, l, iv] + np.arange(kx.shape[-1])
-                        yj = j + sy[k, l, iv] + np.arange(ky.shape[-1])
-                        inside = np.outer((xi >= 0) & (xi < X), (yj >= 0) & (yj < Y))
-                        beyond[k, i, j, l, iv, :] = 1.0 - (np.outer(kx[k, l, iv], ky[k, l, iv]) * inside).sum()
-    beyond = beyond.reshape(-1)
+    # mass beyond the extent, from the kernel fields: the penalty rule's hits with no obstacle at all
+    beyond = _hit_probability(g, m, np.zeros_like(np.asarray(m.occupancy)), penalty=True).reshape(-1)
     assert beyond.max() > 0.5 and np.any((beyond > 1e-3) & (beyond < 0.5))
     np.testing.assert_allclose(pen.cost - clamp.cost, 123.0 * beyond, atol=1e-3)
 
