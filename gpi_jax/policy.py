@@ -1,14 +1,27 @@
 """Table policies: controllers read from a GPI table.
 
-Every controller here follows the shared contract ``controller(k, state) -> (v, w)``
+Every controller follows the shared contract ``controller(k, state) -> (v, w)``
 with ``k`` the course step (reference ``r_k``) and ``state`` the world state
-``(x, y, theta)`` as numpy.
+``(x, y, theta)`` as numpy (theta need not be wrapped).
+
+Modes:
+    ``"lookup"``: the stored greedy ``(v, w)``, multilinearly interpolated over
+    ``(ex, ey, eth)`` at step ``k`` (eth periodic, ex/ey clamped to the grid).
+    ``"nearest"``: the stored greedy control at the nearest node.
+    ``"lookahead"``: one-step lookahead with the table's value: minimise
+    ``stage cost + E[lambda 1(outside F) + gamma V(k+1, e')]`` over the table's
+    controls, with the same Gauss-Hermite quadrature and multilinear
+    interpolation as the transition model, but from the exact (off-node) state.
+    On grid nodes it reproduces the solver's Q-values, hence its greedy policy.
+
+The same policy functions are pure JAX (:meth:`TablePolicy.batch`), so many
+closed loops run at once under ``vmap`` (:func:`gpi_jax.simulate.run_seeds`).
 """
 
 from __future__ import annotations
 
-import math
-
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax import problem as pb
@@ -16,56 +29,115 @@ from gpi_jax.tables import Table, load_table
 
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
-POLICY_MODES = ("nearest", "interp")
+POLICY_MODES = ("lookup", "nearest", "lookahead")
+
+
+def _corners(f: jax.Array, n: int, periodic: bool):
+    """Lower/upper node indices and weights of fractional index ``f``; ``out`` marks clamped corners."""
+    i0 = jnp.floor(f)
+    a = f - i0
+    i0 = i0.astype(jnp.int32)
+    i1 = i0 + 1
+    if periodic:
+        return (i0 % n, i1 % n), (1 - a, a), (jnp.zeros_like(f, bool), jnp.zeros_like(f, bool))
+    out0, out1 = (i0 < 0) | (i0 > n - 1), (i1 < 0) | (i1 > n - 1)
+    return (jnp.clip(i0, 0, n - 1), jnp.clip(i1, 0, n - 1)), (1 - a, a), (out0, out1)
+
+
+def _interp(table: jax.Array, fx, fy, ft, penalty: float = 0.0):
+    """Multilinear interpolation of ``table [X, Y, H, ...]`` at fractional node indices.
+
+    Corners beyond the x/y extent are clamped to the edge node and, if ``penalty`` is
+    non-zero, charged ``penalty`` (the transition model's edge rules).
+    """
+    X, Y, H = table.shape[:3]
+    (ix, wx, ox), (iy, wy, oy), (it, wt, _) = _corners(fx, X, False), _corners(fy, Y, False), _corners(ft, H, True)
+    out = 0.0
+    for cx in (0, 1):
+        for cy in (0, 1):
+            beyond = ox[cx] | oy[cy]
+            for ct in (0, 1):
+                w = wx[cx] * wy[cy] * wt[ct]
+                val = table[ix[cx], iy[cy], it[ct]]
+                if penalty:
+                    val = val + jnp.where(beyond, penalty, 0.0).reshape(beyond.shape + (1,) * (val.ndim - beyond.ndim))
+                out = out + w.reshape(w.shape + (1,) * (val.ndim - w.ndim)) * val
+    return out
 
 
 class TablePolicy:
-    """Looks the control up in a table's stored greedy policy.
+    """A controller from a loaded :class:`gpi_jax.tables.Table` (see module docstring for modes)."""
 
-    Modes:
-        ``"nearest"``: the policy at the nearest node (eth periodic).
-        ``"interp"``: multilinear interpolation of the stored ``(v, w)`` over
-        ``(ex, ey, eth)`` at step ``k`` (eth periodic), clipped to ``U``.
-    """
-
-    def __init__(self, table: Table, mode: str = "interp") -> None:
+    def __init__(self, table: Table, mode: str = "lookahead") -> None:
         if mode not in POLICY_MODES:
             raise ValueError(f"mode must be one of {POLICY_MODES}, got {mode!r}")
         self.table, self.mode, self.problem = table, mode, table.problem
-        _, self._x, self._y, self._th = table.axes
-        self._policy = table.policy  # [T, X, Y, H, 2]
+        grid = table.grid
+        self._origin = jnp.asarray([table.axes[1][0], table.axes[2][0], table.axes[3][0]], jnp.float32)
+        self._spacing = jnp.asarray(grid.spacing, jnp.float32)
+        self._policy = jnp.asarray(table.policy)  # [T, X, Y, H, 2]
+        self._controls = jnp.asarray(table.controls, jnp.float32)  # [A, 2]
+        if mode == "lookahead":
+            from gpi_jax.transitions import occupancy
 
-    def error(self, k: int, state) -> tuple[float, float, float]:
-        """Error state ``(ex, ey, eth)`` of a world state at step ``k``."""
-        rx, ry, alpha = pb.reference(self.problem, k)
-        return float(state[0] - rx), float(state[1] - ry), float(pb.wrap_angle(state[2] - alpha))
+            occ = occupancy(self.problem, grid)  # [T, X, Y]
+            cont = self.problem.collision_cost * occ[..., None] + self.problem.gamma * table.value
+            self._cont = jnp.asarray(cont, jnp.float32)  # [T, X, Y, H]
+            n = int(table.solver.get("quad_nodes", 3))
+            z, wq = np.polynomial.hermite_e.hermegauss(n)
+            wq = wq / wq.sum()
+            zz = np.stack(np.meshgrid(z, z, z, indexing="ij"), -1).reshape(-1, 3)  # [n^3, 3]
+            ww = np.prod(np.stack(np.meshgrid(wq, wq, wq, indexing="ij"), -1).reshape(-1, 3), -1)
+            sig = np.asarray(self.problem.sigma)
+            keep = ww > 0
+            self._noise = jnp.asarray(zz[keep] * sig, jnp.float32)  # [N, 3]
+            self._noise_w = jnp.asarray(ww[keep], jnp.float32)  # [N]
+            self._penalty = self.problem.collision_cost if grid.edge_rule == "penalty" else 0.0
+        self._single = jax.jit(self.batch)
+        self._single(jnp.int32(0), jnp.zeros(3, jnp.float32)).block_until_ready()  # compile now, not in the loop
+
+    def _frac(self, ex, ey, eth):
+        return ((ex - self._origin[0]) / self._spacing[0], (ey - self._origin[1]) / self._spacing[1],
+                (eth - self._origin[2]) / self._spacing[2])
+
+    def q_values(self, k: jax.Array, state: jax.Array) -> jax.Array:
+        """Lookahead Q-values ``[A]`` of every table control at world ``state [3]``, step ``k``."""
+        p = self.problem
+        t = k % self.table.grid.nt
+        rx, ry, alpha = pb.reference(p, t, jnp)
+        ex, ey, eth = state[0] - rx, state[1] - ry, pb.wrap_angle(state[2] - alpha, jnp)
+        v, w = self._controls[:, 0:1], self._controls[:, 1:2]  # [A, 1]
+        n = self._noise
+        nx_, ny_, nt_ = pb.error_step(p, t, ex, ey, eth, v, w, jnp, noise=(n[:, 0], n[:, 1], n[:, 2]))  # [A, N]
+        fx, fy, ft = self._frac(nx_, ny_, nt_)
+        cont = _interp(self._cont[(t + 1) % self.table.grid.nt], fx, fy, ft, self._penalty)  # [A, N]
+        stage = pb.stage_cost(p, ex, ey, eth, v[:, 0], w[:, 0], jnp)
+        return stage + cont @ self._noise_w
+
+    def batch(self, k: jax.Array, state: jax.Array) -> jax.Array:
+        """Pure JAX policy: ``(k [], state [3]) -> u [2]`` (vmap it for batches)."""
+        p = self.problem
+        if self.mode == "lookahead":
+            u = self._controls[jnp.argmin(self.q_values(k, state))]
+        else:
+            t = k % self.table.grid.nt
+            rx, ry, alpha = pb.reference(p, t, jnp)
+            fx, fy, ft = self._frac(state[0] - rx, state[1] - ry, pb.wrap_angle(state[2] - alpha, jnp))
+            pol = self._policy[t]
+            if self.mode == "nearest":
+                X, Y, H = pol.shape[:3]
+                i = jnp.clip(jnp.round(fx), 0, X - 1).astype(jnp.int32)
+                j = jnp.clip(jnp.round(fy), 0, Y - 1).astype(jnp.int32)
+                u = pol[i, j, jnp.round(ft).astype(jnp.int32) % H]
+            else:
+                u = _interp(pol, fx, fy, ft)
+        return jnp.stack([jnp.clip(u[0], *p.v_bounds), jnp.clip(u[1], *p.w_bounds)])
 
     def __call__(self, k: int, state) -> tuple[float, float]:
-        ex, ey, eth = self.error(k, state)
-        t = int(k) % self.table.grid.nt
-        g = self.table.grid
-        hx, hy, hth = g.spacing
-        fx = np.clip((ex - self._x[0]) / hx, 0, g.nx - 1)
-        fy = np.clip((ey - self._y[0]) / hy, 0, g.ny - 1)
-        ft = ((eth - self._th[0]) / hth) % g.nth
-        pol = self._policy[t]
-        if self.mode == "nearest":
-            u = pol[int(round(fx)), int(round(fy)), int(round(ft)) % g.nth]
-        else:
-            i0, j0, l0 = min(int(fx), g.nx - 2), min(int(fy), g.ny - 2), int(math.floor(ft))
-            ax, ay, at = fx - i0, fy - j0, ft - l0
-            l1 = (l0 + 1) % g.nth
-            l0 %= g.nth
-            u = np.zeros(2)
-            for di, wx in ((0, 1 - ax), (1, ax)):
-                for dj, wy in ((0, 1 - ay), (1, ay)):
-                    for l, wt in ((l0, 1 - at), (l1, at)):
-                        u = u + wx * wy * wt * pol[i0 + di, j0 + dj, l]
-        v = float(np.clip(u[0], *self.problem.v_bounds))
-        w = float(np.clip(u[1], *self.problem.w_bounds))
-        return v, w
+        u = np.asarray(self._single(jnp.int32(k), jnp.asarray(state, jnp.float32)))
+        return float(u[0]), float(u[1])
 
 
-def load_policy(path, mode: str = "interp") -> TablePolicy:
-    """A controller from a GPI table file (see :class:`TablePolicy` for the modes)."""
+def load_policy(path, mode: str = "lookahead") -> TablePolicy:
+    """A controller from a GPI table file (see the module docstring for the modes)."""
     return TablePolicy(load_table(path), mode=mode)

@@ -4,7 +4,7 @@ import numpy as np
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.policy import TablePolicy
-from gpi_jax.simulate import p_controller, run_course
+from gpi_jax.simulate import course_noise, p_controller, run_course, run_seeds
 from gpi_jax.tables import load_table, save_table
 
 
@@ -50,11 +50,44 @@ def test_course_loop_reproduces_the_p_controller_figures():
     assert run.states.shape == (241, 3) and run.controls.shape == (240, 2)
 
 
-def test_noise_off_keeps_the_same_stream():
+def test_course_noise_is_the_legacy_global_stream():
     problem = Problem()
-    quiet = run_course(problem, p_controller(problem), noise=False, steps=5)
-    assert np.random.normal() == np.random.RandomState(10).normal(size=16)[15]  # 5 steps x 3 draws consumed
-    assert quiet.C > 0
+    np.random.seed(10)
+    want = np.array([np.concatenate([np.random.normal(0, 0.04, 2), np.random.normal(0, 0.004, 1)])
+                     for _ in range(240)])
+    np.testing.assert_array_equal(course_noise(problem), want)
+
+
+def test_noise_off_runs_the_deterministic_loop():
+    problem = Problem()
+    quiet = run_course(problem, p_controller(problem), noise=False, steps=20)
+    x = np.array([1.5, 0.0, np.pi / 2])
+    ctrl = p_controller(problem)
+    for k in range(20):
+        v, w = ctrl(k, x)
+        v, w = np.clip(v, 0, 1), np.clip(w, -1, 1)
+        x = x + 0.5 * np.array([v * np.cos(x[2]), v * np.sin(x[2]), w])
+    np.testing.assert_allclose(quiet.states[-1], x, atol=1e-12)
+
+
+class _Bad:
+    def __init__(self, kind):
+        self.kind = kind
+
+    def __call__(self, k, state):
+        if k == 5:
+            if self.kind == "nan":
+                return float("nan"), 0.0
+            raise RuntimeError("solver exploded")
+        return 0.5, 0.0
+
+
+def test_a_failing_controller_ends_its_run_with_a_message():
+    problem = Problem()
+    for kind, words in (("nan", "non-finite"), ("raise", "RuntimeError")):
+        run = run_course(problem, _Bad(kind))
+        assert run.error is not None and words in run.error and "step 5" in run.error
+        assert run.controls.shape == (5, 2) and run.states.shape == (6, 3)
 
 
 def test_table_policy_lookup_returns_stored_control_on_nodes(tmp_path):
@@ -64,7 +97,7 @@ def test_table_policy_lookup_returns_stored_control_on_nodes(tmp_path):
     table = load_table(save_table(tmp_path / "t.h5", problem, grid, res))
     _, xs, ys, ths = grid.axes()
     rng = np.random.default_rng(0)
-    for mode in ("nearest", "interp"):
+    for mode in ("nearest", "lookup"):
         pol = TablePolicy(table, mode)
         for _ in range(20):
             k, i, j, l = rng.integers(100), rng.integers(5), rng.integers(5), rng.integers(8)
@@ -72,3 +105,44 @@ def test_table_policy_lookup_returns_stored_control_on_nodes(tmp_path):
             rx, ry, al = reference(problem, k)
             state = np.array([xs[i] + rx, ys[j] + ry, ths[l] + al + 2 * np.pi])  # unwrapped angle
             np.testing.assert_allclose(pol(k, state), table.policy[k, i, j, l], atol=1e-6)
+
+
+def test_lookahead_agrees_with_the_solver_on_nodes(tmp_path):
+    """On grid nodes the lookahead reproduces the solver's Q-values, so its choice is greedy (ties aside)."""
+    import jax.numpy as jnp
+
+    from gpi_jax.bellman import q_values_step
+    from gpi_jax.problem import reference
+
+    problem = Problem(gamma=0.6)
+    grid = Grid.for_problem(problem, nx=7, ny=7, nth=8, nv=3, nw=5, extent=(0.9, 0.9))
+    model = build_model(problem, grid)
+    res = solve_model(model, SolverSettings(tol=1e-5), progress=False)
+    table = load_table(save_table(tmp_path / "t.h5", problem, grid, res))
+    pol = TablePolicy(table, "lookahead")
+    _, xs, ys, ths = grid.axes()
+    rng = np.random.default_rng(1)
+    for _ in range(15):
+        k, i, j, l = rng.integers(100), rng.integers(7), rng.integers(7), rng.integers(8)
+        q_solver = np.asarray(q_values_step(model, jnp.asarray(res.value[(k + 1) % 100]), k))[i, j, l].reshape(-1)
+        rx, ry, al = reference(problem, k)
+        state = jnp.asarray([xs[i] + rx, ys[j] + ry, ths[l] + al], jnp.float32)
+        q_look = np.asarray(pol.q_values(jnp.int32(k), state))
+        np.testing.assert_allclose(q_look, q_solver, rtol=2e-4, atol=2e-3)
+        u = pol(k, np.asarray(state, float))
+        a = int(np.argmin(np.linalg.norm(table.controls - np.array(u), axis=1)))
+        assert q_solver[a] <= q_solver.min() + 1e-3
+
+
+def test_seeds_run_vectorised_and_match_the_course_loop(tmp_path):
+    problem = Problem(gamma=0.5)
+    grid = Grid.for_problem(problem, nx=9, ny=9, nth=9, nv=3, nw=5, extent=(1.0, 1.0))
+    res = solve_model(build_model(problem, grid), SolverSettings(), progress=False)
+    pol = TablePolicy(load_table(save_table(tmp_path / "t.h5", problem, grid, res)), "lookup")
+    seeds = run_seeds(problem, pol, [10, 3], steps=60)
+    for idx, seed in enumerate((10, 3)):
+        one = run_course(problem, pol, seed=seed, steps=60)
+        np.testing.assert_allclose(seeds.states[idx], one.states, atol=2e-3)  # float32 loop vs float64 loop
+        assert abs(seeds.metrics["C"][idx] - one.C) < 0.05
+    slow = run_seeds(problem, p_controller(problem), [10], steps=240)
+    assert round(float(slow.metrics["C"][0]), 1) == 277.2 and int(slow.metrics["collisions"][0]) == 7
