@@ -80,6 +80,9 @@ class Problem:
         ref_phase: phase of the x component [rad].
         collision_cost: cost paid by each transition whose successor lies
             outside the free space (obstacle or map), weighted by its probability.
+        safety_margin: clearance [m] added to obstacle radii and map borders when
+            the planner (GPI model, CEC constraints) tests for collisions; the
+            simulator always scores against the true free space.
     """
 
     dt: float = 0.5
@@ -97,6 +100,7 @@ class Problem:
     ref_ratio: float = 3.0
     ref_phase: float = math.pi / 2
     collision_cost: float = 200.0
+    safety_margin: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -112,6 +116,8 @@ class Problem:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
         if not (math.isfinite(self.q) and self.q >= 0):
             raise ValueError(f"q must be >= 0, got {self.q}")
+        if not (math.isfinite(self.safety_margin) and self.safety_margin >= 0):
+            raise ValueError(f"safety_margin must be >= 0 [m], got {self.safety_margin}")
         if not (math.isfinite(self.collision_cost) and self.collision_cost >= 0):
             raise ValueError(f"collision_cost must be >= 0, got {self.collision_cost}")
         for name in ("v_bounds", "w_bounds"):

@@ -137,12 +137,15 @@ def displacements(problem: Problem, grid: Grid):
 
 
 def occupancy(problem: Problem, grid: Grid) -> np.ndarray:
-    """``[T, X, Y]``: 1.0 where node ``(ex, ey)`` at step ``k`` has its world position outside F."""
+    """``[T, X, Y]``: 1.0 where node ``(ex, ey)`` at step ``k`` has its world position outside F.
+
+    F is shrunk by ``problem.safety_margin`` (obstacles and map border inflated).
+    """
     t, x, y, _ = grid.axes()
     rx, ry, _ = pb.reference(problem, t)
     px = x[None, :, None] + rx[:, None, None]
     py = y[None, None, :] + ry[:, None, None]
-    return pb.collides(problem, px, py).astype(np.float32)
+    return pb.collides(problem, px, py, margin=problem.safety_margin).astype(np.float32)
 
 
 def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,

@@ -1,0 +1,214 @@
+"""Command line: compare controllers in closed loop on equal terms.
+
+    python -m gpi_jax.compare --table tables/T.h5 --controllers p,cec,gpi,hybrid --seeds 50
+
+Every controller runs the course stream (seed 10, noise on, 240 steps) and
+``--seeds`` further seeds; the table shows the course row and, over the seeds,
+the mean of ``C`` with its 95% t-interval. Writes ``compare.csv``,
+``compare.json``, ``paths.png`` (map, obstacles, reference, every path) and
+``course.gif`` (animation of the course-stream runs) under ``--out``.
+A controller that fails (cannot be built, raises, or returns NaN) is reported
+with its message; the others are still run and reported (exit code 1 then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+CONTROLLERS = ("p", "cec", "gpi", "hybrid")
+# Fields that must agree between a table and the simulated world (costs may differ).
+PHYSICS_FIELDS = ("dt", "sigma", "v_bounds", "w_bounds", "map_bounds", "obstacles", "ref_amplitude",
+                  "ref_period", "ref_ratio", "ref_phase")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def table_mismatch(table_problem, problem) -> list[str]:
+    """Physics fields on which a table's problem differs from the simulated one."""
+    return [f"{name}: table {getattr(table_problem, name)} vs simulator {getattr(problem, name)}"
+            for name in PHYSICS_FIELDS if getattr(table_problem, name) != getattr(problem, name)]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="python -m gpi_jax.compare", description=__doc__.split("\n\n")[0],
+                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--table", type=Path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
+    ap.add_argument("--controllers", default="p,cec,gpi,hybrid", help=f"comma-separated, from {','.join(CONTROLLERS)}")
+    ap.add_argument("--seeds", type=int, default=50, help="extra seeds (0, 1, ..., seeds - 1), noise on")
+    ap.add_argument("--steps", type=int, default=240, help="steps per run")
+    ap.add_argument("--gpi-mode", default="lookup", choices=("lookup", "nearest", "lookahead"),
+                    help="how the table policy acts")
+    ap.add_argument("--horizon", type=int, default=None, help="CEC horizon (default: the controller's)")
+    ap.add_argument("--solver", default=None, help="CEC NLP solver (default: the controller's)")
+    ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
+    ap.add_argument("--allow-mismatch", action="store_true",
+                    help="use a table solved for another sigma, dt, obstacles or reference anyway")
+    ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    ap.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def make_controller(name: str, problem, table, args):
+    """Builds controller ``name``; raises ValueError with a message when it cannot be built."""
+    from gpi_jax.simulate import p_controller
+
+    if name == "p":
+        return p_controller(problem)
+    if name in ("gpi", "hybrid") and table is None:
+        raise ValueError(f"controller {name!r} needs --table")
+    if name == "gpi":
+        from gpi_jax.policy import TablePolicy
+
+        return TablePolicy(table, args.gpi_mode)
+    import cec
+
+    kwargs = {}
+    if args.horizon is not None:
+        kwargs["horizon"] = args.horizon
+    if args.solver is not None:
+        kwargs["solver"] = args.solver
+    if name == "cec":
+        return cec.CECController(problem, **kwargs)
+    from gpi_jax.policy import TablePolicy
+
+    return cec.CECController(problem, terminal=cec.terminal_from_table(table),
+                             fallback=TablePolicy(table, "lookup"), **kwargs)
+
+
+def _interval(values):
+    import numpy as np
+    from scipy import stats
+
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(v.mean())
+    if v.size < 2:
+        return mean, math.nan, math.nan
+    half = float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+    return mean, mean - half, mean + half
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    unknown = [n for n in names if n not in CONTROLLERS]
+    if unknown or not names:
+        ap.error(f"unknown controller(s) {unknown or names}; choose from {','.join(CONTROLLERS)}")
+    if args.seeds < 0 or args.steps < 1:
+        ap.error(f"--seeds must be >= 0 and --steps >= 1, got {args.seeds} and {args.steps}")
+
+    from gpi_jax.problem import Problem
+
+    try:
+        problem = Problem() if args.sigma is None else Problem(sigma=[float(s) for s in args.sigma.split(",")])
+    except ValueError as exc:
+        ap.error(f"--sigma: {exc}")
+    table = None
+    if args.table is not None:
+        from gpi_jax.tables import TableError, load_table
+
+        try:
+            table = load_table(args.table)
+        except TableError as exc:
+            ap.exit(2, f"{ap.prog}: error: {exc}\n")
+        diff = table_mismatch(table.problem, problem)
+        if diff and not args.allow_mismatch:
+            ap.exit(2, f"{ap.prog}: error: table {args.table} was solved for another problem ({'; '.join(diff)}); "
+                       f"pass --allow-mismatch to use it anyway\n")
+    elif any(n in ("gpi", "hybrid") for n in names):
+        ap.error("controllers gpi and hybrid need --table (solve one with python -m gpi_jax.solve)")
+
+    from tqdm.auto import tqdm
+
+    from gpi_jax.plots import animate_runs, plot_paths
+    from gpi_jax.simulate import run_course, run_seeds
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    course, seeds, failures = {}, {}, {}
+    bar = tqdm(total=len(names) * 2, disable=args.no_progress, desc="compare", leave=False)
+    for name in names:
+        bar.set_description(f"{name}: course stream")
+        try:
+            ctrl = make_controller(name, problem, table, args)
+        except Exception as exc:  # noqa: BLE001 - report and go on with the others
+            failures[name] = f"could not be built: {type(exc).__name__}: {exc}"
+            bar.update(2)
+            continue
+        run = run_course(problem, ctrl, steps=args.steps)
+        bar.update(1)
+        if run.error:
+            failures[name] = run.error
+            bar.update(1)
+            continue
+        course[name] = run
+        if args.seeds:
+            bar.set_description(f"{name}: {args.seeds} seeds")
+            seeds[name] = run_seeds(problem, ctrl, range(args.seeds), steps=args.steps)
+            errs = [e for e in seeds[name].errors if e]
+            if errs:
+                failures[name] = f"{len(errs)} of {args.seeds} seed runs failed, first: {errs[0]}"
+        bar.update(1)
+    bar.close()
+
+    rows = []
+    for name, run in course.items():
+        m = dict(run.metrics)
+        row = dict(controller=name, stream="course", **m)
+        if name in seeds:
+            sm = seeds[name].metrics
+            mean, lo, hi = _interval(sm["C"])
+            row.update(seeds=args.seeds, seeds_C_mean=mean, seeds_C_lo=lo, seeds_C_hi=hi,
+                       seeds_collision_steps=int(sm["collisions"].sum()),
+                       seeds_runs_with_collision=int((sm["collisions"] > 0).sum()),
+                       seeds_PA_mean=float(sm["PA"].mean()))
+        rows.append(row)
+
+    head = f"{'controller':>10} {'C':>7} {'PA':>7} {'coll':>4} {'rms':>6} {'max':>6} {'|eth|':>6} " \
+           f"{'effort':>7} {'ms med':>7} {'p95':>6} {'max':>7} {'fallb':>5}"
+    if args.seeds:
+        head += f" | {'C over seeds (95% CI)':>26} {'coll':>5}"
+    print(head)
+    for row in rows:
+        line = (f"{row['controller']:>10} {row['C']:7.1f} {row['PA']:7.1f} {row['collisions']:4d} "
+                f"{row['rms_pos_error']:6.3f} {row['max_pos_error']:6.3f} {row['mean_abs_heading_error']:6.3f} "
+                f"{row['control_effort']:7.1f} {row['step_ms_median']:7.3f} {row['step_ms_p95']:6.2f} "
+                f"{row['step_ms_max']:7.2f} {row['fallbacks']:5d}")
+        if "seeds_C_mean" in row:
+            line += (f" | {row['seeds_C_mean']:7.1f} [{row['seeds_C_lo']:6.1f}, {row['seeds_C_hi']:6.1f}]"
+                     f" {row['seeds_collision_steps']:8d}")
+        print(line)
+    for name, msg in failures.items():
+        print(f"{name}: FAILED: {msg}")
+
+    if rows:
+        keys = sorted({k for r in rows for k in r}, key=lambda k: (k != "controller", k != "stream", k))
+        with open(args.out / "compare.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=keys)
+            writer.writeheader()
+            writer.writerows(rows)
+    per_seed = {n: {k: [float(x) for x in v] for k, v in s.metrics.items()} for n, s in seeds.items()}
+    (args.out / "compare.json").write_text(json.dumps(
+        dict(rows=rows, failures=failures, per_seed=per_seed, table=str(args.table) if args.table else None,
+             steps=args.steps, seeds=args.seeds), indent=1, default=float))
+    if course:
+        plot_paths(problem, course, args.out / "paths.png")
+        if not args.no_gif:
+            animate_runs(problem, course, args.out / "course.gif")
+    print(f"wrote {args.out}/compare.csv, compare.json" + (", paths.png" if course else "")
+          + (", course.gif" if course and not args.no_gif else ""))
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

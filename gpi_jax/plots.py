@@ -1,0 +1,172 @@
+"""Figures: the map with paths, an animation of a run, value and policy slices, convergence."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from gpi_jax import problem as pb
+from gpi_jax.problem import Problem
+
+__all__ = ["plot_paths", "animate_runs", "plot_value_slice", "plot_theta_slice", "plot_convergence",
+           "draw_world"]
+
+
+def _plt():
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def draw_world(ax, problem: Problem, *, reference: bool = True, offset=(0.0, 0.0)) -> None:
+    """Map border, obstacles and (optionally) the reference curve, shifted by ``-offset``."""
+    from matplotlib.patches import Circle, Rectangle
+
+    ox, oy = offset
+    xmin, xmax, ymin, ymax = problem.map_bounds
+    ax.add_patch(Rectangle((xmin - ox, ymin - oy), xmax - xmin, ymax - ymin, fill=False, lw=1.5, ec="k"))
+    for cx, cy, r in problem.obstacles:
+        ax.add_patch(Circle((cx - ox, cy - oy), r, color="tab:red", alpha=0.45, lw=0))
+    if reference:
+        rx, ry, _ = pb.reference(problem, np.arange(problem.ref_period + 1))
+        ax.plot(rx - ox, ry - oy, "--", color="0.5", lw=1, label="reference")
+
+
+def plot_paths(problem: Problem, runs: Mapping[str, object], path, *, title: str = "") -> None:
+    """PNG of the map with obstacles, the reference and each run's path (``runs``: name -> Rollout)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 7))
+    draw_world(ax, problem)
+    for name, run in runs.items():
+        s = run.states
+        label = f"{name}: C={run.metrics.get('C', float('nan')):.1f}, collisions={run.metrics.get('collisions', 0)}"
+        ax.plot(s[:, 0], s[:, 1], lw=1.4, label=label)
+        ax.plot(s[0, 0], s[0, 1], "ko", ms=4)
+    ax.set_aspect("equal")
+    xmin, xmax, ymin, ymax = problem.map_bounds
+    ax.set_xlim(xmin - 0.2, xmax + 0.2)
+    ax.set_ylim(ymin - 0.2, ymax + 0.2)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "closed loop on the course stream")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def animate_runs(problem: Problem, runs: Mapping[str, object], path, *, fps: int = 12, stride: int = 2) -> None:
+    """Animated GIF of the runs (Pillow writer): robots, reference point and trails."""
+    plt = _plt()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    draw_world(ax, problem)
+    ax.set_aspect("equal")
+    xmin, xmax, ymin, ymax = problem.map_bounds
+    ax.set_xlim(xmin - 0.2, xmax + 0.2)
+    ax.set_ylim(ymin - 0.2, ymax + 0.2)
+    n = max(len(r.states) for r in runs.values())
+    refs = np.stack(pb.reference(problem, np.arange(n)), -1)
+    (ref_dot,) = ax.plot([], [], "kx", ms=8, label="reference now")
+    trails, heads = [], []
+    for name in runs:
+        (trail,) = ax.plot([], [], lw=1.2, label=name)
+        (head,) = ax.plot([], [], "o", ms=6, color=trail.get_color())
+        trails.append(trail)
+        heads.append(head)
+    ax.legend(loc="upper right", fontsize=7)
+    text = ax.set_title("")
+
+    def frame(i):
+        ref_dot.set_data([refs[i, 0]], [refs[i, 1]])
+        for run, trail, head in zip(runs.values(), trails, heads, strict=True):
+            j = min(i, len(run.states) - 1)
+            trail.set_data(run.states[: j + 1, 0], run.states[: j + 1, 1])
+            head.set_data([run.states[j, 0]], [run.states[j, 1]])
+        text.set_text(f"step {i}")
+        return [ref_dot, *trails, *heads, text]
+
+    anim = FuncAnimation(fig, frame, frames=range(0, n, stride), blit=False)
+    anim.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+
+
+def _obstacle_mask(problem: Problem, k: int, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    rx, ry, _ = pb.reference(problem, k)
+    return pb.collides(problem, xs[:, None] + rx, ys[None, :] + ry)
+
+
+def plot_value_slice(table, k: int, theta_index: int, path=None, *, ax=None, what: str = "value"):
+    """V (or the policy's v or w) over ``(ex, ey)`` at step ``k`` and heading node ``theta_index``.
+
+    Obstacles and the map border are drawn where they lie in error coordinates at ``k``
+    (hatched), i.e. the set of errors that would put the robot outside the free space.
+    """
+    plt = _plt()
+    _, xs, ys, ths = table.axes
+    data = {"value": table.value[k, :, :, theta_index], "v": table.policy[k, :, :, theta_index, 0],
+            "w": table.policy[k, :, :, theta_index, 1]}[what]
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    im = ax.pcolormesh(xs, ys, data.T, shading="auto", cmap="viridis" if what == "value" else "coolwarm")
+    ax.figure.colorbar(im, ax=ax, label={"value": "V", "v": "v [m/s]", "w": "w [rad/s]"}[what])
+    mask = _obstacle_mask(table.problem, k, xs, ys)
+    if mask.any():
+        ax.contourf(xs, ys, mask.T.astype(float), levels=[0.5, 1.5], hatches=["//"], colors="none")
+        ax.contour(xs, ys, mask.T.astype(float), levels=[0.5], colors="tab:red", linewidths=1.5)
+    ax.set_xlabel("ex [m]")
+    ax.set_ylabel("ey [m]")
+    ax.set_aspect("equal")
+    ax.set_title(f"{what} at k={k}, eth={ths[theta_index]:+.2f} rad")
+    if own and path is not None:
+        ax.figure.tight_layout()
+        ax.figure.savefig(path, dpi=110)
+        plt.close(ax.figure)
+    return ax
+
+
+def plot_theta_slice(table, k: int, y_index: int, path=None, *, ax=None):
+    """V over ``(ex, eth)`` at step ``k`` and ``ey`` node ``y_index``."""
+    plt = _plt()
+    _, xs, ys, ths = table.axes
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    im = ax.pcolormesh(xs, ths, table.value[k, :, y_index, :].T, shading="auto")
+    ax.figure.colorbar(im, ax=ax, label="V")
+    ax.set_xlabel("ex [m]")
+    ax.set_ylabel("eth [rad]")
+    ax.set_title(f"V at k={k}, ey={ys[y_index]:+.2f} m")
+    if own and path is not None:
+        ax.figure.tight_layout()
+        ax.figure.savefig(path, dpi=110)
+        plt.close(ax.figure)
+    return ax
+
+
+def plot_convergence(residual_history, path=None, *, ax=None, tol: float | None = None):
+    """Bellman residual per improvement pass (log scale)."""
+    plt = _plt()
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+    r = np.asarray(residual_history, float)
+    ax.semilogy(np.arange(1, len(r) + 1), np.maximum(r, 1e-12), "o-")
+    if tol is not None:
+        ax.axhline(tol, color="k", ls="--", lw=1, label=f"tol {tol:g}")
+        ax.legend()
+    ax.set_xlabel("improvement pass")
+    ax.set_ylabel("sup-norm Bellman residual")
+    ax.grid(True, which="both", alpha=0.3)
+    if own and path is not None:
+        ax.figure.tight_layout()
+        ax.figure.savefig(path, dpi=110)
+        plt.close(ax.figure)
+    return ax
