@@ -58,10 +58,14 @@ def _as_matrix(value: Any, name: str) -> tuple[Pair, Pair]:
 class Problem:
     """Frozen, hashable description of the tracking problem.
 
-    Defaults are the values of ``shared/PROBLEM.md``; the cost weights default
-    to the seed report's tuned CEC set (``Q = 10 I, R = 15 I, q = 10,
-    gamma = 0.9``). ``Q`` and ``R`` accept a scalar (times identity), a
-    diagonal pair or a 2x2 matrix and are stored as 2x2 tuples.
+    World, reference, dynamics and noise default to ``shared/PROBLEM.md``. The
+    cost weights default to the GPI set chosen by ``benchmarks/tune_gpi.py``
+    (``Q = 10 I, R = diag(1, 0.1), q = 60, gamma = 0.9``, collision cost 1000,
+    planner safety margin 0.025 m); the seed report's values (starting:
+    ``Q = R = I, q = 1, gamma = 0.5``; tuned CEC: ``Q = 10 I, R = 15 I,
+    q = 10, gamma = 0.9``) are one ``replace`` away. ``Q`` and ``R`` accept a
+    scalar (times identity), a diagonal pair or a 2x2 matrix and are stored as
+    2x2 tuples.
 
     Attributes:
         dt: time step [s].
@@ -88,8 +92,8 @@ class Problem:
     dt: float = 0.5
     sigma: tuple[float, float, float] = (0.04, 0.04, 0.004)
     Q: Any = ((10.0, 0.0), (0.0, 10.0))
-    R: Any = ((15.0, 0.0), (0.0, 15.0))
-    q: float = 10.0
+    R: Any = ((1.0, 0.0), (0.0, 0.1))
+    q: float = 60.0
     gamma: float = 0.9
     v_bounds: Pair = (0.0, 1.0)
     w_bounds: Pair = (-1.0, 1.0)
@@ -99,8 +103,8 @@ class Problem:
     ref_period: int = 100
     ref_ratio: float = 3.0
     ref_phase: float = math.pi / 2
-    collision_cost: float = 200.0
-    safety_margin: float = 0.0
+    collision_cost: float = 1000.0
+    safety_margin: float = 0.025
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__

@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="noise standard deviations 'SX,SY,STH' (one value applies to all three)")
     c.add_argument("--collision-cost", type=_float(lambda v: v >= 0, ">= 0"), default=p0.collision_cost,
                    help="cost per unit probability of a successor outside the free space")
+    c.add_argument("--safety-margin", type=_float(lambda v: v >= 0, ">= 0"), default=p0.safety_margin,
+                   help="clearance [m] added to obstacles and map border in the planner's collision test")
     s = ap.add_argument_group("solver")
     s.add_argument("--tol", type=_float(lambda v: v > 0, "> 0"), default=DEFAULTS["tol"],
                    help="stop when the sup-norm Bellman residual is <= tol")
@@ -113,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         problem = Problem(gamma=args.gamma, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
-                          collision_cost=args.collision_cost)
+                          collision_cost=args.collision_cost, safety_margin=args.safety_margin)
         grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny or args.nx, nth=args.nth or args.nx,
                                 nv=args.nv, nw=args.nw, extent=args.extent, edge_rule=args.edge_rule)
     except (ValueError, TypeError) as exc:

@@ -67,13 +67,13 @@ def tiny_model(tiny_problem, tiny_grid):
 # Independent reference implementations
 # --------------------------------------------------------------------------- #
 
-def outside_free_space(problem: Problem, px: float, py: float) -> bool:
-    """Written out from PROBLEM.md: outside the map or strictly inside a disc."""
+def outside_free_space(problem: Problem, px: float, py: float, margin: float = 0.0) -> bool:
+    """Written out from PROBLEM.md: outside the map or strictly inside a disc (both grown by ``margin``)."""
     xmin, xmax, ymin, ymax = problem.map_bounds
-    if px < xmin or px > xmax or py < ymin or py > ymax:
+    if px < xmin + margin or px > xmax - margin or py < ymin + margin or py > ymax - margin:
         return True
     for cx, cy, r in problem.obstacles:
-        if (px - cx) ** 2 + (py - cy) ** 2 < r ** 2:
+        if (px - cx) ** 2 + (py - cy) ** 2 < (r + margin) ** 2:
             return True
     return False
 

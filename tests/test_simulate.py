@@ -104,7 +104,8 @@ def test_table_policy_lookup_returns_stored_control_on_nodes(tmp_path):
             from gpi_jax.problem import reference
             rx, ry, al = reference(problem, k)
             state = np.array([xs[i] + rx, ys[j] + ry, ths[l] + al + 2 * np.pi])  # unwrapped angle
-            np.testing.assert_allclose(pol(k, state), table.policy[k, i, j, l], atol=1e-6)
+            # float32 policy arithmetic: a node lands within ~1e-6 of itself in index units
+            np.testing.assert_allclose(pol(k, state), table.policy[k, i, j, l], atol=1e-5)
 
 
 def test_lookahead_agrees_with_the_solver_on_nodes(tmp_path):

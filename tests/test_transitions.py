@@ -228,7 +228,7 @@ def test_occupancy_marks_nodes_outside_free_space(mc_model):
             for j in range(Y):
                 wx, wy = xs[i] + rx, ys[j] + ry
                 inside_disc[k, i, j] = any(math.hypot(wx - cx, wy - cy) < r - 1e-9 for cx, cy, r in p.obstacles)
-                want[k, i, j] = outside_free_space(p, wx, wy)
+                want[k, i, j] = outside_free_space(p, wx, wy, p.safety_margin)  # the planner's margin
     assert inside_disc.sum() > 50 and (want & ~inside_disc).sum() > 50  # obstacles and map border both seen
     assert np.all(occ[inside_disc] == 1.0)
     np.testing.assert_array_equal(occ, want.astype(np.float32))
