@@ -19,6 +19,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    def _get_help_string(self, action):  # no "(default: None)" where the help says what None means
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
 def _positive_int(minimum: int):
     def parse(text: str) -> int:
         try:
@@ -63,11 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     p0 = Problem()
     ap = _Parser(prog="python -m gpi_jax.solve",
                  description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
-                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                 formatter_class=_Formatter)
     g = ap.add_argument_group("grid")
     g.add_argument("--nx", type=_positive_int(3), default=DEFAULTS["nx"], help="nodes along ex (>= 3)")
-    g.add_argument("--ny", type=_positive_int(3), default=None, help="nodes along ey (default: --nx)")
-    g.add_argument("--nth", type=_positive_int(3), default=None, help="nodes along eth (default: --nx)")
+    g.add_argument("--ny", type=_positive_int(3), default=None, help="nodes along ey (default: same as --nx)")
+    g.add_argument("--nth", type=_positive_int(3), default=None, help="nodes along eth (default: same as --nx)")
     g.add_argument("--nv", type=_positive_int(2), default=DEFAULTS["nv"], help="control nodes along v")
     g.add_argument("--nw", type=_positive_int(2), default=DEFAULTS["nw"], help="control nodes along w")
     g.add_argument("--extent", type=_floats(2, lambda v: v > 0, "> 0"), default=(DEFAULTS["extent"],) * 2,
