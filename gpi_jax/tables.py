@@ -35,8 +35,7 @@ __all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION"]
 FORMAT_VERSION = 1
 _DATASETS = ("value", "policy", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
-_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol", "max_iter",
-                 "error_bound", "wall_seconds", "compile_seconds", "quad_nodes", "truncated_mass")
+_REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol")
 
 
 class TableError(ValueError):
@@ -171,7 +170,7 @@ def load_table(path: str | os.PathLike) -> Table:
             lacking = [fl.name for fl in fields if fl.name not in have]
             if lacking:
                 raise TableError(f"table file {str(path)!r} lacks {label} attribute(s) {', '.join(lacking)}")
-        lacking = [name for name in _SOLVER_ATTRS[:7] if name not in solver]
+        lacking = [name for name in _REQUIRED_SOLVER_ATTRS if name not in solver]
         if lacking:
             raise TableError(f"table file {str(path)!r} lacks solver attribute(s) {', '.join(lacking)}")
         try:
