@@ -1,7 +1,13 @@
 """Receding-horizon certainty-equivalent control (CasADi) on the shared problem definition.
 
-The controller itself is tracked in its own issue; this package is a placeholder
-so that the distribution layout is final.
+Public API:
+    :class:`CECController`: ``controller(k, state) -> (v, w)``, one NLP built once and re-solved
+        with parameters (ipopt, fatrop or sqpmethod/qrqp), warm started, with explicit fallbacks.
+    :func:`terminal_from_table`: terminal cost from a GPI value table (hybrid controller hook).
+    :data:`TUNED_WEIGHTS`: the CEC's default cost weights.
 """
 
-__all__: list[str] = []
+from cec.controller import SOLVERS, TUNED_WEIGHTS, CECController, Plan, error_step_function
+from cec.terminal import terminal_from_table
+
+__all__ = ["CECController", "Plan", "SOLVERS", "TUNED_WEIGHTS", "error_step_function", "terminal_from_table"]

@@ -1,0 +1,484 @@
+"""Receding-horizon certainty-equivalent control (CEC) with CasADi.
+
+At each call the controller solves the discounted finite-horizon deterministic
+problem of ``shared/PROBLEM.md`` over the error state, with the noise at its
+mean (zero)::
+
+    min_u  sum_{t<N} gamma^t l(e_t, u_t) + gamma^N terminal(k_N, e_N)
+    s.t.   e_{t+1} = g(k+t, e_t, u_t, 0),  u_t in U,
+           e_t + r_{k+t} outside every disc (radius + safety_margin), inside the map (t = 1..N).
+
+The physics comes from :mod:`gpi_jax.problem` (``motion``, ``stage_cost``,
+``state_cost``, ``wrap_angle``, ``reference``) evaluated on CasADi SX symbols;
+the NLP is built once (``casadi.nlpsol``) and re-solved with parameters (the
+current error and the numeric reference window ``r_k .. r_{k+N}``), warm
+started from the shifted previous solution (primal and dual).
+
+Inside the NLP the heading error is not wrapped along the horizon (every use of
+it, ``cos``/``sin`` in the dynamics and ``(1 - cos eth)^2`` in the cost, is
+``2 pi`` periodic), which keeps the dynamics smooth for multiple shooting; the
+per-step reference heading difference is wrapped (a parameter-only operation),
+so predicted errors equal :func:`gpi_jax.problem.error_step` modulo ``2 pi``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from gpi_jax import problem as pb
+from gpi_jax.problem import Problem
+
+__all__ = ["CECController", "Plan", "SOLVERS", "TUNED_WEIGHTS", "error_step_function"]
+
+SOLVERS = ("ipopt", "fatrop", "sqpmethod")
+
+#: Cost weights chosen for the CEC on the course (see the benchmark); the seed report's tuned set
+#: (Q = 10 I, R = 15 I, q = 10, gamma = 0.9) is ``weights="problem"`` with the default Problem.
+TUNED_WEIGHTS: dict[str, Any] = dict(Q=30.0, R=1.0, q=3000.0, gamma=0.9)
+
+Controller = Callable[[int, np.ndarray], tuple[float, float]]
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """The last solved (or fallback) plan.
+
+    Attributes:
+        k: course step the plan was made at (reference index of ``errors[0]``).
+        errors: ``[N + 1, 3]`` predicted error states ``e_0 .. e_N`` (angle wrapped).
+        states: ``[N + 1, 3]`` predicted world states ``e_t + r_{k+t}`` (angle wrapped).
+        controls: ``[N, 2]``.
+        references: ``[N + 1, 3]`` reference window ``r_k .. r_{k+N}``.
+        success: whether the solver reported success for this plan.
+    """
+
+    k: int
+    errors: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+    references: np.ndarray
+    success: bool
+
+
+def _error_step_sx(problem: Problem, e: Any, u: Any, r0: Any, r1: Any) -> Any:
+    """``error_step`` with the reference poses as (symbolic) inputs, built on ``pb.motion``.
+
+    The angle is left unwrapped (the reference heading difference is wrapped instead), so the
+    result equals :func:`gpi_jax.problem.error_step` modulo ``2 pi`` in the last component.
+    """
+    px, py, th = pb.motion(problem, e[0], e[1], e[2] + r0[2], u[0], u[1], ca)
+    return ca.vertcat(px + r0[0] - r1[0], py + r0[1] - r1[1],
+                      (th - r0[2]) + pb.wrap_angle(r0[2] - r1[2], ca))
+
+
+def error_step_function(problem: Problem) -> ca.Function:
+    """``casadi.Function`` ``(e[3], u[2], r0[3], r1[3]) -> e'[3]``: the NLP's dynamics."""
+    e, u, r0, r1 = ca.SX.sym("e", 3), ca.SX.sym("u", 2), ca.SX.sym("r0", 3), ca.SX.sym("r1", 3)
+    return ca.Function("error_step", [e, u, r0, r1], [_error_step_sx(problem, e, u, r0, r1)],
+                       ["e", "u", "r0", "r1"], ["e_next"])
+
+
+def _wrap(a: float) -> float:
+    return float(a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi)))
+
+
+class CECController:
+    """Receding-horizon CEC; ``controller(k, state) -> (v, w)``.
+
+    Args:
+        problem: the shared problem (dynamics, bounds, obstacles, reference).
+        horizon: ``N``.
+        solver: ``"fatrop"`` (default, fastest), ``"ipopt"`` or ``"sqpmethod"`` (with ``qrqp``,
+            exact Hessian convexified by eigenvalue clipping).
+        safety_margin: clearance added to obstacle radii in the NLP [m]. With ``soft_penalty`` set,
+            the ring between ``radius + hard_margin`` and ``radius + safety_margin`` is a soft
+            constraint (slack penalised by ``soft_penalty * (s + 10 s^2)``, ``s`` in squared metres), so
+            the NLP stays feasible when noise pushes the robot into the ring.
+        hard_margin: hard clearance to obstacle radii and map borders [m].
+        soft_penalty: slack penalty; ``None`` makes the whole ``safety_margin`` hard (map borders
+            then shrink by ``safety_margin`` too).
+        Q, R, q, gamma: cost weights; ``None`` takes them from ``weights``.
+        weights: ``"tuned"`` (:data:`TUNED_WEIGHTS`, the default) or ``"problem"`` (the Problem's).
+        terminal: terminal cost ``terminal(k_N, e_N)`` (see :mod:`cec.terminal`), weighted by
+            ``gamma^N``; ``None`` is the state cost ``ep' Q ep + q (1 - cos eth)^2`` at ``e_N``.
+        fallback: controller used when the solve fails and no previous plan is left.
+        warm_start: start each solve from the shifted previous solution (primal and, where the
+            solver takes them, dual). ``False`` starts every solve from a fixed guess.
+        shooting: ``"single"`` (states eliminated) or ``"multiple"`` (``None``, the default: fatrop
+            needs the stage structure, qrqp cycles on the dense single-shooting QPs, and ipopt is
+            faster on the sparse form too).
+        max_iter: solver iteration limit.
+        solver_options: extra options merged into the nlpsol options (nested per plugin).
+        default_control: control applied when everything else fails.
+
+    Attributes:
+        log: one dict per call: ``k, solve_s, iter, status, success, fallback`` (``None``,
+            ``"plan"``, ``"user"`` or ``"default"``), ``cost``.
+        n_fallbacks: number of calls that did not apply a fresh successful solution.
+        last_plan: :class:`Plan` of the last call (computed on access).
+    """
+
+    def __init__(self, problem: Problem, *, horizon: int = 10, solver: str = "fatrop",
+                 safety_margin: float = 0.2, hard_margin: float = 0.0, soft_penalty: float | None = 1e3,
+                 Q: Any = None, R: Any = None, q: float | None = None,
+                 gamma: float | None = None, weights: str = "tuned", terminal: Any = None,
+                 fallback: Controller | None = None, warm_start: bool = True, shooting: str | None = None,
+                 max_iter: int | None = None, solver_options: dict | None = None,
+                 default_control: tuple[float, float] = (0.0, 0.0)) -> None:
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon}")
+        if weights not in ("tuned", "problem"):
+            raise ValueError(f"weights must be 'tuned' or 'problem', got {weights!r}")
+        if shooting is None:
+            shooting = "multiple"
+        if shooting not in ("single", "multiple"):
+            raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
+        if solver == "fatrop" and shooting != "multiple":
+            raise ValueError("fatrop needs shooting='multiple'")
+        base = TUNED_WEIGHTS if weights == "tuned" else dict(Q=problem.Q, R=problem.R, q=problem.q,
+                                                             gamma=problem.gamma)
+        given = dict(Q=Q, R=R, q=q, gamma=gamma)
+        self.cost_problem = problem.replace(**{n: (base[n] if v is None else v) for n, v in given.items()})
+        self.problem = problem
+        self.horizon = int(horizon)
+        self.solver_name = solver
+        self.safety_margin = float(safety_margin)
+        self.hard_margin = float(hard_margin)
+        if not 0.0 <= self.hard_margin <= self.safety_margin:
+            raise ValueError(f"need 0 <= hard_margin <= safety_margin, got {hard_margin}, {safety_margin}")
+        self.soft_penalty = None if soft_penalty is None else float(soft_penalty)
+        self.soft = self.soft_penalty is not None and self.hard_margin < self.safety_margin
+        self.warm_start = bool(warm_start)
+        self.shooting = shooting
+        self.fallback = fallback
+        self.default_control = (float(default_control[0]), float(default_control[1]))
+        self.max_iter = int(max_iter) if max_iter is not None else {"ipopt": 100, "fatrop": 100,
+                                                                   "sqpmethod": 30}[solver]
+        self.terminal = terminal
+        self.log: list[dict[str, Any]] = []
+        self.n_fallbacks = 0
+        self._period = problem.ref_period
+        self._build(solver_options or {})
+        self.reset()
+
+    # ------------------------------------------------------------------ build
+    @property
+    def gamma(self) -> float:
+        return self.cost_problem.gamma
+
+    def _terminal_expr(self, kN: Any, e: Any) -> Any:
+        if self.terminal is None:
+            return pb.state_cost(self.cost_problem, e[0], e[1], e[2], ca)
+        out = self.terminal(kN, e)
+        if isinstance(out, (list, tuple)):
+            out = out[0]
+        return out
+
+    def _path_constraints(self, e: Any, r: Any, s: Any = None) -> tuple[list[Any], list[float], list[float]]:
+        """Constraints on one predicted state: obstacles and map bounds.
+
+        Obstacles: ``|p - c|^2 (+ s) >= (radius + safety_margin)^2``; with the soft margin the slack
+        ``s in [0, (radius + m)^2 - (radius + hard_margin)^2]`` (penalised in the cost) lets the
+        state enter the margin ring but never the disc grown by ``hard_margin``. Map bounds are hard,
+        shrunk by ``hard_margin``.
+        """
+        m = self.safety_margin
+        px, py = e[0] + r[0], e[1] + r[1]
+        g, lb, ub = [], [], []
+        for i, (cx, cy, rad) in enumerate(self.problem.obstacles):
+            d2 = (px - cx) ** 2 + (py - cy) ** 2
+            g.append(d2 if s is None else d2 + s[i])
+            lb.append((rad + m) ** 2)
+            ub.append(math.inf)
+        xmin, xmax, ymin, ymax = self.problem.map_bounds
+        hm = self.hard_margin if self.soft else m
+        g += [px, py]
+        lb += [xmin + hm, ymin + hm]
+        ub += [xmax - hm, ymax - hm]
+        return g, lb, ub
+
+    def _slack(self, stage: int, add_x: Callable) -> tuple[Any, Any]:
+        """Slack variables of one stage (``None`` without the soft margin) and their penalty."""
+        if not self.soft:
+            return None, 0
+        n = len(self.problem.obstacles)
+        s = ca.SX.sym(f"s{stage}", n)
+        hi = [(rad + self.safety_margin) ** 2 - (rad + self.hard_margin) ** 2 for _, _, rad in self.problem.obstacles]
+        add_x(s, stage, "s", [0.0] * n, hi, [0.0] * n)
+        return s, self.soft_penalty * (ca.sum1(s) + 10.0 * ca.sumsqr(s))
+
+    def _build(self, extra: dict) -> None:
+        N, cp = self.horizon, self.cost_problem
+        gamma = cp.gamma
+        P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1)  # e0, reference window (N+1 poses), k_N
+        e0 = P[0:3]
+        Rw = ca.reshape(P[3:3 + 3 * (N + 1)], 3, N + 1)
+        kN = P[3 + 3 * (N + 1)]
+        self._np = P.numel()
+        xs, xlab, lbx, ubx, x_guess = [], [], [], [], []
+        gs, glab, lbg, ubg, geq = [], [], [], [], []
+        (vlo, vhi), (wlo, whi) = self.problem.v_bounds, self.problem.w_bounds
+        u_guess = (0.5 * (vlo + vhi), 0.0)
+
+        def add_x(sym, stage, kind, lo, hi, guess):
+            for i in range(sym.numel()):
+                xlab.append((stage, kind, i))
+            xs.append(sym)
+            lbx.extend(lo)
+            ubx.extend(hi)
+            x_guess.extend(guess)
+
+        def add_g(expr, stage, kind, lo, hi, eq):
+            for i, ex in enumerate(expr):
+                gs.append(ex)
+                glab.append((stage, kind, i))
+            lbg.extend(lo)
+            ubg.extend(hi)
+            geq.extend([eq] * len(lo))
+
+        J = 0
+        E_pred = [e0]
+        U_cols = []
+        if self.shooting == "single":
+            e = e0
+            for t in range(N):
+                u = ca.SX.sym(f"u{t}", 2)
+                add_x(u, t, "u", [vlo, wlo], [vhi, whi], u_guess)
+                U_cols.append(u)
+                J += gamma ** t * pb.stage_cost(cp, e[0], e[1], e[2], u[0], u[1], ca)
+                e = _error_step_sx(self.problem, e, u, Rw[:, t], Rw[:, t + 1])
+                E_pred.append(e)
+                s, pen = self._slack(t + 1, add_x)
+                J += pen
+                g, lo, hi = self._path_constraints(e, Rw[:, t + 1], s)
+                add_g(g, t + 1, "path", lo, hi, False)
+            J += gamma ** N * self._terminal_expr(kN, e)
+        else:
+            # Stage order for fatrop: x = [e0, u0, e1, u1, s1, ..., e_N, s_N],
+            # g = [gap0, init, gap1, path1, ..., gap_{N-1}, path_{N-1}, path_N].
+            E = [ca.SX.sym(f"e{t}", 3) for t in range(N + 1)]
+            S = [None] * (N + 1)
+            for t in range(N + 1):
+                add_x(E[t], t, "e", [-math.inf] * 3, [math.inf] * 3, [0.0] * 3)
+                if t < N:
+                    u = ca.SX.sym(f"u{t}", 2)
+                    add_x(u, t, "u", [vlo, wlo], [vhi, whi], u_guess)
+                    U_cols.append(u)
+                if t > 0:
+                    S[t], pen = self._slack(t, add_x)
+                    J += pen
+            for t in range(N):
+                u = U_cols[t]
+                J += gamma ** t * pb.stage_cost(cp, E[t][0], E[t][1], E[t][2], u[0], u[1], ca)
+                gap = E[t + 1] - _error_step_sx(self.problem, E[t], u, Rw[:, t], Rw[:, t + 1])
+                add_g(ca.vertsplit(gap), t, "gap", [0.0] * 3, [0.0] * 3, True)
+                if t == 0:
+                    add_g(ca.vertsplit(E[0] - e0), 0, "init", [0.0] * 3, [0.0] * 3, True)
+                else:
+                    g, lo, hi = self._path_constraints(E[t], Rw[:, t], S[t])
+                    add_g(g, t, "path", lo, hi, False)
+            g, lo, hi = self._path_constraints(E[N], Rw[:, N], S[N])
+            add_g(g, N, "path", lo, hi, False)
+            J += gamma ** N * self._terminal_expr(kN, E[N])
+            E_pred = E
+
+        X = ca.vertcat(*xs)
+        G = ca.vertcat(*gs)
+        self._nx, self._ng = X.numel(), G.numel()
+        self._lbx, self._ubx = np.array(lbx), np.array(ubx)
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._x_guess = np.array(x_guess)
+        self._xlab, self._glab = xlab, glab
+        self._x_shift = self._shift_index(xlab)
+        self._g_shift = self._shift_index(glab)
+        self._u_index = np.array([i for i, (_, kind, _) in enumerate(xlab) if kind == "u"]).reshape(N, 2)
+        self._e_index = (np.array([i for i, (_, kind, _) in enumerate(xlab) if kind == "e"]).reshape(N + 1, 3)
+                         if self.shooting == "multiple" else None)
+        self._nlp_funcs = ca.Function("nlp", [X, P], [J, G], ["x", "p"], ["f", "g"])
+        self._predict = ca.Function("predict", [X, P], [ca.horzcat(*E_pred).T], ["x", "p"], ["E"])
+        self._s_index = (np.array([i for i, (_, kind, _) in enumerate(xlab) if kind == "s"]).reshape(N, -1)
+                         if self.soft else None)
+        opts = self._solver_options(geq, extra)
+        self._solver = ca.nlpsol("cec", self.solver_name, {"x": X, "p": P, "f": J, "g": G}, opts)
+
+    @staticmethod
+    def _shift_index(labels: list[tuple[int, str, int]]) -> np.ndarray:
+        """Index map new -> old for a one-stage shift: (s, kind, i) <- (s + 1, kind, i), else (s, ...)."""
+        where = {lab: j for j, lab in enumerate(labels)}
+        out = np.empty(len(labels), dtype=int)
+        for j, (s, kind, i) in enumerate(labels):
+            out[j] = where.get((s + 1, kind, i), j)
+        return out
+
+    def _solver_options(self, geq: list[bool], extra: dict) -> dict:
+        name, mi = self.solver_name, self.max_iter
+        if name == "ipopt":
+            ip = {"print_level": 0, "sb": "yes", "max_iter": mi, "tol": 1e-6, "acceptable_tol": 1e-4,
+                  "acceptable_iter": 5, "hessian_approximation": "exact", "linear_solver": "mumps"}
+            if self.warm_start:
+                ip.update({"warm_start_init_point": "yes", "mu_init": 1e-3, "warm_start_bound_push": 1e-6,
+                           "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6})
+            ip.update(extra.get("ipopt", {}))
+            opts = {"ipopt": ip, "print_time": False}
+        elif name == "fatrop":
+            fo = {"print_level": 0, "max_iter": mi, "tolerance": 1e-6, "tol_acceptable": 1e-4}
+            if self.warm_start:
+                fo.update({"mu_init": 1e-3, "bound_push": 1e-6})
+            fo.update(extra.get("fatrop", {}))
+            opts = {"fatrop": fo, "print_time": False, "structure_detection": "auto", "equality": geq,
+                    "expand": True}
+        else:
+            qp = extra.get("qpsol", "qrqp")
+            qo = ({"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
+                   "max_iter": 50}
+                  if qp == "qrqp" else {"error_on_fail": False})
+            qo.update(extra.get("qpsol_options", {}))
+            opts = {"qpsol": qp, "qpsol_options": qo, "max_iter": mi, "print_header": False,
+                    "print_iteration": False, "print_status": False, "print_time": False,
+                    "tol_pr": 1e-6, "tol_du": 1e-6, "convexify_strategy": "eigen-clip",
+                    "error_on_fail": False}
+        for key, val in extra.items():
+            if key not in ("ipopt", "fatrop", "qpsol_options"):
+                opts[key] = val
+        return opts
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forgets the previous solution (the next solve starts cold); keeps the log."""
+        self._warm_x = None
+        self._warm_lam_x = None
+        self._warm_lam_g = None
+        self._plan_age = self.horizon  # stages since the last successful plan
+        self._last = None
+
+    def _window(self, k: int) -> np.ndarray:
+        ks = np.arange(k, k + self.horizon + 1)
+        return np.stack(pb.reference(self.problem, ks), axis=0)  # [3, N+1]
+
+    def parameters(self, k: int, state: np.ndarray) -> np.ndarray:
+        """The NLP parameter vector for course step ``k`` and world state ``state``."""
+        Rw = self._window(k)
+        e = np.array([state[0] - Rw[0, 0], state[1] - Rw[1, 0], _wrap(state[2] - Rw[2, 0])])
+        if self._warm_x is not None and self._e_index is not None:
+            # Keep the heading error continuous with the shifted plan (no 2 pi jump in the NLP).
+            ref = self._warm_x[self._e_index[0, 2]]
+            e[2] = ref + _wrap(e[2] - ref)
+        return np.concatenate([e, Rw.ravel(order="F"), [float((k + self.horizon) % self._period)]])
+
+    def _initial_guess(self, p: np.ndarray) -> np.ndarray:
+        x = self._x_guess.copy()
+        if self._e_index is not None:  # roll the constant control guess out
+            E = np.array(self._predict(x, p))
+            x[self._e_index.ravel()] = E.ravel()
+        return x
+
+    # ------------------------------------------------------------------ call
+    def __call__(self, k: int, state: np.ndarray) -> tuple[float, float]:
+        k = int(k)
+        p = self.parameters(k, np.asarray(state, dtype=float))
+        warm = self.warm_start and self._warm_x is not None
+        x0 = self._warm_x if warm else self._initial_guess(p)
+        if warm and self._e_index is not None:
+            x0 = x0.copy()
+            x0[self._e_index[0]] = p[:3]
+        lam_x0 = self._warm_lam_x if warm else np.zeros(self._nx)
+        lam_g0 = self._warm_lam_g if warm else np.zeros(self._ng)
+        t0 = time.perf_counter()
+        status, success, iters, cost = "", False, -1, math.nan
+        try:
+            res = self._solver(x0, p, self._lbx, self._ubx, self._lbg, self._ubg, lam_x0, lam_g0)
+            try:
+                st = self._solver.stats()
+            except Exception:  # noqa: BLE001 - sqpmethod can fail to report a null return status
+                st = {"return_status": "unknown (stats unavailable)", "success": False}
+            status = str(st.get("unified_return_status", "")) if self.solver_name == "fatrop" else ""
+            status = status or str(st.get("return_status", ""))
+            success = bool(st.get("success", False))
+            iters = int(st.get("iter_count", -1))
+            x = np.asarray(res[0]).ravel()
+            cost = float(res[1])
+            if not np.all(np.isfinite(x)):
+                success, status = False, status + " (non-finite)"
+        except Exception as exc:  # noqa: BLE001 - the loop must never crash
+            status, success = f"exception: {type(exc).__name__}: {exc}"[:200], False
+        solve_s = time.perf_counter() - t0
+
+        fb = None
+        if success:
+            lam_x, lam_g = np.asarray(res[3]).ravel(), np.asarray(res[4]).ravel()
+            u = x[self._u_index[0]]
+            self._last = (k, x, p, True)
+            self._warm_x = x[self._x_shift]
+            self._warm_lam_x = lam_x[self._x_shift]
+            self._warm_lam_g = lam_g[self._g_shift]
+            self._plan_age = 0
+        else:
+            self.n_fallbacks += 1
+            if self._warm_x is not None and self._plan_age < self.horizon - 1:
+                fb = "plan"
+                u = self._warm_x[self._u_index[0]]
+                self._last = (k, self._warm_x, p, False)
+                self._warm_x = self._warm_x[self._x_shift]
+                self._warm_lam_x = self._warm_lam_x[self._x_shift]
+                self._warm_lam_g = self._warm_lam_g[self._g_shift]
+                self._plan_age += 1
+            else:
+                self._warm_x = None
+                self._last = None
+                u = None
+                if self.fallback is not None:
+                    try:
+                        u = np.asarray(self.fallback(k, np.asarray(state, dtype=float)), dtype=float).ravel()
+                        fb = "user"
+                        if u.size != 2 or not np.all(np.isfinite(u)):
+                            u = None
+                    except Exception:  # noqa: BLE001
+                        u = None
+                if u is None:
+                    fb = "default"
+                    u = np.array(self.default_control)
+        v = float(min(max(u[0], self.problem.v_bounds[0]), self.problem.v_bounds[1]))
+        w = float(min(max(u[1], self.problem.w_bounds[0]), self.problem.w_bounds[1]))
+        self.log.append({"k": k, "solve_s": solve_s, "iter": iters, "status": status, "success": success,
+                         "fallback": fb, "cost": cost})
+        return v, w
+
+    # ------------------------------------------------------------------ inspection
+    @property
+    def last_fallback(self) -> bool:
+        """Whether the last call applied a fallback instead of a fresh solution (read by the simulator)."""
+        return bool(self.log) and self.log[-1]["fallback"] is not None
+
+    @property
+    def last_plan(self) -> Plan | None:
+        """The plan behind the last returned control (``None`` after a default/user fallback)."""
+        if self._last is None:
+            return None
+        k, x, p, ok = self._last
+        E = np.array(self._predict(x, p))
+        Rw = p[3:3 + 3 * (self.horizon + 1)].reshape(self.horizon + 1, 3)
+        E[:, 2] = (E[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        W = E + Rw
+        W[:, 2] = (W[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        U = x[self._u_index]
+        return Plan(k=k, errors=E, states=W, controls=U, references=Rw, success=ok)
+
+    def stats(self) -> dict[str, Any]:
+        """Summary of the log: call count, fallbacks, solve-time percentiles [ms], iterations."""
+        if not self.log:
+            return {"calls": 0, "fallbacks": 0}
+        t = np.array([r["solve_s"] for r in self.log]) * 1e3
+        it = np.array([r["iter"] for r in self.log])
+        return {"calls": len(self.log), "fallbacks": self.n_fallbacks,
+                "solve_ms_median": float(np.median(t)), "solve_ms_p95": float(np.percentile(t, 95)),
+                "solve_ms_p99": float(np.percentile(t, 99)), "solve_ms_max": float(t.max()),
+                "iter_mean": float(it.mean()), "iter_max": int(it.max())}

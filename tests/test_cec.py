@@ -1,0 +1,287 @@
+"""Tests for the CasADi receding-horizon CEC controller (``cec``)."""
+
+from __future__ import annotations
+
+import math
+import types
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from cec import CECController, error_step_function, terminal_from_table
+from gpi_jax import problem as pb
+from gpi_jax.problem import Problem
+from gpi_jax.simulate import run_course
+
+
+def _wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+@pytest.fixture(scope="module")
+def problem() -> Problem:
+    return Problem()
+
+
+@pytest.fixture(scope="module")
+def fatrop_ctrl(problem) -> CECController:
+    return CECController(problem, solver="fatrop")
+
+
+# --------------------------------------------------------------------------- contract
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt", "sqpmethod"])
+def test_contract_two_floats_in_U(problem, solver):
+    ctrl = CECController(problem, solver=solver)
+    rng = np.random.default_rng(0)
+    for k in [0, 1, 37, 99, 100, 250]:
+        rx, ry, a = pb.reference(problem, k)
+        state = np.array([rx, ry, a]) + rng.normal(0, [0.2, 0.2, 0.3])
+        state[2] += 2 * np.pi * rng.integers(-3, 4)  # unwrapped angle
+        out = ctrl(k, state)
+        assert isinstance(out, tuple) and len(out) == 2
+        v, w = out
+        assert type(v) is float and type(w) is float
+        assert problem.v_bounds[0] <= v <= problem.v_bounds[1]
+        assert problem.w_bounds[0] <= w <= problem.w_bounds[1]
+    assert len(ctrl.log) == 6
+    assert {"k", "solve_s", "iter", "status", "success", "fallback"} <= set(ctrl.log[0])
+
+
+def test_course_default_controller_tracks_without_collisions(problem, fatrop_ctrl):
+    fatrop_ctrl.reset()
+    roll = run_course(problem, fatrop_ctrl, steps=240)
+    assert roll.collisions == 0
+    assert roll.C < 55.0  # 48.0 measured; the P controller scores 277
+    assert roll.PA < 125.0
+
+
+# --------------------------------------------------------------------------- constraints on the plan
+
+
+@pytest.mark.parametrize("soft", [True, False])
+def test_plan_satisfies_constraints(problem, soft):
+    kw = {} if soft else dict(soft_penalty=None)
+    ctrl = CECController(problem, solver="fatrop", **kw)
+    m_hard = ctrl.hard_margin if soft else ctrl.safety_margin
+    x = np.array([1.5, 0.0, np.pi / 2])
+    rng = np.random.default_rng(3)
+    xmin, xmax, ymin, ymax = problem.map_bounds
+    checked = near = 0
+    for k in range(64):  # passes the obstacle at (-2, -2) around k = 50..60
+        v, w = ctrl(k, x)
+        plan = ctrl.last_plan
+        if ctrl.log[-1]["success"]:
+            assert plan is not None and plan.success
+            N = ctrl.horizon
+            assert plan.controls.shape == (N, 2) and plan.states.shape == (N + 1, 3)
+            np.testing.assert_allclose(plan.controls[0], (v, w), atol=1e-7)
+            U = plan.controls
+            assert np.all(U[:, 0] >= problem.v_bounds[0] - 1e-7) and np.all(U[:, 0] <= problem.v_bounds[1] + 1e-7)
+            assert np.all(U[:, 1] >= problem.w_bounds[0] - 1e-7) and np.all(U[:, 1] <= problem.w_bounds[1] + 1e-7)
+            P = plan.states[1:]
+            for cx, cy, rad in problem.obstacles:
+                d = np.hypot(P[:, 0] - cx, P[:, 1] - cy)
+                assert np.all(d >= rad + m_hard - 1e-5), (k, d.min())
+                near += int(np.any(d < rad + ctrl.safety_margin + 0.3))
+            assert np.all(P[:, 0] >= xmin + m_hard - 1e-6) and np.all(P[:, 0] <= xmax - m_hard + 1e-6)
+            assert np.all(P[:, 1] >= ymin + m_hard - 1e-6) and np.all(P[:, 1] <= ymax - m_hard + 1e-6)
+            # World states are errors plus the reference window; the first is the measured state.
+            np.testing.assert_allclose(plan.states[0, :2], x[:2], atol=1e-6)
+            checked += 1
+        n = rng.normal(0, 1, 3) * problem.sigma
+        x = np.array(pb.motion(problem, x[0], x[1], x[2], v, w, np, tuple(n)))
+    assert checked >= 60
+    assert near > 0  # the run did come close to an obstacle
+
+
+# --------------------------------------------------------------------------- dynamics are the shared ones
+
+
+def test_nlp_dynamics_equal_error_step(problem):
+    f = error_step_function(problem)
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        k = int(rng.integers(0, 300))
+        e = rng.uniform(-2, 2, 3) * (1, 1, 1.5)
+        u = rng.uniform((0, -1), (1, 1))
+        r0 = np.array(pb.reference(problem, k))
+        r1 = np.array(pb.reference(problem, k + 1))
+        got = np.array(f(e, u, r0, r1)).ravel()
+        want = np.array(pb.error_step(problem, k, *e, *u, np))
+        np.testing.assert_allclose(got[:2], want[:2], atol=1e-12)
+        assert abs(_wrap(got[2] - want[2])) < 1e-12
+
+
+@pytest.mark.parametrize("shooting", ["single", "multiple"])
+def test_nlp_prediction_equals_error_step_rollout(problem, shooting):
+    ctrl = CECController(problem, solver="ipopt", shooting=shooting)
+    N = ctrl.horizon
+    rng = np.random.default_rng(2)
+    for k in (0, 55, 97):
+        state = np.array(pb.reference(problem, k)) + rng.normal(0, [0.3, 0.3, 0.5])
+        p = ctrl.parameters(k, state)
+        U = rng.uniform((0, -1), (1, 1), size=(N, 2))
+        E = [p[:3]]
+        for t in range(N):
+            E.append(np.array(pb.error_step(problem, k + t, *E[-1], *U[t], np)))
+        E = np.array(E)
+        x = ctrl._x_guess.copy()
+        x[ctrl._u_index] = U
+        if shooting == "multiple":
+            x[ctrl._e_index] = E
+            g = np.array(ctrl._nlp_funcs(x, p)[1]).ravel()
+            gaps = np.array([g[i] for i, (_, kind, _) in enumerate(ctrl._glab) if kind in ("gap", "init")])
+            gaps = gaps.reshape(-1, 3)
+            gaps[:, 2] = _wrap(gaps[:, 2])
+            np.testing.assert_allclose(gaps, 0.0, atol=1e-12)
+        else:
+            P = np.array(ctrl._predict(x, p))
+            np.testing.assert_allclose(P[:, :2], E[:, :2], atol=1e-12)
+            np.testing.assert_allclose(_wrap(P[:, 2] - E[:, 2]), 0.0, atol=1e-12)
+
+
+def test_nlp_cost_is_discounted_stage_cost(problem):
+    ctrl = CECController(problem, solver="ipopt", shooting="single", Q=7.0, R=2.0, q=30.0, gamma=0.8)
+    cp = ctrl.cost_problem
+    N = ctrl.horizon
+    rng = np.random.default_rng(4)
+    k, state = 20, np.array(pb.reference(problem, 20)) + (0.2, -0.1, 0.4)
+    p = ctrl.parameters(k, state)
+    U = rng.uniform((0, -1), (1, 1), size=(N, 2))
+    x = ctrl._x_guess.copy()
+    x[ctrl._u_index] = U
+    x[ctrl._s_index] = 0.0
+    e, J = p[:3], 0.0
+    for t in range(N):
+        J += 0.8 ** t * pb.stage_cost(cp, *e, *U[t], np)
+        e = np.array(pb.error_step(problem, k + t, *e, *U[t], np))
+    J += 0.8 ** N * pb.state_cost(cp, *e, np)
+    assert float(ctrl._nlp_funcs(x, p)[0]) == pytest.approx(J, rel=1e-12)
+
+
+# --------------------------------------------------------------------------- warm start
+
+
+def test_warm_start_lowers_iterations(problem):
+    its = {}
+    for warm in (False, True):
+        ctrl = CECController(problem, solver="ipopt", warm_start=warm)
+        run_course(problem, ctrl, steps=30)
+        assert ctrl.n_fallbacks == 0
+        its[warm] = np.mean([r["iter"] for r in ctrl.log[1:]])
+    assert its[True] < 0.8 * its[False], its
+
+
+# --------------------------------------------------------------------------- fallbacks
+
+
+def test_forced_failure_uses_user_fallback_and_never_crashes(problem):
+    calls = []
+
+    def fb(k, state):
+        calls.append(k)
+        return 0.3, -0.2
+
+    ctrl = CECController(problem, solver="ipopt", max_iter=1, fallback=fb)
+    roll = run_course(problem, ctrl, steps=12)
+    assert ctrl.n_fallbacks == 12 and len(calls) == 12
+    assert all(not r["success"] and r["fallback"] == "user" for r in ctrl.log)
+    np.testing.assert_allclose(roll.controls, [(0.3, -0.2)] * 12)
+    assert ctrl.last_plan is None
+
+
+def test_infeasible_margin_falls_back_to_default(problem):
+    # A hard 4 m margin around each disc leaves no free space: every solve is infeasible.
+    ctrl = CECController(problem, solver="fatrop", safety_margin=4.0, soft_penalty=None, max_iter=30)
+    roll = run_course(problem, ctrl, steps=5)
+    assert ctrl.n_fallbacks == 5
+    assert all(r["fallback"] == "default" for r in ctrl.log)
+    np.testing.assert_allclose(roll.controls, 0.0)
+
+
+def test_solver_exception_falls_back_to_shifted_plan(problem):
+    ctrl = CECController(problem, solver="fatrop")
+    x = np.array([1.5, 0.0, np.pi / 2])
+    ctrl(0, x)
+    plan = ctrl.last_plan
+    assert plan.success
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("solver exploded")
+
+    ctrl._solver = broken
+    for j in range(1, ctrl.horizon):
+        v, w = ctrl(j, x)
+        np.testing.assert_allclose((v, w), plan.controls[j], atol=1e-12)
+        assert ctrl.log[-1]["fallback"] == "plan" and "exploded" in ctrl.log[-1]["status"]
+    # plan exhausted, no user fallback: safe default
+    assert ctrl(ctrl.horizon, x) == (0.0, 0.0)
+    assert ctrl.log[-1]["fallback"] == "default"
+    assert ctrl.n_fallbacks == ctrl.horizon
+
+
+# --------------------------------------------------------------------------- terminal cost from a table
+
+
+def _synthetic_table(T=4, X=3, Y=4, H=6, seed=0):
+    rng = np.random.default_rng(seed)
+    axes = (np.arange(T), np.linspace(-1.0, 1.0, X), np.linspace(-0.5, 1.0, Y),
+            -math.pi + 2 * math.pi / H * np.arange(H))
+    return types.SimpleNamespace(value=rng.uniform(0, 10, (T, X, Y, H)).astype(np.float32), axes=axes)
+
+
+def test_terminal_from_table_exact_at_nodes_and_periodic():
+    tab = _synthetic_table()
+    V = terminal_from_table(tab)
+    t, xs, ys, ths = tab.axes
+    T, H = len(t), len(ths)
+    for k in range(T):
+        for i, x in enumerate(xs):
+            for j, y in enumerate(ys):
+                for l, th in enumerate(ths):
+                    want = float(tab.value[k, i, j, l])
+                    assert float(V(k, [x, y, th])) == pytest.approx(want, abs=1e-5)
+                    assert float(V(k + T, [x, y, th + 2 * math.pi])) == pytest.approx(want, abs=1e-5)
+                    assert float(V(k - 2 * T, [x, y, th - 4 * math.pi])) == pytest.approx(want, abs=1e-5)
+    # Across the theta seam: halfway between the last node and the first node + 2 pi.
+    mid = ths[-1] + math.pi / H
+    for k in range(T):
+        want = 0.5 * (tab.value[k, 1, 2, -1] + tab.value[k, 1, 2, 0])
+        assert float(V(k, [xs[1], ys[2], mid])) == pytest.approx(want, abs=1e-5)
+        assert float(V(k, [xs[1], ys[2], mid - 2 * math.pi])) == pytest.approx(want, abs=1e-5)
+    # x, y clamped to the grid.
+    assert float(V(1, [xs[-1] + 5.0, ys[0] - 3.0, ths[2]])) == pytest.approx(float(tab.value[1, -1, 0, 2]), abs=1e-5)
+    # Between x nodes: linear.
+    xm = 0.5 * (xs[0] + xs[1])
+    want = 0.5 * (tab.value[2, 0, 1, 3] + tab.value[2, 1, 1, 3])
+    assert float(V(2, [xm, ys[1], ths[3]])) == pytest.approx(want, abs=1e-5)
+
+
+def test_terminal_from_table_rejects_bad_tables():
+    tab = _synthetic_table()
+    with pytest.raises(ValueError):
+        terminal_from_table(types.SimpleNamespace(value=tab.value[:, :2], axes=tab.axes))
+    bad = np.append(tab.axes[3][:-1], tab.axes[3][0] + 2 * math.pi)
+    with pytest.raises(ValueError):
+        terminal_from_table(types.SimpleNamespace(value=tab.value, axes=(*tab.axes[:3], bad)))
+
+
+def test_table_terminal_plugs_into_the_nlp(problem):
+    # A table of the state cost itself: the NLP with the interpolated terminal must build, solve
+    # and return a valid control (a smooth terminal keeps the default behaviour close).
+    cp = problem.replace(Q=30.0, q=3000.0)
+    T, xs, ys = problem.ref_period, np.linspace(-1.5, 1.5, 31), np.linspace(-1.5, 1.5, 31)
+    ths = -math.pi + 2 * math.pi / 36 * np.arange(36)
+    _, XX, YY, TH = np.meshgrid(np.arange(T), xs, ys, ths, indexing="ij")
+    tab = types.SimpleNamespace(value=pb.state_cost(cp, XX, YY, TH, np), axes=(np.arange(T), xs, ys, ths))
+    term = terminal_from_table(tab)
+    e = ca.DM([0.3, -0.2, 1.0])
+    assert float(term(7, e)) == pytest.approx(float(pb.state_cost(cp, 0.3, -0.2, 1.0, np)), rel=0.05)
+    ctrl = CECController(problem, solver="ipopt", terminal=term)
+    x = np.array([1.5, 0.0, np.pi / 2])
+    v, w = ctrl(0, x)
+    assert 0.0 <= v <= 1.0 and -1.0 <= w <= 1.0
+    assert len(ctrl.log) == 1
