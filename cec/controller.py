@@ -108,6 +108,8 @@ class CECController:
         weights: ``"tuned"`` (:data:`TUNED_WEIGHTS`, the default) or ``"problem"`` (the Problem's).
         terminal: terminal cost ``terminal(k_N, e_N)`` (see :mod:`cec.terminal`), weighted by
             ``gamma^N``; ``None`` is the state cost ``ep' Q ep + q (1 - cos eth)^2`` at ``e_N``.
+            An object with ``n_params``, ``parameters(k_N, e_guess)`` and ``expr(e, params)``
+            (:class:`cec.terminal.QuadraticTableTerminal`) is refitted at every solve.
         fallback: controller used when the solve fails and no previous plan is left.
         warm_start: start each solve from the shifted previous solution (primal and, where the
             solver takes them, dual). ``False`` starts every solve from a fixed guess.
@@ -175,9 +177,11 @@ class CECController:
     def gamma(self) -> float:
         return self.cost_problem.gamma
 
-    def _terminal_expr(self, kN: Any, e: Any) -> Any:
+    def _terminal_expr(self, kN: Any, e: Any, tp: Any) -> Any:
         if self.terminal is None:
             return pb.state_cost(self.cost_problem, e[0], e[1], e[2], ca)
+        if self._n_tp:
+            return self.terminal.expr(e, tp)
         out = self.terminal(kN, e)
         if isinstance(out, (list, tuple)):
             out = out[0]
@@ -219,10 +223,12 @@ class CECController:
     def _build(self, extra: dict) -> None:
         N, cp = self.horizon, self.cost_problem
         gamma = cp.gamma
-        P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1)  # e0, reference window (N+1 poses), k_N
+        self._n_tp = int(getattr(self.terminal, "n_params", 0))  # parametric terminal (refitted per solve)
+        P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1 + self._n_tp)  # e0, reference window (N+1 poses), k_N, terminal
         e0 = P[0:3]
         Rw = ca.reshape(P[3:3 + 3 * (N + 1)], 3, N + 1)
         kN = P[3 + 3 * (N + 1)]
+        TP = P[4 + 3 * (N + 1):]
         self._np = P.numel()
         xs, xlab, lbx, ubx, x_guess = [], [], [], [], []
         gs, glab, lbg, ubg, geq = [], [], [], [], []
@@ -261,7 +267,7 @@ class CECController:
                 J += pen
                 g, lo, hi = self._path_constraints(e, Rw[:, t + 1], s)
                 add_g(g, t + 1, "path", lo, hi, False)
-            J += gamma ** N * self._terminal_expr(kN, e)
+            J += gamma ** N * self._terminal_expr(kN, e, TP)
         else:
             # Stage order for fatrop: x = [e0, u0, e1, u1, s1, ..., e_N, s_N],
             # g = [gap0, init, gap1, path1, ..., gap_{N-1}, path_{N-1}, path_N].
@@ -288,7 +294,7 @@ class CECController:
                     add_g(g, t, "path", lo, hi, False)
             g, lo, hi = self._path_constraints(E[N], Rw[:, N], S[N])
             add_g(g, N, "path", lo, hi, False)
-            J += gamma ** N * self._terminal_expr(kN, E[N])
+            J += gamma ** N * self._terminal_expr(kN, E[N], TP)
             E_pred = E
 
         X = ca.vertcat(*xs)
@@ -372,7 +378,15 @@ class CECController:
             # Keep the heading error continuous with the shifted plan (no 2 pi jump in the NLP).
             ref = self._warm_x[self._e_index[0, 2]]
             e[2] = ref + _wrap(e[2] - ref)
-        return np.concatenate([e, Rw.ravel(order="F"), [float((k + self.horizon) % self._period)]])
+        kN = (k + self.horizon) % self._period
+        p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)]])
+        if self._n_tp:
+            if self._warm_x is not None and self._e_index is not None:
+                guess = self._warm_x[self._e_index[-1]]  # the shifted plan's terminal error
+            else:
+                guess = e
+            p = np.concatenate([p, self.terminal.parameters(kN, guess)])
+        return p
 
     def _initial_guess(self, p: np.ndarray) -> np.ndarray:
         x = self._x_guess.copy()

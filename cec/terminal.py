@@ -19,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["terminal_from_table"]
+__all__ = ["terminal_from_table", "QuadraticTableTerminal"]
 
 
 def _strictly_increasing(ax: np.ndarray, name: str) -> None:
@@ -74,3 +74,66 @@ def terminal_from_table(table: Any, *, scale: float = 1.0, method: str = "linear
     tt = e[2] - two_pi * ca.floor((e[2] - th0) / two_pi)
     val = scale * interp(ca.vertcat(kk, xx, yy, tt))
     return ca.Function("terminal_table", [k, e], [val], ["k", "e"], ["V"])
+
+
+class QuadraticTableTerminal:
+    """Smooth terminal cost from a value table: a local quadratic fit, refitted at every solve.
+
+    A multilinear interpolant of ``V`` has kinks at every node, which stalls Newton-type NLP
+    solvers. Instead, at each solve the table's ``V(k_N, .)`` is fitted by least squares on the
+    ``(2 radius + 1)^3`` nodes around the predicted terminal error with a quadratic in the
+    periodic features ``f(e) = (ex, ey, sin eth, 1 - cos eth)``; the Hessian is projected onto
+    the positive semi-definite cone, so the terminal cost is smooth and convex in ``f``. The fit
+    enters the NLP as parameters (``f0``, gradient, Hessian), so the NLP is still built once.
+
+    Attributes:
+        n_params: parameters appended to the NLP's parameter vector (4 + 4 + 16).
+    """
+
+    n_params = 24
+
+    def __init__(self, table: Any, *, radius: int = 3, scale: float = 1.0) -> None:
+        value = np.asarray(table.value, dtype=float)
+        t_ax, x_ax, y_ax, th_ax = (np.asarray(a, dtype=float).ravel() for a in table.axes)
+        if value.shape != (t_ax.size, x_ax.size, y_ax.size, th_ax.size):
+            raise ValueError(f"table value shape {value.shape} does not match its axes")
+        if int(radius) != radius or radius < 1 or 2 * radius + 1 > min(x_ax.size, y_ax.size, th_ax.size):
+            raise ValueError(f"radius must be an integer >= 1 that fits the grid, got {radius}")
+        self.value, self.radius, self.scale = value, int(radius), float(scale)
+        self.axes = (x_ax, y_ax, th_ax)
+        off = np.arange(-self.radius, self.radius + 1)
+        self._off = np.stack(np.meshgrid(off, off, off, indexing="ij"), -1).reshape(-1, 3)  # [M, 3]
+
+    @staticmethod
+    def features(ex: Any, ey: Any, eth: Any, xp: Any = np) -> list[Any]:
+        return [ex, ey, xp.sin(eth), 1.0 - xp.cos(eth)]
+
+    def expr(self, e: Any, tp: Any) -> Any:
+        """CasADi terminal cost of ``e [3]`` given fitted parameters ``tp [24]``."""
+        f = ca.vertcat(*self.features(e[0], e[1], e[2], ca)) - tp[0:4]
+        H = ca.reshape(tp[8:24], 4, 4)
+        return ca.dot(tp[4:8], f) + 0.5 * ca.bilin(H, f, f)
+
+    def parameters(self, k: int, e_guess: np.ndarray) -> np.ndarray:
+        """Least-squares fit of ``scale * V(k, .)`` around ``e_guess``; returns ``(f0, g, H)`` flattened."""
+        x_ax, y_ax, th_ax = self.axes
+        X, Y, H = x_ax.size, y_ax.size, th_ax.size
+        r = self.radius
+        i0 = int(np.clip(np.rint((e_guess[0] - x_ax[0]) / (x_ax[1] - x_ax[0])), r, X - 1 - r))
+        j0 = int(np.clip(np.rint((e_guess[1] - y_ax[0]) / (y_ax[1] - y_ax[0])), r, Y - 1 - r))
+        l0 = int(np.rint((e_guess[2] - th_ax[0]) / (th_ax[1] - th_ax[0])))
+        ii, jj, ll = i0 + self._off[:, 0], j0 + self._off[:, 1], (l0 + self._off[:, 2]) % H
+        vals = self.scale * self.value[int(k) % self.value.shape[0], ii, jj, ll]
+        f0 = np.array(self.features(*e_guess[:3]))
+        F = np.stack(self.features(x_ax[ii], y_ax[jj], th_ax[ll]), -1) - f0  # [M, 4]
+        iu = np.triu_indices(4)
+        quad = F[:, iu[0]] * F[:, iu[1]]  # [M, 10]
+        A = np.concatenate([np.ones((F.shape[0], 1)), F, quad], axis=1)
+        coef, *_ = np.linalg.lstsq(A, vals, rcond=None)
+        g = coef[1:5]
+        Hm = np.zeros((4, 4))
+        Hm[iu] = coef[5:]
+        Hm = Hm + Hm.T  # off-diagonal monomials carry H_ij + H_ji; diagonal ones carry H_ii / 2
+        w, v = np.linalg.eigh(Hm)
+        Hm = (v * np.maximum(w, 0.0)) @ v.T
+        return np.concatenate([f0, g, Hm.ravel(order="F")])

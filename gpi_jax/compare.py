@@ -80,7 +80,9 @@ def make_controller(name: str, problem, table, args):
         return cec.CECController(problem, **kwargs)
     from gpi_jax.policy import TablePolicy
 
-    return cec.CECController(problem, terminal=cec.terminal_from_table(table),
+    # Hybrid: the CEC with the table's own cost weights, so that its terminal cost, a smooth local
+    # fit of the table's V refitted at every solve, is in the same units as its stage costs.
+    return cec.CECController(table.problem, weights="problem", terminal=cec.QuadraticTableTerminal(table),
                              fallback=TablePolicy(table, "lookup"), **kwargs)
 
 

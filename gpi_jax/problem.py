@@ -60,8 +60,8 @@ class Problem:
 
     World, reference, dynamics and noise default to ``shared/PROBLEM.md``. The
     cost weights default to the GPI set chosen by ``benchmarks/tune_gpi.py``
-    (``Q = 10 I, R = diag(1, 0.1), q = 60, gamma = 0.9``, collision cost 1000,
-    planner safety margin 0.025 m); the seed report's values (starting:
+    (``Q = 30 I, R = I, q = 3000, gamma = 0.9``, collision cost 1000, planner
+    safety margin 0.05 m; the CEC's tuned weights are the same); the seed report's values (starting:
     ``Q = R = I, q = 1, gamma = 0.5``; tuned CEC: ``Q = 10 I, R = 15 I,
     q = 10, gamma = 0.9``) are one ``replace`` away. ``Q`` and ``R`` accept a
     scalar (times identity), a diagonal pair or a 2x2 matrix and are stored as
@@ -91,9 +91,9 @@ class Problem:
 
     dt: float = 0.5
     sigma: tuple[float, float, float] = (0.04, 0.04, 0.004)
-    Q: Any = ((10.0, 0.0), (0.0, 10.0))
-    R: Any = ((1.0, 0.0), (0.0, 0.1))
-    q: float = 60.0
+    Q: Any = ((30.0, 0.0), (0.0, 30.0))
+    R: Any = ((1.0, 0.0), (0.0, 1.0))
+    q: float = 3000.0
     gamma: float = 0.9
     v_bounds: Pair = (0.0, 1.0)
     w_bounds: Pair = (-1.0, 1.0)
@@ -104,7 +104,7 @@ class Problem:
     ref_ratio: float = 3.0
     ref_phase: float = math.pi / 2
     collision_cost: float = 1000.0
-    safety_margin: float = 0.025
+    safety_margin: float = 0.05
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
