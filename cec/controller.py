@@ -407,23 +407,14 @@ class CECController:
         lam_x0 = self._warm_lam_x if warm else np.zeros(self._nx)
         lam_g0 = self._warm_lam_g if warm else np.zeros(self._ng)
         t0 = time.perf_counter()
-        status, success, iters, cost = "", False, -1, math.nan
-        try:
-            res = self._solver(x0, p, self._lbx, self._ubx, self._lbg, self._ubg, lam_x0, lam_g0)
-            try:
-                st = self._solver.stats()
-            except Exception:  # noqa: BLE001 - sqpmethod can fail to report a null return status
-                st = {"return_status": "unknown (stats unavailable)", "success": False}
-            status = str(st.get("unified_return_status", "")) if self.solver_name == "fatrop" else ""
-            status = status or str(st.get("return_status", ""))
-            success = bool(st.get("success", False))
-            iters = int(st.get("iter_count", -1))
-            x = np.asarray(res[0]).ravel()
-            cost = float(res[1])
-            if not np.all(np.isfinite(x)):
-                success, status = False, status + " (non-finite)"
-        except Exception as exc:  # noqa: BLE001 - the loop must never crash
-            status, success = f"exception: {type(exc).__name__}: {exc}"[:200], False
+        res, status, success, iters, cost, x = self._solve(x0, p, lam_x0, lam_g0)
+        if not success and warm:
+            # A noise kick can leave the shifted plan a poor start; retry once from the cold guess
+            # before falling back.
+            res2 = self._solve(self._initial_guess(p), p, np.zeros(self._nx), np.zeros(self._ng))
+            if res2[2]:
+                res, status, success, iters, cost, x = res2
+                status += " (cold retry)"
         solve_s = time.perf_counter() - t0
 
         fb = None
@@ -465,6 +456,27 @@ class CECController:
         self.log.append({"k": k, "solve_s": solve_s, "iter": iters, "status": status, "success": success,
                          "fallback": fb, "cost": cost})
         return v, w
+
+    def _solve(self, x0, p, lam_x0, lam_g0):
+        """One NLP solve: ``(result, status, success, iterations, cost, x)``; never raises."""
+        status, success, iters, cost, res, x = "", False, -1, math.nan, None, None
+        try:
+            res = self._solver(x0, p, self._lbx, self._ubx, self._lbg, self._ubg, lam_x0, lam_g0)
+            try:
+                st = self._solver.stats()
+            except Exception:  # noqa: BLE001 - sqpmethod can fail to report a null return status
+                st = {"return_status": "unknown (stats unavailable)", "success": False}
+            status = str(st.get("unified_return_status", "")) if self.solver_name == "fatrop" else ""
+            status = status or str(st.get("return_status", ""))
+            success = bool(st.get("success", False))
+            iters = int(st.get("iter_count", -1))
+            x = np.asarray(res[0]).ravel()
+            cost = float(res[1])
+            if not np.all(np.isfinite(x)):
+                success, status = False, status + " (non-finite)"
+        except Exception as exc:  # noqa: BLE001 - the loop must never crash
+            status, success = f"exception: {type(exc).__name__}: {exc}"[:200], False
+        return res, status, success, iters, cost, x
 
     # ------------------------------------------------------------------ inspection
     @property
