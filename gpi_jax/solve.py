@@ -144,13 +144,15 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     path = save_table(out, problem, grid, result,
                       extra_solver_attrs={"quad_nodes": args.quad_nodes, "truncated_mass": model.truncated_mass,
+                                          "improvement_steps": result.improvement_steps,
                                           "model_build_seconds": build_s})
     write_s = time.perf_counter() - t0
     total = time.perf_counter() - t_start
     status = "converged" if result.converged else f"NOT converged after max_iter={settings.max_iter}"
     print(f"states      {grid.n_states:,} ({grid.nt} x {grid.nx} x {grid.ny} x {grid.nth})")
     print(f"controls    {grid.n_controls} ({grid.nv} x {grid.nw})")
-    print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.passes} improvement passes, "
+    print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.passes} improvement passes "
+          f"({result.improvement_steps / grid.nt:.2f} periods of step backups), "
           f"{result.eval_sweeps} evaluation sweeps: {status}")
     print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g})")
     print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "

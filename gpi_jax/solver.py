@@ -17,10 +17,15 @@ pass. ``benchmarks/grid_sizes.py`` measures both; backward is the default.
 Stopping rule. The residual is the sup-norm Bellman residual
 :math:`r = \|T V - V\|_\infty`, computed exactly:
 
-* backward sweeps: only step ``T-1`` can be inconsistent after an
-  improvement pass, so :math:`r = \|T_{T-1} V_0 - V_{T-1}\|_\infty` (one extra
-  step backup); the returned ``V`` satisfies
-  :math:`\|V - V^*\|_\infty \le r / (1 - \gamma^T)`;
+* backward sweeps: after an improvement pass only one step (the *seam*,
+  ``T-1`` after a full pass) can be inconsistent, so
+  :math:`r = \|T_j V_{j+1} - V_j\|_\infty` at the seam ``j`` (one extra step
+  backup); the returned ``V`` satisfies
+  :math:`\|V - V^*\|_\infty \le r / (1 - \gamma^T)`. In value iteration a
+  pass after the first stops early once the change it makes at some step
+  ``j + 1`` is at most ``tol / gamma``: redoing ``k = T-1 .. j+1`` moved the seam
+  to ``j``, where the residual is then at most ``tol``; the steps below ``j``
+  would change by less still, so the pass ends there;
 * synchronous sweeps: :math:`r = \|T V - V\|_\infty` for the value ``V``
   the pass started from, which is the one returned, and
   :math:`\|V - V^*\|_\infty \le r / (1 - \gamma)`.
@@ -98,7 +103,8 @@ class SolveResult:
         residual: sup-norm Bellman residual of the last improvement pass.
         residual_history: residual after each improvement pass.
         error_bound: bound on ``||V - V*||_inf`` implied by ``residual``.
-        passes: improvement passes run.
+        passes: improvement passes run (the last one may stop early, see the module docstring).
+        improvement_steps: step backups done by improvement passes (``T`` per full pass).
         eval_sweeps: evaluation sweeps run in total.
         compile_seconds: time spent compiling.
         pass_seconds: wall time of each improvement pass (compile excluded).
@@ -113,6 +119,7 @@ class SolveResult:
     residual_history: tuple[float, ...]
     error_bound: float
     passes: int
+    improvement_steps: int
     eval_sweeps: int
     compile_seconds: float
     pass_seconds: tuple[float, ...]
@@ -144,7 +151,7 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
     _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length))
     vs, ps = vs[::-1], ps[::-1]
-    delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)))
+    delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)), axis=(1, 2, 3))  # [length], ascending k
     value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
     policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
     return value, policy, delta
@@ -168,11 +175,11 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
 
 
 @functools.partial(jax.jit, donate_argnames=("policy",))
-def _last_step_check(model, value, policy):
-    """Bellman residual after a backward pass, and the greedy policy at ``T-1`` for the final V."""
+def _seam_check(model, value, policy, k):
+    """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
     T = value.shape[0]
-    vk, pk = improve_step(model, value[0], T - 1)
-    return jnp.max(jnp.abs(vk - value[T - 1])), policy.at[T - 1].set(pk)
+    vk, pk = improve_step(model, value[(k + 1) % T], k)
+    return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
 
 
 def _chunk_length(T: int, chunk: int) -> int:
@@ -207,12 +214,13 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     evaluate = None
     if settings.eval_sweeps:
         evaluate = _evaluate_chunk.lower(model, value, policy, src, k0, length=length, gauss_seidel=gs).compile()
-    check = _last_step_check.lower(model, value, policy).compile() if gs else None
+    check = _seam_check.lower(model, value, policy, k0).compile() if gs else None
     compile_seconds = time.perf_counter() - t0
 
     history: list[float] = []
     pass_seconds: list[float] = []
     n_eval = 0
+    n_steps = 0
     residual = math.inf
     bar = tqdm(total=None, unit="step", desc="gpi", disable=not progress, dynamic_ncols=True, leave=False)
     try:
@@ -222,12 +230,22 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
             delta = 0.0
             if not gs:
                 src, value = value, jnp.empty_like(value)
+            seam = T - 1
             for k_hi in his:
                 value, policy, d = improve(model, value, policy, src, jnp.int32(k_hi))
-                delta = max(delta, float(d)) if not gs else delta
                 bar.update(length)
+                n_steps += length
+                if not gs:
+                    delta = max(delta, float(d.max()))
+                elif it > 0 and settings.eval_sweeps == 0 and k_hi - length >= 0 \
+                        and model.gamma * float(d[0]) <= settings.tol:
+                    # The table entered this pass consistent except at one step (the seam); the steps
+                    # redone so far moved the seam down to k_hi - length, where the residual is at most
+                    # gamma * (change at k_hi - length + 1) <= tol: the rest of the pass cannot matter.
+                    seam = k_hi - length
+                    break
             if gs:
-                r, policy = check(model, value, policy)
+                r, policy = check(model, value, policy, jnp.int32(seam))
                 residual = float(r)
             else:
                 residual = delta
@@ -256,6 +274,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     return SolveResult(
         value=np.asarray(value), policy=np.asarray(policy), converged=bool(residual <= settings.tol),
         residual=residual, residual_history=tuple(history), error_bound=float(bound), passes=len(history),
+        improvement_steps=n_steps,
         eval_sweeps=n_eval, compile_seconds=compile_seconds, pass_seconds=tuple(pass_seconds),
         wall_seconds=time.perf_counter() - t_start, settings=settings,
     )

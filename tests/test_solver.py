@@ -309,3 +309,19 @@ def test_bad_settings(kw, match):
 def test_settings_method_names():
     assert SolverSettings().method == "value_iteration"
     assert SolverSettings(eval_sweeps=3).method == "gpi(m=3)"
+
+
+def test_early_stopped_last_pass_keeps_the_exact_residual(tiny_problem, tiny_brute, tiny_model):
+    """A loose tol lets the last backward pass stop part-way; the residual is still exact and bounded."""
+    from gpi_jax.solver import solve_model
+
+    res = solve_model(tiny_model, SolverSettings(tol=0.5, chunk=1), progress=False)
+    T = tiny_model.occupancy.shape[0]
+    assert res.converged and res.passes >= 2
+    assert res.improvement_steps < res.passes * T  # the last pass did not go round
+    V = res.value.reshape(-1).astype(np.float64)
+    Q = (tiny_brute["cost"] + tiny_problem.gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
+    assert res.residual == pytest.approx(np.abs(Q.min(1) - V).max(), rel=1e-4, abs=1e-3)
+    assert res.residual <= 0.5
+    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound + 1e-5 * np.abs(tiny_brute["V"]).max()
+    assert _greedy_gap(Q, res.policy).max() <= 1e-5 * np.abs(V).max()  # greedy for the returned V
