@@ -102,49 +102,10 @@ def make_problem_grid(cfg: dict):
 
 
 def export_blocks(problem, grid, model, *, k_block: int = 1):
-    """The pairs of :func:`gpi_jax.to_csr`, ``k_block`` reference steps at a time.
+    """The pairs of :func:`gpi_jax.to_csr`, ``k_block`` reference steps at a time (see ``csr_blocks``)."""
+    from gpi_jax.transitions import csr_blocks
 
-    Same arithmetic as ``to_csr`` (float32 kernel products, clamping, collision charge),
-    restricted to the pairs of steps ``k0 .. k0 + k_block - 1``; the pairs are state-major,
-    so the blocks stacked in order are ``to_csr``'s matrix (checked against it in the tests
-    and, up to ``--verify-pairs``, in every run). Yields ``(P_block csr [pairs, S], cost [pairs])``.
-    """
-    import numpy as np
-    import scipy.sparse as sp
-
-    T, X, Y, H = grid.shape
-    V, W = grid.nv, grid.nw
-    S = grid.n_states
-    sx, kx, sy, ky = (np.asarray(a) for a in (model.sx, model.kx, model.sy, model.ky))
-    st, kt, occ = np.asarray(model.st), np.asarray(model.kt), np.asarray(model.occupancy)
-    cs, cu = np.asarray(model.state_cost), np.asarray(model.control_cost)
-    Wx, Wy, Wt = model.widths
-    a_, b_, c_ = (np.arange(n) for n in (Wx, Wy, Wt))
-    for k0 in range(0, T, k_block):
-        ks = np.arange(k0, min(T, k0 + k_block))
-        k, i, j, l, iv, iw = np.meshgrid(ks, *(np.arange(n) for n in (X, Y, H, V, W)), indexing="ij")
-        k, i, j, l, iv, iw = (a.ravel() for a in (k, i, j, l, iv, iw))
-        xi = i[:, None] + sx[k, l, iv][:, None] + a_
-        yj = j[:, None] + sy[k, l, iv][:, None] + b_
-        tl = (l[:, None] + st[k, iw][:, None] + c_) % H
-        px, py, pt = kx[k, l, iv], ky[k, l, iv], kt[k, iw]
-        out_x = (xi < 0) | (xi >= X)
-        out_y = (yj < 0) | (yj >= Y)
-        xi, yj = np.clip(xi, 0, X - 1), np.clip(yj, 0, Y - 1)
-        kn = (k + 1) % T
-        prob = px[:, :, None, None] * py[:, None, :, None] * pt[:, None, None, :]
-        cols = ((kn[:, None, None, None] * X + xi[:, :, None, None]) * Y + yj[:, None, :, None]) * H \
-            + tl[:, None, None, :]
-        hit = occ[kn[:, None, None], xi[:, :, None], yj[:, None, :]]
-        if model.edge_rule == "penalty":
-            hit = np.maximum(hit, out_x[:, :, None] | out_y[:, None, :])
-        p_hit = (prob.sum(-1) * hit).sum((1, 2))
-        n_pairs = k.size
-        rows = np.repeat(np.arange(n_pairs), Wx * Wy * Wt)
-        P = sp.csr_matrix((prob.ravel(), (rows, cols.ravel())), shape=(n_pairs, S))
-        P.sum_duplicates()
-        cost = (cs[i, j, l] + cu[iv, iw] + model.collision_cost * p_hit).astype(np.float64)
-        yield P, cost
+    return csr_blocks(grid, model, k_block=k_block)
 
 
 def build_worker(cfg: dict, folder: str, queue) -> None:

@@ -97,6 +97,16 @@ def animate_runs(problem: Problem, runs: Mapping[str, object], path, *, fps: int
     plt.close(fig)
 
 
+def _finish(ax, own: bool, path):
+    """Saves and closes a figure this module created (``own``) when a path is given."""
+    if own and path is not None:
+        plt = _plt()
+        ax.figure.tight_layout()
+        ax.figure.savefig(path, dpi=110)
+        plt.close(ax.figure)
+    return ax
+
+
 def _obstacle_mask(problem: Problem, k: int, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     rx, ry, _ = pb.reference(problem, k)
     return pb.collides(problem, xs[:, None] + rx, ys[None, :] + ry)
@@ -125,11 +135,7 @@ def plot_value_slice(table, k: int, theta_index: int, path=None, *, ax=None, wha
     ax.set_ylabel("ey [m]")
     ax.set_aspect("equal")
     ax.set_title(f"{what} at k={k}, eth={ths[theta_index]:+.2f} rad")
-    if own and path is not None:
-        ax.figure.tight_layout()
-        ax.figure.savefig(path, dpi=110)
-        plt.close(ax.figure)
-    return ax
+    return _finish(ax, own, path)
 
 
 def plot_theta_slice(table, k: int, y_index: int, path=None, *, ax=None):
@@ -144,11 +150,7 @@ def plot_theta_slice(table, k: int, y_index: int, path=None, *, ax=None):
     ax.set_xlabel("ex [m]")
     ax.set_ylabel("eth [rad]")
     ax.set_title(f"V at k={k}, ey={ys[y_index]:+.2f} m")
-    if own and path is not None:
-        ax.figure.tight_layout()
-        ax.figure.savefig(path, dpi=110)
-        plt.close(ax.figure)
-    return ax
+    return _finish(ax, own, path)
 
 
 def plot_convergence(residual_history, path=None, *, ax=None, tol: float | None = None):
@@ -165,8 +167,4 @@ def plot_convergence(residual_history, path=None, *, ax=None, tol: float | None 
     ax.set_xlabel("improvement pass")
     ax.set_ylabel("sup-norm Bellman residual")
     ax.grid(True, which="both", alpha=0.3)
-    if own and path is not None:
-        ax.figure.tight_layout()
-        ax.figure.savefig(path, dpi=110)
-        plt.close(ax.figure)
-    return ax
+    return _finish(ax, own, path)

@@ -35,7 +35,7 @@ from gpi_jax import problem as pb
 from gpi_jax.grid import Grid
 from gpi_jax.problem import Problem
 
-__all__ = ["TransitionModel", "build_model", "kernel_1d", "to_csr", "MDPMatrices"]
+__all__ = ["TransitionModel", "build_model", "kernel_1d", "to_csr", "csr_blocks", "MDPMatrices"]
 
 
 def kernel_1d(mu: np.ndarray, s: float, quad_nodes: int, max_width: int | None = None):
@@ -193,45 +193,58 @@ class MDPMatrices:
     gamma: float
 
 
-def to_csr(problem: Problem, grid: Grid, model: TransitionModel, *, max_states: int = 2_000_000) -> MDPMatrices:
-    """Exports the model as an explicit sparse matrix (small grids only).
+def csr_blocks(grid: Grid, model: TransitionModel, *, k_block: int = 1):
+    """The pairs of :func:`to_csr`, ``k_block`` reference steps at a time (bounded memory).
 
-    Edge-rule semantics are kept: clamped successors merge into edge nodes and,
-    under ``"penalty"``, mass beyond the extent adds the collision cost.
+    Pairs are state-major, so the blocks stacked in order are ``to_csr``'s matrix.
+    Yields ``(P_block csr [pairs, S], cost [pairs])``.
     """
     import scipy.sparse as sp
 
     T, X, Y, H = grid.shape
     V, W = grid.nv, grid.nw
+    S = grid.n_states
+    sx, kx, sy, ky = (np.asarray(a) for a in (model.sx, model.kx, model.sy, model.ky))
+    st, kt, occ = np.asarray(model.st), np.asarray(model.kt), np.asarray(model.occupancy)
+    cs, cu = np.asarray(model.state_cost), np.asarray(model.control_cost)
+    Wx, Wy, Wt = model.widths
+    a_, b_, c_ = (np.arange(n) for n in (Wx, Wy, Wt))
+    for k0 in range(0, T, k_block):
+        ks = np.arange(k0, min(T, k0 + k_block))
+        k, i, j, l, iv, iw = np.meshgrid(ks, *(np.arange(n) for n in (X, Y, H, V, W)), indexing="ij")
+        k, i, j, l, iv, iw = (a.ravel() for a in (k, i, j, l, iv, iw))  # state-major, then v, w
+        xi = i[:, None] + sx[k, l, iv][:, None] + a_  # [P, Wx] unclamped
+        yj = j[:, None] + sy[k, l, iv][:, None] + b_
+        tl = (l[:, None] + st[k, iw][:, None] + c_) % H
+        px, py, pt = kx[k, l, iv], ky[k, l, iv], kt[k, iw]
+        out_x = (xi < 0) | (xi >= X)
+        out_y = (yj < 0) | (yj >= Y)
+        xi, yj = np.clip(xi, 0, X - 1), np.clip(yj, 0, Y - 1)
+        kn = (k + 1) % T
+        prob = px[:, :, None, None] * py[:, None, :, None] * pt[:, None, None, :]  # [P, Wx, Wy, Wt]
+        cols = ((kn[:, None, None, None] * X + xi[:, :, None, None]) * Y + yj[:, None, :, None]) * H \
+            + tl[:, None, None, :]
+        hit = occ[kn[:, None, None], xi[:, :, None], yj[:, None, :]]  # [P, Wx, Wy]
+        if model.edge_rule == "penalty":
+            hit = np.maximum(hit, out_x[:, :, None] | out_y[:, None, :])
+        p_hit = (prob.sum(-1) * hit).sum((1, 2))
+        n_pairs = k.size
+        rows = np.repeat(np.arange(n_pairs), Wx * Wy * Wt)
+        P = sp.csr_matrix((prob.ravel(), (rows, cols.ravel())), shape=(n_pairs, S))
+        P.sum_duplicates()
+        yield P, (cs[i, j, l] + cu[iv, iw] + model.collision_cost * p_hit).astype(np.float64)
+
+
+def to_csr(problem: Problem, grid: Grid, model: TransitionModel, *, max_states: int = 2_000_000) -> MDPMatrices:
+    """Exports the model as an explicit sparse matrix (small grids only; :func:`csr_blocks` for larger).
+
+    Edge-rule semantics are kept: clamped successors merge into edge nodes and,
+    under ``"penalty"``, mass beyond the extent adds the collision cost.
+    """
+    T, X, Y, H = grid.shape
     S, A = grid.n_states, grid.n_controls
     if S * A > max_states:
         raise ValueError(f"grid has {S} states x {A} controls = {S * A} pairs; to_csr allows at most {max_states}")
-    sx, kx, sy, ky = (np.asarray(a) for a in (model.sx, model.kx, model.sy, model.ky))
-    st, kt, occ = np.asarray(model.st), np.asarray(model.kt), np.asarray(model.occupancy)
-    Wx, Wy, Wt = model.widths
-    k, i, j, l, iv, iw = np.meshgrid(*(np.arange(n) for n in (T, X, Y, H, V, W)), indexing="ij")
-    k, i, j, l, iv, iw = (a.ravel() for a in (k, i, j, l, iv, iw))  # pair order: state-major, then v, w
-    a_, b_, c_ = (np.arange(n) for n in (Wx, Wy, Wt))
-    xi = i[:, None] + sx[k, l, iv][:, None] + a_  # [P, Wx] unclamped
-    yj = j[:, None] + sy[k, l, iv][:, None] + b_
-    tl = (l[:, None] + st[k, iw][:, None] + c_) % H
-    px, py, pt = kx[k, l, iv], ky[k, l, iv], kt[k, iw]
-    out_x = (xi < 0) | (xi >= X)
-    out_y = (yj < 0) | (yj >= Y)
-    xi, yj = np.clip(xi, 0, X - 1), np.clip(yj, 0, Y - 1)
-    kn = (k + 1) % T
-    prob = px[:, :, None, None] * py[:, None, :, None] * pt[:, None, None, :]  # [P, Wx, Wy, Wt]
-    cols = ((kn[:, None, None, None] * X + xi[:, :, None, None]) * Y + yj[:, None, :, None]) * H + tl[:, None, None, :]
-    hit = occ[kn[:, None, None], xi[:, :, None], yj[:, None, :]]  # [P, Wx, Wy]
-    if model.edge_rule == "penalty":
-        hit = np.maximum(hit, out_x[:, :, None] | out_y[:, None, :])
-    p_hit = (prob.sum(-1) * hit).sum((1, 2))
-    n_pairs = S * A
-    rows = np.repeat(np.arange(n_pairs), Wx * Wy * Wt)
-    P = sp.csr_matrix((prob.ravel(), (rows, cols.ravel())), shape=(n_pairs, S))
-    P.sum_duplicates()
-    cost = (np.asarray(model.state_cost)[i, j, l] + np.asarray(model.control_cost)[iv, iw]
-            + model.collision_cost * p_hit)
-    s_idx = ((k * X + i) * Y + j) * H + l
-    a_idx = iv * W + iw
-    return MDPMatrices(P=P, cost=cost.astype(np.float64), s_indices=s_idx, a_indices=a_idx, gamma=model.gamma)
+    ((P, cost),) = csr_blocks(grid, model, k_block=T)
+    pair = np.arange(S * A)
+    return MDPMatrices(P=P, cost=cost, s_indices=pair // A, a_indices=pair % A, gamma=model.gamma)
