@@ -85,10 +85,6 @@ def error_step_function(problem: Problem) -> ca.Function:
                        ["e", "u", "r0", "r1"], ["e_next"])
 
 
-def _wrap(a: float) -> float:
-    return float(a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi)))
-
-
 class CECController:
     """Receding-horizon CEC; ``controller(k, state) -> (v, w)``.
 
@@ -373,11 +369,11 @@ class CECController:
     def parameters(self, k: int, state: np.ndarray) -> np.ndarray:
         """The NLP parameter vector for course step ``k`` and world state ``state``."""
         Rw = self._window(k)
-        e = np.array([state[0] - Rw[0, 0], state[1] - Rw[1, 0], _wrap(state[2] - Rw[2, 0])])
+        e = np.array([state[0] - Rw[0, 0], state[1] - Rw[1, 0], float(pb.wrap_angle(state[2] - Rw[2, 0]))])
         if self._warm_x is not None and self._e_index is not None:
             # Keep the heading error continuous with the shifted plan (no 2 pi jump in the NLP).
             ref = self._warm_x[self._e_index[0, 2]]
-            e[2] = ref + _wrap(e[2] - ref)
+            e[2] = ref + float(pb.wrap_angle(e[2] - ref))
         kN = (k + self.horizon) % self._period
         p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)]])
         if self._n_tp:
@@ -492,9 +488,9 @@ class CECController:
         k, x, p, ok = self._last
         E = np.array(self._predict(x, p))
         Rw = p[3:3 + 3 * (self.horizon + 1)].reshape(self.horizon + 1, 3)
-        E[:, 2] = (E[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        E[:, 2] = pb.wrap_angle(E[:, 2])
         W = E + Rw
-        W[:, 2] = (W[:, 2] + math.pi) % (2 * math.pi) - math.pi
+        W[:, 2] = pb.wrap_angle(W[:, 2])
         U = x[self._u_index]
         return Plan(k=k, errors=E, states=W, controls=U, references=Rw, success=ok)
 

@@ -20,9 +20,9 @@ def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, 
     A = grid.n_controls
     hx, hy, _ = grid.spacing
     # Padding reaches the largest displacement plus the kernel support.
-    reach_x = (problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8) / hx + 6 * problem.sigma[0] / hx + 4
-    reach_y = (problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8) / hy + 6 * problem.sigma[1] / hy + 4
-    xp, yp = X + 2 * reach_x, Y + 2 * reach_y
+    step_m = problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8
+    xp, yp = (n + 2 * ((step_m + 6 * sig) / h + 4)
+              for n, sig, h in ((X, problem.sigma[0], hx), (Y, problem.sigma[1], hy)))
     tables = S * (4 + 4) * (2 if sweep == "synchronous" else 1)  # value + policy index on the device
     step = 4 * H * grid.nw * xp * yp * 3  # eth-filtered continuation and its transposed copy
     per_heading = 4 * A * X * Y * 3  # one heading's Q-values and reductions

@@ -61,7 +61,8 @@ class Problem:
     World, reference, dynamics and noise default to ``shared/PROBLEM.md``. The
     cost weights default to the GPI set chosen by ``benchmarks/tune_gpi.py``
     (``Q = 30 I, R = I, q = 3000, gamma = 0.9``, collision cost 1000, planner
-    safety margin 0.05 m; the CEC's tuned weights are the same); the seed report's values (starting:
+    safety margin 0.05 m; the CEC's tuned weights are the same); the seed report's
+    values (starting:
     ``Q = R = I, q = 1, gamma = 0.5``; tuned CEC: ``Q = 10 I, R = 15 I,
     q = 10, gamma = 0.9``) are one ``replace`` away. ``Q`` and ``R`` accept a
     scalar (times identity), a diagonal pair or a 2x2 matrix and are stored as
@@ -84,8 +85,8 @@ class Problem:
         ref_phase: phase of the x component [rad].
         collision_cost: cost paid by each transition whose successor lies
             outside the free space (obstacle or map), weighted by its probability.
-        safety_margin: clearance [m] added to obstacle radii and map borders when
-            the planner (GPI model, CEC constraints) tests for collisions; the
+        safety_margin: clearance [m] added to obstacle radii and map borders in the
+            GPI model's collision test (the CEC has its own ``safety_margin``); the
             simulator always scores against the true free space.
     """
 
