@@ -124,7 +124,8 @@ class CECController:
     """
 
     def __init__(self, problem: Problem, *, horizon: int = 10, solver: str = "fatrop",
-                 safety_margin: float = 0.2, hard_margin: float = 0.0, soft_penalty: float | None = 1e3,
+                 safety_margin: float = 0.05, hard_margin: float = 0.0, soft_penalty: float | None = 1e3,
+                 backoff: float = 2.5,
                  Q: Any = None, R: Any = None, q: float | None = None,
                  gamma: float | None = None, weights: str = "tuned", terminal: Any = None,
                  fallback: Controller | None = None, warm_start: bool = True, shooting: str | None = None,
@@ -154,7 +155,10 @@ class CECController:
         if not 0.0 <= self.hard_margin <= self.safety_margin:
             raise ValueError(f"need 0 <= hard_margin <= safety_margin, got {hard_margin}, {safety_margin}")
         self.soft_penalty = None if soft_penalty is None else float(soft_penalty)
-        self.soft = self.soft_penalty is not None and self.hard_margin < self.safety_margin
+        if not (math.isfinite(backoff) and backoff >= 0.0):
+            raise ValueError(f"backoff must be a finite number >= 0, got {backoff!r}")
+        self.backoff = float(backoff)
+        self.soft = self.soft_penalty is not None and (self.hard_margin < self.safety_margin or self.backoff > 0)
         self.warm_start = bool(warm_start)
         self.shooting = shooting
         self.fallback = fallback
@@ -183,7 +187,13 @@ class CECController:
             out = out[0]
         return out
 
-    def _path_constraints(self, e: Any, r: Any, s: Any = None) -> tuple[list[Any], list[float], list[float]]:
+    def margin(self, stage: int) -> float:
+        """Soft obstacle clearance at ``stage`` [m]: ``safety_margin + backoff * sigma_xy * sqrt(stage)``."""
+        sxy = math.hypot(*self.problem.sigma[:2]) / math.sqrt(2.0)
+        return self.safety_margin + self.backoff * sxy * math.sqrt(stage)
+
+    def _path_constraints(self, e: Any, r: Any, stage: int, s: Any = None
+                          ) -> tuple[list[Any], list[float], list[float]]:
         """Constraints on one predicted state: obstacles and map bounds.
 
         Obstacles: ``|p - c|^2 (+ s) >= (radius + safety_margin)^2``; with the soft margin the slack
@@ -191,7 +201,7 @@ class CECController:
         state enter the margin ring but never the disc grown by ``hard_margin``. Map bounds are hard,
         shrunk by ``hard_margin``.
         """
-        m = self.safety_margin
+        m = self.margin(stage)
         px, py = e[0] + r[0], e[1] + r[1]
         g, lb, ub = [], [], []
         for i, (cx, cy, rad) in enumerate(self.problem.obstacles):
@@ -212,7 +222,8 @@ class CECController:
             return None, 0
         n = len(self.problem.obstacles)
         s = ca.SX.sym(f"s{stage}", n)
-        hi = [(rad + self.safety_margin) ** 2 - (rad + self.hard_margin) ** 2 for _, _, rad in self.problem.obstacles]
+        m = self.margin(stage)
+        hi = [(rad + m) ** 2 - (rad + self.hard_margin) ** 2 for _, _, rad in self.problem.obstacles]
         add_x(s, stage, "s", [0.0] * n, hi, [0.0] * n)
         return s, self.soft_penalty * (ca.sum1(s) + 10.0 * ca.sumsqr(s))
 
@@ -261,7 +272,7 @@ class CECController:
                 E_pred.append(e)
                 s, pen = self._slack(t + 1, add_x)
                 J += pen
-                g, lo, hi = self._path_constraints(e, Rw[:, t + 1], s)
+                g, lo, hi = self._path_constraints(e, Rw[:, t + 1], t + 1, s)
                 add_g(g, t + 1, "path", lo, hi, False)
             J += gamma ** N * self._terminal_expr(kN, e, TP)
         else:
@@ -286,9 +297,9 @@ class CECController:
                 if t == 0:
                     add_g(ca.vertsplit(E[0] - e0), 0, "init", [0.0] * 3, [0.0] * 3, True)
                 else:
-                    g, lo, hi = self._path_constraints(E[t], Rw[:, t], S[t])
+                    g, lo, hi = self._path_constraints(E[t], Rw[:, t], t, S[t])
                     add_g(g, t, "path", lo, hi, False)
-            g, lo, hi = self._path_constraints(E[N], Rw[:, N], S[N])
+            g, lo, hi = self._path_constraints(E[N], Rw[:, N], N, S[N])
             add_g(g, N, "path", lo, hi, False)
             J += gamma ** N * self._terminal_expr(kN, E[N], TP)
             E_pred = E

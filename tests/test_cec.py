@@ -215,7 +215,7 @@ def test_solver_exception_falls_back_to_shifted_plan(problem):
     ctrl._solver = broken
     for j in range(1, ctrl.horizon):
         v, w = ctrl(j, x)
-        np.testing.assert_allclose((v, w), plan.controls[j], atol=1e-12)
+        np.testing.assert_allclose((v, w), plan.controls[j], atol=1e-7)  # the fallback clips to U
         assert ctrl.log[-1]["fallback"] == "plan" and "exploded" in ctrl.log[-1]["status"]
     # plan exhausted, no user fallback: safe default
     assert ctrl(ctrl.horizon, x) == (0.0, 0.0)
@@ -285,3 +285,18 @@ def test_table_terminal_plugs_into_the_nlp(problem):
     v, w = ctrl(0, x)
     assert 0.0 <= v <= 1.0 and -1.0 <= w <= 1.0
     assert len(ctrl.log) == 1
+
+
+def test_backoff_grows_the_soft_margin_with_the_stage(problem):
+    ctrl = CECController(problem, solver="fatrop", safety_margin=0.05, backoff=2.5)
+    sxy = problem.sigma[0]
+    for t in range(1, ctrl.horizon + 1):
+        assert ctrl.margin(t) == pytest.approx(0.05 + 2.5 * sxy * np.sqrt(t))
+    # The NLP's obstacle bounds are the grown discs, stage by stage.
+    rad = problem.obstacles[0][2]
+    lbs = {s: ctrl._lbg[j] for j, (s, kind, i) in enumerate(ctrl._glab) if kind == "path" and i == 0}
+    assert sorted(lbs) == list(range(1, ctrl.horizon + 1))
+    for t, lb in lbs.items():
+        assert lb == pytest.approx((rad + ctrl.margin(t)) ** 2)
+    with pytest.raises(ValueError, match="backoff"):
+        CECController(problem, backoff=-1.0)
