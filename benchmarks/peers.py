@@ -4,15 +4,21 @@ The MDP is the one :func:`gpi_jax.to_csr` exports (state-action-pair form, the
 same transition kernel, costs, collision charge and edge rule as the solver's
 factored model). It is solved by
 
-* ``gpi_jax``: ``solve_model(build_model(problem, grid), SolverSettings(tol=...))``
-  (backward value iteration, jit-compiled; its wall time includes compilation);
+* ``gpi_jax``: ``solve_model(build_model(problem, grid, dtype=...), SolverSettings(tol=...))``
+  (backward value iteration, jit-compiled, float64 by default like the peers). It solves
+  twice in its process: *cold* includes compilation (a first solve), *warm* reuses the
+  compiled code (any later solve of a grid of that shape, e.g. with other cost weights);
+  both ratios are reported. QuantEcon's numba helpers are compiled with ``cache=True``
+  (on disk after their first run) and pymdptoolbox is plain NumPy/SciPy, so the peers'
+  times carry no compilation;
 * QuantEcon ``DiscreteDP`` (sparse ``Q`` in state-action-pair form, reward = -cost),
   ``solve(method="value_iteration")`` and ``solve(method="modified_policy_iteration")``;
 * pymdptoolbox ``mdptoolbox.mdp.ValueIteration`` and ``PolicyIterationModified``
   (``P`` as ``A`` sparse ``[S, S]`` matrices, ``R [S, A]`` = -cost).
 
-Same tolerance. Every solver is asked for ``||V - V*||_inf <= tol`` (default 1e-3,
-cost units) by its own documented guarantee:
+Same tolerance. Every solver is asked for ``||V - V*||_inf <= tol`` (default 5e-4,
+cost units, so that any two of them differ by at most ``2 tol = 1e-3``) by its own
+documented guarantee:
 
 * gpi_jax: the sup-norm Bellman residual ``r`` after a backward pass bounds
   ``||V - V*|| <= r / (1 - gamma^T)``; it gets ``tol * (1 - gamma^T)``.
@@ -26,7 +32,7 @@ cost units) by its own documented guarantee:
   off (stated in the JSON): ``ValueIteration._boundIter`` (an iteration bound computed
   from ``S * A`` dense column scans of ``P``; minutes to hours here, and it would also
   replace ``max_iter``), and ``util.check`` (it demands every row sum within 10 ulp of
-  1, which the exported float32 kernel products miss by ~1e-7; the check is ``O(nnz)``
+  1, which exported float32 kernel products (``--dtype float32``) miss by ~1e-7; the check is ``O(nnz)``
   and would not change the timings).
 
 Each solve runs in a fresh process (``multiprocessing`` spawn), reads the exported
@@ -93,6 +99,10 @@ def _peak_gib() -> float:
 
 def make_problem_grid(cfg: dict):
     _ensure_path()
+    if cfg.get("dtype", "float32") == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
     from gpi_jax import Grid, Problem
 
     problem = Problem()
@@ -117,7 +127,7 @@ def build_worker(cfg: dict, folder: str, queue) -> None:
 
         problem, grid = make_problem_grid(cfg)
         t0 = time.perf_counter()
-        model = build_model(problem, grid)
+        model = build_model(problem, grid, dtype=cfg.get("dtype", "float32"))
         folder = Path(folder)
         nnz, rowdev = 0, 0.0
         indptr = [np.zeros(1, np.int64)]
@@ -207,20 +217,28 @@ def load_per_action(folder, meta: dict, block_states: int = 20000) -> list:
 # --------------------------------------------------------------------------- #
 
 def gpi_worker(cfg: dict, folder: str, queue) -> None:
-    """gpi_jax on the same problem and grid; writes its V and policy to ``folder``."""
+    """gpi_jax on the same problem and grid; writes its V and policy to ``folder``.
+
+    It solves twice in one process: ``cold`` (compilation included, what a first solve costs) and
+    ``warm`` (the compiled solver reused, as for any later solve of a grid of the same shape).
+    """
     try:
         import numpy as np
 
         from gpi_jax import SolverSettings, build_model, solve_model
 
         problem, grid = make_problem_grid(cfg)
-        model = build_model(problem, grid)
+        model = build_model(problem, grid, dtype=cfg.get("dtype", "float32"))
         tol = cfg["tol"] * (1 - problem.gamma ** grid.nt)
-        res = solve_model(model, SolverSettings(tol=tol, max_iter=200), progress=False)
-        np.asarray(res.value, np.float32).ravel().tofile(Path(folder) / "v_gpi.bin")
+        settings = SolverSettings(tol=tol, max_iter=200)
+        res = solve_model(model, settings, progress=False)
+        warm = solve_model(model, settings, progress=False)
+        np.asarray(res.value, np.float64).ravel().tofile(Path(folder) / "v_gpi.bin")
         np.asarray(res.policy, np.int32).ravel().tofile(Path(folder) / "pi_gpi.bin")
         queue.put(dict(ok=True, wall_s=res.wall_seconds, compile_s=res.compile_seconds,
-                       passes_s=float(sum(res.pass_seconds)), iterations=res.passes, converged=res.converged,
+                       passes_s=float(sum(res.pass_seconds)), warm_wall_s=warm.wall_seconds,
+                       warm_compile_s=warm.compile_seconds, warm_same_value=bool(np.array_equal(warm.value, res.value)),
+                       iterations=res.passes, converged=res.converged, dtype=str(res.value.dtype),
                        residual=res.residual, error_bound=res.error_bound, peak_gib=_peak_gib(),
                        settings=dict(tol=tol, sweep=res.settings.sweep, eval_sweeps=res.settings.eval_sweeps)))
     except BaseException as exc:  # noqa: BLE001
@@ -299,7 +317,7 @@ def compare(folder, v, pi, *, P=None, cost=None) -> dict:
     folder = Path(folder)
     meta = json.loads((folder / "meta.json").read_text())
     S, A, gamma = meta["S"], meta["A"], meta["gamma"]
-    v_gpi = _fromfile(folder / "v_gpi.bin", np.float32).astype(np.float64)
+    v_gpi = _fromfile(folder / "v_gpi.bin", np.float64)
     pi_gpi = _fromfile(folder / "pi_gpi.bin", np.int32).astype(np.int64)
     if P is None:
         m = load_pairs(folder)
@@ -340,7 +358,7 @@ def ref_worker(folder: str, queue) -> None:
         res = ddp.solve(method="modified_policy_iteration", epsilon=1e-9, max_iter=100_000, k=20)
         v_ref = -np.asarray(res.v)
         v_ref.tofile(folder / "v_ref.bin")
-        v_gpi = _fromfile(folder / "v_gpi.bin", np.float32).astype(np.float64)
+        v_gpi = _fromfile(folder / "v_gpi.bin", np.float64)
         queue.put(dict(ok=True, seconds=time.perf_counter() - t0, iterations=int(res.num_iter),
                        gpi_max_abs_err=float(np.abs(v_gpi - v_ref).max()),
                        gpi_max_rel_err=float((np.abs(v_gpi - v_ref) / np.maximum(1.0, np.abs(v_ref))).max())))
@@ -387,7 +405,7 @@ def _run(target, args: tuple, isolate: bool, timeout: float | None = None) -> di
 # Driver
 # --------------------------------------------------------------------------- #
 
-def run_benchmark(sizes, *, nv: int = 11, nw: int = 21, extent=(1.5, 1.5), tol: float = 1e-3,
+def run_benchmark(sizes, *, nv: int = 11, nw: int = 21, extent=(1.5, 1.5), tol: float = 5e-4, dtype: str = "float64",
                   solvers=PEERS, isolate: bool = True, time_limit: float = 600.0, mem_limit_gib: float = 12.0,
                   verify_pairs: int = 3_000_000, reference: bool = True, workdir=None, log=print) -> dict:
     """Runs gpi_jax and the peers on ``n x n x n`` error grids for each ``n`` in ``sizes``; returns rows."""
@@ -395,7 +413,7 @@ def run_benchmark(sizes, *, nv: int = 11, nw: int = 21, extent=(1.5, 1.5), tol: 
     last: dict[str, dict] = {}
     base = Path(workdir or tempfile.gettempdir())
     for n in sizes:
-        cfg = dict(n=n, nv=nv, nw=nw, extent=list(extent), tol=tol, verify_pairs=verify_pairs)
+        cfg = dict(n=n, nv=nv, nw=nw, extent=list(extent), tol=tol, verify_pairs=verify_pairs, dtype=dtype)
         folder = Path(tempfile.mkdtemp(prefix=f"peers_n{n}_", dir=base))
         try:
             S, A = 100 * n**3, nv * nw
@@ -425,7 +443,8 @@ def run_benchmark(sizes, *, nv: int = 11, nw: int = 21, extent=(1.5, 1.5), tol: 
             g = _run(gpi_worker, (cfg, str(folder)), isolate)
             if not g.get("ok"):
                 raise RuntimeError(f"gpi_jax failed at n={n}: {g.get('error')}\n{g.get('trace', '')}")
-            log(f"  gpi_jax: {g['wall_s']:.2f} s (compile {g['compile_s']:.2f}, passes {g['passes_s']:.2f}), "
+            log(f"  gpi_jax ({g['dtype']}): {g['wall_s']:.2f} s cold (compile {g['compile_s']:.2f}, passes "
+                f"{g['passes_s']:.2f}), {g['warm_wall_s']:.2f} s warm, "
                 f"{g['iterations']} passes, peak {g.get('peak_gib') or float('nan'):.2f} GiB")
             row = dict(n=n, states=S, controls=A, pairs=S * A, export=b, gpi_jax=g, peers={})
             if reference:
@@ -444,9 +463,11 @@ def run_benchmark(sizes, *, nv: int = 11, nw: int = 21, extent=(1.5, 1.5), tol: 
                 if r.get("ok"):
                     r["ratio_to_gpi"] = r["wall_s"] / g["wall_s"]
                     r["ratio_to_gpi_passes"] = r["wall_s"] / max(g["passes_s"], 1e-9)
+                    r["ratio_to_gpi_warm"] = r["wall_s"] / max(g["warm_wall_s"], 1e-9)
                     last[name] = dict(states=S, controls=A, wall_s=r["wall_s"], peak_gib=r.get("peak_gib"))
                     log(f"  {name}: {r['wall_s']:.2f} s (setup {r['setup_s']:.2f}), {r['iterations']} it, "
-                        f"x{r['ratio_to_gpi']:.1f} gpi_jax, max|dV| {r['max_abs_v_diff']:.2e} "
+                        f"x{r['ratio_to_gpi']:.1f} gpi_jax (x{r['ratio_to_gpi_warm']:.1f} warm), "
+                        f"max|dV| {r['max_abs_v_diff']:.2e} "
                         f"(rel {r['max_rel_v_diff']:.1e}), vs V* {r.get('max_abs_err_vs_ref', math.nan):.1e}, "
                         f"same control {100 * r['same_control_share']:.3f}% "
                         f"+ ties {100 * r['tie_share']:.3f}%, non-tie diffs {r['non_tie_differences']}, "
@@ -493,19 +514,24 @@ def plot(result: dict, path: Path, title: str = "") -> None:
 
 
 def print_table(result: dict, file=sys.stdout) -> None:
-    head = (f"{'n':>3} {'states':>9} {'solver':>9} {'wall s':>9} {'x gpi':>8} {'iters':>6} {'max|dV|':>9} "
-            f"{'rel dV':>8} {'|V-V*|':>8} {'same %':>8} {'ties %':>7} {'other':>6} {'peak GiB':>8}")
+    head = (f"{'n':>3} {'states':>9} {'solver':>9} {'wall s':>9} {'x cold':>7} {'x warm':>7} {'iters':>6} "
+            f"{'max|dV|':>9} {'rel dV':>8} {'|V-V*|':>8} {'same %':>8} {'ties %':>7} {'other':>6} {'peak GiB':>8}")
     print(head, file=file)
+    blank = f"{'':>9} {'':>8} "
     for r in result["rows"]:
         g = r["gpi_jax"]
         g_err = r.get("reference", {}).get("gpi_max_abs_err", math.nan)
-        print(f"{r['n']:>3} {r['states']:>9,} {'gpi_jax':>9} {g['wall_s']:9.2f} {1:8.1f} {g['iterations']:>6} "
-              f"{'':>9} {'':>8} {g_err:8.1e} {'':>8} {'':>7} {'':>6} {g.get('peak_gib') or math.nan:8.2f}", file=file)
+        tail = f"{g_err:8.1e} {'':>8} {'':>7} {'':>6} {g.get('peak_gib') or math.nan:8.2f}"
+        print(f"{r['n']:>3} {r['states']:>9,} {'gpi cold':>9} {g['wall_s']:9.2f} {1:7.1f} {'':>7} "
+              f"{g['iterations']:>6} {blank}{tail}", file=file)
+        print(f"{'':>3} {'':>9} {'gpi warm':>9} {g.get('warm_wall_s', math.nan):9.2f} {'':>7} {1:7.1f} "
+              f"{g['iterations']:>6}", file=file)
         for name, p in r["peers"].items():
             if not p.get("ok"):
                 print(f"{'':>3} {'':>9} {name:>9} FAILED: {p.get('error')}", file=file)
                 continue
-            print(f"{'':>3} {'':>9} {name:>9} {p['wall_s']:9.2f} {p['ratio_to_gpi']:8.1f} {p['iterations']:>6} "
+            print(f"{'':>3} {'':>9} {name:>9} {p['wall_s']:9.2f} {p['ratio_to_gpi']:7.1f} "
+                  f"{p.get('ratio_to_gpi_warm', math.nan):7.1f} {p['iterations']:>6} "
                   f"{p['max_abs_v_diff']:9.2e} {p['max_rel_v_diff']:8.1e} {p.get('max_abs_err_vs_ref', math.nan):8.1e} "
                   f"{100 * p['same_control_share']:8.3f} "
                   f"{100 * p['tie_share']:7.3f} {p['non_tie_differences']:>6} {p.get('peak_gib') or math.nan:8.2f}",
@@ -524,7 +550,10 @@ def main(argv=None) -> int:
     ap.add_argument("--nv", type=int, default=11)
     ap.add_argument("--nw", type=int, default=21)
     ap.add_argument("--extent", type=float, default=1.5)
-    ap.add_argument("--tol", type=float, default=1e-3, help="target ||V - V*||_inf for every solver [cost units]")
+    ap.add_argument("--tol", type=float, default=5e-4,
+                    help="target ||V - V*||_inf for every solver [cost units]; two solvers then differ by <= 2 tol")
+    ap.add_argument("--dtype", choices=("float32", "float64"), default="float64",
+                    help="gpi_jax's working precision and the exported kernel's (the peers compute in float64)")
     ap.add_argument("--solvers", default=",".join(PEERS), help=f"comma-separated peers from {','.join(PEERS)}")
     ap.add_argument("--time-limit", type=float, default=600.0, help="stop a peer whose next grid would take longer [s]")
     ap.add_argument("--mem-limit-gib", type=float, default=12.0, help="stop a peer whose next grid would need more")
@@ -543,8 +572,9 @@ def main(argv=None) -> int:
         kw = dict(QUICK)
     t0 = time.perf_counter()
     result = run_benchmark(kw["sizes"], nv=kw["nv"], nw=kw["nw"], extent=(args.extent, args.extent), tol=args.tol,
-                           solvers=solvers, time_limit=args.time_limit, mem_limit_gib=args.mem_limit_gib,
-                           verify_pairs=args.verify_pairs, reference=not args.no_reference)
+                           dtype=args.dtype, solvers=solvers, time_limit=args.time_limit,
+                           mem_limit_gib=args.mem_limit_gib, verify_pairs=args.verify_pairs,
+                           reference=not args.no_reference)
     import numpy as np
     import scipy
 

@@ -75,7 +75,7 @@ def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) 
     px, py, _ = model.pad
     Wx, Wy = kx.shape[0], ky.shape[0]
     nw = z.shape[1]
-    win = lax.dynamic_slice(z, (l, 0, px + sx, py + sy), (1, nw, X + Wx - 1, Y + Wy - 1))[0]
+    win = lax.dynamic_slice(z, (l, jnp.int32(0), px + sx, py + sy), (1, nw, X + Wx - 1, Y + Wy - 1))[0]
     e1 = sum(kx[a] * win[:, a:a + X, :] for a in range(Wx))
     return sum(ky[b] * e1[:, :, b:b + Y] for b in range(Wy))
 
@@ -99,7 +99,7 @@ def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: boo
         return best, (varg * cu.shape[1] + warg).astype(jnp.int32)
 
     # lax.map keeps one heading's working set (~W (X+Wx)(Y+Wy) floats per v) in cache.
-    return lax.map(per_l, jnp.arange(H))
+    return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 
 
 def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):

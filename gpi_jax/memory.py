@@ -13,8 +13,10 @@ __all__ = ["estimate_solve_bytes", "available_bytes", "peak_rss_bytes"]
 _RUNTIME_BYTES = 400 * 2**20  # JAX/XLA runtime, compiled code, Python
 
 
-def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward") -> int:
+def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",
+                         dtype: str = "float32") -> int:
     """Rough upper estimate of the peak memory of building, solving and saving a table [bytes]."""
+    f = 8 if dtype == "float64" else 4  # bytes per working float
     T, X, Y, H = grid.shape
     S = grid.n_states
     A = grid.n_controls
@@ -23,12 +25,12 @@ def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, 
     step_m = problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8
     xp, yp = (n + 2 * ((step_m + 6 * sig) / h + 4)
               for n, sig, h in ((X, problem.sigma[0], hx), (Y, problem.sigma[1], hy)))
-    tables = S * (4 + 4) * (2 if sweep == "synchronous" else 1)  # value + policy index on the device
-    step = 4 * H * grid.nw * xp * yp * 3  # eth-filtered continuation and its transposed copy
-    per_heading = 4 * A * X * Y * 3  # one heading's Q-values and reductions
-    evaluate = 4 * X * Y * H * 25 * 3 if eval_sweeps else 0  # gathered neighbours, indices, weights
-    host = S * (4 + 8 + 4) + S * 8  # numpy copies written to HDF5 (value, policy, index) + result copies
-    model = 4 * T * H * grid.nv * 16 + 4 * T * X * Y
+    tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + policy index on the device
+    step = f * H * grid.nw * xp * yp * 3  # eth-filtered continuation and its transposed copy
+    per_heading = f * A * X * Y * 3  # one heading's Q-values and reductions
+    evaluate = f * X * Y * H * 25 * 3 if eval_sweeps else 0  # gathered neighbours, indices, weights
+    host = S * (4 + 8 + 4) + S * (f + 4)  # numpy copies written to HDF5 (value, policy, index) + result copies
+    model = f * T * H * grid.nv * 16 + f * T * X * Y
     return int(tables + step + per_heading + evaluate + host + model + _RUNTIME_BYTES)
 
 

@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--eval-sweeps", type=_positive_int(0), default=0,
                    help="policy-evaluation sweeps between improvements (0: value iteration)")
     s.add_argument("--sweep", choices=SWEEPS, default="backward", help="order of the k sweep")
+    s.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                   help="working precision (float64 turns on JAX's x64 mode; about half as fast; "
+                        "tables are stored as float32 either way)")
     s.add_argument("--max-memory-gb", type=_float(lambda v: v > 0, "> 0"), default=None,
                    help="refuse grids whose estimated peak memory exceeds this (default: memory available now)")
     o = ap.add_argument_group("output")
@@ -125,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                                 nv=args.nv, nw=args.nw, extent=args.extent, edge_rule=args.edge_rule)
     except (ValueError, TypeError) as exc:
         ap.error(str(exc))
-    need = estimate_solve_bytes(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep)
+    need = estimate_solve_bytes(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep, dtype=args.dtype)
     limit = args.max_memory_gb * 2**30 if args.max_memory_gb else available_bytes()
     if need > limit:
         ap.exit(2, f"{ap.prog}: error: grid {grid.shape} x {grid.n_controls} controls needs about "
@@ -137,13 +140,18 @@ def main(argv: list[str] | None = None) -> int:
     from gpi_jax.transitions import build_model
 
     settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps, sweep=args.sweep)
+    if args.dtype == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
     t0 = time.perf_counter()
-    model = build_model(problem, grid, quad_nodes=args.quad_nodes)
+    model = build_model(problem, grid, quad_nodes=args.quad_nodes, dtype=args.dtype)
     build_s = time.perf_counter() - t0
     result = solve_model(model, settings, progress=not args.no_progress)
     t0 = time.perf_counter()
     path = save_table(out, problem, grid, result,
-                      extra_solver_attrs={"quad_nodes": args.quad_nodes, "truncated_mass": model.truncated_mass,
+                      extra_solver_attrs={"quad_nodes": args.quad_nodes, "dtype": args.dtype,
+                                          "truncated_mass": model.truncated_mass,
                                           "improvement_steps": result.improvement_steps,
                                           "model_build_seconds": build_s})
     write_s = time.perf_counter() - t0

@@ -32,9 +32,10 @@ Stopping rule. The residual is the sup-norm Bellman residual
 
 The solver stops at the first improvement pass with ``r <= tol`` (default
 ``1e-3``, in cost units) or after exactly ``max_iter`` improvement passes, and
-the returned policy is greedy with respect to the returned value. Since the
-values are float32, a ``tol`` below about ``1e-6`` times the largest value
-cannot be reached.
+the returned policy is greedy with respect to the returned value. The solver
+computes in the model's dtype (see :func:`gpi_jax.build_model`): in float32 a
+``tol`` below about ``1e-6`` times the largest value cannot be reached, and the
+values carry rounding of about that size; float64 removes both limits.
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ class SolveResult:
     """What a solve returns.
 
     Attributes:
-        value: ``[T, X, Y, H]`` float32, V(k, ex, ey, eth).
+        value: ``[T, X, Y, H]`` in the model's dtype, V(k, ex, ey, eth).
         policy: ``[T, X, Y, H]`` int32, greedy control index into ``Grid.controls``.
         converged: whether ``residual <= tol``.
         residual: sup-norm Bellman residual of the last improvement pass.
@@ -106,7 +107,7 @@ class SolveResult:
         passes: improvement passes run (the last one may stop early, see the module docstring).
         improvement_steps: step backups done by improvement passes (``T`` per full pass).
         eval_sweeps: evaluation sweeps run in total.
-        compile_seconds: time spent compiling.
+        compile_seconds: time spent compiling (near 0 when this process compiled the same shapes before).
         pass_seconds: wall time of each improvement pass (compile excluded).
         wall_seconds: total solver wall time, compile included.
         settings: the settings used.
@@ -149,7 +150,7 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
         return vk, (vk, pk)
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
-    _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length))
+    _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
     vs, ps = vs[::-1], ps[::-1]
     delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)), axis=(1, 2, 3))  # [length], ascending k
     value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
@@ -170,7 +171,7 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
         return vk, vk
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
-    _, vs = lax.scan(body, init, k_hi - jnp.arange(length))
+    _, vs = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
     return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
 
 
@@ -180,6 +181,28 @@ def _seam_check(model, value, policy, k):
     T = value.shape[0]
     vk, pk = improve_step(model, value[(k + 1) % T], k)
     return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
+
+
+_COMPILED: dict = {}
+_COMPILED_MAX = 16
+
+
+def _compiled(fn, *args, **static):
+    """``fn`` compiled ahead of time for these argument shapes; reused by later solves in this process.
+
+    Solving the same grid again (other ``Q``, ``R``, ``q``: they are arrays of the model) costs no
+    compilation; ``gamma``, the collision cost, the edge rule and the shapes are part of the key.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    avals = tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves)
+    key = (fn, treedef, avals, tuple(sorted(static.items())))
+    exe = _COMPILED.get(key)
+    if exe is None:
+        exe = fn.lower(*args, **static).compile()
+        if len(_COMPILED) >= _COMPILED_MAX:
+            _COMPILED.pop(next(iter(_COMPILED)))
+        _COMPILED[key] = exe
+    return exe
 
 
 def _chunk_length(T: int, chunk: int) -> int:
@@ -204,17 +227,17 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     gs = settings.sweep == "backward"
     length = _chunk_length(T, settings.chunk)
     his = list(range(T - 1, -1, -length))  # top step of each block, backward order
-    value = jnp.zeros((T, X, Y, H), jnp.float32)
+    value = jnp.zeros((T, X, Y, H), model.state_cost.dtype)
     policy = jnp.zeros((T, X, Y, H), jnp.int32)
     src = None if gs else jnp.zeros_like(value)
 
     t0 = time.perf_counter()
     k0 = jnp.int32(T - 1)
-    improve = _improve_chunk.lower(model, value, policy, src, k0, length=length, gauss_seidel=gs).compile()
+    improve = _compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
     evaluate = None
     if settings.eval_sweeps:
-        evaluate = _evaluate_chunk.lower(model, value, policy, src, k0, length=length, gauss_seidel=gs).compile()
-    check = _seam_check.lower(model, value, policy, k0).compile() if gs else None
+        evaluate = _compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
+    check = _compiled(_seam_check, model, value, policy, k0) if gs else None
     compile_seconds = time.perf_counter() - t0
 
     history: list[float] = []

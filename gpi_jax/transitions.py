@@ -95,7 +95,7 @@ class TransitionModel:
     """
 
     sx: jax.Array  # [T, H, V] int32, base x offset in nodes
-    kx: jax.Array  # [T, H, V, Wx] float32
+    kx: jax.Array  # [T, H, V, Wx] float32 (or float64, see build_model)
     sy: jax.Array  # [T, H, V] int32
     ky: jax.Array  # [T, H, V, Wy] float32
     st: jax.Array  # [T, W] int32, base eth offset in nodes
@@ -149,9 +149,22 @@ def occupancy(problem: Problem, grid: Grid) -> np.ndarray:
 
 
 def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
-                max_width: int | None = None) -> TransitionModel:
-    """Builds the factored transition model (NumPy, float64, then float32)."""
+                max_width: int | None = None, dtype: str = "float32") -> TransitionModel:
+    """Builds the factored transition model (computed in NumPy float64, stored as ``dtype``).
+
+    Args:
+        quad_nodes: Gauss-Hermite nodes per noise dimension.
+        max_width: cap on each 1-D kernel's width (the dropped mass is ``truncated_mass``).
+        dtype: ``"float32"`` (default) or ``"float64"``; the solver computes in the model's dtype.
+            float64 needs JAX's x64 mode (``jax.config.update("jax_enable_x64", True)``); it is
+            about half as fast and removes float32 rounding (~1e-7 of max |V| per backup).
+    """
     grid.check(problem)
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    if dtype == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ValueError("dtype='float64' needs JAX's x64 mode: call "
+                         "jax.config.update('jax_enable_x64', True) before building the model")
     if int(quad_nodes) != quad_nodes or quad_nodes < 1:
         raise ValueError(f"quad_nodes must be an integer >= 1, got {quad_nodes}")
     hx, hy, ht = grid.spacing
@@ -168,7 +181,7 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
     v, w = grid.control_axes(problem)
     cs = pb.state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :])
     cu = pb.control_cost(problem, v[:, None], w[None, :])
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    f32 = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
     return TransitionModel(
         sx=i32(sx), kx=f32(kx), sy=i32(sy), ky=f32(ky), st=i32(st), kt=f32(kt),

@@ -325,3 +325,35 @@ def test_early_stopped_last_pass_keeps_the_exact_residual(tiny_problem, tiny_bru
     assert res.residual <= 0.5
     assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound + 1e-5 * np.abs(tiny_brute["V"]).max()
     assert _greedy_gap(Q, res.policy).max() <= 1e-5 * np.abs(V).max()  # greedy for the returned V
+
+
+def test_float64_solve_matches_brute_force_to_1e5_absolute(tiny_problem, tiny_grid):
+    with jax.enable_x64(True):
+        model = build_model(tiny_problem, tiny_grid, dtype="float64")
+        assert model.kx.dtype == jnp.float64
+        P, cost, _ = brute_force_mdp(tiny_problem, tiny_grid, model)
+        V_star, _ = dense_value_iteration(P, cost, tiny_problem.gamma, tiny_grid.n_states, tiny_grid.n_controls,
+                                          tol=1e-11)
+        res = solve(model, SolverSettings(tol=1e-7, max_iter=200), progress=False)
+    assert res.value.dtype == np.float64 and res.converged
+    assert np.abs(V_star).max() > 100
+    assert np.abs(res.value.reshape(-1) - V_star).max() <= 1e-5
+
+
+def test_float64_needs_x64(tiny_problem, tiny_grid):
+    with pytest.raises(ValueError, match="x64"):
+        build_model(tiny_problem, tiny_grid, dtype="float64")
+    with pytest.raises(ValueError, match="dtype"):
+        build_model(tiny_problem, tiny_grid, dtype="float16")
+
+
+def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, tiny_grid):
+    # Other cost weights are other model arrays of the same shapes: no new compilation.
+    grid = Grid.for_problem(tiny_problem, **{**TINY_GRID_KW, "nth": 7})
+    first = solve(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
+    other = tiny_problem.replace(Q=20.0)
+    second = solve(build_model(other, grid), SolverSettings(tol=1e-4), progress=False)
+    assert second.compile_seconds < 0.2 * first.compile_seconds
+    assert not np.allclose(first.value, second.value)
+    again = solve(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
+    np.testing.assert_array_equal(again.value, first.value)
