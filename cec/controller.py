@@ -6,7 +6,10 @@ mean (zero)::
 
     min_u  sum_{t<N} gamma^t l(e_t, u_t) + gamma^N terminal(k_N, e_N)
     s.t.   e_{t+1} = g(k+t, e_t, u_t, 0),  u_t in U,
-           e_t + r_{k+t} outside every disc (radius + safety_margin), inside the map (t = 1..N).
+           e_t + r_{k+t} outside every disc (radius + margin(t)), inside the map (t = 1..N),
+
+with ``margin(t) = safety_margin + backoff * sigma_xy * sqrt(t)`` a soft constraint
+down to ``hard_margin`` (see :class:`CECController`).
 
 The physics comes from :mod:`gpi_jax.problem` (``motion``, ``stage_cost``,
 ``state_cost``, ``wrap_angle``, ``reference``) evaluated on CasADi SX symbols;
@@ -93,11 +96,17 @@ class CECController:
         horizon: ``N``.
         solver: ``"fatrop"`` (default, fastest), ``"ipopt"`` or ``"sqpmethod"`` (with ``qrqp``,
             exact Hessian convexified by eigenvalue clipping).
-        safety_margin: clearance added to obstacle radii in the NLP [m]. With ``soft_penalty`` set,
-            the ring between ``radius + hard_margin`` and ``radius + safety_margin`` is a soft
-            constraint (slack penalised by ``soft_penalty * (s + 10 s^2)``, ``s`` in squared metres), so
-            the NLP stays feasible when noise pushes the robot into the ring.
+        safety_margin: clearance added to obstacle radii in the NLP at stage 0 [m]; at stage ``t`` it
+            is :meth:`margin` ``(t) = safety_margin + backoff * sigma_xy * sqrt(t)``. With
+            ``soft_penalty`` set, the ring between ``radius + hard_margin`` and ``radius + margin(t)``
+            is a soft constraint (slack penalised by ``soft_penalty * (s + 10 s^2)``, ``s`` in squared
+            metres), so the NLP stays feasible when noise pushes the robot into the ring.
         hard_margin: hard clearance to obstacle radii and map borders [m].
+        backoff: growth of the margin with the stage, in noise standard deviations (``sigma_xy``, the
+            problem's position noise) times ``sqrt(t)``: the open-loop spread of the position after
+            ``t`` noisy steps. It keeps plans that stop next to a disc (to turn in place) out of the
+            noise's reach; 0 gives a constant margin. Defaults (0.05 m, 2.5) from
+            ``benchmarks/tune_cec.py``.
         soft_penalty: slack penalty; ``None`` makes the whole ``safety_margin`` hard (map borders
             then shrink by ``safety_margin`` too).
         Q, R, q, gamma: cost weights; ``None`` takes them from ``weights``.
@@ -108,7 +117,8 @@ class CECController:
             (:class:`cec.terminal.QuadraticTableTerminal`) is refitted at every solve.
         fallback: controller used when the solve fails and no previous plan is left.
         warm_start: start each solve from the shifted previous solution (primal and, where the
-            solver takes them, dual). ``False`` starts every solve from a fixed guess.
+            solver takes them, dual). ``False`` starts every solve from a fixed guess. A call whose
+            ``k`` does not follow the previous call's (a new run) starts cold, as after :meth:`reset`.
         shooting: ``"single"`` (states eliminated) or ``"multiple"`` (``None``, the default: fatrop
             needs the stage structure, qrqp cycles on the dense single-shooting QPs, and ipopt is
             faster on the sparse form too).
@@ -372,6 +382,7 @@ class CECController:
         self._warm_lam_g = None
         self._plan_age = self.horizon  # stages since the last successful plan
         self._last = None
+        self._prev_k: int | None = None
 
     def _window(self, k: int) -> np.ndarray:
         ks = np.arange(k, k + self.horizon + 1)
@@ -405,6 +416,9 @@ class CECController:
     # ------------------------------------------------------------------ call
     def __call__(self, k: int, state: np.ndarray) -> tuple[float, float]:
         k = int(k)
+        if self._prev_k is not None and k != self._prev_k + 1:
+            self.reset()  # a new run (or a jump in k): the shifted plan belongs to another time
+        self._prev_k = k
         p = self.parameters(k, np.asarray(state, dtype=float))
         warm = self.warm_start and self._warm_x is not None
         x0 = self._warm_x if warm else self._initial_guess(p)

@@ -300,3 +300,15 @@ def test_backoff_grows_the_soft_margin_with_the_stage(problem):
         assert lb == pytest.approx((rad + ctrl.margin(t)) ** 2)
     with pytest.raises(ValueError, match="backoff"):
         CECController(problem, backoff=-1.0)
+
+
+def test_a_call_that_does_not_follow_the_last_one_starts_cold(problem):
+    ctrl = CECController(problem, solver="fatrop")
+    x = np.array([1.5, 0.0, np.pi / 2])
+    first = ctrl(0, x)
+    ctrl(1, x)
+    assert ctrl._warm_x is not None
+    # k back at 0 (a new run): same answer as the very first, cold call.
+    again = ctrl(0, x)
+    np.testing.assert_allclose(again, first, atol=1e-9)
+    assert ctrl.log[-1]["iter"] == ctrl.log[0]["iter"]

@@ -27,6 +27,17 @@ def test_small_solve_writes_a_table_and_summary(tmp_path, capsys):
     assert table.solver["converged"]
 
 
+def test_float64_solve_agrees_with_float32(tmp_path):
+    # A subprocess: --dtype float64 switches JAX's x64 mode on for the whole process.
+    common = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5", "--no-progress"]
+    r64 = run_cli(*common, "--dtype", "float64", "--tol", "1e-6", "--out", str(tmp_path / "t64.h5"))
+    assert r64.returncode == 0, r64.stderr
+    assert main([*common, "--tol", "1e-4", "--out", str(tmp_path / "t32.h5")]) == 0
+    t64, t32 = load_table(tmp_path / "t64.h5"), load_table(tmp_path / "t32.h5")
+    assert t64.solver["dtype"] == "float64" and t32.solver["dtype"] == "float32"
+    assert abs(t64.value - t32.value).max() <= 1e-4 * (1 + abs(t64.value).max()) + 2e-4
+
+
 def test_max_iter_one_reports_not_converged(tmp_path, capsys):
     code = main(["--nx", "5", "--nv", "2", "--nw", "2", "--max-iter", "1", "--out", str(tmp_path / "t.h5"),
                  "--no-progress"])

@@ -1,0 +1,76 @@
+"""Sweep of the CEC's obstacle margin: closed-loop tracking against collisions.
+
+The CEC is certainty-equivalent: it plans as if there were no noise. Next to a
+disc, a plan that stops the robot (``v = 0``) to turn in place leaves it there for
+several steps while the noise random-walks it (``sigma = 0.04`` m per step and
+axis), which is how the CEC collided. The soft margin at stage ``t`` of the plan is
+``safety_margin + backoff * sigma_xy * sqrt(t)`` (``sigma_xy * sqrt(t)``: the
+open-loop spread of the position after ``t`` noisy steps), so plans that linger
+near a disc must keep a clearance that grows with the time spent there. This
+script runs each ``(safety_margin, backoff)`` on the course stream and on seeds
+``0 .. seeds - 1``; the defaults of :class:`cec.CECController` come from it (README).
+
+    python benchmarks/tune_cec.py                              # the sweep behind the defaults
+    python benchmarks/tune_cec.py --margin 0.2 --backoff 0     # the old default (soft 0.2 m, no back-off)
+    python benchmarks/tune_cec.py --margin 0.05 --backoff 2.5 --seeds 250   # more seeds for one setting
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cec import CECController
+from gpi_jax import Problem
+from gpi_jax.simulate import run_course, run_seeds
+
+HERE = Path(__file__).resolve().parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--margin", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.2], help="safety_margin [m]")
+    ap.add_argument("--backoff", type=float, nargs="*", default=[0.0, 1.5, 2.0, 2.5, 3.0],
+                    help="back-off in noise standard deviations times sqrt(stage)")
+    ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
+    ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_cec.json")
+    args = ap.parse_args(argv)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    problem = Problem()
+    rows = []
+    print(f"{'margin':>7} {'backoff':>7} {'course C':>9} {'coll':>5} {'seeds mean C':>13} {'coll steps':>10} "
+          f"{'runs hit':>8} {'fallbacks':>9} {'ms median':>9} {'s':>6}")
+    for margin, backoff in itertools.product(args.margin, args.backoff):
+        t0 = time.perf_counter()
+        ctrl = CECController(problem, horizon=args.horizon, safety_margin=margin, backoff=backoff)
+        course = run_course(problem, ctrl)
+        ms = float(np.median(1e3 * course.step_seconds))
+        ctrl.reset()
+        n_fb = ctrl.n_fallbacks
+        seeds = run_seeds(problem, ctrl, range(args.seeds)).metrics if args.seeds else None
+        row = dict(safety_margin=margin, backoff=backoff, horizon=args.horizon, C=course.C, PA=course.PA,
+                   collisions=course.collisions, step_ms_median=ms,
+                   seeds=args.seeds, seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
+                   seeds_collision_steps=int(np.sum(seeds["collisions"])) if seeds else 0,
+                   seeds_runs_with_collision=int(np.sum(seeds["collisions"] > 0)) if seeds else 0,
+                   seeds_fallbacks=ctrl.n_fallbacks - n_fb, seconds=time.perf_counter() - t0)
+        rows.append(row)
+        print(f"{margin:7.2f} {backoff:7.2f} {row['C']:9.2f} {row['collisions']:5d} "
+              f"{row['seeds_C_mean'] if seeds else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "
+              f"{row['seeds_runs_with_collision']:8d} {row['seeds_fallbacks']:9d} {ms:9.2f} {row['seconds']:6.0f}",
+              flush=True)
+    args.out.write_text(json.dumps(dict(rows=rows, command="python benchmarks/tune_cec.py "
+                                        + " ".join(argv if argv is not None else sys.argv[1:])), indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
