@@ -99,10 +99,6 @@ def _peak_gib() -> float:
 
 def make_problem_grid(cfg: dict):
     _ensure_path()
-    if cfg.get("dtype", "float32") == "float64":
-        import jax
-
-        jax.config.update("jax_enable_x64", True)
     from gpi_jax import Grid, Problem
 
     problem = Problem()
@@ -376,19 +372,39 @@ def peer_worker(name: str, folder: str, tol: float, queue) -> None:
         queue.put(dict(ok=False, error=f"{type(exc).__name__}: {exc}", trace=traceback.format_exc()))
 
 
+def _wants_x64(args: tuple) -> bool:
+    return any(isinstance(a, dict) and a.get("dtype") == "float64" for a in args)
+
+
+def _x64_target(target, *args) -> None:
+    """Spawned-process entry: x64 on for the whole (fresh) process, then the worker."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    target(*args)
+
+
 def _run(target, args: tuple, isolate: bool, timeout: float | None = None) -> dict:
-    """Runs ``target(*args, queue)`` in a fresh spawned process (or in this one)."""
+    """Runs ``target(*args, queue)`` in a fresh spawned process (or in this one).
+
+    The last positional argument may be the worker's config dict; with ``dtype == "float64"`` the
+    worker runs under JAX's x64 mode (in this process only for its duration).
+    """
     if not isolate:
         import queue as queue_mod
 
+        import jax
+
         q = queue_mod.Queue()
-        target(*args, q)
+        with jax.enable_x64(_wants_x64(args)):
+            target(*args, q)
         out = q.get()
         out.pop("peak_gib", None)
         return out
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=target, args=(*args, q))
+    x64 = _wants_x64(args)
+    proc = ctx.Process(target=_x64_target if x64 else target, args=(target, *args, q) if x64 else (*args, q))
     proc.start()
     try:
         out = q.get(timeout=timeout)
@@ -498,10 +514,15 @@ def plot(result: dict, path: Path, title: str = "") -> None:
     for name, pts in series.items():
         s, t, m = zip(*pts, strict=True)
         style = dict(lw=2.5, color="k") if name == "gpi_jax" else {}
-        axes[0].loglog(s, t, "o-", label=LABELS[name], **style)
+        axes[0].loglog(s, t, "o-", label=LABELS[name] + (" cold" if name == "gpi_jax" else ""), **style)
         if all(x is not None for x in m):
             axes[1].loglog(s, m, "o-", label=LABELS[name], **style)
-    axes[0].set_ylabel("wall time [s] (model given; gpi_jax incl. compile)")
+    warm = [(r["states"], r["gpi_jax"]["warm_wall_s"]) for r in rows if "warm_wall_s" in r["gpi_jax"]]
+    if warm:
+        axes[0].loglog(*zip(*warm, strict=True), "o--", color="k", lw=1.5,
+                       label=LABELS["gpi_jax"] + " warm (compiled code reused)")
+        axes[0].legend(fontsize=8)
+    axes[0].set_ylabel("wall time [s] (model given; gpi_jax cold = incl. compile)")
     axes[1].set_ylabel("peak resident memory [GiB]")
     for ax in axes:
         ax.set_xlabel("states (100 n^3)")

@@ -46,8 +46,15 @@ def test_every_peer_ran(quick):
 def test_values_agree(quick):
     for row in quick["rows"]:
         assert row["reference"]["ok"]
-        # gpi_jax against a float64 reference: float32 rounding only.
-        assert row["reference"]["gpi_max_rel_err"] < 1e-5
+        g = row["gpi_jax"]
+        assert g["dtype"] == "float64" and g["warm_same_value"] and g["warm_compile_s"] < g["compile_s"]
+        # Every solver is asked for ||V - V*|| <= tol; gpi_jax and QuantEcon guarantee it.
+        tol = 5e-4
+        assert row["reference"]["gpi_max_abs_err"] <= tol
+        for name in ("qe_vi", "qe_mpi"):
+            r = row["peers"][name]
+            assert r["max_abs_err_vs_ref"] <= tol and r["max_abs_v_diff"] <= 2 * tol, (row["n"], name, r)
+        # pymdptoolbox bounds V only in span (see the benchmark's docstring): relative agreement.
         for name, r in row["peers"].items():
             assert r["max_rel_v_diff"] <= 1e-3, (row["n"], name, r["max_abs_v_diff"], r["max_abs_v"])
 
