@@ -80,24 +80,50 @@ def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) 
     return sum(ky[b] * e1[:, :, b:b + Y] for b in range(Wy))
 
 
+#: Planes of at least this many ``(ex, ey)`` nodes take the control-by-control loop (see ``_per_heading``).
+UNROLL_MIN_PLANE = 900
+
+
 def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: bool):
     H = model.state_cost.shape[2]
+    X, Y = model.state_cost.shape[:2]
     cu = model.control_cost  # [V, W]
+    nv, nw = cu.shape
 
-    def per_l(l):
-        def per_v(sx, kx, sy, ky, cu_v):
-            q = cu_v[:, None, None] + _plane_expectation(model, z, l, sx, kx, sy, ky)  # [W, X, Y]
+    def per_v(l, sx, kx, sy, ky, cu_v):
+        return cu_v[:, None, None] + _plane_expectation(model, z, l, sx, kx, sy, ky)  # [W, X, Y]
+
+    def per_l_vmap(l):
+        def one(sx, kx, sy, ky, cu_v):
+            q = per_v(l, sx, kx, sy, ky, cu_v)
             return (q.min(0), q.argmin(0)) if reduce else q
 
-        out = jax.vmap(per_v)(model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l], cu)
+        out = jax.vmap(one)(model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l], cu)
         if not reduce:
             return out  # [V, W, X, Y]
         qmin, warg = out  # [V, X, Y]
         varg = qmin.argmin(0)
         best = jnp.take_along_axis(qmin, varg[None], 0)[0]
         warg = jnp.take_along_axis(warg, varg[None], 0)[0]
-        return best, (varg * cu.shape[1] + warg).astype(jnp.int32)
+        return best, (varg * nw + warg).astype(jnp.int32)
 
+    def per_l_loop(l):
+        # On large planes a loop over v (unrolled at trace time) with a running minimum beats the
+        # vmap: each v's window is a plain dynamic slice and its [W, X, Y] block stays in cache
+        # (about 15% faster per pass at nx = 41, twice the compile time; no gain at nx <= 21).
+        sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
+        best = idx = None
+        for v in range(nv):
+            q = per_v(l, sx[v], kx[v], sy[v], ky[v], cu[v])
+            qm, qa = q.min(0), q.argmin(0).astype(jnp.int32) + v * nw
+            if best is None:
+                best, idx = qm, qa
+            else:
+                better = qm < best  # strict: ties keep the lower index, as argmin does
+                best, idx = jnp.where(better, qm, best), jnp.where(better, qa, idx)
+        return best, idx
+
+    per_l = per_l_loop if reduce and X * Y >= UNROLL_MIN_PLANE else per_l_vmap
     # lax.map keeps one heading's working set (~W (X+Wx)(Y+Wy) floats per v) in cache.
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 

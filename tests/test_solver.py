@@ -357,3 +357,18 @@ def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, 
     assert not np.allclose(first.value, second.value)
     again = solve(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
     np.testing.assert_array_equal(again.value, first.value)
+
+
+def test_control_loop_path_equals_the_vmapped_path(tiny_model, monkeypatch):
+    # Large planes take a loop over v with a running minimum; force it on the tiny grid.
+    from gpi_jax import bellman
+
+    T, X, Y, H = 4, *tiny_model.state_cost.shape
+    v_next = jnp.asarray(np.random.default_rng(1).uniform(0, 50, (X, Y, H)), jnp.float32)
+    v_next = v_next.at[0, 0, 0].set(v_next[0, 0, 1])  # some exact ties between neighbouring nodes
+    want = [improve_step(tiny_model, v_next, jnp.int32(k)) for k in range(T)]
+    monkeypatch.setattr(bellman, "UNROLL_MIN_PLANE", 1)
+    got = [bellman.improve_step(tiny_model, v_next, jnp.int32(k)) for k in range(T)]
+    for (wv, wp), (gv, gp) in zip(want, got, strict=True):
+        np.testing.assert_allclose(gv, wv, rtol=1e-6, atol=1e-4)
+        np.testing.assert_array_equal(gp, wp)
