@@ -206,8 +206,8 @@ class CECController:
                           ) -> tuple[list[Any], list[float], list[float]]:
         """Constraints on one predicted state: obstacles and map bounds.
 
-        Obstacles: ``|p - c|^2 (+ s) >= (radius + safety_margin)^2``; with the soft margin the slack
-        ``s in [0, (radius + m)^2 - (radius + hard_margin)^2]`` (penalised in the cost) lets the
+        Obstacles: ``|p - c|^2 (+ s) >= (radius + m)^2`` with ``m = margin(stage)``; with the soft
+        margin the slack ``s in [0, (radius + m)^2 - (radius + hard_margin)^2]`` (penalised) lets the
         state enter the margin ring but never the disc grown by ``hard_margin``. Map bounds are hard,
         shrunk by ``hard_margin``.
         """
