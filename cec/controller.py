@@ -179,6 +179,7 @@ class CECController:
         self.log: list[dict[str, Any]] = []
         self.n_fallbacks = 0
         self._period = problem.ref_period
+        self._ref_table = np.stack(pb.reference(problem, np.arange(self._period)), axis=0)  # [3, T]
         self._build(solver_options or {})
         self.reset()
 
@@ -319,6 +320,7 @@ class CECController:
         self._nx, self._ng = X.numel(), G.numel()
         self._lbx, self._ubx = np.array(lbx), np.array(ubx)
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
+        self._bounds = tuple(ca.DM(b) for b in (self._lbx, self._ubx, self._lbg, self._ubg))  # converted once
         self._x_guess = np.array(x_guess)
         self._xlab, self._glab = xlab, glab
         self._x_shift = self._shift_index(xlab)
@@ -385,8 +387,8 @@ class CECController:
         self._prev_k: int | None = None
 
     def _window(self, k: int) -> np.ndarray:
-        ks = np.arange(k, k + self.horizon + 1)
-        return np.stack(pb.reference(self.problem, ks), axis=0)  # [3, N+1]
+        """``[3, N + 1]`` reference poses ``r_k .. r_{k+N}`` (one period tabulated at build time)."""
+        return self._ref_table[:, (k + np.arange(self.horizon + 1)) % self._period]
 
     def parameters(self, k: int, state: np.ndarray) -> np.ndarray:
         """The NLP parameter vector for course step ``k`` and world state ``state``."""
@@ -482,7 +484,8 @@ class CECController:
         """One NLP solve: ``(result, status, success, iterations, cost, x)``; never raises."""
         status, success, iters, cost, res, x = "", False, -1, math.nan, None, None
         try:
-            res = self._solver(x0, p, self._lbx, self._ubx, self._lbg, self._ubg, lam_x0, lam_g0)
+            lbx, ubx, lbg, ubg = self._bounds
+            res = self._solver(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0)
             try:
                 st = self._solver.stats()
             except Exception:  # noqa: BLE001 - sqpmethod can fail to report a null return status
