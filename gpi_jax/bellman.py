@@ -20,7 +20,9 @@ Evaluation order per step: the ``eth`` kernel depends on ``w`` only and the
 ``(ex, ey)`` kernels on ``(eth, v)`` only, so the continuation is first
 filtered along ``eth`` for every ``w``, then, for each ``(eth, v)``, a window of
 the ``(ex, ey)`` plane is filtered with the separable x and y kernels for all
-``w`` at once, and the minimum over controls is taken on the fly.
+``w`` at once, and the minimum over controls is taken on the fly. On planes of
+at least ``MATMUL_MIN_PLANE`` nodes the two 1-D filters run as banded matrix
+products (one x product per heading for all ``v``, one y product per ``v``).
 """
 
 from __future__ import annotations
@@ -56,8 +58,11 @@ def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -
     return jnp.pad(cont, ((0, 0), (0, 0), (pt, pt)), mode="wrap")
 
 
-def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array) -> jax.Array:
-    """``[H, W, X + 2Px, Y + 2Py]``: the continuation filtered along eth for every w."""
+def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array, order=(3, 0, 1, 2)) -> jax.Array:
+    """The continuation filtered along eth for every w.
+
+    Returns ``[H, W, X + 2Px, Y + 2Py]`` (``order`` permutes the axes ``[W, Xp, Yp, H]``).
+    """
     H = model.state_cost.shape[2]
     pt = model.pad[2]
     st, kt = model.st[k], model.kt[k]
@@ -66,7 +71,7 @@ def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array) -> ja
         return sum(kern[c] * lax.dynamic_slice_in_dim(cont, pt + s + c, H, axis=2) for c in range(kern.shape[0]))
 
     z = jax.vmap(one_w)(st, kt)  # [W, Xp, Yp, H]
-    return jnp.transpose(z, (3, 0, 1, 2))
+    return jnp.transpose(z, order)
 
 
 def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) -> jax.Array:
@@ -80,22 +85,32 @@ def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) 
     return sum(ky[b] * e1[:, :, b:b + Y] for b in range(Wy))
 
 
-#: Planes of at least this many ``(ex, ey)`` nodes take the control-by-control loop (see ``_per_heading``).
-UNROLL_MIN_PLANE = 900
+def _banded(n: int, width: int, kern: jax.Array, offset: jax.Array) -> jax.Array:
+    """``[V, n, width]`` matrices ``B[v, i, i + offset[v] + a] = kern[v, a]`` (zero elsewhere)."""
+    wk = kern.shape[-1]
+    d = jnp.arange(width)[None, None, :] - jnp.arange(n)[None, :, None] - offset[:, None, None]  # [V, n, width]
+    vals = jax.vmap(lambda kv, dv: kv[jnp.clip(dv, 0, wk - 1)])(kern, d)
+    return jnp.where((d >= 0) & (d < wk), vals, 0)
+
+
+#: Planes of at least this many ``(ex, ey)`` nodes take the matrix-product path (see ``_per_heading``).
+MATMUL_MIN_PLANE = 900
 
 
 def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: bool):
+    """Minimum over controls (``reduce``) or all Q values, one source heading at a time.
+
+    ``z`` is ``[H, W, Xp, Yp]`` on the vmapped path and ``[H, Xp, W, Yp]`` on the matrix-product path.
+    """
     H = model.state_cost.shape[2]
     X, Y = model.state_cost.shape[:2]
     cu = model.control_cost  # [V, W]
     nv, nw = cu.shape
-
-    def per_v(l, sx, kx, sy, ky, cu_v):
-        return cu_v[:, None, None] + _plane_expectation(model, z, l, sx, kx, sy, ky)  # [W, X, Y]
+    px, py, _ = model.pad
 
     def per_l_vmap(l):
         def one(sx, kx, sy, ky, cu_v):
-            q = per_v(l, sx, kx, sy, ky, cu_v)
+            q = cu_v[:, None, None] + _plane_expectation(model, z, l, sx, kx, sy, ky)  # [W, X, Y]
             return (q.min(0), q.argmin(0)) if reduce else q
 
         out = jax.vmap(one)(model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l], cu)
@@ -107,15 +122,27 @@ def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: boo
         warg = jnp.take_along_axis(warg, varg[None], 0)[0]
         return best, (varg * nw + warg).astype(jnp.int32)
 
-    def per_l_loop(l):
-        # On large planes a loop over v (unrolled at trace time) with a running minimum beats the
-        # vmap: each v's window is a plain dynamic slice and its [W, X, Y] block stays in cache
-        # (about 15% faster per pass at nx = 41, twice the compile time; no gain at nx <= 21).
+    def per_l_matmul(l):
+        # On large planes the shifted 1-D filters run as dense banded matrix products: several times
+        # the multiply-adds of the direct sums, but XLA's CPU matmul runs them far faster than the
+        # fused shifted-slice sums (1.3-1.5x per pass at nx = 41, 1.8x at nx = 61; no gain at nx <= 21).
+        # One x product serves every v: the window spans all of this heading's x offsets.
         sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
+        Wx, Wy = kx.shape[-1], ky.shape[-1]
+        xp, yp = z.shape[1], z.shape[3]
+        rx, ry = X + Wx - 1 + model.span[0], Y + Wy - 1 + model.span[1]
+        # Every v's window lies inside the padded plane, and their union is at most rx x ry wide.
+        x0 = jnp.minimum(px + sx.min(), xp - rx)
+        y0 = jnp.minimum(py + sy.min(), yp - ry)
+        win = lax.dynamic_slice(z, (l, x0, jnp.int32(0), y0), (1, rx, nw, ry))[0]  # [rx, W, ry]
+        bx = _banded(X, rx, kx, px + sx - x0).reshape(nv * X, rx)
+        by = _banded(Y, ry, ky, py + sy - y0)  # [V, Y, ry]
+        hi = lax.Precision.HIGHEST  # no reduced-precision matmul on accelerators
+        e1 = jnp.matmul(bx, win.reshape(rx, nw * ry), precision=hi).reshape(nv, X * nw, ry)
         best = idx = None
-        for v in range(nv):
-            q = per_v(l, sx[v], kx[v], sy[v], ky[v], cu[v])
-            qm, qa = q.min(0), q.argmin(0).astype(jnp.int32) + v * nw
+        for v in range(nv):  # unrolled: a running minimum keeps one [X, W, Y] block live
+            q = jnp.matmul(e1[v], by[v].T, precision=hi).reshape(X, nw, Y) + cu[v][None, :, None]
+            qm, qa = q.min(1), q.argmin(1).astype(jnp.int32) + v * nw
             if best is None:
                 best, idx = qm, qa
             else:
@@ -123,9 +150,14 @@ def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: boo
                 best, idx = jnp.where(better, qm, best), jnp.where(better, qa, idx)
         return best, idx
 
-    per_l = per_l_loop if reduce and X * Y >= UNROLL_MIN_PLANE else per_l_vmap
-    # lax.map keeps one heading's working set (~W (X+Wx)(Y+Wy) floats per v) in cache.
+    per_l = per_l_matmul if reduce and _matmul_path(model) else per_l_vmap
+    # lax.map keeps one heading's working set in cache.
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
+
+
+def _matmul_path(model: TransitionModel) -> bool:
+    X, Y = model.state_cost.shape[:2]
+    return X * Y >= MATMUL_MIN_PLANE
 
 
 def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
@@ -140,7 +172,8 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
         greedy control index (first minimiser).
     """
     T = model.occupancy.shape[0]
-    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k)
+    order = (3, 1, 0, 2) if _matmul_path(model) else (3, 0, 1, 2)
+    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k, order)
     best, arg = _per_heading(model, z, k, reduce=True)  # [H, X, Y]
     value = model.state_cost + jnp.transpose(best, (1, 2, 0))
     return value, jnp.transpose(arg, (1, 2, 0))

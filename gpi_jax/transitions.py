@@ -104,6 +104,7 @@ class TransitionModel:
     state_cost: jax.Array  # [X, Y, H] float32
     control_cost: jax.Array  # [V, W] float32
     pad: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))  # (Px, Py, Pt)
+    span: tuple[int, int] = dataclasses.field(metadata=dict(static=True))  # largest spread of sx, sy over v
     gamma: float = dataclasses.field(metadata=dict(static=True))
     collision_cost: float = dataclasses.field(metadata=dict(static=True))
     edge_rule: str = dataclasses.field(metadata=dict(static=True))
@@ -177,6 +178,7 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
     px = max(0, -int(sx.min()), int(sx.max()) + kx.shape[-1] - 1)
     py = max(0, -int(sy.min()), int(sy.max()) + ky.shape[-1] - 1)
     pt = max(0, -int(st.min()), int(st.max()) + kt.shape[-1] - 1)
+    span = (int(np.ptp(sx, axis=-1).max()), int(np.ptp(sy, axis=-1).max()))  # 2 Px >= span_x + Wx - 1
     _, x, y, th = grid.axes()
     v, w = grid.control_axes(problem)
     cs = pb.state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :])
@@ -186,7 +188,7 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
     return TransitionModel(
         sx=i32(sx), kx=f32(kx), sy=i32(sy), ky=f32(ky), st=i32(st), kt=f32(kt),
         occupancy=f32(occupancy(problem, grid)), state_cost=f32(cs), control_cost=f32(cu),
-        pad=(px, py, pt), gamma=float(problem.gamma), collision_cost=float(problem.collision_cost),
+        pad=(px, py, pt), span=span, gamma=float(problem.gamma), collision_cost=float(problem.collision_cost),
         edge_rule=grid.edge_rule, truncated_mass=truncated,
     )
 
