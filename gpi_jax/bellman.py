@@ -61,7 +61,8 @@ def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -
 def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array, order=(3, 0, 1, 2)) -> jax.Array:
     """The continuation filtered along eth for every w.
 
-    Returns ``[H, W, X + 2Px, Y + 2Py]`` (``order`` permutes the axes ``[W, Xp, Yp, H]``).
+    Returns the ``[W, Xp, Yp, H]`` result transposed by ``order`` (default ``[H, W, Xp, Yp]``),
+    with ``Xp = X + 2 Px`` and ``Yp = Y + 2 Py``.
     """
     H = model.state_cost.shape[2]
     pt = model.pad[2]
@@ -124,9 +125,9 @@ def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: boo
 
     def per_l_matmul(l):
         # On large planes the shifted 1-D filters run as dense banded matrix products: several times
-        # the multiply-adds of the direct sums, but XLA's CPU matmul runs them far faster than the
-        # fused shifted-slice sums (1.3-1.5x per pass at nx = 41, 1.8x at nx = 61; no gain at nx <= 21).
-        # One x product serves every v: the window spans all of this heading's x offsets.
+        # the multiply-adds of the direct sums, but XLA's CPU matmul runs them faster than the fused
+        # shifted-slice sums (measured per pass: 1.19x at nx = 41, 1.47x at nx = 61; no gain at
+        # nx <= 21). One x product serves every v: the window spans all of this heading's x offsets.
         sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
         Wx, Wy = kx.shape[-1], ky.shape[-1]
         xp, yp = z.shape[1], z.shape[3]

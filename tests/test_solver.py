@@ -374,7 +374,6 @@ def test_matmul_path_equals_the_vmapped_path(tiny_model, monkeypatch):
         np.testing.assert_array_equal(gp, wp)
 
 
-
 def test_matmul_path_window_at_the_pad_edge(tiny_model, monkeypatch):
     # A heading whose x and y offsets all sit at the largest one needs a window clamped to the
     # padded plane's far edge; the banded matrices must follow the clamped start.
