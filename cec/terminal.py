@@ -85,6 +85,8 @@ class QuadraticTableTerminal:
     periodic features ``f(e) = (ex, ey, sin eth, 1 - cos eth)``; the Hessian is projected onto
     the positive semi-definite cone, so the terminal cost is smooth and convex in ``f``. The fit
     enters the NLP as parameters (``f0``, gradient, Hessian), so the NLP is still built once.
+    The default ``radius=1`` (27 nodes) tracked best in ``benchmarks/tune_hybrid.py`` (radius 2 and
+    3 scored 1.6-1.8 higher course C on the default table).
 
     Attributes:
         n_params: parameters appended to the NLP's parameter vector (4 + 4 + 16).
@@ -92,7 +94,7 @@ class QuadraticTableTerminal:
 
     n_params = 24
 
-    def __init__(self, table: Any, *, radius: int = 3, scale: float = 1.0) -> None:
+    def __init__(self, table: Any, *, radius: int = 1, scale: float = 1.0) -> None:
         value = np.asarray(table.value, dtype=float)
         t_ax, x_ax, y_ax, th_ax = (np.asarray(a, dtype=float).ravel() for a in table.axes)
         if value.shape != (t_ax.size, x_ax.size, y_ax.size, th_ax.size):

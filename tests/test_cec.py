@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from cec import CECController, error_step_function, terminal_from_table
+from cec import CECController, QuadraticTableTerminal, error_step_function, terminal_from_table
 from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
 from gpi_jax.simulate import run_course
@@ -285,6 +285,85 @@ def test_table_terminal_plugs_into_the_nlp(problem):
     v, w = ctrl(0, x)
     assert 0.0 <= v <= 1.0 and -1.0 <= w <= 1.0
     assert len(ctrl.log) == 1
+
+
+def _feature_quadratic_table(g, Hm, T=3, n=9, H=24):
+    """Table of ``V = g.f + f' Hm f / 2`` in the fit's features ``f = (ex, ey, sin eth, 1 - cos eth)``."""
+    xs, ys = np.linspace(-1.0, 1.0, n), np.linspace(-0.8, 1.2, n)
+    ths = -math.pi + 2 * math.pi / H * np.arange(H)
+    _, XX, YY, TH = np.meshgrid(np.arange(T), xs, ys, ths, indexing="ij")
+    F = np.stack(QuadraticTableTerminal.features(XX, YY, TH), -1)
+    value = F @ g + 0.5 * np.einsum("...i,ij,...j->...", F, Hm, F)
+    return types.SimpleNamespace(value=value, axes=(np.arange(T), xs, ys, ths))
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3])
+def test_quadratic_terminal_reproduces_a_quadratic_table(radius):
+    # V is exactly a convex quadratic in (ex, ey): the local fit must return it (up to the constant the
+    # NLP does not need), wherever it is centred: off-node guesses, near the grid's edge, across the
+    # theta seam. Radius 1 sees only 3 headings, fewer than the heading monomials: its least-norm fit,
+    # made PSD, is only close (1e-2 relative).
+    rng = np.random.default_rng(radius)
+    A = rng.normal(size=(2, 2))
+    g, Hm = np.zeros(4), np.zeros((4, 4))
+    g[:2], Hm[:2, :2] = rng.normal(size=2), A @ A.T + 0.1 * np.eye(2)
+    tab = _feature_quadratic_table(g, Hm)
+    term = QuadraticTableTerminal(tab, radius=radius)
+    e_sym, p_sym = ca.SX.sym("e", 3), ca.SX.sym("p", term.n_params)
+    f = ca.Function("f", [e_sym, p_sym], [term.expr(e_sym, p_sym)])
+
+    def vq(e):
+        fe = np.array(QuadraticTableTerminal.features(*e))
+        return g @ fe + 0.5 * fe @ Hm @ fe
+
+    for guess in ([0.1, 0.2, 0.3], [0.93, -0.75, 3.1], [-0.4, 1.0, -3.0]):
+        tp = term.parameters(1, np.array(guess))
+        assert tp.shape == (term.n_params,)
+        assert float(f(guess, tp)) == pytest.approx(0.0, abs=1e-9)
+        xs, ys, ths = tab.axes[1:]
+        i = int(np.clip(np.rint((guess[0] - xs[0]) / (xs[1] - xs[0])), radius, xs.size - 1 - radius))
+        j = int(np.clip(np.rint((guess[1] - ys[0]) / (ys[1] - ys[0])), radius, ys.size - 1 - radius))
+        l = int(np.rint((guess[2] - ths[0]) / (ths[1] - ths[0])))
+        tol = 1e-6 if radius >= 2 else 1e-2
+        nodes = [[xs[i + a], ys[j - a], ths[(l + a) % ths.size]] for a in (-radius, 0, radius)]  # seen by the fit
+        for e in [*nodes, [guess[0] + 0.05, guess[1] - 0.1, guess[2] + 0.2], [0.0, 0.0, 0.0], [0.7, -0.3, 2.0]]:
+            assert float(f(e, tp)) == pytest.approx(vq(e) - vq(guess), rel=tol, abs=tol)
+
+
+def test_quadratic_terminal_follows_heading_terms_near_the_guess():
+    # With heading terms the fit is not unique (sin^2 + (1 - cos)^2 = 2 (1 - cos)) and the PSD
+    # projection of the least-norm fit can drop a little curvature: close, not exact, near the guess.
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(4, 4))
+    g, Hm = rng.normal(size=4), A @ A.T + 0.1 * np.eye(4)
+    tab = _feature_quadratic_table(g, Hm)
+    term = QuadraticTableTerminal(tab, radius=2)
+    e_sym, p_sym = ca.SX.sym("e", 3), ca.SX.sym("p", term.n_params)
+    f = ca.Function("f", [e_sym, p_sym], [term.expr(e_sym, p_sym)])
+    V = lambda e: g @ np.array(term.features(*e)) + 0.5 * np.array(term.features(*e)) @ Hm @ np.array(  # noqa: E731
+        term.features(*e))
+    guess = np.array([0.1, 0.2, 0.3])
+    tp = term.parameters(0, guess)
+    for e in ([0.15, 0.1, 0.5], [0.0, 0.3, 0.1], [0.2, 0.2, 0.3]):
+        assert float(f(e, tp)) == pytest.approx(V(e) - V(guess), rel=0.05, abs=0.01)
+
+
+def test_quadratic_terminal_projects_the_hessian_onto_the_psd_cone():
+    # A concave table: the fitted Hessian must be PSD (so the NLP's terminal cost stays convex in f).
+    tab = _feature_quadratic_table(np.zeros(4), -np.eye(4))
+    term = QuadraticTableTerminal(tab, radius=1)
+    tp = term.parameters(0, np.array([0.2, 0.1, 0.5]))
+    Hm = tp[8:24].reshape(4, 4, order="F")
+    np.testing.assert_allclose(Hm, Hm.T, atol=1e-12)
+    assert np.linalg.eigvalsh(Hm).min() >= -1e-9
+
+
+def test_quadratic_terminal_rejects_a_radius_that_does_not_fit():
+    tab = _feature_quadratic_table(np.zeros(4), np.eye(4), n=5)
+    QuadraticTableTerminal(tab, radius=2)
+    for bad in (0, 3, 1.5, -1):
+        with pytest.raises(ValueError, match="radius"):
+            QuadraticTableTerminal(tab, radius=bad)
 
 
 def test_backoff_grows_the_soft_margin_with_the_stage(problem):

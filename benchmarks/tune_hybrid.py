@@ -1,0 +1,96 @@
+"""Sweep of the hybrid controller's terminal cost: the CEC with a local quadratic fit of a GPI table's V.
+
+At every solve :class:`cec.QuadraticTableTerminal` fits ``V(k_N, .)`` on the
+``(2 radius + 1)^3`` table nodes around the predicted terminal error. A wide fit
+smooths V over obstacles and heading error; a narrow one follows it but sees
+fewer nodes. This script runs each ``(table, radius, scale)`` on the course stream
+and on seeds ``0 .. seeds - 1`` beside the plain CEC (same horizon and solver),
+so that the hybrid's default radius and the table it wants come from a measurement
+(README).
+
+    python benchmarks/tune_hybrid.py --table tables/gpi_t100_x41_y41_th41_v11_w21.h5
+    python benchmarks/tune_hybrid.py --table A.h5 B.h5 --radius 1 2 3 --scale 1 0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cec import CECController, QuadraticTableTerminal
+from gpi_jax.policy import TablePolicy
+from gpi_jax.simulate import run_course, run_seeds
+from gpi_jax.tables import TableError, load_table
+
+HERE = Path(__file__).resolve().parent
+
+
+def _run(problem, ctrl, n_seeds: int) -> dict:
+    t0 = time.perf_counter()
+    course = run_course(problem, ctrl)
+    ms = float(np.median(1e3 * course.step_seconds))
+    ctrl.reset()
+    n_fb = ctrl.n_fallbacks
+    seeds = run_seeds(problem, ctrl, range(n_seeds)).metrics if n_seeds else None
+    return dict(C=course.C, PA=course.PA, collisions=course.collisions, step_ms_median=ms, seeds=n_seeds,
+                seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
+                seeds_collision_steps=int(np.sum(seeds["collisions"])) if seeds else 0,
+                seeds_fallbacks=ctrl.n_fallbacks - n_fb, seconds=time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--table", type=Path, nargs="+", required=True, help="GPI tables (HDF5) to try")
+    ap.add_argument("--radius", type=int, nargs="*", default=[1, 2, 3], help="fit half-width in nodes")
+    ap.add_argument("--scale", type=float, nargs="*", default=[1.0], help="terminal-cost multiplier")
+    ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
+    ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_hybrid.json")
+    args = ap.parse_args(argv)
+    try:
+        tables = [(path, load_table(path)) for path in args.table]
+    except TableError as exc:
+        ap.error(str(exc))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    head = (f"{'table':>28} {'radius':>6} {'scale':>5} {'course C':>9} {'coll':>5} {'seeds mean C':>13} "
+            f"{'coll steps':>10} {'fallbacks':>9} {'ms median':>9}")
+    print(head)
+    rows = []
+
+    def show(name, radius, scale, row):
+        print(f"{name:>28} {radius:>6} {scale:>5} {row['C']:9.2f} {row['collisions']:5d} "
+              f"{row['seeds_C_mean'] if row['seeds'] else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "
+              f"{row['seeds_fallbacks']:9d} {row['step_ms_median']:9.2f}", flush=True)
+
+    # The plain CEC on the first table's problem: the bar the hybrid has to clear.
+    problem = tables[0][1].problem
+    row = dict(table=None, radius=None, scale=None, **_run(problem, CECController(problem, horizon=args.horizon),
+                                                            args.seeds))
+    rows.append(row)
+    show("plain CEC", "-", "-", row)
+    for (path, table), radius, scale in itertools.product(tables, args.radius, args.scale):
+        try:
+            terminal = QuadraticTableTerminal(table, radius=radius, scale=scale)
+        except ValueError as exc:
+            print(f"{path.name:>28} {radius:>6} {scale:>5} skipped: {exc}")
+            continue
+        ctrl = CECController(table.problem, horizon=args.horizon, weights="problem", terminal=terminal,
+                             fallback=TablePolicy(table, "lookup"))
+        row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale,
+                   **_run(table.problem, ctrl, args.seeds))
+        rows.append(row)
+        show(path.name, radius, scale, row)
+    args.out.write_text(json.dumps(dict(rows=rows, command="python benchmarks/tune_hybrid.py "
+                                        + " ".join(argv if argv is not None else sys.argv[1:])), indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
