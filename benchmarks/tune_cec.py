@@ -33,6 +33,21 @@ from gpi_jax.simulate import run_course, run_seeds
 HERE = Path(__file__).resolve().parent
 
 
+def closed_loop_row(problem, ctrl, n_seeds: int) -> dict:
+    """Course-stream metrics of ``ctrl``, then seeds ``0 .. n_seeds - 1`` (fallbacks counted per part)."""
+    t0 = time.perf_counter()
+    course = run_course(problem, ctrl)
+    ms = float(np.median(1e3 * course.step_seconds))
+    ctrl.reset()
+    n_fb = ctrl.n_fallbacks
+    seeds = run_seeds(problem, ctrl, range(n_seeds)).metrics if n_seeds else None
+    return dict(C=course.C, PA=course.PA, collisions=course.collisions, step_ms_median=ms, seeds=n_seeds,
+                seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
+                seeds_collision_steps=int(np.sum(seeds["collisions"])) if seeds else 0,
+                seeds_runs_with_collision=int(np.sum(seeds["collisions"] > 0)) if seeds else 0,
+                seeds_fallbacks=ctrl.n_fallbacks - n_fb, seconds=time.perf_counter() - t0)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--margin", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.2], help="safety_margin [m]")
@@ -48,19 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'margin':>7} {'backoff':>7} {'course C':>9} {'coll':>5} {'seeds mean C':>13} {'coll steps':>10} "
           f"{'runs hit':>8} {'fallbacks':>9} {'ms median':>9} {'s':>6}")
     for margin, backoff in itertools.product(args.margin, args.backoff):
-        t0 = time.perf_counter()
         ctrl = CECController(problem, horizon=args.horizon, safety_margin=margin, backoff=backoff)
-        course = run_course(problem, ctrl)
-        ms = float(np.median(1e3 * course.step_seconds))
-        ctrl.reset()
-        n_fb = ctrl.n_fallbacks
-        seeds = run_seeds(problem, ctrl, range(args.seeds)).metrics if args.seeds else None
-        row = dict(safety_margin=margin, backoff=backoff, horizon=args.horizon, C=course.C, PA=course.PA,
-                   collisions=course.collisions, step_ms_median=ms,
-                   seeds=args.seeds, seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
-                   seeds_collision_steps=int(np.sum(seeds["collisions"])) if seeds else 0,
-                   seeds_runs_with_collision=int(np.sum(seeds["collisions"] > 0)) if seeds else 0,
-                   seeds_fallbacks=ctrl.n_fallbacks - n_fb, seconds=time.perf_counter() - t0)
+        row = dict(safety_margin=margin, backoff=backoff, horizon=args.horizon,
+                   **closed_loop_row(problem, ctrl, args.seeds))
+        seeds, ms = row["seeds"], row["step_ms_median"]
         rows.append(row)
         print(f"{margin:7.2f} {backoff:7.2f} {row['C']:9.2f} {row['collisions']:5d} "
               f"{row['seeds_C_mean'] if seeds else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "

@@ -18,30 +18,15 @@ import argparse
 import itertools
 import json
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
+from tune_cec import closed_loop_row  # same directory: this file runs as a script
 
 from cec import CECController, QuadraticTableTerminal
 from gpi_jax.policy import TablePolicy
-from gpi_jax.simulate import run_course, run_seeds
 from gpi_jax.tables import TableError, load_table
 
 HERE = Path(__file__).resolve().parent
-
-
-def _run(problem, ctrl, n_seeds: int) -> dict:
-    t0 = time.perf_counter()
-    course = run_course(problem, ctrl)
-    ms = float(np.median(1e3 * course.step_seconds))
-    ctrl.reset()
-    n_fb = ctrl.n_fallbacks
-    seeds = run_seeds(problem, ctrl, range(n_seeds)).metrics if n_seeds else None
-    return dict(C=course.C, PA=course.PA, collisions=course.collisions, step_ms_median=ms, seeds=n_seeds,
-                seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
-                seeds_collision_steps=int(np.sum(seeds["collisions"])) if seeds else 0,
-                seeds_fallbacks=ctrl.n_fallbacks - n_fb, seconds=time.perf_counter() - t0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,8 +55,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # The plain CEC on the first table's problem: the bar the hybrid has to clear.
     problem = tables[0][1].problem
-    row = dict(table=None, radius=None, scale=None, **_run(problem, CECController(problem, horizon=args.horizon),
-                                                            args.seeds))
+    plain = CECController(problem, horizon=args.horizon)
+    row = dict(table=None, radius=None, scale=None, **closed_loop_row(problem, plain, args.seeds))
     rows.append(row)
     show("plain CEC", "-", "-", row)
     for (path, table), radius, scale in itertools.product(tables, args.radius, args.scale):
@@ -83,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         ctrl = CECController(table.problem, horizon=args.horizon, weights="problem", terminal=terminal,
                              fallback=TablePolicy(table, "lookup"))
         row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale,
-                   **_run(table.problem, ctrl, args.seeds))
+                   **closed_loop_row(table.problem, ctrl, args.seeds))
         rows.append(row)
         show(path.name, radius, scale, row)
     args.out.write_text(json.dumps(dict(rows=rows, command="python benchmarks/tune_hybrid.py "
