@@ -23,6 +23,10 @@ the ``(ex, ey)`` plane is filtered with the separable x and y kernels for all
 ``w`` at once, and the minimum over controls is taken on the fly. On planes of
 at least ``MATMUL_MIN_PLANE`` nodes the two 1-D filters run as banded matrix
 products (one x product per heading for all ``v``, one y product per ``v``).
+There, when fewer destination headings than ``w`` values are reachable from a
+source heading (nx = 41: 10 against 21), the eth filter moves last: the x and y
+products run on those destination planes, and a ``[W, window]`` product mixes
+them per ``w``. Filter order does not change the operator, only the rounding.
 """
 
 from __future__ import annotations
@@ -94,7 +98,7 @@ def _banded(n: int, width: int, kern: jax.Array, offset: jax.Array) -> jax.Array
     return jnp.where((d >= 0) & (d < wk), vals, 0)
 
 
-#: Planes of at least this many ``(ex, ey)`` nodes take the matrix-product path (see ``_per_heading``).
+#: Planes of at least this many ``(ex, ey)`` nodes take a matrix-product path (see ``_improve_path``).
 MATMUL_MIN_PLANE = 900
 
 
@@ -151,14 +155,66 @@ def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: boo
                 best, idx = jnp.where(better, qm, best), jnp.where(better, qa, idx)
         return best, idx
 
-    per_l = per_l_matmul if reduce and _matmul_path(model) else per_l_vmap
+    per_l = per_l_matmul if reduce and _improve_path(model) == "matmul" else per_l_vmap
     # lax.map keeps one heading's working set in cache.
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 
 
-def _matmul_path(model: TransitionModel) -> bool:
+def _per_heading_theta_last(model: TransitionModel, cont: jax.Array, k: jax.Array):
+    """Minimum over controls with the eth filter applied last; ``cont`` is ``[Xp, Hp, Yp]``.
+
+    From source heading ``l`` every ``w`` lands in one window of ``span_t + Wt`` destination
+    headings (10 at nx = 41, against 21 values of ``w``), so the x and y filters run on that
+    window's planes once, and a small ``[W, window]`` product then forms each ``w``'s eth mixture.
+    """
+    H = model.state_cost.shape[2]
     X, Y = model.state_cost.shape[:2]
-    return X * Y >= MATMUL_MIN_PLANE
+    cu = model.control_cost  # [V, W]
+    nv, nw = cu.shape
+    px, py, pt = model.pad
+    Wx, Wy, Wt = model.widths
+    xp, hp, yp = cont.shape
+    rx, ry = X + Wx - 1 + model.span[0], Y + Wy - 1 + model.span[1]
+    nt = Wt + model.span[2]
+    st, kt = model.st[k], model.kt[k]  # [W], [W, Wt]
+    hi = lax.Precision.HIGHEST  # no reduced-precision matmul on accelerators
+
+    def per_l(l):
+        sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
+        # Windows are clamped to the padded arrays; the kernel offsets follow the clamped starts.
+        x0 = jnp.minimum(px + sx.min(), xp - rx)
+        y0 = jnp.minimum(py + sy.min(), yp - ry)
+        t0 = jnp.minimum(pt + l + st.min(), hp - nt)
+        win = lax.dynamic_slice(cont, (x0, t0, y0), (rx, nt, ry))  # [rx, nt, ry]
+        bx = _banded(X, rx, kx, px + sx - x0).reshape(nv * X, rx)
+        bt = _banded(1, nt, kt, pt + l + st - t0)[:, 0]  # [W, nt]
+        # x: one banded product for every v. y: shifted sums, which beat a per-v banded product
+        # here (per step at nx = 41, in one process: 44-49 ms against 61-81 ms).
+        e1 = jnp.matmul(bx, win.reshape(rx, nt * ry), precision=hi).reshape(nv, X, nt, ry)
+        best = idx = None
+        for v in range(nv):  # unrolled: a running minimum keeps one [W, X, Y] block live
+            y1 = py + sy[v] - y0
+            e2 = sum(ky[v, b] * lax.dynamic_slice_in_dim(e1[v], y1 + b, Y, axis=2) for b in range(Wy))
+            q = jnp.einsum("wt,xty->wxy", bt, e2, precision=hi) + cu[v][:, None, None]
+            qm, qa = q.min(0), q.argmin(0).astype(jnp.int32) + v * nw
+            if best is None:
+                best, idx = qm, qa
+            else:
+                better = qm < best  # strict: ties keep the lower index, as argmin does
+                best, idx = jnp.where(better, qm, best), jnp.where(better, qa, idx)
+        return best, idx
+
+    return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
+
+
+def _improve_path(model: TransitionModel) -> str:
+    """The evaluation order of :func:`improve_step`: ``"vmap"``, ``"matmul"`` or ``"theta_last"``."""
+    X, Y = model.state_cost.shape[:2]
+    if X * Y < MATMUL_MIN_PLANE:
+        return "vmap"
+    nw = model.control_cost.shape[1]
+    # eth last pays off while the destination window is narrower than the number of w values.
+    return "theta_last" if model.widths[2] + model.span[2] < nw else "matmul"
 
 
 def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
@@ -173,9 +229,13 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
         greedy control index (first minimiser).
     """
     T = model.occupancy.shape[0]
-    order = (3, 1, 0, 2) if _matmul_path(model) else (3, 0, 1, 2)
-    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k, order)
-    best, arg = _per_heading(model, z, k, reduce=True)  # [H, X, Y]
+    cont = continuation(model, v_next, (k + 1) % T)
+    path = _improve_path(model)
+    if path == "theta_last":
+        best, arg = _per_heading_theta_last(model, jnp.transpose(cont, (0, 2, 1)), k)  # [H, X, Y]
+    else:
+        order = (3, 1, 0, 2) if path == "matmul" else (3, 0, 1, 2)
+        best, arg = _per_heading(model, _theta_filtered(model, cont, k, order), k, reduce=True)
     value = model.state_cost + jnp.transpose(best, (1, 2, 0))
     return value, jnp.transpose(arg, (1, 2, 0))
 

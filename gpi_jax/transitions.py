@@ -104,7 +104,7 @@ class TransitionModel:
     state_cost: jax.Array  # [X, Y, H] float32
     control_cost: jax.Array  # [V, W] float32
     pad: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))  # (Px, Py, Pt)
-    span: tuple[int, int] = dataclasses.field(metadata=dict(static=True))  # largest spread of sx, sy over v
+    span: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))  # spread of sx, sy over v; of st over w
     gamma: float = dataclasses.field(metadata=dict(static=True))
     collision_cost: float = dataclasses.field(metadata=dict(static=True))
     edge_rule: str = dataclasses.field(metadata=dict(static=True))
@@ -178,7 +178,7 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
     px = max(0, -int(sx.min()), int(sx.max()) + kx.shape[-1] - 1)
     py = max(0, -int(sy.min()), int(sy.max()) + ky.shape[-1] - 1)
     pt = max(0, -int(st.min()), int(st.max()) + kt.shape[-1] - 1)
-    span = (int(np.ptp(sx, axis=-1).max()), int(np.ptp(sy, axis=-1).max()))  # 2 Px >= span_x + Wx - 1
+    span = (int(np.ptp(sx, axis=-1).max()), int(np.ptp(sy, axis=-1).max()), int(np.ptp(st, axis=-1).max()))
     _, x, y, th = grid.axes()
     v, w = grid.control_axes(problem)
     cs = pb.state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :])
