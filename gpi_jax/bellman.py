@@ -189,7 +189,7 @@ def _per_heading_theta_last(model: TransitionModel, cont: jax.Array, k: jax.Arra
         bx = _banded(X, rx, kx, px + sx - x0).reshape(nv * X, rx)
         bt = _banded(1, nt, kt, pt + l + st - t0)[:, 0]  # [W, nt]
         # x: one banded product for every v. y: shifted sums, which beat a per-v banded product
-        # here (per step at nx = 41, in one process: 44-49 ms against 61-81 ms).
+        # here (per step at nx = 41, two alternating runs in one process: 44 and 61 ms against 61 and 81).
         e1 = jnp.matmul(bx, win.reshape(rx, nt * ry), precision=hi).reshape(nv, X, nt, ry)
         best = idx = None
         for v in range(nv):  # unrolled: a running minimum keeps one [W, X, Y] block live
