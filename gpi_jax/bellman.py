@@ -24,9 +24,9 @@ the ``(ex, ey)`` plane is filtered with the separable x and y kernels for all
 at least ``MATMUL_MIN_PLANE`` nodes the two 1-D filters run as banded matrix
 products (one x product per heading for all ``v``, one y product per ``v``).
 There, when fewer destination headings than ``w`` values are reachable from a
-source heading (nx = 41: 10 against 21), the eth filter moves last: the x and y
-products run on those destination planes, and a ``[W, window]`` product mixes
-them per ``w``. Filter order does not change the operator, only the rounding.
+source heading (nx = 41: 10 against 21), the eth filter moves last: the x product
+and shifted y sums run on those destination planes, and a ``[W, window]`` product
+mixes them per ``w``. Filter order does not change the operator, only the rounding.
 """
 
 from __future__ import annotations

@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p0 = Problem()
     ap = _Parser(prog="python -m gpi_jax.solve",
                  description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
+                 epilog="Set JAX_COMPILATION_CACHE_DIR (a private directory) to reuse compiled code across runs.",
                  formatter_class=_Formatter)
     g = ap.add_argument_group("grid")
     g.add_argument("--nx", type=_positive_int(3), default=DEFAULTS["nx"], help="nodes along ex (>= 3)")
