@@ -98,6 +98,14 @@ def _banded(n: int, width: int, kern: jax.Array, offset: jax.Array) -> jax.Array
     return jnp.where((d >= 0) & (d < wk), vals, 0)
 
 
+def _running_min(best, idx, qm, qa):
+    """Folds one v's ``(minimum, index)`` into the running pair (``best is None`` starts it)."""
+    if best is None:
+        return qm, qa
+    better = qm < best  # strict: ties keep the lower index, as argmin does
+    return jnp.where(better, qm, best), jnp.where(better, qa, idx)
+
+
 #: Planes of at least this many ``(ex, ey)`` nodes take a matrix-product path (see ``_improve_path``).
 MATMUL_MIN_PLANE = 900
 
@@ -148,11 +156,7 @@ def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: boo
         for v in range(nv):  # unrolled: a running minimum keeps one [X, W, Y] block live
             q = jnp.matmul(e1[v], by[v].T, precision=hi).reshape(X, nw, Y) + cu[v][None, :, None]
             qm, qa = q.min(1), q.argmin(1).astype(jnp.int32) + v * nw
-            if best is None:
-                best, idx = qm, qa
-            else:
-                better = qm < best  # strict: ties keep the lower index, as argmin does
-                best, idx = jnp.where(better, qm, best), jnp.where(better, qa, idx)
+            best, idx = _running_min(best, idx, qm, qa)
         return best, idx
 
     per_l = per_l_matmul if reduce and _improve_path(model) == "matmul" else per_l_vmap
@@ -197,11 +201,7 @@ def _per_heading_theta_last(model: TransitionModel, cont: jax.Array, k: jax.Arra
             e2 = sum(ky[v, b] * lax.dynamic_slice_in_dim(e1[v], y1 + b, Y, axis=2) for b in range(Wy))
             q = jnp.einsum("wt,xty->wxy", bt, e2, precision=hi) + cu[v][:, None, None]
             qm, qa = q.min(0), q.argmin(0).astype(jnp.int32) + v * nw
-            if best is None:
-                best, idx = qm, qa
-            else:
-                better = qm < best  # strict: ties keep the lower index, as argmin does
-                best, idx = jnp.where(better, qm, best), jnp.where(better, qa, idx)
+            best, idx = _running_min(best, idx, qm, qa)
         return best, idx
 
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
