@@ -1,6 +1,6 @@
 """Improvement kernels of ``gpi_jax.bellman`` against each other, in one process (CPU).
 
-On planes of 900+ nodes the improvement step can filter eth first (``matmul``: banded x and
+On large steps (``bellman.MATMUL_MIN_WORK``) the improvement step can filter eth first (``matmul``: banded x and
 y products on every ``w``'s plane) or last (``theta_last``: x and y on the few destination
 headings, then the eth mixture). ``improve_step`` picks one by the kernel widths; this
 script forces each in turn on the same model and solves to tol, alternating the order, so
@@ -48,12 +48,15 @@ def main(argv=None) -> None:
     ap.add_argument("--nx", type=int, default=41, help="cells along ex, ey and eth")
     ap.add_argument("--rounds", type=int, default=2, help="alternating rounds of both paths")
     args = ap.parse_args(argv)
-    if args.nx * args.nx < bellman.MATMUL_MIN_PLANE:
-        ap.error(f"--nx {args.nx} gives a plane below {bellman.MATMUL_MIN_PLANE} nodes: both paths are unused there")
+    if args.nx < 3:
+        ap.error(f"--nx must be >= 3, got {args.nx}")
     if args.rounds < 1:
         ap.error(f"--rounds must be >= 1, got {args.rounds}")
     problem = Problem()
     model = build_model(problem, Grid.for_problem(problem, nx=args.nx, ny=args.nx, nth=args.nx))
+    if bellman._improve_path(model) == "vmap":
+        ap.error(f"--nx {args.nx} is below bellman.MATMUL_MIN_WORK ({bellman.MATMUL_MIN_WORK} state-control "
+                 "pairs per heading): neither path is used there")
     print(f"nx = {args.nx}: the default choice is {bellman._improve_path(model)!r}; widths {model.widths}, "
           f"spans {model.span}")
     per_step = {p: [] for p in PATHS}

@@ -20,9 +20,10 @@ Evaluation order per step: the ``eth`` kernel depends on ``w`` only and the
 ``(ex, ey)`` kernels on ``(eth, v)`` only, so the continuation is first
 filtered along ``eth`` for every ``w``, then, for each ``(eth, v)``, a window of
 the ``(ex, ey)`` plane is filtered with the separable x and y kernels for all
-``w`` at once, and the minimum over controls is taken on the fly. On planes of
-at least ``MATMUL_MIN_PLANE`` nodes the two 1-D filters run as banded matrix
-products (one x product per heading for all ``v``, one y product per ``v``).
+``w`` at once, and the minimum over controls is taken on the fly. Where a heading
+holds at least ``MATMUL_MIN_WORK`` state-control pairs, the two 1-D filters run
+as banded matrix products (one x product per heading for all ``v``, one y
+product per ``v``).
 There, when fewer destination headings than ``w`` values are reachable from a
 source heading (nx = 41: 10 against 21), the eth filter moves last: the x product
 and shifted y sums run on those destination planes, and a ``[W, window]`` product
@@ -106,8 +107,11 @@ def _running_min(best, idx, qm, qa):
     return jnp.where(better, qm, best), jnp.where(better, qa, idx)
 
 
-#: Planes of at least this many ``(ex, ey)`` nodes take a matrix-product path (see ``_improve_path``).
-MATMUL_MIN_PLANE = 900
+#: Steps with at least this many state-control pairs per heading (``X * Y * V * W``) take a
+#: matrix-product path (see ``_improve_path``): nx >= 31 with 11 x 21 controls, and the seed
+#: report's 26^3 grid with 22 x 42 (63-67 against 99-107 ms per step). At nx = 21 (102k pairs)
+#: eth-last steps are 1.5-1.7x faster too, but compile 2.8 s longer than a solve's passes save.
+MATMUL_MIN_WORK = 200_000
 
 
 def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: bool):
@@ -210,9 +214,9 @@ def _per_heading_theta_last(model: TransitionModel, cont: jax.Array, k: jax.Arra
 def _improve_path(model: TransitionModel) -> str:
     """The evaluation order of :func:`improve_step`: ``"vmap"``, ``"matmul"`` or ``"theta_last"``."""
     X, Y = model.state_cost.shape[:2]
-    if X * Y < MATMUL_MIN_PLANE:
+    nv, nw = model.control_cost.shape
+    if X * Y * nv * nw < MATMUL_MIN_WORK:
         return "vmap"
-    nw = model.control_cost.shape[1]
     # eth last pays off while the destination window is narrower than the number of w values.
     return "theta_last" if model.widths[2] + model.span[2] < nw else "matmul"
 

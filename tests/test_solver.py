@@ -383,10 +383,11 @@ def test_improve_path_choice(tiny_problem):
         return bellman._improve_path(build_model(tiny_problem, Grid.for_problem(tiny_problem, **kw)))
 
     assert path(nx=5, ny=5, nth=6, nv=3, nw=3) == "vmap"
-    # 30 x 30 nodes: eth last while the destination window is narrower than W. Here w moves eth by
-    # at most 0.5 rad: a window of 2 headings at nth = 6, and 6 at nth = 24.
-    assert path(nx=30, ny=30, nth=6, nv=3, nw=3) == "theta_last"
-    assert path(nx=30, ny=30, nth=24, nv=3, nw=5) == "matmul"
+    assert path(nx=30, ny=30, nth=6, nv=3, nw=3) == "vmap"  # 8,100 state-control pairs per heading
+    # 30 x 30 x 11 x 21 = 207,900 pairs: eth last while the destination window is narrower than W.
+    # Here w moves eth by at most 0.5 rad: a window of 2 headings at nth = 6, and 22 at nth = 130.
+    assert path(nx=30, ny=30, nth=6, nv=11, nw=21) == "theta_last"
+    assert path(nx=30, ny=30, nth=130, nv=11, nw=21) == "matmul"
 
 
 @pytest.mark.parametrize("path", ["matmul", "theta_last"])
