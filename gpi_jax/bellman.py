@@ -16,18 +16,15 @@ Both operators are monotone and :math:`\gamma`-contractions in the sup norm.
 Step ``k`` reads only :math:`V_{k+1}` (``k + 1`` modulo ``T``), which the solver
 exploits with backward sweeps (see :mod:`gpi_jax.solver`).
 
-Evaluation order per step: the ``eth`` kernel depends on ``w`` only and the
-``(ex, ey)`` kernels on ``(eth, v)`` only, so the continuation is first
-filtered along ``eth`` for every ``w``, then, for each ``(eth, v)``, a window of
-the ``(ex, ey)`` plane is filtered with the separable x and y kernels for all
-``w`` at once, and the minimum over controls is taken on the fly. Where a heading
-holds at least ``MATMUL_MIN_WORK`` state-control pairs, the two 1-D filters run
-as banded matrix products (one x product per heading for all ``v``, one y
-product per ``v``).
-There, when fewer destination headings than ``w`` values are reachable from a
-source heading (nx = 41: 10 against 21), the eth filter moves last: the x product
-and shifted y sums run on those destination planes, and a ``[W, window]`` product
-mixes them per ``w``. Filter order does not change the operator, only the rounding.
+Evaluation per step. The displacement depends on ``(k, eth, u)`` only, so the
+kernel is the same over the whole ``(ex, ey)`` plane, and it factors: x and y
+kernels depend on ``(eth, v)``, the ``eth`` kernel on ``w``. :func:`improve_step`
+works one source heading at a time on the box of destinations any control can
+reach, with three convolutions (x per ``v``, y per ``v``, then the destination
+headings mixed per ``w``), then the minimum over controls.
+:func:`q_values_step` and :func:`evaluate_step` filter ``eth`` first and then
+sum shifted planes directly; they are the independent reference for the tests.
+The order of the filters does not change the operator, only the rounding.
 """
 
 from __future__ import annotations
@@ -63,12 +60,8 @@ def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -
     return jnp.pad(cont, ((0, 0), (0, 0), (pt, pt)), mode="wrap")
 
 
-def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array, order=(3, 0, 1, 2)) -> jax.Array:
-    """The continuation filtered along eth for every w.
-
-    Returns the ``[W, Xp, Yp, H]`` result transposed by ``order`` (default ``[H, W, Xp, Yp]``),
-    with ``Xp = X + 2 Px`` and ``Yp = Y + 2 Py``.
-    """
+def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array) -> jax.Array:
+    """The continuation filtered along eth for every w: ``[H, W, Xp, Yp]`` (``Xp = X + 2 Px``, ``Yp = Y + 2 Py``)."""
     H = model.state_cost.shape[2]
     pt = model.pad[2]
     st, kt = model.st[k], model.kt[k]
@@ -77,7 +70,7 @@ def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array, order
         return sum(kern[c] * lax.dynamic_slice_in_dim(cont, pt + s + c, H, axis=2) for c in range(kern.shape[0]))
 
     z = jax.vmap(one_w)(st, kt)  # [W, Xp, Yp, H]
-    return jnp.transpose(z, order)
+    return jnp.transpose(z, (3, 0, 1, 2))
 
 
 def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) -> jax.Array:
@@ -91,89 +84,40 @@ def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) 
     return sum(ky[b] * e1[:, :, b:b + Y] for b in range(Wy))
 
 
-def _banded(n: int, width: int, kern: jax.Array, offset: jax.Array) -> jax.Array:
-    """``[V, n, width]`` matrices ``B[v, i, i + offset[v] + a] = kern[v, a]`` (zero elsewhere)."""
-    wk = kern.shape[-1]
-    d = jnp.arange(width)[None, None, :] - jnp.arange(n)[None, :, None] - offset[:, None, None]  # [V, n, width]
-    vals = jax.vmap(lambda kv, dv: kv[jnp.clip(dv, 0, wk - 1)])(kern, d)
-    return jnp.where((d >= 0) & (d < wk), vals, 0)
+def _placed(kern: jax.Array, offset: jax.Array, width: int) -> jax.Array:
+    """``[V, width]`` rows with ``kern[v]`` (``[V, K]``) starting at column ``offset[v]``, zero elsewhere."""
+    d = jnp.arange(width)[None, :] - offset[:, None]  # [V, width]
+    vals = jnp.take_along_axis(kern, jnp.clip(d, 0, kern.shape[-1] - 1), axis=1)
+    return jnp.where((d >= 0) & (d < kern.shape[-1]), vals, 0)
 
 
-def _running_min(best, idx, qm, qa):
-    """Folds one v's ``(minimum, index)`` into the running pair (``best is None`` starts it)."""
-    if best is None:
-        return qm, qa
-    better = qm < best  # strict: ties keep the lower index, as argmin does
-    return jnp.where(better, qm, best), jnp.where(better, qa, idx)
+def _q_per_heading(model: TransitionModel, z: jax.Array, k: jax.Array) -> jax.Array:
+    """All expected continuations plus control costs, ``[H, V, W, X, Y]``, by direct shifted sums.
 
-
-#: Steps with at least this many state-control pairs per heading (``X * Y * V * W``) take a
-#: matrix-product path (see ``_improve_path``): nx >= 31 with 11 x 21 controls, and the seed
-#: report's 26^3 grid with 22 x 42 (63-67 against 99-107 ms per step). At nx = 21 (102k pairs)
-#: eth-last steps are 1.5-1.7x faster too, but compile 2.8 s longer than a solve's passes save.
-MATMUL_MIN_WORK = 200_000
-
-
-def _per_heading(model: TransitionModel, z: jax.Array, k: jax.Array, reduce: bool):
-    """Minimum over controls (``reduce``) or all Q values, one source heading at a time.
-
-    ``z`` is ``[H, W, Xp, Yp]`` on the vmapped path and ``[H, Xp, W, Yp]`` on the matrix-product path.
+    ``z`` is the eth-filtered continuation ``[H, W, Xp, Yp]`` of :func:`_theta_filtered`.
     """
     H = model.state_cost.shape[2]
-    X, Y = model.state_cost.shape[:2]
     cu = model.control_cost  # [V, W]
-    nv, nw = cu.shape
-    px, py, _ = model.pad
 
-    def per_l_vmap(l):
+    def per_l(l):
         def one(sx, kx, sy, ky, cu_v):
-            q = cu_v[:, None, None] + _plane_expectation(model, z, l, sx, kx, sy, ky)  # [W, X, Y]
-            return (q.min(0), q.argmin(0)) if reduce else q
+            return cu_v[:, None, None] + _plane_expectation(model, z, l, sx, kx, sy, ky)  # [W, X, Y]
 
-        out = jax.vmap(one)(model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l], cu)
-        if not reduce:
-            return out  # [V, W, X, Y]
-        qmin, warg = out  # [V, X, Y]
-        varg = qmin.argmin(0)
-        best = jnp.take_along_axis(qmin, varg[None], 0)[0]
-        warg = jnp.take_along_axis(warg, varg[None], 0)[0]
-        return best, (varg * nw + warg).astype(jnp.int32)
+        return jax.vmap(one)(model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l], cu)
 
-    def per_l_matmul(l):
-        # On large planes the shifted 1-D filters run as dense banded matrix products: several times
-        # the multiply-adds of the direct sums, but XLA's CPU matmul runs them faster than the fused
-        # shifted-slice sums (measured per pass: 1.19x at nx = 41, 1.47x at nx = 61; no gain at
-        # nx <= 21). One x product serves every v: the window spans all of this heading's x offsets.
-        sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
-        Wx, Wy = kx.shape[-1], ky.shape[-1]
-        xp, yp = z.shape[1], z.shape[3]
-        rx, ry = X + Wx - 1 + model.span[0], Y + Wy - 1 + model.span[1]
-        # Every v's window lies inside the padded plane, and their union is at most rx x ry wide.
-        x0 = jnp.minimum(px + sx.min(), xp - rx)
-        y0 = jnp.minimum(py + sy.min(), yp - ry)
-        win = lax.dynamic_slice(z, (l, x0, jnp.int32(0), y0), (1, rx, nw, ry))[0]  # [rx, W, ry]
-        bx = _banded(X, rx, kx, px + sx - x0).reshape(nv * X, rx)
-        by = _banded(Y, ry, ky, py + sy - y0)  # [V, Y, ry]
-        hi = lax.Precision.HIGHEST  # no reduced-precision matmul on accelerators
-        e1 = jnp.matmul(bx, win.reshape(rx, nw * ry), precision=hi).reshape(nv, X * nw, ry)
-        best = idx = None
-        for v in range(nv):  # unrolled: a running minimum keeps one [X, W, Y] block live
-            q = jnp.matmul(e1[v], by[v].T, precision=hi).reshape(X, nw, Y) + cu[v][None, :, None]
-            qm, qa = q.min(1), q.argmin(1).astype(jnp.int32) + v * nw
-            best, idx = _running_min(best, idx, qm, qa)
-        return best, idx
-
-    per_l = per_l_matmul if reduce and _improve_path(model) == "matmul" else per_l_vmap
-    # lax.map keeps one heading's working set in cache.
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 
 
-def _per_heading_theta_last(model: TransitionModel, cont: jax.Array, k: jax.Array):
-    """Minimum over controls with the eth filter applied last; ``cont`` is ``[Xp, Hp, Yp]``.
+def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
+    """Minimum over controls and its first minimiser, ``([H, X, Y], [H, X, Y] int32)``; ``cont`` is ``[Xp, Hp, Yp]``.
 
-    From source heading ``l`` every ``w`` lands in one window of ``span_t + Wt`` destination
-    headings (10 at nx = 41, against 21 values of ``w``), so the x and y filters run on that
-    window's planes once, and a small ``[W, window]`` product then forms each ``w``'s eth mixture.
+    From source heading ``l``, the x offsets of all ``v`` fit one window of ``X + Wx - 1 + span_x``
+    rows, the y offsets one of ``Y + Wy - 1 + span_y`` columns, and every ``w`` lands in one window of
+    ``Wt + span_t`` destination headings (10 at nx = 41, against 21 values of ``w``). On that box three
+    convolutions do the expectation: along x with one output channel per ``v`` (each ``v``'s kernel
+    placed at its offset), along y per ``v`` (grouped), and a 1 x 1 one that mixes the destination
+    headings into one channel per ``w``. XLA's CPU convolutions run them 1.3-3.5x faster than the
+    shifted sums or banded matrix products they replaced, and compile faster.
     """
     H = model.state_cost.shape[2]
     X, Y = model.state_cost.shape[:2]
@@ -181,11 +125,11 @@ def _per_heading_theta_last(model: TransitionModel, cont: jax.Array, k: jax.Arra
     nv, nw = cu.shape
     px, py, pt = model.pad
     Wx, Wy, Wt = model.widths
+    fx_w, fy_w, nt = Wx + model.span[0], Wy + model.span[1], Wt + model.span[2]
     xp, hp, yp = cont.shape
-    rx, ry = X + Wx - 1 + model.span[0], Y + Wy - 1 + model.span[1]
-    nt = Wt + model.span[2]
+    rx, ry = X + fx_w - 1, Y + fy_w - 1
     st, kt = model.st[k], model.kt[k]  # [W], [W, Wt]
-    hi = lax.Precision.HIGHEST  # no reduced-precision matmul on accelerators
+    hi = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
 
     def per_l(l):
         sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
@@ -194,31 +138,26 @@ def _per_heading_theta_last(model: TransitionModel, cont: jax.Array, k: jax.Arra
         y0 = jnp.minimum(py + sy.min(), yp - ry)
         t0 = jnp.minimum(pt + l + st.min(), hp - nt)
         win = lax.dynamic_slice(cont, (x0, t0, y0), (rx, nt, ry))  # [rx, nt, ry]
-        bx = _banded(X, rx, kx, px + sx - x0).reshape(nv * X, rx)
-        bt = _banded(1, nt, kt, pt + l + st - t0)[:, 0]  # [W, nt]
-        # x: one banded product for every v. y: shifted sums, which beat a per-v banded product
-        # here (per step at nx = 41, two alternating runs in one process: 44 and 61 ms against 61 and 81).
-        e1 = jnp.matmul(bx, win.reshape(rx, nt * ry), precision=hi).reshape(nv, X, nt, ry)
-        best = idx = None
-        for v in range(nv):  # unrolled: a running minimum keeps one [W, X, Y] block live
-            y1 = py + sy[v] - y0
-            e2 = sum(ky[v, b] * lax.dynamic_slice_in_dim(e1[v], y1 + b, Y, axis=2) for b in range(Wy))
-            q = jnp.einsum("wt,xty->wxy", bt, e2, precision=hi) + cu[v][:, None, None]
-            qm, qa = q.min(0), q.argmin(0).astype(jnp.int32) + v * nw
-            best, idx = _running_min(best, idx, qm, qa)
+        fx = _placed(kx, px + sx - x0, fx_w)  # [V, fx_w]
+        fy = _placed(ky, py + sy - y0, fy_w)  # [V, fy_w]
+        ft = _placed(kt, pt + l + st - t0, nt)  # [W, nt]
+        e1 = lax.conv_general_dilated(win.reshape(1, 1, rx, nt * ry), fx[:, None, :, None], (1, 1), "VALID",
+                                      precision=hi)  # [1, V, X, nt * ry]
+        e2 = lax.conv_general_dilated(e1.reshape(1, nv, X * nt, ry), fy[:, None, None, :], (1, 1), "VALID",
+                                      feature_group_count=nv, precision=hi)  # [1, V, X * nt, Y]
+        q = lax.conv_general_dilated(e2.reshape(nv * X, nt, Y), ft[:, :, None], (1,), "VALID",
+                                     precision=hi)  # [V * X, W, Y]
+        q = q.reshape(nv, X, nw, Y) + cu[:, None, :, None]
+        qm, qa = q.min(2), q.argmin(2).astype(jnp.int32)  # [V, X, Y]
+        # A running minimum over v (8% faster than an argmin and a gather): strict, so the first v
+        # with the least minimum wins, with its first w: the first minimiser of v * W + w.
+        best, idx = qm[0], qa[0]
+        for v in range(1, nv):
+            better = qm[v] < best
+            best, idx = jnp.where(better, qm[v], best), jnp.where(better, v * nw + qa[v], idx)
         return best, idx
 
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
-
-
-def _improve_path(model: TransitionModel) -> str:
-    """The evaluation order of :func:`improve_step`: ``"vmap"``, ``"matmul"`` or ``"theta_last"``."""
-    X, Y = model.state_cost.shape[:2]
-    nv, nw = model.control_cost.shape
-    if X * Y * nv * nw < MATMUL_MIN_WORK:
-        return "vmap"
-    # eth last pays off while the destination window is narrower than the number of w values.
-    return "theta_last" if model.widths[2] + model.span[2] < nw else "matmul"
 
 
 def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
@@ -234,12 +173,7 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
     """
     T = model.occupancy.shape[0]
     cont = continuation(model, v_next, (k + 1) % T)
-    path = _improve_path(model)
-    if path == "theta_last":
-        best, arg = _per_heading_theta_last(model, jnp.transpose(cont, (0, 2, 1)), k)  # [H, X, Y]
-    else:
-        order = (3, 1, 0, 2) if path == "matmul" else (3, 0, 1, 2)
-        best, arg = _per_heading(model, _theta_filtered(model, cont, k, order), k, reduce=True)
+    best, arg = _min_per_heading(model, jnp.transpose(cont, (0, 2, 1)), k)  # [H, X, Y]
     value = model.state_cost + jnp.transpose(best, (1, 2, 0))
     return value, jnp.transpose(arg, (1, 2, 0))
 
@@ -248,7 +182,7 @@ def q_values_step(model: TransitionModel, v_next: jax.Array, k: jax.Array) -> ja
     """All state-action values at step ``k``: ``[X, Y, H, V, W]`` (small grids)."""
     T = model.occupancy.shape[0]
     z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k)
-    q = _per_heading(model, z, k, reduce=False)  # [H, V, W, X, Y]
+    q = _q_per_heading(model, z, k)  # [H, V, W, X, Y]
     return model.state_cost[..., None, None] + jnp.transpose(q, (3, 4, 0, 1, 2))
 
 

@@ -359,45 +359,23 @@ def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, 
     np.testing.assert_array_equal(again.value, first.value)
 
 
-@pytest.mark.parametrize("path", ["matmul", "theta_last"])
-def test_matmul_paths_equal_the_vmapped_path(tiny_model, monkeypatch, path):
-    # Large planes take banded matrix products (eth first, or eth last) and a running minimum over
-    # v; force each on the tiny grid.
-    from gpi_jax import bellman
-
+def test_improve_step_equals_the_direct_sums(tiny_model):
+    # improve_step's convolutions against q_values_step's eth-first direct sums, ties included.
     T, X, Y, H = 4, *tiny_model.state_cost.shape
     v_next = jnp.asarray(np.random.default_rng(1).uniform(0, 50, (X, Y, H)), jnp.float32)
     v_next = v_next.at[0, 0, 0].set(v_next[0, 0, 1])  # some exact ties between neighbouring nodes
-    want = [improve_step(tiny_model, v_next, jnp.int32(k)) for k in range(T)]
-    monkeypatch.setattr(bellman, "_improve_path", lambda model: path)
-    got = [bellman.improve_step(tiny_model, v_next, jnp.int32(k)) for k in range(T)]
-    for (wv, wp), (gv, gp) in zip(want, got, strict=True):
-        np.testing.assert_allclose(gv, wv, rtol=1e-6, atol=1e-4)
-        np.testing.assert_array_equal(gp, wp)
+    for k in range(T):
+        want = np.asarray(_q_values(tiny_model, v_next, jnp.int32(k))).reshape(X, Y, H, -1)
+        got_v, got_p = _improve(tiny_model, v_next, jnp.int32(k))
+        np.testing.assert_allclose(got_v, want.min(-1), rtol=1e-6, atol=1e-4)
+        np.testing.assert_array_equal(got_p, want.argmin(-1))
 
 
-def test_improve_path_choice(tiny_problem):
-    from gpi_jax import bellman
-
-    def path(**kw):
-        return bellman._improve_path(build_model(tiny_problem, Grid.for_problem(tiny_problem, **kw)))
-
-    assert path(nx=5, ny=5, nth=6, nv=3, nw=3) == "vmap"
-    assert path(nx=30, ny=30, nth=6, nv=3, nw=3) == "vmap"  # 8,100 state-control pairs per heading
-    # 30 x 30 x 11 x 21 = 207,900 pairs: eth last while the destination window is narrower than W.
-    # Here w moves eth by at most 0.5 rad: a window of 2 headings at nth = 6, and 22 at nth = 130.
-    assert path(nx=30, ny=30, nth=6, nv=11, nw=21) == "theta_last"
-    assert path(nx=30, ny=30, nth=130, nv=11, nw=21) == "matmul"
-
-
-@pytest.mark.parametrize("path", ["matmul", "theta_last"])
-def test_matmul_paths_window_at_the_pad_edge(tiny_model, monkeypatch, path):
+def test_improve_step_window_at_the_pad_edge(tiny_model):
     # A heading whose x and y offsets all sit at the largest one needs a window clamped to the
-    # padded plane's far edge; the banded matrices must follow the clamped start. On the eth-last
-    # path, a step whose eth offsets all sit at the largest one does the same along eth.
+    # padded plane's far edge; the placed kernels must follow the clamped start. A step whose eth
+    # offsets all sit at the largest one does the same along eth.
     import dataclasses
-
-    from gpi_jax import bellman
 
     m = tiny_model
     sx, sy, sth = np.asarray(m.sx).copy(), np.asarray(m.sy).copy(), np.asarray(m.st).copy()
@@ -408,10 +386,9 @@ def test_matmul_paths_window_at_the_pad_edge(tiny_model, monkeypatch, path):
     m = dataclasses.replace(m, sx=jnp.asarray(sx), sy=jnp.asarray(sy), st=jnp.asarray(sth), span=span)
     X, Y, H = m.state_cost.shape
     v_next = jnp.asarray(np.random.default_rng(2).uniform(0, 50, (X, Y, H)), jnp.float32)
-    monkeypatch.setattr(bellman, "_improve_path", lambda model: path)
     for k in (0, 1):
-        want = bellman.q_values_step(m, v_next, jnp.int32(k)).reshape(X, Y, H, -1)
-        got = bellman.improve_step(m, v_next, jnp.int32(k))
+        want = q_values_step(m, v_next, jnp.int32(k)).reshape(X, Y, H, -1)
+        got = improve_step(m, v_next, jnp.int32(k))
         np.testing.assert_allclose(got[0], want.min(-1), rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(got[1], want.argmin(-1))
 
