@@ -163,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.passes} improvement passes "
           f"({result.improvement_steps / grid.nt:.2f} periods of step backups), "
           f"{result.eval_sweeps} evaluation sweeps: {status}")
-    print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g})")
+    rounding = "" if args.dtype == "float64" else " plus float32 rounding (about 1e-7 x max |V| per backup)"
+    print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}{rounding})")
     print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "
           f"passes {sum(result.pass_seconds):.1f} s, write {write_s:.1f} s")
     print(f"peak memory {peak_rss_bytes() / 2**30:.2f} GiB (estimate was {need / 2**30:.2f} GiB)")
