@@ -91,6 +91,18 @@ def _placed(kern: jax.Array, offset: jax.Array, width: int) -> jax.Array:
     return jnp.where((d >= 0) & (d < kern.shape[-1]), vals, 0)
 
 
+def _strict_min(best, idx, val, arg):
+    """Folds ``(val, arg)`` into the running ``(best, idx)`` (``best is None`` starts it).
+
+    Strict: on ties the earlier fold wins, so folding in ascending index order keeps argmin's
+    first-minimiser rule.
+    """
+    if best is None:
+        return val, arg
+    better = val < best
+    return jnp.where(better, val, best), jnp.where(better, arg, idx)
+
+
 def _q_per_heading(model: TransitionModel, z: jax.Array, k: jax.Array) -> jax.Array:
     """All expected continuations plus control costs, ``[H, V, W, X, Y]``, by direct shifted sums.
 
@@ -130,6 +142,11 @@ def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
     rx, ry = X + fx_w - 1, Y + fy_w - 1
     st, kt = model.st[k], model.kt[k]  # [W], [W, Wt]
     hi = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
+    # XLA's CPU argmin over more than about 21 values along a middle axis is several times slower
+    # per element (924 controls, w over 42: 48 against 8.6 ms per step in two halves), so w is
+    # reduced in balanced chunks of at most 21.
+    n_chunks = -(-nw // 21)
+    w_chunk = -(-nw // n_chunks)
 
     def per_l(l):
         sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
@@ -148,13 +165,14 @@ def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
         q = lax.conv_general_dilated(e2.reshape(nv * X, nt, Y), ft[:, :, None], (1,), "VALID",
                                      precision=hi)  # [V * X, W, Y]
         q = q.reshape(nv, X, nw, Y) + cu[:, None, :, None]
-        qm, qa = q.min(2), q.argmin(2).astype(jnp.int32)  # [V, X, Y]
-        # A running minimum over v (8% faster than an argmin and a gather): strict, so the first v
-        # with the least minimum wins, with its first w: the first minimiser of v * W + w.
-        best, idx = qm[0], qa[0]
-        for v in range(1, nv):
-            better = qm[v] < best
-            best, idx = jnp.where(better, qm[v], best), jnp.where(better, v * nw + qa[v], idx)
+        qm = qa = None
+        for w0 in range(0, nw, w_chunk):
+            part = q[:, :, w0:w0 + w_chunk]
+            qm, qa = _strict_min(qm, qa, part.min(2), part.argmin(2).astype(jnp.int32) + w0)  # [V, X, Y]
+        # Then over v (8% faster than an argmin and a gather): the first minimiser of v * W + w.
+        best = idx = None
+        for v in range(nv):
+            best, idx = _strict_min(best, idx, qm[v], qa[v] + v * nw)
         return best, idx
 
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))

@@ -359,16 +359,46 @@ def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, 
     np.testing.assert_array_equal(again.value, first.value)
 
 
-def test_improve_step_equals_the_direct_sums(tiny_model):
-    # improve_step's convolutions against q_values_step's eth-first direct sums, ties included.
-    T, X, Y, H = 4, *tiny_model.state_cost.shape
+@pytest.mark.parametrize("controls", [None, (2, 45)])
+def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls):
+    # improve_step's convolutions against q_values_step's eth-first direct sums, ties included;
+    # 45 values of w are minimised over in three chunks.
+    model = tiny_model
+    if controls is not None:
+        kw = {**TINY_GRID_KW, "nv": controls[0], "nw": controls[1]}
+        model = build_model(tiny_problem, Grid.for_problem(tiny_problem, **kw))
+    T, X, Y, H = 4, *model.state_cost.shape
     v_next = jnp.asarray(np.random.default_rng(1).uniform(0, 50, (X, Y, H)), jnp.float32)
     v_next = v_next.at[0, 0, 0].set(v_next[0, 0, 1])  # some exact ties between neighbouring nodes
     for k in range(T):
-        want = np.asarray(_q_values(tiny_model, v_next, jnp.int32(k))).reshape(X, Y, H, -1)
-        got_v, got_p = _improve(tiny_model, v_next, jnp.int32(k))
+        want = np.asarray(_q_values(model, v_next, jnp.int32(k))).reshape(X, Y, H, -1)
+        got_v, got_p = _improve(model, v_next, jnp.int32(k))
         np.testing.assert_allclose(got_v, want.min(-1), rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(got_p, want.argmin(-1))
+
+
+def test_improve_step_ties_take_the_first_control(tiny_problem):
+    # Two copies of one control, in different v and in different chunks of w, tie exactly; the
+    # policy is the first of them (argmin's rule), across the w chunks and the v fold.
+    import dataclasses
+
+    model = build_model(tiny_problem, Grid.for_problem(tiny_problem, **{**TINY_GRID_KW, "nv": 2, "nw": 45}))
+    st, kt = np.asarray(model.st).copy(), np.asarray(model.kt).copy()
+    st[:, 40], kt[:, 40] = st[:, 3], kt[:, 3]
+    sv = {name: np.asarray(getattr(model, name)).copy() for name in ("sx", "kx", "sy", "ky")}
+    for a in sv.values():
+        a[:, :, 1] = a[:, :, 0]
+    cu = np.asarray(model.control_cost).copy()
+    cu[:, 3] = cu[:, 40] = -1e5  # cheap enough to win everywhere
+    model = dataclasses.replace(model, st=jnp.asarray(st), kt=jnp.asarray(kt), control_cost=jnp.asarray(cu),
+                                **{n: jnp.asarray(a) for n, a in sv.items()})
+    X, Y, H = model.state_cost.shape
+    v_next = jnp.asarray(np.random.default_rng(4).uniform(0, 50, (X, Y, H)), jnp.float32)
+    for k in range(2):
+        q = np.asarray(_q_values(model, v_next, jnp.int32(k)))
+        assert np.array_equal(q[..., 0, 3], q[..., 1, 40])  # the four copies really tie
+        _, pol = _improve(model, v_next, jnp.int32(k))
+        np.testing.assert_array_equal(pol, 3)
 
 
 def test_improve_step_window_at_the_pad_edge(tiny_model):
