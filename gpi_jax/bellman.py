@@ -128,7 +128,7 @@ def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
     ``Wt + span_t`` destination headings (10 at nx = 41, against 21 values of ``w``). On that box three
     convolutions do the expectation: along x with one output channel per ``v`` (each ``v``'s kernel
     placed at its offset), along y per ``v`` (grouped), and a 1 x 1 one that mixes the destination
-    headings into one channel per ``w``. XLA's CPU convolutions run them 1.3-3.5x faster than the
+    headings into one channel per ``w``. XLA's CPU convolutions run them 1.3-3.8x faster than the
     shifted sums or banded matrix products they replaced, and compile faster.
     """
     H = model.state_cost.shape[2]
