@@ -5,7 +5,7 @@ At every solve :class:`cec.QuadraticTableTerminal` fits ``V(k_N, .)`` on the
 smooths V over obstacles and heading error; a narrow one follows it but sees
 fewer nodes. This script runs each ``(table, radius, scale)`` on the course stream
 and on seeds ``0 .. seeds - 1`` beside the plain CEC (same horizon and solver),
-so that the hybrid's default radius and the table it wants come from a measurement
+so that the hybrid's default radius, horizon (``--horizon``) and table come from a measurement
 (README).
 
     python benchmarks/tune_hybrid.py --table tables/gpi_t100_x41_y41_th41_v11_w21.h5
@@ -23,6 +23,7 @@ from pathlib import Path
 from tune_cec import closed_loop_row  # same directory: this file runs as a script
 
 from cec import CECController, QuadraticTableTerminal
+from gpi_jax.compare import HYBRID_HORIZON
 from gpi_jax.policy import TablePolicy
 from gpi_jax.tables import TableError, load_table
 
@@ -34,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--table", type=Path, nargs="+", required=True, help="GPI tables (HDF5) to try")
     ap.add_argument("--radius", type=int, nargs="*", default=[1, 2, 3], help="fit half-width in nodes")
     ap.add_argument("--scale", type=float, nargs="*", default=[1.0], help="terminal-cost multiplier")
-    ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--horizon", type=int, default=HYBRID_HORIZON, help="of the hybrid and of the plain CEC beside it")
     ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_hybrid.json")
     args = ap.parse_args(argv)

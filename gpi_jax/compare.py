@@ -21,6 +21,10 @@ import sys
 from pathlib import Path
 
 CONTROLLERS = ("p", "cec", "gpi", "hybrid")
+#: The hybrid's horizon. ``benchmarks/tune_hybrid.py --horizon N`` on the default table (2026-12-14):
+#: N = 12-16 scored 47.57-47.71 on the course, 47.93-48.05 over seeds 0-49 and no collision step
+#: there; N = 10 scored 47.91, 48.40 and 1 collision step; N = 6 and 8 about 50.3.
+HYBRID_HORIZON = 14
 # Fields that must agree between a table and the simulated world (costs may differ).
 PHYSICS_FIELDS = ("dt", "sigma", "v_bounds", "w_bounds", "map_bounds", "obstacles", "ref_amplitude",
                   "ref_period", "ref_ratio", "ref_phase")
@@ -46,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--steps", type=int, default=240, help="steps per run")
     ap.add_argument("--gpi-mode", default="lookup", choices=("lookup", "nearest", "lookahead"),
                     help="how the table policy acts")
-    ap.add_argument("--horizon", type=int, default=None, help="CEC horizon (default: the controller's)")
+    ap.add_argument("--horizon", type=int, default=None,
+                    help=f"horizon of cec and hybrid (default: the CEC's 10, the hybrid's {HYBRID_HORIZON})")
     ap.add_argument("--solver", default=None, help="CEC NLP solver (default: the controller's)")
     ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
     ap.add_argument("--allow-mismatch", action="store_true",
@@ -82,6 +87,7 @@ def make_controller(name: str, problem, table, args):
 
     # Hybrid: the CEC with the table's own cost weights, so that its terminal cost, a smooth local
     # fit of the table's V refitted at every solve, is in the same units as its stage costs.
+    kwargs.setdefault("horizon", HYBRID_HORIZON)
     return cec.CECController(table.problem, weights="problem", terminal=cec.QuadraticTableTerminal(table),
                              fallback=TablePolicy(table, "lookup"), **kwargs)
 

@@ -89,3 +89,17 @@ def test_unknown_controller_exits_2(capsys):
     with pytest.raises(SystemExit) as exc:
         compare.main(["--controllers", "p,mpc"])
     assert exc.value.code == 2 and "mpc" in capsys.readouterr().err
+
+
+def test_horizons_of_cec_and_hybrid(table_path):
+    import argparse
+
+    from gpi_jax.tables import load_table
+
+    table = load_table(table_path)
+    args = argparse.Namespace(horizon=None, solver=None)
+    assert compare.make_controller("cec", table.problem, table, args).horizon == 10
+    assert compare.make_controller("hybrid", table.problem, table, args).horizon == compare.HYBRID_HORIZON == 14
+    args.horizon = 7
+    assert compare.make_controller("hybrid", table.problem, table, args).horizon == 7
+    assert compare.make_controller("cec", table.problem, table, args).horizon == 7
