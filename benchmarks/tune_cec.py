@@ -48,6 +48,13 @@ def closed_loop_row(problem, ctrl, n_seeds: int) -> dict:
                 seeds_fallbacks=ctrl.n_fallbacks - n_fb, seconds=time.perf_counter() - t0)
 
 
+def save_rows(out: Path, rows: list[dict], script: str, argv: list[str] | None) -> None:
+    """Writes ``rows`` and the command that made them to ``out`` (JSON) and says so."""
+    args = argv if argv is not None else sys.argv[1:]
+    out.write_text(json.dumps(dict(rows=rows, command=f"python benchmarks/{script} " + " ".join(args)), indent=1))
+    print(f"wrote {out}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--margin", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.2], help="safety_margin [m]")
@@ -72,9 +79,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{row['seeds_C_mean'] if seeds else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "
               f"{row['seeds_runs_with_collision']:8d} {row['seeds_fallbacks']:9d} {ms:9.2f} {row['seconds']:6.0f}",
               flush=True)
-    args.out.write_text(json.dumps(dict(rows=rows, command="python benchmarks/tune_cec.py "
-                                        + " ".join(argv if argv is not None else sys.argv[1:])), indent=1))
-    print(f"wrote {args.out}")
+    save_rows(args.out, rows, "tune_cec.py", argv)
     return 0
 
 

@@ -16,11 +16,10 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import sys
 from pathlib import Path
 
-from tune_cec import closed_loop_row  # same directory: this file runs as a script
+from tune_cec import closed_loop_row, save_rows  # same directory: this file runs as a script
 
 from cec import CECController, QuadraticTableTerminal
 from gpi_jax.compare import HYBRID_HORIZON
@@ -72,9 +71,7 @@ def main(argv: list[str] | None = None) -> int:
                    **closed_loop_row(table.problem, ctrl, args.seeds))
         rows.append(row)
         show(path.name, radius, scale, row)
-    args.out.write_text(json.dumps(dict(rows=rows, command="python benchmarks/tune_hybrid.py "
-                                        + " ".join(argv if argv is not None else sys.argv[1:])), indent=1))
-    print(f"wrote {args.out}")
+    save_rows(args.out, rows, "tune_hybrid.py", argv)
     return 0
 
 
