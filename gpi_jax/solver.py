@@ -138,9 +138,9 @@ def _improve_chunk(model, value, policy, src, k_hi, k_top, n, commit, *, length,
 
     Only the ``n`` steps ``k_top, ..., k_top - n + 1`` of the block are backed up; the others keep
     their entries. Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
-    With ``commit`` false the values are left as they were and only the policy is written: that is
-    the seam check (one step, the residual there and the greedy policy for the table as it is), which
-    so shares this compiled code instead of tracing a step of its own.
+    With ``commit`` false the values are left as they were and only the policy is written. The seam
+    check is such a call with one step (the residual there, and the greedy policy for the table as
+    it is), so it shares this compiled code instead of tracing a step of its own.
 
     Returns:
         The updated ``(value, policy)`` and ``delta [length]``: ``max |new - old|`` per step of the
