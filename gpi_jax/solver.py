@@ -133,18 +133,11 @@ def _block(value, k_lo, length):
 
 
 @functools.partial(jax.jit, static_argnames=("length", "gauss_seidel"), donate_argnames=("value", "policy"))
-def _improve_chunk(model, value, policy, src, k_hi, k_top, n, commit, *, length, gauss_seidel):
-    """Improvement backups over the block ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
+def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
+    """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
 
-    Only the ``n`` steps ``k_top, ..., k_top - n + 1`` of the block are backed up; the others keep
-    their entries. Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
-    With ``commit`` false the values are left as they were and only the policy is written. The seam
-    check is such a call with one step (the residual there, and the greedy policy for the table as
-    it is), so it shares this compiled code instead of tracing a step of its own.
-
-    Returns:
-        The updated ``(value, policy)`` and ``delta [length]``: ``max |new - old|`` per step of the
-        block, ascending ``k``, 0 where no backup was done.
+    Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
+    Returns the updated ``(value, policy)`` and ``max |new - old|`` over the block.
     """
     T = value.shape[0]
     k_lo = k_hi - length + 1
@@ -153,17 +146,13 @@ def _improve_chunk(model, value, policy, src, k_hi, k_top, n, commit, *, length,
     def body(v_next, k):
         if not gauss_seidel:
             v_next = src[(k + 1) % T]
-        active = (k <= k_top) & (k > k_top - n)
-        # Skipped steps pass their stored value on, so a Gauss-Seidel step below them reads the table.
-        vk, pk = lax.cond(active, lambda: improve_step(model, v_next, k), lambda: (value[k], policy[k]))
-        return vk, (vk, pk, active)
+        vk, pk = improve_step(model, v_next, k)
+        return vk, (vk, pk)
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
-    _, (vs, ps, active) = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
-    vs, ps, active = vs[::-1], ps[::-1], active[::-1]
-    old = _block(old_tab, k_lo, length)
-    delta = jnp.where(active, jnp.max(jnp.abs(vs - old), axis=(1, 2, 3)), 0)  # [length], ascending k
-    vs = jnp.where(commit, vs, _block(value, k_lo, length))
+    _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
+    vs, ps = vs[::-1], ps[::-1]
+    delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)), axis=(1, 2, 3))  # [length], ascending k
     value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
     policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
     return value, policy, delta
@@ -184,6 +173,14 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
     _, vs = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
     return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
+
+
+@functools.partial(jax.jit, donate_argnames=("policy",))
+def _seam_check(model, value, policy, k):
+    """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
+    T = value.shape[0]
+    vk, pk = improve_step(model, value[(k + 1) % T], k)
+    return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
 
 
 _COMPILED: dict = {}
@@ -236,12 +233,11 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
 
     t0 = time.perf_counter()
     k0 = jnp.int32(T - 1)
-    every, commit = jnp.int32(length), jnp.bool_(True)
-    improve = _compiled(_improve_chunk, model, value, policy, src, k0, k0, every, commit, length=length,
-                        gauss_seidel=gs)
+    improve = _compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
     evaluate = None
     if settings.eval_sweeps:
         evaluate = _compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
+    check = _compiled(_seam_check, model, value, policy, k0) if gs else None
     compile_seconds = time.perf_counter() - t0
 
     history: list[float] = []
@@ -259,8 +255,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
                 src, value = value, jnp.empty_like(value)
             seam = T - 1
             for k_hi in his:
-                k = jnp.int32(k_hi)
-                value, policy, d = improve(model, value, policy, src, k, k, every, commit)
+                value, policy, d = improve(model, value, policy, src, jnp.int32(k_hi))
                 bar.update(length)
                 n_steps += length
                 if not gs:
@@ -273,11 +268,8 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
                     seam = k_hi - length
                     break
             if gs:
-                # The seam check: one backup at the seam, values kept, the greedy policy there written.
-                k_hi = max(seam, length - 1)
-                value, policy, d = improve(model, value, policy, src, jnp.int32(k_hi), jnp.int32(seam),
-                                           jnp.int32(1), jnp.bool_(False))
-                residual = float(d[seam - (k_hi - length + 1)])
+                r, policy = check(model, value, policy, jnp.int32(seam))
+                residual = float(r)
             else:
                 residual = delta
                 if residual <= settings.tol or it + 1 == settings.max_iter:

@@ -421,34 +421,3 @@ def test_improve_step_window_at_the_pad_edge(tiny_model):
         got = improve_step(m, v_next, jnp.int32(k))
         np.testing.assert_allclose(got[0], want.min(-1), rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(got[1], want.argmin(-1))
-
-
-def test_partial_chunk_and_the_seam_check(tiny_model):
-    # One compiled chunk serves whole blocks, parts of blocks and the seam check (commit=False).
-    from gpi_jax.solver import _improve_chunk
-
-    T = tiny_model.occupancy.shape[0]
-    X, Y, H = tiny_model.state_cost.shape
-    rng = np.random.default_rng(3)
-    value = jnp.asarray(rng.uniform(0, 500, (T, X, Y, H)).astype(np.float32))
-    policy = jnp.asarray(rng.integers(0, 9, (T, X, Y, H)).astype(np.int32))
-    v0, p0 = np.asarray(value), np.asarray(policy)
-    top = T - 2
-    want_v, want_p = map(np.asarray, _improve(tiny_model, value[top + 1], jnp.int32(top)))
-    for commit in (True, False):
-        v, p, d = _improve_chunk(tiny_model, jnp.asarray(v0), jnp.asarray(p0), None, jnp.int32(T - 1),
-                                 jnp.int32(top), jnp.int32(1), jnp.bool_(commit), length=T, gauss_seidel=True)
-        v, p, d = map(np.asarray, (v, p, d))
-        others = [k for k in range(T) if k != top]
-        np.testing.assert_array_equal(v[others], v0[others])
-        np.testing.assert_array_equal(p[others], p0[others])
-        np.testing.assert_array_equal(p[top], want_p)
-        np.testing.assert_array_equal(v[top], want_v if commit else v0[top])
-        assert d[top] == pytest.approx(np.abs(want_v - v0[top]).max(), rel=1e-6)
-        assert np.all(d[others] == 0)
-    # Two steps in Gauss-Seidel order: the lower one reads what the upper one wrote.
-    v, p, d = _improve_chunk(tiny_model, jnp.asarray(v0), jnp.asarray(p0), None, jnp.int32(T - 1),
-                             jnp.int32(top), jnp.int32(2), jnp.bool_(True), length=T, gauss_seidel=True)
-    below = np.asarray(_improve(tiny_model, jnp.asarray(want_v), jnp.int32(top - 1))[0])
-    np.testing.assert_array_equal(np.asarray(v)[top - 1], below)
-    np.testing.assert_array_equal(np.asarray(v)[T - 1], v0[T - 1])
