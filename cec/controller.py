@@ -334,6 +334,10 @@ class CECController:
                          if self.soft else None)
         opts = self._solver_options(geq, extra)
         self._solver = ca.nlpsol("cec", self.solver_name, {"x": X, "p": P, "f": J, "g": G}, opts)
+        # casadi's fatrop interface takes no dual start (the same iterates with or without one), so
+        # fatrop gets zeros converted once: each numpy -> DM conversion costs about 0.05 ms a call.
+        self._dual_start = self.warm_start and self.solver_name != "fatrop"
+        self._zero_lam = (ca.DM.zeros(self._nx), ca.DM.zeros(self._ng))
 
     @staticmethod
     def _shift_index(labels: list[tuple[int, str, int]]) -> np.ndarray:
@@ -393,11 +397,13 @@ class CECController:
     def parameters(self, k: int, state: np.ndarray) -> np.ndarray:
         """The NLP parameter vector for course step ``k`` and world state ``state``."""
         Rw = self._window(k)
-        e = np.array([state[0] - Rw[0, 0], state[1] - Rw[1, 0], float(pb.wrap_angle(state[2] - Rw[2, 0]))])
+        # Scalar wraps with math (numpy's costs about 20 us on a scalar); the NLP needs no exact
+        # [-pi, pi) here, as every use of the heading error is 2 pi periodic.
+        e = np.array([state[0] - Rw[0, 0], state[1] - Rw[1, 0], pb.wrap_angle(float(state[2] - Rw[2, 0]), math)])
         if self._warm_x is not None and self._e_index is not None:
             # Keep the heading error continuous with the shifted plan (no 2 pi jump in the NLP).
-            ref = self._warm_x[self._e_index[0, 2]]
-            e[2] = ref + float(pb.wrap_angle(e[2] - ref))
+            ref = float(self._warm_x[self._e_index[0, 2]])
+            e[2] = ref + pb.wrap_angle(e[2] - ref, math)
         kN = (k + self.horizon) % self._period
         p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)]])
         if self._n_tp:
@@ -427,14 +433,13 @@ class CECController:
         if warm and self._e_index is not None:
             x0 = x0.copy()
             x0[self._e_index[0]] = p[:3]
-        lam_x0 = self._warm_lam_x if warm else np.zeros(self._nx)
-        lam_g0 = self._warm_lam_g if warm else np.zeros(self._ng)
+        lam0 = (self._warm_lam_x, self._warm_lam_g) if warm and self._dual_start else self._zero_lam
         t0 = time.perf_counter()
-        res, status, success, iters, cost, x = self._solve(x0, p, lam_x0, lam_g0)
+        res, status, success, iters, cost, x = self._solve(x0, p, *lam0)
         if not success and warm:
             # A noise kick can leave the shifted plan a poor start; retry once from the cold guess
             # before falling back.
-            res2 = self._solve(self._initial_guess(p), p, np.zeros(self._nx), np.zeros(self._ng))
+            res2 = self._solve(self._initial_guess(p), p, *self._zero_lam)
             if res2[2]:
                 res, status, success, iters, cost, x = res2
                 status += " (cold retry)"
@@ -442,12 +447,12 @@ class CECController:
 
         fb = None
         if success:
-            lam_x, lam_g = np.asarray(res[3]).ravel(), np.asarray(res[4]).ravel()
             u = x[self._u_index[0]]
             self._last = (k, x, p, True)
             self._warm_x = x[self._x_shift]
-            self._warm_lam_x = lam_x[self._x_shift]
-            self._warm_lam_g = lam_g[self._g_shift]
+            if self._dual_start:
+                self._warm_lam_x = np.asarray(res[3]).ravel()[self._x_shift]
+                self._warm_lam_g = np.asarray(res[4]).ravel()[self._g_shift]
             self._plan_age = 0
         else:
             self.n_fallbacks += 1
@@ -456,8 +461,9 @@ class CECController:
                 u = self._warm_x[self._u_index[0]]
                 self._last = (k, self._warm_x, p, False)
                 self._warm_x = self._warm_x[self._x_shift]
-                self._warm_lam_x = self._warm_lam_x[self._x_shift]
-                self._warm_lam_g = self._warm_lam_g[self._g_shift]
+                if self._dual_start:
+                    self._warm_lam_x = self._warm_lam_x[self._x_shift]
+                    self._warm_lam_g = self._warm_lam_g[self._g_shift]
                 self._plan_age += 1
             else:
                 self._warm_x = None

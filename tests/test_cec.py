@@ -175,6 +175,28 @@ def test_warm_start_lowers_iterations(problem):
     assert its[True] < 0.8 * its[False], its
 
 
+
+def test_fatrop_ignores_the_dual_start_so_the_controller_skips_it(problem):
+    # The controller passes fatrop constant zero duals (saving two conversions a call) on the
+    # grounds that casadi's fatrop interface takes no dual start; this fails if that changes.
+    ctrl = CECController(problem, solver="fatrop")
+    run_course(problem, ctrl, steps=20)
+    assert not ctrl._dual_start and ctrl._warm_lam_x is None
+    x0, p = ctrl._warm_x, ctrl.parameters(20, np.array([0.1, 1.2, 2.0]))
+    lbx, ubx, lbg, ubg = ctrl._bounds
+    rng = np.random.default_rng(0)
+    out = []
+    for lam_x, lam_g in ((np.zeros(ctrl._nx), np.zeros(ctrl._ng)),
+                         (rng.normal(size=ctrl._nx), rng.normal(size=ctrl._ng))):
+        res = ctrl._solver(x0, p, lbx, ubx, lbg, ubg, lam_x, lam_g)
+        out.append((np.asarray(res[0]).ravel(), ctrl._solver.stats()["iter_count"]))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    assert out[0][1] == out[1][1]
+    # ipopt does take duals: its controller keeps the shifted multipliers.
+    ip = CECController(problem, solver="ipopt")
+    ip(0, np.array([1.5, 0.0, math.pi / 2]))
+    assert ip._dual_start and ip._warm_lam_g is not None and np.any(ip._warm_lam_g != 0)
+
 # --------------------------------------------------------------------------- fallbacks
 
 
