@@ -3,18 +3,20 @@
 At every solve :class:`cec.QuadraticTableTerminal` fits ``V(k_N, .)`` on the
 ``(2 radius + 1)^3`` table nodes around the predicted terminal error. A wide fit
 smooths V over obstacles and heading error; a narrow one follows it but sees
-fewer nodes. This script runs each ``(table, radius, scale)`` on the course stream
-and on seeds ``0 .. seeds - 1`` beside the plain CEC (same horizon and solver),
-so that the hybrid's default radius, horizon (``--horizon``) and table come from a measurement
-(README).
+fewer nodes. This script runs each ``(table, radius, scale, backoff, margin)`` on the
+course stream and on seeds ``0 .. seeds - 1`` beside the plain CEC (same horizon and
+solver, default margins), so that the hybrid's default radius, horizon (``--horizon``),
+obstacle margins and table come from a measurement (README).
 
     python benchmarks/tune_hybrid.py --table tables/gpi_t100_x41_y41_th41_v11_w21.h5
     python benchmarks/tune_hybrid.py --table A.h5 B.h5 --radius 1 2 3 --scale 1 0.5
+    python benchmarks/tune_hybrid.py --table T.h5 --radius 1 --backoff 2 2.25 2.5 --margin 0.05 0.075
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import itertools
 import sys
 from pathlib import Path
@@ -27,6 +29,7 @@ from gpi_jax.policy import TablePolicy
 from gpi_jax.tables import TableError, load_table
 
 HERE = Path(__file__).resolve().parent
+CEC_DEFAULTS = {name: par.default for name, par in inspect.signature(CECController).parameters.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,6 +37,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--table", type=Path, nargs="+", required=True, help="GPI tables (HDF5) to try")
     ap.add_argument("--radius", type=int, nargs="*", default=[1, 2, 3], help="fit half-width in nodes")
     ap.add_argument("--scale", type=float, nargs="*", default=[1.0], help="terminal-cost multiplier")
+    ap.add_argument("--backoff", type=float, nargs="*", default=[CEC_DEFAULTS["backoff"]],
+                    help="obstacle-margin growth (CECController's backoff)")
+    ap.add_argument("--margin", type=float, nargs="*", default=[CEC_DEFAULTS["safety_margin"]],
+                    help="obstacle margin at stage 0 [m] (CECController's safety_margin)")
     ap.add_argument("--horizon", type=int, default=HYBRID_HORIZON, help="of the hybrid and of the plain CEC beside it")
     ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_hybrid.json")
@@ -43,34 +50,36 @@ def main(argv: list[str] | None = None) -> int:
     except TableError as exc:
         ap.error(str(exc))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    head = (f"{'table':>28} {'radius':>6} {'scale':>5} {'course C':>9} {'coll':>5} {'seeds mean C':>13} "
-            f"{'coll steps':>10} {'fallbacks':>9} {'ms median':>9}")
+    head = (f"{'table':>28} {'radius':>6} {'scale':>5} {'backoff':>7} {'margin':>6} {'course C':>9} {'coll':>5} "
+            f"{'seeds mean C':>13} {'coll steps':>10} {'fallbacks':>9} {'ms median':>9}")
     print(head)
     rows = []
 
-    def show(name, radius, scale, row):
-        print(f"{name:>28} {radius:>6} {scale:>5} {row['C']:9.2f} {row['collisions']:5d} "
+    def show(name, radius, scale, backoff, margin, row):
+        print(f"{name:>28} {radius:>6} {scale:>5} {backoff:>7} {margin:>6} {row['C']:9.2f} {row['collisions']:5d} "
               f"{row['seeds_C_mean'] if row['seeds'] else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "
               f"{row['seeds_fallbacks']:9d} {row['step_ms_median']:9.2f}", flush=True)
 
     # The plain CEC on the first table's problem: the bar the hybrid has to clear.
     problem = tables[0][1].problem
     plain = CECController(problem, horizon=args.horizon)
-    row = dict(table=None, radius=None, scale=None, **closed_loop_row(problem, plain, args.seeds))
+    row = dict(table=None, radius=None, scale=None, backoff=plain.backoff, safety_margin=plain.safety_margin,
+               **closed_loop_row(problem, plain, args.seeds))
     rows.append(row)
-    show("plain CEC", "-", "-", row)
-    for (path, table), radius, scale in itertools.product(tables, args.radius, args.scale):
+    show("plain CEC", "-", "-", plain.backoff, plain.safety_margin, row)
+    grid = itertools.product(tables, args.radius, args.scale, args.backoff, args.margin)
+    for (path, table), radius, scale, backoff, margin in grid:
         try:
             terminal = QuadraticTableTerminal(table, radius=radius, scale=scale)
+            ctrl = CECController(table.problem, horizon=args.horizon, weights="problem", terminal=terminal,
+                                 fallback=TablePolicy(table, "lookup"), backoff=backoff, safety_margin=margin)
         except ValueError as exc:
-            print(f"{path.name:>28} {radius:>6} {scale:>5} skipped: {exc}")
+            print(f"{path.name:>28} {radius:>6} {scale:>5} {backoff:>7} {margin:>6} skipped: {exc}")
             continue
-        ctrl = CECController(table.problem, horizon=args.horizon, weights="problem", terminal=terminal,
-                             fallback=TablePolicy(table, "lookup"))
-        row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale,
-                   **closed_loop_row(table.problem, ctrl, args.seeds))
+        row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale, backoff=backoff,
+                   safety_margin=margin, **closed_loop_row(table.problem, ctrl, args.seeds))
         rows.append(row)
-        show(path.name, radius, scale, row)
+        show(path.name, radius, scale, backoff, margin, row)
     save_rows(args.out, rows, "tune_hybrid.py", argv)
     return 0
 
