@@ -3,8 +3,10 @@
     python -m gpi_jax.compare --table tables/T.h5 --controllers p,cec,gpi,hybrid --seeds 50
 
 Every controller runs the course stream (seed 10, noise on, 240 steps) and
-``--seeds`` further seeds; the table shows the course row and, over the seeds,
-the mean of ``C`` with its 95% t-interval. Writes ``compare.csv``,
+``--seeds`` further seeds (``--first-seed`` on); the table shows the course row
+and, over the seeds, the mean of ``C`` with its 95% t-interval. All controllers
+see the same noise on a seed, so when ``cec`` runs, every other controller's C
+minus the CEC's is also given paired over the seeds. Writes ``compare.csv``,
 ``compare.json``, ``paths.png`` (map, obstacles, reference, every path) and
 ``course.gif`` (animation of the course-stream runs) under ``--out``.
 A controller that fails (cannot be built, raises, or returns NaN) is reported
@@ -46,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--table", type=Path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
     ap.add_argument("--controllers", default="p,cec,gpi,hybrid", help=f"comma-separated, from {','.join(CONTROLLERS)}")
-    ap.add_argument("--seeds", type=int, default=50, help="extra seeds (0, 1, ..., seeds - 1), noise on")
+    ap.add_argument("--seeds", type=int, default=50, help="how many extra seeds, noise on")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="the extra seeds are first-seed, ..., first-seed + seeds - 1 (e.g. held out from tuning)")
     ap.add_argument("--steps", type=int, default=240, help="steps per run")
     ap.add_argument("--gpi-mode", default="lookup", choices=("lookup", "nearest", "lookahead"),
                     help="how the table policy acts")
@@ -113,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in CONTROLLERS]
     if unknown or not names:
         ap.error(f"unknown controller(s) {unknown or names}; choose from {','.join(CONTROLLERS)}")
-    if args.seeds < 0 or args.steps < 1:
-        ap.error(f"--seeds must be >= 0 and --steps >= 1, got {args.seeds} and {args.steps}")
+    if args.seeds < 0 or args.steps < 1 or args.first_seed < 0:
+        ap.error(f"--seeds and --first-seed must be >= 0 and --steps >= 1, "
+                 f"got {args.seeds}, {args.first_seed} and {args.steps}")
 
     from gpi_jax.problem import Problem
 
@@ -143,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     from gpi_jax.simulate import run_course, run_seeds
 
     args.out.mkdir(parents=True, exist_ok=True)
+    seed_list = list(range(args.first_seed, args.first_seed + args.seeds))
     course, seeds, failures = {}, {}, {}
     bar = tqdm(total=len(names) * 2, disable=args.no_progress, desc="compare", leave=False)
     for name in names:
@@ -162,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         course[name] = run
         if args.seeds:
             bar.set_description(f"{name}: {args.seeds} seeds")
-            seeds[name] = run_seeds(problem, ctrl, range(args.seeds), steps=args.steps)
+            seeds[name] = run_seeds(problem, ctrl, seed_list, steps=args.steps)
             errs = [e for e in seeds[name].errors if e]
             if errs:
                 failures[name] = f"{len(errs)} of {args.seeds} seed runs failed, first: {errs[0]}"
@@ -180,6 +186,11 @@ def main(argv: list[str] | None = None) -> int:
                        seeds_collision_steps=int(sm["collisions"].sum()),
                        seeds_runs_with_collision=int((sm["collisions"] > 0).sum()),
                        seeds_PA_mean=float(sm["PA"].mean()))
+            if name != "cec" and "cec" in seeds:
+                diff = sm["C"] - seeds["cec"].metrics["C"]
+                mean, lo, hi = _interval(diff)
+                row.update(paired_vs_cec_C_mean=mean, paired_vs_cec_C_lo=lo, paired_vs_cec_C_hi=hi,
+                           seeds_better_than_cec=int((diff < 0).sum()))
         rows.append(row)
 
     head = f"{'controller':>10} {'C':>7} {'PA':>7} {'coll':>4} {'rms':>6} {'max':>6} {'|eth|':>6} " \
@@ -196,6 +207,11 @@ def main(argv: list[str] | None = None) -> int:
             line += (f" | {row['seeds_C_mean']:7.1f} [{row['seeds_C_lo']:6.1f}, {row['seeds_C_hi']:6.1f}]"
                      f" {row['seeds_collision_steps']:8d}")
         print(line)
+    for row in rows:
+        if "paired_vs_cec_C_mean" in row:
+            print(f"{row['controller']} C minus cec C, paired over the seeds: {row['paired_vs_cec_C_mean']:+.3f} "
+                  f"[{row['paired_vs_cec_C_lo']:+.3f}, {row['paired_vs_cec_C_hi']:+.3f}] (95% CI), "
+                  f"lower on {row['seeds_better_than_cec']} of {args.seeds} seeds")
     for name, msg in failures.items():
         print(f"{name}: FAILED: {msg}")
 
@@ -208,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     per_seed = {n: {k: [float(x) for x in v] for k, v in s.metrics.items()} for n, s in seeds.items()}
     (args.out / "compare.json").write_text(json.dumps(
         dict(rows=rows, failures=failures, per_seed=per_seed, table=str(args.table) if args.table else None,
-             steps=args.steps, seeds=args.seeds), indent=1, default=float))
+             steps=args.steps, seeds=seed_list), indent=1, default=float))
     if course:
         plot_paths(problem, course, args.out / "paths.png")
         if not args.no_gif:

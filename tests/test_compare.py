@@ -103,3 +103,34 @@ def test_horizons_of_cec_and_hybrid(table_path):
     args.horizon = 7
     assert compare.make_controller("hybrid", table.problem, table, args).horizon == 7
     assert compare.make_controller("cec", table.problem, table, args).horizon == 7
+
+
+def test_first_seed_and_paired_differences_against_the_cec(table_path, tmp_path, capsys):
+    import numpy as np
+
+    from gpi_jax.policy import TablePolicy
+    from gpi_jax.simulate import run_seeds
+    from gpi_jax.tables import load_table
+
+    code = compare.main(["--table", str(table_path), "--controllers", "cec,gpi", "--seeds", "3", "--first-seed", "5",
+                         "--steps", "15", "--out", str(tmp_path), "--no-progress", "--no-gif"])
+    out = capsys.readouterr().out
+    assert code == 0
+    data = json.loads((tmp_path / "compare.json").read_text())
+    assert data["seeds"] == [5, 6, 7]
+    table = load_table(table_path)
+    ref = run_seeds(table.problem, TablePolicy(table, "lookup"), [5, 6, 7], steps=15).metrics["C"]
+    np.testing.assert_allclose(data["per_seed"]["gpi"]["C"], ref)
+    diff = np.array(data["per_seed"]["gpi"]["C"]) - np.array(data["per_seed"]["cec"]["C"])
+    rows = {r["controller"]: r for r in data["rows"]}
+    assert "paired_vs_cec_C_mean" not in rows["cec"]
+    assert rows["gpi"]["paired_vs_cec_C_mean"] == pytest.approx(diff.mean())
+    assert rows["gpi"]["paired_vs_cec_C_lo"] < diff.mean() < rows["gpi"]["paired_vs_cec_C_hi"]
+    assert rows["gpi"]["seeds_better_than_cec"] == int((diff < 0).sum())
+    assert "gpi C minus cec C, paired over the seeds" in out
+
+
+def test_negative_first_seed_exits_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        compare.main(["--controllers", "p", "--first-seed", "-1"])
+    assert exc.value.code == 2 and "--first-seed" in capsys.readouterr().err
