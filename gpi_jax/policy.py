@@ -26,6 +26,7 @@ import numpy as np
 
 from gpi_jax import problem as pb
 from gpi_jax.tables import Table, load_table
+from gpi_jax.transitions import kernel_1d, kernel_width
 
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
@@ -83,15 +84,10 @@ class TablePolicy:
             occ = occupancy(self.problem, grid)  # [T, X, Y]
             cont = self.problem.collision_cost * occ[..., None] + self.problem.gamma * table.value
             self._cont = jnp.asarray(cont, jnp.float32)  # [T, X, Y, H]
-            n = int(table.solver.get("quad_nodes", 3))
-            z, wq = np.polynomial.hermite_e.hermegauss(n)
-            wq = wq / wq.sum()
-            zz = np.stack(np.meshgrid(z, z, z, indexing="ij"), -1).reshape(-1, 3)  # [n^3, 3]
-            ww = np.prod(np.stack(np.meshgrid(wq, wq, wq, indexing="ij"), -1).reshape(-1, 3), -1)
-            sig = np.asarray(self.problem.sigma)
-            keep = ww > 0
-            self._noise = jnp.asarray(zz[keep] * sig, jnp.float32)  # [N, 3]
-            self._noise_w = jnp.asarray(ww[keep], jnp.float32)  # [N]
+            self._quad_nodes = int(table.solver.get("quad_nodes", 3))
+            # Noise standard deviations in node units; each axis' kernel has a static width.
+            self._sig = tuple(float(sg) / float(h) for sg, h in zip(self.problem.sigma, grid.spacing, strict=True))
+            self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
             self._penalty = self.problem.collision_cost if grid.edge_rule == "penalty" else 0.0
         self._single = jax.jit(self.batch)
         self._single(jnp.int32(0), jnp.zeros(3, jnp.float32)).block_until_ready()  # compile now, not in the loop
@@ -100,19 +96,37 @@ class TablePolicy:
         return ((ex - self._origin[0]) / self._spacing[0], (ey - self._origin[1]) / self._spacing[1],
                 (eth - self._origin[2]) / self._spacing[2])
 
+    def _kernel(self, f: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
+        """Node indices ``[A, W]`` (unclamped) and probabilities ``[A, W]`` of fractional index ``f [A]``."""
+        width = self._widths[axis]
+        base, wts, _ = kernel_1d(f, self._sig[axis], self._quad_nodes, xp=jnp, width=width)
+        return base[:, None] + jnp.arange(width), wts
+
     def q_values(self, k: jax.Array, state: jax.Array) -> jax.Array:
-        """Lookahead Q-values ``[A]`` of every table control at world ``state [3]``, step ``k``."""
+        """Lookahead Q-values ``[A]`` of every table control at world ``state [3]``, step ``k``.
+
+        The noise is diagonal and the interpolation multilinear, so the expectation over the
+        quadrature points factors into one 1-D kernel per axis around the noise-free successor
+        (:func:`gpi_jax.transitions.kernel_1d`, as in the transition model): ``W_x x W_y x W_t``
+        nodes per control instead of ``8 n^3`` interpolation corners.
+        """
         p = self.problem
         t = k % self.table.grid.nt
         rx, ry, alpha = pb.reference(p, t, jnp)
         ex, ey, eth = state[0] - rx, state[1] - ry, pb.wrap_angle(state[2] - alpha, jnp)
-        v, w = self._controls[:, 0:1], self._controls[:, 1:2]  # [A, 1]
-        n = self._noise
-        nx_, ny_, nt_ = pb.error_step(p, t, ex, ey, eth, v, w, jnp, noise=(n[:, 0], n[:, 1], n[:, 2]))  # [A, N]
-        fx, fy, ft = self._frac(nx_, ny_, nt_)
-        cont = _interp(self._cont[(t + 1) % self.table.grid.nt], fx, fy, ft, self._penalty)  # [A, N]
-        stage = pb.stage_cost(p, ex, ey, eth, v[:, 0], w[:, 0], jnp)
-        return stage + cont @ self._noise_w
+        v, w = self._controls[:, 0], self._controls[:, 1]  # [A]
+        fx, fy, ft = self._frac(*pb.error_step(p, t, ex, ey, eth, v, w, jnp))  # [A], noise-free successor
+        cont = self._cont[(t + 1) % self.table.grid.nt]  # [X, Y, H]
+        X, Y, H = cont.shape
+        (ix, wx), (iy, wy), (it, wt) = (self._kernel(f, axis) for axis, f in enumerate((fx, fy, ft)))
+        vals = cont[jnp.clip(ix, 0, X - 1)[:, :, None, None], jnp.clip(iy, 0, Y - 1)[:, None, :, None],
+                    (it % H)[:, None, None, :]]  # [A, Wx, Wy, Wt]; x, y clamped onto the edge nodes
+        expect = jnp.einsum("axyt,ax,ay,at->a", vals, wx, wy, wt)
+        if self._penalty:
+            inside_x = jnp.sum(jnp.where((ix >= 0) & (ix < X), wx, 0.0), -1)
+            inside_y = jnp.sum(jnp.where((iy >= 0) & (iy < Y), wy, 0.0), -1)
+            expect = expect + self._penalty * (1.0 - inside_x * inside_y)
+        return pb.stage_cost(p, ex, ey, eth, v, w, jnp) + expect
 
     def batch(self, k: jax.Array, state: jax.Array) -> jax.Array:
         """Pure JAX policy: ``(k [], state [3]) -> u [2]`` (vmap it for batches)."""

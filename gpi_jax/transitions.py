@@ -35,10 +35,25 @@ from gpi_jax import problem as pb
 from gpi_jax.grid import Grid
 from gpi_jax.problem import Problem
 
-__all__ = ["TransitionModel", "build_model", "kernel_1d", "to_csr", "csr_blocks", "MDPMatrices"]
+__all__ = ["TransitionModel", "build_model", "kernel_1d", "kernel_width", "to_csr", "csr_blocks", "MDPMatrices"]
 
 
-def kernel_1d(mu: np.ndarray, s: float, quad_nodes: int, max_width: int | None = None):
+def _quadrature(s: float, quad_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Hermite nodes ``z`` and probabilities of a standard normal (one node at 0 if ``s == 0``)."""
+    if s == 0:
+        return np.zeros(1), np.ones(1)
+    z, wq = np.polynomial.hermite_e.hermegauss(quad_nodes)
+    return z, wq / wq.sum()
+
+
+def kernel_width(s: float, quad_nodes: int) -> int:
+    """Columns that any row of :func:`kernel_1d` can need for standard deviation ``s`` (node units)."""
+    z, _ = _quadrature(s, quad_nodes)
+    # rel = pos - floor(min pos) < 1 + span, so i0 <= ceil(span) and i0 + 1 <= ceil(span) + 1.
+    return int(np.ceil(s * (z.max() - z.min()))) + 2
+
+
+def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp=np, width: int | None = None):
     """1-D kernel of ``mu + s * z`` (``z`` standard normal) linearly interpolated on integer nodes.
 
     Args:
@@ -46,30 +61,34 @@ def kernel_1d(mu: np.ndarray, s: float, quad_nodes: int, max_width: int | None =
         s: standard deviation, in units of node spacing (>= 0).
         quad_nodes: Gauss-Hermite nodes (>= 1); with 1 node the noise collapses to
             its mean and only the interpolation spread remains.
-        max_width: optional cap on the kernel width.
+        max_width: optional cap on the kernel width (numpy only).
+        xp: array namespace; ``jax.numpy`` (under ``jit``) needs a static ``width``.
+        width: fixed column count, at least :func:`kernel_width` ``(s, quad_nodes)``; trailing
+            columns are then kept even where they carry no mass, and nothing is truncated.
 
     Returns:
-        ``(base [...] int, weights [..., W] float64, truncated [...] float64)``: the
+        ``(base [...] int, weights [..., W] float, truncated [...] float)``: the
         probability of node ``base + a`` is ``weights[..., a]``; rows sum to 1.
     """
-    z, wq = np.polynomial.hermite_e.hermegauss(quad_nodes)
-    wq = wq / wq.sum()
-    if s == 0:
-        z, wq = np.zeros(1), np.ones(1)
+    z, wq = _quadrature(s, quad_nodes)
     pos = mu[..., None] + s * z  # [..., n]
-    base = np.floor(pos.min(-1)).astype(np.int64)
+    base = xp.floor(pos.min(-1)).astype(int)
     rel = pos - base[..., None]
-    i0 = np.floor(rel).astype(np.int64)
+    i0 = xp.floor(rel).astype(int)
     f = rel - i0
-    width = int(i0.max()) + 2
-    cols = np.arange(width)
+    fixed = width is not None
+    if not fixed:
+        width = int(i0.max()) + 2
+    cols = xp.arange(width)
     weights = ((wq * (1 - f))[..., None] * (i0[..., None] == cols)).sum(-2) + (
         (wq * f)[..., None] * (i0[..., None] + 1 == cols)
     ).sum(-2)
+    truncated = xp.zeros(mu.shape)
+    if fixed:
+        return base, weights, truncated
     # Trailing columns that carry no mass in any row (f == 0 there) are dropped.
     while weights.shape[-1] > 1 and not np.any(weights[..., -1] > 0):
         weights = weights[..., :-1]
-    truncated = np.zeros(mu.shape)
     if max_width is not None and weights.shape[-1] > max_width:
         # Keep the most massive contiguous window of max_width nodes per row.
         win = np.stack([weights[..., a:a + max_width].sum(-1)

@@ -1,6 +1,7 @@
 """The course loop, checked against an independent loop written here."""
 
 import numpy as np
+import pytest
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.policy import TablePolicy
@@ -133,6 +134,54 @@ def test_lookahead_agrees_with_the_solver_on_nodes(tmp_path):
         u = pol(k, np.asarray(state, float))
         a = int(np.argmin(np.linalg.norm(table.controls - np.array(u), axis=1)))
         assert q_solver[a] <= q_solver.min() + 1e-3
+
+
+@pytest.mark.parametrize("edge_rule", ["clamp", "penalty"])
+def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule):
+    """Q-values off the nodes against a sum over every quadrature point of an 8-corner interpolation."""
+    import jax.numpy as jnp
+
+    from gpi_jax import problem as pb
+    from gpi_jax.transitions import occupancy
+
+    problem = Problem(gamma=0.6, sigma=(0.15, 0.1, 0.2))  # wide noise: kernels of 4-5 nodes, edges reached
+    grid = Grid.for_problem(problem, nx=6, ny=5, nth=7, nv=2, nw=3, extent=(0.5, 0.4), edge_rule=edge_rule)
+    res = solve_model(build_model(problem, grid), SolverSettings(tol=1e-4), progress=False)
+    table = load_table(save_table(tmp_path / "t.h5", problem, grid, res))
+    pol = TablePolicy(table, "lookahead")
+    _, xs, ys, ths = grid.axes()
+    hx, hy, ht = grid.spacing
+    cont = problem.collision_cost * occupancy(problem, grid)[..., None] + problem.gamma * table.value
+    z, wq = np.polynomial.hermite_e.hermegauss(3)
+    wq = wq / wq.sum()
+    penalty = problem.collision_cost if edge_rule == "penalty" else 0.0
+    rng = np.random.default_rng(4)
+    for _ in range(6):
+        k = int(rng.integers(100))
+        e = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.5, 0.5), rng.uniform(-np.pi, np.pi)])
+        rx, ry, al = pb.reference(problem, k)
+        q_ref = []
+        for v, w in table.controls:
+            total = 0.0
+            for a, za in enumerate(z):
+                for b, zb in enumerate(z):
+                    for c, zc in enumerate(z):
+                        noise = (za * problem.sigma[0], zb * problem.sigma[1], zc * problem.sigma[2])
+                        nx_, ny_, nt_ = pb.error_step(problem, k, e[0], e[1], e[2], v, w, noise=noise)
+                        fx, fy, ft = (nx_ - xs[0]) / hx, (ny_ - ys[0]) / hy, (nt_ - ths[0]) / ht
+                        val = 0.0
+                        for i in (int(np.floor(fx)), int(np.floor(fx)) + 1):
+                            for j in (int(np.floor(fy)), int(np.floor(fy)) + 1):
+                                for m in (int(np.floor(ft)), int(np.floor(ft)) + 1):
+                                    wgt = (1 - abs(fx - i)) * (1 - abs(fy - j)) * (1 - abs(ft - m))
+                                    out = not (0 <= i < grid.nx and 0 <= j < grid.ny)
+                                    node = cont[(k + 1) % 100, min(max(i, 0), grid.nx - 1),
+                                                min(max(j, 0), grid.ny - 1), m % grid.nth]
+                                    val += wgt * (node + (penalty if out else 0.0))
+                        total += wq[a] * wq[b] * wq[c] * val
+            q_ref.append(pb.stage_cost(problem, e[0], e[1], e[2], v, w) + total)
+        state = jnp.asarray([e[0] + rx, e[1] + ry, e[2] + al], jnp.float32)
+        np.testing.assert_allclose(np.asarray(pol.q_values(jnp.int32(k), state)), q_ref, rtol=1e-4, atol=1e-2)
 
 
 def test_seeds_run_vectorised_and_match_the_course_loop(tmp_path):

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from gpi_jax import Grid, Problem, build_model, to_csr
 from gpi_jax import problem as pb
 from gpi_jax.bellman import q_values_step
-from gpi_jax.transitions import kernel_1d
+from gpi_jax.transitions import kernel_1d, kernel_width
 
 # --------------------------------------------------------------------------- #
 # kernel_1d
@@ -47,6 +47,25 @@ def test_kernel_1d_rows_mean_variance(mu, s, quad):
     lo = s * s if (quad >= 2 or s == 0) else 0.0  # a single Gauss-Hermite node is z = 0
     assert np.all(var >= lo - 1e-9)
     assert np.all(var <= s * s + 0.25 + 1e-9)
+
+
+@given(mu=st.lists(st.floats(-40, 40, allow_subnormal=False), min_size=1, max_size=6),
+       s=st.one_of(st.just(0.0), st.floats(1e-3, 5.0)),
+       quad=st.integers(1, 9))
+def test_kernel_1d_fixed_width_in_jax_equals_the_numpy_kernel(mu, s, quad):
+    import jax
+    import jax.numpy as jnp
+
+    mu = np.asarray(mu, dtype=float)
+    base, w, _ = kernel_1d(mu, s, quad)
+    width = kernel_width(s, quad)
+    assert width >= w.shape[-1]
+    with jax.enable_x64(True):
+        jb, jw, jt = kernel_1d(jnp.asarray(mu), s, quad, xp=jnp, width=width)
+    np.testing.assert_array_equal(np.asarray(jb), base)
+    np.testing.assert_allclose(np.asarray(jw)[..., :w.shape[-1]], w, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(jw)[..., w.shape[-1]:], 0.0)
+    np.testing.assert_array_equal(np.asarray(jt), 0.0)
 
 
 def test_kernel_1d_exact_on_nodes_and_midpoints():
