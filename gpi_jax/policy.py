@@ -148,7 +148,8 @@ class TablePolicy:
         return jnp.stack([jnp.clip(u[0], *p.v_bounds), jnp.clip(u[1], *p.w_bounds)])
 
     def __call__(self, k: int, state) -> tuple[float, float]:
-        u = np.asarray(self._single(jnp.int32(k), jnp.asarray(state, jnp.float32)))
+        # numpy arguments take jit's C++ dispatch path: a jnp.asarray per call cost 0.1-0.15 ms.
+        u = np.asarray(self._single(np.int32(k), np.asarray(state, np.float32)))
         return float(u[0]), float(u[1])
 
 
