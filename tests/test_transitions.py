@@ -22,6 +22,12 @@ from gpi_jax.transitions import kernel_1d, kernel_width
 # --------------------------------------------------------------------------- #
 
 
+# Mean positions, standard deviations (node units) and quadrature orders for the kernel properties.
+KERNEL_CASES = dict(mu=st.lists(st.floats(-40, 40, allow_subnormal=False), min_size=1, max_size=6),
+                    s=st.one_of(st.just(0.0), st.floats(1e-3, 5.0)),
+                    quad=st.integers(1, 9))
+
+
 def _moments(base, weights):
     nodes = base[..., None] + np.arange(weights.shape[-1])
     mean = (weights * nodes).sum(-1)
@@ -29,9 +35,7 @@ def _moments(base, weights):
     return mean, var
 
 
-@given(mu=st.lists(st.floats(-40, 40, allow_subnormal=False), min_size=1, max_size=6),
-       s=st.one_of(st.just(0.0), st.floats(1e-3, 5.0)),
-       quad=st.integers(1, 9))
+@given(**KERNEL_CASES)
 def test_kernel_1d_rows_mean_variance(mu, s, quad):
     mu = np.asarray(mu, dtype=float)
     base, w, truncated = kernel_1d(mu, s, quad)
@@ -49,9 +53,7 @@ def test_kernel_1d_rows_mean_variance(mu, s, quad):
     assert np.all(var <= s * s + 0.25 + 1e-9)
 
 
-@given(mu=st.lists(st.floats(-40, 40, allow_subnormal=False), min_size=1, max_size=6),
-       s=st.one_of(st.just(0.0), st.floats(1e-3, 5.0)),
-       quad=st.integers(1, 9))
+@given(**KERNEL_CASES)
 def test_kernel_1d_fixed_width_in_jax_equals_the_numpy_kernel(mu, s, quad):
     import jax
     import jax.numpy as jnp
