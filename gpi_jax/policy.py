@@ -34,34 +34,29 @@ POLICY_MODES = ("lookup", "nearest", "lookahead")
 
 
 def _corners(f: jax.Array, n: int, periodic: bool):
-    """Lower/upper node indices and weights of fractional index ``f``; ``out`` marks clamped corners."""
+    """Lower/upper node indices and weights of fractional index ``f`` (clamped unless periodic)."""
     i0 = jnp.floor(f)
     a = f - i0
     i0 = i0.astype(jnp.int32)
     i1 = i0 + 1
     if periodic:
-        return (i0 % n, i1 % n), (1 - a, a), (jnp.zeros_like(f, bool), jnp.zeros_like(f, bool))
-    out0, out1 = (i0 < 0) | (i0 > n - 1), (i1 < 0) | (i1 > n - 1)
-    return (jnp.clip(i0, 0, n - 1), jnp.clip(i1, 0, n - 1)), (1 - a, a), (out0, out1)
+        return (i0 % n, i1 % n), (1 - a, a)
+    return (jnp.clip(i0, 0, n - 1), jnp.clip(i1, 0, n - 1)), (1 - a, a)
 
 
-def _interp(table: jax.Array, fx, fy, ft, penalty: float = 0.0):
+def _interp(table: jax.Array, fx, fy, ft):
     """Multilinear interpolation of ``table [X, Y, H, ...]`` at fractional node indices.
 
-    Corners beyond the x/y extent are clamped to the edge node and, if ``penalty`` is
-    non-zero, charged ``penalty`` (the transition model's edge rules).
+    Corners beyond the x/y extent are clamped to the edge node; ``H`` is periodic.
     """
     X, Y, H = table.shape[:3]
-    (ix, wx, ox), (iy, wy, oy), (it, wt, _) = _corners(fx, X, False), _corners(fy, Y, False), _corners(ft, H, True)
+    (ix, wx), (iy, wy), (it, wt) = _corners(fx, X, False), _corners(fy, Y, False), _corners(ft, H, True)
     out = 0.0
     for cx in (0, 1):
         for cy in (0, 1):
-            beyond = ox[cx] | oy[cy]
             for ct in (0, 1):
                 w = wx[cx] * wy[cy] * wt[ct]
                 val = table[ix[cx], iy[cy], it[ct]]
-                if penalty:
-                    val = val + jnp.where(beyond, penalty, 0.0).reshape(beyond.shape + (1,) * (val.ndim - beyond.ndim))
                 out = out + w.reshape(w.shape + (1,) * (val.ndim - w.ndim)) * val
     return out
 

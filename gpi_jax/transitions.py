@@ -61,7 +61,7 @@ def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp
         s: standard deviation, in units of node spacing (>= 0).
         quad_nodes: Gauss-Hermite nodes (>= 1); with 1 node the noise collapses to
             its mean and only the interpolation spread remains.
-        max_width: optional cap on the kernel width (numpy only).
+        max_width: optional cap on the kernel width (numpy only, not with ``width``).
         xp: array namespace; ``jax.numpy`` (under ``jit``) needs a static ``width``.
         width: fixed column count, at least :func:`kernel_width` ``(s, quad_nodes)``; trailing
             columns are then kept even where they carry no mass, and nothing is truncated.
@@ -70,6 +70,8 @@ def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp
         ``(base [...] int, weights [..., W] float, truncated [...] float)``: the
         probability of node ``base + a`` is ``weights[..., a]``; rows sum to 1.
     """
+    if width is not None and max_width is not None:
+        raise ValueError(f"give width or max_width, not both (got {width} and {max_width})")
     z, wq = _quadrature(s, quad_nodes)
     pos = mu[..., None] + s * z  # [..., n]
     base = xp.floor(pos.min(-1)).astype(int)
