@@ -175,7 +175,6 @@ def test_warm_start_lowers_iterations(problem):
     assert its[True] < 0.8 * its[False], its
 
 
-
 def test_fatrop_ignores_the_dual_start_so_the_controller_skips_it(problem):
     # The controller passes fatrop constant zero duals (saving two conversions a call) on the
     # grounds that casadi's fatrop interface takes no dual start; this fails if that changes.
@@ -196,6 +195,7 @@ def test_fatrop_ignores_the_dual_start_so_the_controller_skips_it(problem):
     ip = CECController(problem, solver="ipopt")
     ip(0, np.array([1.5, 0.0, math.pi / 2]))
     assert ip._dual_start and ip._warm_lam_g is not None and np.any(ip._warm_lam_g != 0)
+
 
 # --------------------------------------------------------------------------- fallbacks
 

@@ -70,6 +70,11 @@ def test_kernel_1d_fixed_width_in_jax_equals_the_numpy_kernel(mu, s, quad):
     np.testing.assert_array_equal(np.asarray(jt), 0.0)
 
 
+def test_kernel_1d_refuses_a_fixed_width_with_a_cap():
+    with pytest.raises(ValueError, match="width or max_width"):
+        kernel_1d(np.array([0.5]), 1.0, 3, max_width=2, width=5)
+
+
 def test_kernel_1d_exact_on_nodes_and_midpoints():
     base, w, _ = kernel_1d(np.array([3.0, -2.0, 0.5]), 0.0, 3)
     nodes = base[:, None] + np.arange(w.shape[-1])
