@@ -15,7 +15,8 @@ The physics comes from :mod:`gpi_jax.problem` (``motion``, ``stage_cost``,
 ``state_cost``, ``wrap_angle``, ``reference``) evaluated on CasADi SX symbols;
 the NLP is built once (``casadi.nlpsol``) and re-solved with parameters (the
 current error and the numeric reference window ``r_k .. r_{k+N}``), warm
-started from the shifted previous solution (primal and dual).
+started from the shifted previous solution (primal, and dual where the solver takes a dual
+start: ipopt and sqpmethod; casadi's fatrop interface does not).
 
 Inside the NLP the heading error is not wrapped along the horizon (every use of
 it, ``cos``/``sin`` in the dynamics and ``(1 - cos eth)^2`` in the cost, is
