@@ -85,7 +85,8 @@ class TablePolicy:
             self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
             self._penalty = self.problem.collision_cost if grid.edge_rule == "penalty" else 0.0
         self._single = jax.jit(self.batch)
-        self._single(jnp.int32(0), jnp.zeros(3, jnp.float32)).block_until_ready()  # compile now, not in the loop
+        # Compile now, not in the loop, with the argument types __call__ passes (jnp ones trace again).
+        self._single(np.int32(0), np.zeros(3, np.float32)).block_until_ready()
 
     def _frac(self, ex, ey, eth):
         return ((ex - self._origin[0]) / self._spacing[0], (ey - self._origin[1]) / self._spacing[1],

@@ -184,6 +184,18 @@ def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule):
         np.testing.assert_allclose(np.asarray(pol.q_values(jnp.int32(k), state)), q_ref, rtol=1e-4, atol=1e-2)
 
 
+@pytest.mark.parametrize("mode", ["lookup", "lookahead"])
+def test_policy_calls_reuse_the_warm_up_compilation(tmp_path, mode):
+    problem = Problem(gamma=0.5)
+    grid = Grid.for_problem(problem, nx=5, ny=5, nth=6, nv=2, nw=3, extent=(1.0, 1.0))
+    res = solve_model(build_model(problem, grid), SolverSettings(), progress=False)
+    pol = TablePolicy(load_table(save_table(tmp_path / "t.h5", problem, grid, res)), mode)
+    assert pol._single._cache_size() == 1
+    pol(3, np.array([1.5, 0.0, 1.57]))
+    pol(4, [1.4, 0.1, 1.5])
+    assert pol._single._cache_size() == 1  # no second trace inside the control loop
+
+
 def test_seeds_run_vectorised_and_match_the_course_loop(tmp_path):
     problem = Problem(gamma=0.5)
     grid = Grid.for_problem(problem, nx=9, ny=9, nth=9, nv=3, nw=5, extent=(1.0, 1.0))
