@@ -89,6 +89,41 @@ def error_step_function(problem: Problem) -> ca.Function:
                        ["e", "u", "r0", "r1"], ["e_next"])
 
 
+class _BufferedCall:
+    """Calls a ``casadi.Function`` through its ``FunctionBuffer``, on numpy arrays bound once.
+
+    A plain call converts every input and output between numpy and ``DM`` (about 40 us for a small
+    function, 0.27 ms a CEC solve); the buffer reads and writes the bound arrays in place.
+
+    Attributes:
+        inputs: input name -> float array of its nonzeros (column-major), kept between calls.
+        outputs: output name -> float array, overwritten by each call (copy what must persist).
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        self.buffer, self._eval = f.buffer()
+        self.inputs = {f.name_in(i): np.zeros(f.nnz_in(i)) for i in range(f.n_in())}
+        self.outputs = {f.name_out(i): np.zeros(f.nnz_out(i)) for i in range(f.n_out())}
+        for i, a in enumerate(self.inputs.values()):
+            self.buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs.values()):
+            self.buffer.set_res(i, memoryview(a))
+
+    def __call__(self, **args: np.ndarray | None) -> dict[str, np.ndarray]:
+        """Writes the named inputs (``None``: zeros; unnamed ones keep their values), evaluates."""
+        for name, arg in args.items():
+            if arg is None:
+                self.inputs[name].fill(0.0)
+            else:
+                self.inputs[name][:] = arg
+        self._eval()
+        return self.outputs
+
+    def stats(self) -> dict[str, Any]:
+        """``Function.stats`` of the buffer's memory (the last call)."""
+        return self.buffer.stats()
+
+
 class CECController:
     """Receding-horizon CEC; ``controller(k, state) -> (v, w)``.
 
@@ -321,7 +356,6 @@ class CECController:
         self._nx, self._ng = X.numel(), G.numel()
         self._lbx, self._ubx = np.array(lbx), np.array(ubx)
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
-        self._bounds = tuple(ca.DM(b) for b in (self._lbx, self._ubx, self._lbg, self._ubg))  # converted once
         self._x_guess = np.array(x_guess)
         self._xlab, self._glab = xlab, glab
         self._x_shift = self._shift_index(xlab)
@@ -335,10 +369,11 @@ class CECController:
                          if self.soft else None)
         opts = self._solver_options(geq, extra)
         self._solver = ca.nlpsol("cec", self.solver_name, {"x": X, "p": P, "f": J, "g": G}, opts)
-        # casadi's fatrop interface takes no dual start (the same iterates with or without one), so
-        # fatrop gets zeros converted once: each numpy -> DM conversion costs about 0.05 ms a call.
+        self._call = _BufferedCall(self._solver)
+        for name, val in (("lbx", self._lbx), ("ubx", self._ubx), ("lbg", self._lbg), ("ubg", self._ubg)):
+            self._call.inputs[name][:] = val  # constant: written once
+        # casadi's fatrop interface takes no dual start (the same iterates with or without one).
         self._dual_start = self.warm_start and self.solver_name != "fatrop"
-        self._zero_lam = (ca.DM.zeros(self._nx), ca.DM.zeros(self._ng))
 
     @staticmethod
     def _shift_index(labels: list[tuple[int, str, int]]) -> np.ndarray:
@@ -434,15 +469,15 @@ class CECController:
         if warm and self._e_index is not None:
             x0 = x0.copy()
             x0[self._e_index[0]] = p[:3]
-        lam0 = (self._warm_lam_x, self._warm_lam_g) if warm and self._dual_start else self._zero_lam
+        lam0 = (self._warm_lam_x, self._warm_lam_g) if warm and self._dual_start else (None, None)
         t0 = time.perf_counter()
-        res, status, success, iters, cost, x = self._solve(x0, p, *lam0)
+        status, success, iters, cost, x, lam = self._solve(x0, p, *lam0)
         if not success and warm:
             # A noise kick can leave the shifted plan a poor start; retry once from the cold guess
             # before falling back.
-            res2 = self._solve(self._initial_guess(p), p, *self._zero_lam)
-            if res2[2]:
-                res, status, success, iters, cost, x = res2
+            retry = self._solve(self._initial_guess(p), p, None, None)
+            if retry[1]:
+                status, success, iters, cost, x, lam = retry
                 status += " (cold retry)"
         solve_s = time.perf_counter() - t0
 
@@ -452,8 +487,8 @@ class CECController:
             self._last = (k, x, p, True)
             self._warm_x = x[self._x_shift]
             if self._dual_start:
-                self._warm_lam_x = np.asarray(res[3]).ravel()[self._x_shift]
-                self._warm_lam_g = np.asarray(res[4]).ravel()[self._g_shift]
+                self._warm_lam_x = lam[0][self._x_shift]
+                self._warm_lam_g = lam[1][self._g_shift]
             self._plan_age = 0
         else:
             self.n_fallbacks += 1
@@ -487,27 +522,32 @@ class CECController:
                          "fallback": fb, "cost": cost})
         return v, w
 
-    def _solve(self, x0, p, lam_x0, lam_g0):
-        """One NLP solve: ``(result, status, success, iterations, cost, x)``; never raises."""
-        status, success, iters, cost, res, x = "", False, -1, math.nan, None, None
+    def _solve(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None):
+        """One NLP solve: ``(status, success, iterations, cost, x, (lam_x, lam_g) or None)``; never raises.
+
+        ``None`` duals start from zero. The duals are returned (copied) only where the solver takes a
+        dual start.
+        """
+        status, success, iters, cost, x, lam = "", False, -1, math.nan, None, None
         try:
-            lbx, ubx, lbg, ubg = self._bounds
-            res = self._solver(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0)
+            out = self._call(x0=x0, p=p, lam_x0=lam_x0, lam_g0=lam_g0)
             try:
-                st = self._solver.stats()
+                st = self._call.stats()
             except Exception:  # noqa: BLE001 - sqpmethod can fail to report a null return status
                 st = {"return_status": "unknown (stats unavailable)", "success": False}
             status = str(st.get("unified_return_status", "")) if self.solver_name == "fatrop" else ""
             status = status or str(st.get("return_status", ""))
             success = bool(st.get("success", False))
             iters = int(st.get("iter_count", -1))
-            x = np.asarray(res[0]).ravel()
-            cost = float(res[1])
+            x = out["x"].copy()
+            cost = float(out["f"][0])
+            if self._dual_start:
+                lam = (out["lam_x"].copy(), out["lam_g"].copy())
             if not np.all(np.isfinite(x)):
                 success, status = False, status + " (non-finite)"
         except Exception as exc:  # noqa: BLE001 - the loop must never crash
             status, success = f"exception: {type(exc).__name__}: {exc}"[:200], False
-        return res, status, success, iters, cost, x
+        return status, success, iters, cost, x, lam
 
     # ------------------------------------------------------------------ inspection
     @property

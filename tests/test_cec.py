@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from cec import CECController, QuadraticTableTerminal, error_step_function, terminal_from_table
+from cec import SOLVERS, CECController, QuadraticTableTerminal, error_step_function, terminal_from_table
 from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
 from gpi_jax.simulate import run_course
@@ -176,19 +176,18 @@ def test_warm_start_lowers_iterations(problem):
 
 
 def test_fatrop_ignores_the_dual_start_so_the_controller_skips_it(problem):
-    # The controller passes fatrop constant zero duals (saving two conversions a call) on the
-    # grounds that casadi's fatrop interface takes no dual start; this fails if that changes.
+    # The controller passes fatrop zero duals on the grounds that casadi's fatrop interface takes
+    # no dual start; this fails if that changes.
     ctrl = CECController(problem, solver="fatrop")
     run_course(problem, ctrl, steps=20)
     assert not ctrl._dual_start and ctrl._warm_lam_x is None
     x0, p = ctrl._warm_x, ctrl.parameters(20, np.array([0.1, 1.2, 2.0]))
-    lbx, ubx, lbg, ubg = ctrl._bounds
     rng = np.random.default_rng(0)
     out = []
     for lam_x, lam_g in ((np.zeros(ctrl._nx), np.zeros(ctrl._ng)),
                          (rng.normal(size=ctrl._nx), rng.normal(size=ctrl._ng))):
-        res = ctrl._solver(x0, p, lbx, ubx, lbg, ubg, lam_x, lam_g)
-        out.append((np.asarray(res[0]).ravel(), ctrl._solver.stats()["iter_count"]))
+        res = ctrl._call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
+        out.append((res["x"].copy(), ctrl._call.stats()["iter_count"]))
     np.testing.assert_array_equal(out[0][0], out[1][0])
     assert out[0][1] == out[1][1]
     # ipopt does take duals: its controller keeps the shifted multipliers.
@@ -234,7 +233,7 @@ def test_solver_exception_falls_back_to_shifted_plan(problem):
     def broken(*args, **kwargs):
         raise RuntimeError("solver exploded")
 
-    ctrl._solver = broken
+    ctrl._call = broken
     for j in range(1, ctrl.horizon):
         v, w = ctrl(j, x)
         np.testing.assert_allclose((v, w), plan.controls[j], atol=1e-7)  # the fallback clips to U
@@ -413,3 +412,20 @@ def test_a_call_that_does_not_follow_the_last_one_starts_cold(problem):
     again = ctrl(0, x)
     np.testing.assert_allclose(again, first, atol=1e-9)
     assert ctrl.log[-1]["iter"] == ctrl.log[0]["iter"]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_buffered_solve_equals_a_plain_casadi_call(problem, solver):
+    # The controller solves through a FunctionBuffer on arrays bound once (bounds written at build);
+    # a plain nlpsol call with every input given must find the same point.
+    ctrl = CECController(problem, solver=solver)
+    run_course(problem, ctrl, steps=8)
+    assert ctrl.log[-1]["success"]  # (sqpmethod's first cold solves hit its iteration limit)
+    x0, p = ctrl._warm_x, ctrl.parameters(8, np.array([0.3, 1.4, 2.2]))
+    lam_x, lam_g = ((ctrl._warm_lam_x, ctrl._warm_lam_g) if ctrl._dual_start
+                    else (np.zeros(ctrl._nx), np.zeros(ctrl._ng)))
+    plain = ctrl._solver(x0=x0, p=p, lbx=ctrl._lbx, ubx=ctrl._ubx, lbg=ctrl._lbg, ubg=ctrl._ubg,
+                         lam_x0=lam_x, lam_g0=lam_g)
+    buffered = ctrl._call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
+    for name in ("x", "f", "g", "lam_g"):
+        np.testing.assert_allclose(buffered[name], np.asarray(plain[name]).ravel(), rtol=1e-9, atol=1e-12)
