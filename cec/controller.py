@@ -395,7 +395,9 @@ class CECController:
             ip.update(extra.get("ipopt", {}))
             opts = {"ipopt": ip, "print_time": False}
         elif name == "fatrop":
-            fo = {"print_level": 0, "max_iter": mi, "tolerance": 1e-6, "tol_acceptable": 1e-4}
+            # KKT tolerance 1e-4, not 1e-6: 1.3 fewer iterations a call (6.5 against 7.8) and course C
+            # 47.5710 against 47.5705; the noise moves the robot 4 cm a step.
+            fo = {"print_level": 0, "max_iter": mi, "tolerance": 1e-4, "tol_acceptable": 1e-3}
             if self.warm_start:
                 fo.update({"mu_init": 1e-3, "bound_push": 1e-6})
             fo.update(extra.get("fatrop", {}))
