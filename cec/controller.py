@@ -101,6 +101,7 @@ class _BufferedCall:
     """
 
     def __init__(self, f: ca.Function) -> None:
+        self.function = f
         self.buffer, self._eval = f.buffer()
         self.inputs = {f.name_in(i): np.zeros(f.nnz_in(i)) for i in range(f.n_in())}
         self.outputs = {f.name_out(i): np.zeros(f.nnz_out(i)) for i in range(f.n_out())}
@@ -122,6 +123,15 @@ class _BufferedCall:
     def stats(self) -> dict[str, Any]:
         """``Function.stats`` of the buffer's memory (the last call)."""
         return self.buffer.stats()
+
+    # The buffer itself cannot be pickled: pickle (and deepcopy) the function and the inputs, bind anew.
+    def __getstate__(self) -> dict[str, Any]:
+        return {"function": self.function, "inputs": {k: v.copy() for k, v in self.inputs.items()}}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["function"])
+        for name, val in state["inputs"].items():
+            self.inputs[name][:] = val
 
 
 class CECController:

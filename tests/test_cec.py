@@ -429,3 +429,17 @@ def test_buffered_solve_equals_a_plain_casadi_call(problem, solver):
     buffered = ctrl._call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
     for name in ("x", "f", "g", "lam_g"):
         np.testing.assert_allclose(buffered[name], np.asarray(plain[name]).ravel(), rtol=1e-9, atol=1e-12)
+
+
+def test_controller_survives_pickle_and_deepcopy(problem):
+    # Users copy controllers into worker processes; the solver's FunctionBuffer is rebuilt on load.
+    import copy
+    import pickle
+
+    ctrl = CECController(problem)
+    x = np.array([1.5, 0.0, math.pi / 2])
+    ctrl(0, x)
+    for clone in (pickle.loads(pickle.dumps(ctrl)), copy.deepcopy(ctrl)):
+        assert clone(1, x) == ctrl(1, x) and clone.log[-1]["success"]
+        ctrl.reset()
+        ctrl(0, x)
