@@ -96,7 +96,8 @@ class _BufferedCall:
     function, 0.27 ms a CEC solve); the buffer reads and writes the bound arrays in place.
 
     Attributes:
-        inputs: input name -> float array of its nonzeros (column-major), kept between calls.
+        inputs: input name -> float array of its nonzeros (column-major), kept between calls. The
+            buffer holds these very arrays: write into them (``a[:] = ...``), never rebind them.
         outputs: output name -> float array, overwritten by each call (copy what must persist).
     """
 
@@ -124,7 +125,8 @@ class _BufferedCall:
         """``Function.stats`` of the buffer's memory (the last call)."""
         return self.buffer.stats()
 
-    # The buffer itself cannot be pickled: pickle (and deepcopy) the function and the inputs, bind anew.
+    # The buffer cannot be pickled: pickle the function and the inputs, and bind a new buffer on
+    # load (deepcopy goes the same way; the copy's buffer has its own working memory).
     def __getstate__(self) -> dict[str, Any]:
         return {"function": self.function, "inputs": {k: v.copy() for k, v in self.inputs.items()}}
 
@@ -379,7 +381,7 @@ class CECController:
                          if self.soft else None)
         opts = self._solver_options(geq, extra)
         self._solver = ca.nlpsol("cec", self.solver_name, {"x": X, "p": P, "f": J, "g": G}, opts)
-        self._call = _BufferedCall(self._solver)
+        self._call = _BufferedCall(self._solver)  # every solve goes through it (stats: self._call.stats())
         for name, val in (("lbx", self._lbx), ("ubx", self._ubx), ("lbg", self._lbg), ("ubg", self._ubg)):
             self._call.inputs[name][:] = val  # constant: written once
         # casadi's fatrop interface takes no dual start (the same iterates with or without one).

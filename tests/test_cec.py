@@ -244,6 +244,16 @@ def test_solver_exception_falls_back_to_shifted_plan(problem):
     assert ctrl.n_fallbacks == ctrl.horizon
 
 
+def test_error_raised_inside_the_solver_call_is_caught_and_falls_back(problem):
+    # error_on_fail makes casadi raise from within the buffered evaluation itself.
+    ctrl = CECController(problem, solver="ipopt", max_iter=2, solver_options={"error_on_fail": True})
+    x = np.array([1.5, 0.0, np.pi / 2])
+    assert ctrl(0, x) == (0.0, 0.0)
+    rec = ctrl.log[-1]
+    assert not rec["success"] and rec["status"].startswith("exception: RuntimeError")
+    assert rec["fallback"] == "default" and ctrl.n_fallbacks == 1
+
+
 # --------------------------------------------------------------------------- terminal cost from a table
 
 
@@ -427,7 +437,7 @@ def test_buffered_solve_equals_a_plain_casadi_call(problem, solver):
     plain = ctrl._solver(x0=x0, p=p, lbx=ctrl._lbx, ubx=ctrl._ubx, lbg=ctrl._lbg, ubg=ctrl._ubg,
                          lam_x0=lam_x, lam_g0=lam_g)
     buffered = ctrl._call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
-    for name in ("x", "f", "g", "lam_g"):
+    for name in ("x", "f", "g", "lam_x", "lam_g"):
         np.testing.assert_allclose(buffered[name], np.asarray(plain[name]).ravel(), rtol=1e-9, atol=1e-12)
 
 
