@@ -23,9 +23,9 @@ import sys
 from pathlib import Path
 
 CONTROLLERS = ("p", "cec", "gpi", "hybrid")
-#: The hybrid's horizon. ``benchmarks/tune_hybrid.py --horizon N`` on the default table (2026-12-14):
-#: N = 12-16 scored 47.57-47.71 on the course, 47.93-48.05 over seeds 0-49 and no collision step
-#: there; N = 10 scored 47.91, 48.40 and 1 collision step; N = 6 and 8 about 50.3.
+#: The hybrid's horizon. ``benchmarks/tune_hybrid.py --horizon N`` on the default table (2026-12-14,
+#: 03:59): N = 11-20 scored 47.58-47.84 on the course, 47.93-48.03 over seeds 0-49 and no collision
+#: step there; N = 10 scored 47.91, 48.40 and 1 collision step; N = 6 and 8 about 50.3 (earlier).
 HYBRID_HORIZON = 14
 # Fields that must agree between a table and the simulated world (costs may differ).
 PHYSICS_FIELDS = ("dt", "sigma", "v_bounds", "w_bounds", "map_bounds", "obstacles", "ref_amplitude",
