@@ -6,11 +6,10 @@ Public API:
     :func:`terminal_from_table`: multilinear terminal cost from a GPI value table.
     :class:`QuadraticTableTerminal`: smooth terminal cost refitted from a table at every solve
         (the hybrid controller's).
-    :data:`TUNED_WEIGHTS`: the CEC's default cost weights.
 """
 
-from cec.controller import SOLVERS, TUNED_WEIGHTS, CECController, Plan, error_step_function
+from cec.controller import SOLVERS, CECController, Plan, error_step_function
 from cec.terminal import QuadraticTableTerminal, terminal_from_table
 
-__all__ = ["CECController", "Plan", "QuadraticTableTerminal", "SOLVERS", "TUNED_WEIGHTS", "error_step_function",
+__all__ = ["CECController", "Plan", "QuadraticTableTerminal", "SOLVERS", "error_step_function",
            "terminal_from_table"]

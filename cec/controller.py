@@ -39,13 +39,9 @@ import numpy as np
 from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
 
-__all__ = ["CECController", "Plan", "SOLVERS", "TUNED_WEIGHTS", "error_step_function"]
+__all__ = ["CECController", "Plan", "SOLVERS", "error_step_function"]
 
 SOLVERS = ("ipopt", "fatrop", "sqpmethod")
-
-#: Cost weights chosen for the CEC on the course (see the benchmark); the seed report's tuned set
-#: (Q = 10 I, R = 15 I, q = 10, gamma = 0.9) is ``weights="problem"`` with the default Problem.
-TUNED_WEIGHTS: dict[str, Any] = dict(Q=30.0, R=1.0, q=3000.0, gamma=0.9)
 
 Controller = Callable[[int, np.ndarray], tuple[float, float]]
 
@@ -157,10 +153,8 @@ class CECController:
             ``benchmarks/tune_cec.py``.
         soft_penalty: slack penalty; ``None`` makes the whole ``safety_margin`` hard (map borders
             then shrink by ``safety_margin`` too).
-        Q, R, q, gamma: cost weights; ``None`` takes them from ``weights``.
-        weights: ``"tuned"`` (:data:`TUNED_WEIGHTS`, the default) or ``"problem"`` (the Problem's).
         terminal: terminal cost ``terminal(k_N, e_N)`` (see :mod:`cec.terminal`), weighted by
-            ``gamma^N``; ``None`` is the state cost ``ep' Q ep + q (1 - cos eth)^2`` at ``e_N``.
+            ``gamma^N``; ``None`` is the problem's state cost at ``e_N``.
             An object with ``n_params``, ``parameters(k_N, e_guess)`` and ``expr(e, params)``
             (:class:`cec.terminal.QuadraticTableTerminal`) is refitted at every solve.
         fallback: controller used when the solve fails and no previous plan is left.
@@ -183,9 +177,7 @@ class CECController:
 
     def __init__(self, problem: Problem, *, horizon: int = 10, solver: str = "fatrop",
                  safety_margin: float = 0.05, hard_margin: float = 0.0, soft_penalty: float | None = 1e3,
-                 backoff: float = 2.5,
-                 Q: Any = None, R: Any = None, q: float | None = None,
-                 gamma: float | None = None, weights: str = "tuned", terminal: Any = None,
+                 backoff: float = 2.5, terminal: Any = None,
                  fallback: Controller | None = None, warm_start: bool = True, shooting: str | None = None,
                  max_iter: int | None = None, solver_options: dict | None = None,
                  default_control: tuple[float, float] = (0.0, 0.0)) -> None:
@@ -193,18 +185,12 @@ class CECController:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon}")
-        if weights not in ("tuned", "problem"):
-            raise ValueError(f"weights must be 'tuned' or 'problem', got {weights!r}")
         if shooting is None:
             shooting = "multiple"
         if shooting not in ("single", "multiple"):
             raise ValueError(f"shooting must be 'single' or 'multiple', got {shooting!r}")
         if solver == "fatrop" and shooting != "multiple":
             raise ValueError("fatrop needs shooting='multiple'")
-        base = TUNED_WEIGHTS if weights == "tuned" else dict(Q=problem.Q, R=problem.R, q=problem.q,
-                                                             gamma=problem.gamma)
-        given = dict(Q=Q, R=R, q=q, gamma=gamma)
-        self.cost_problem = problem.replace(**{n: (base[n] if v is None else v) for n, v in given.items()})
         self.problem = problem
         self.horizon = int(horizon)
         self.solver_name = solver
@@ -234,11 +220,11 @@ class CECController:
     # ------------------------------------------------------------------ build
     @property
     def gamma(self) -> float:
-        return self.cost_problem.gamma
+        return self.problem.gamma
 
     def _terminal_expr(self, kN: Any, e: Any, tp: Any) -> Any:
         if self.terminal is None:
-            return pb.state_cost(self.cost_problem, e[0], e[1], e[2], ca)
+            return pb.state_cost(self.problem, e[0], e[1], e[2], ca)
         if self._n_tp:
             return self.terminal.expr(e, tp)
         out = self.terminal(kN, e)
@@ -287,7 +273,7 @@ class CECController:
         return s, self.soft_penalty * (ca.sum1(s) + 10.0 * ca.sumsqr(s))
 
     def _build(self, extra: dict) -> None:
-        N, cp = self.horizon, self.cost_problem
+        N, cp = self.horizon, self.problem
         gamma = cp.gamma
         self._n_tp = int(getattr(self.terminal, "n_params", 0))  # parametric terminal (refitted per solve)
         P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1 + self._n_tp)  # e0, reference window (N+1 poses), k_N, terminal

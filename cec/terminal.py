@@ -19,6 +19,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from gpi_jax.grid import periodic_index
+
 __all__ = ["terminal_from_table", "QuadraticTableTerminal"]
 
 
@@ -85,6 +87,7 @@ class QuadraticTableTerminal:
     periodic features ``f(e) = (ex, ey, sin eth, 1 - cos eth)``; the Hessian is projected onto
     the positive semi-definite cone, so the terminal cost is smooth and convex in ``f``. The fit
     enters the NLP as parameters (``f0``, gradient, Hessian), so the NLP is still built once.
+    With ``problem`` given, the table must have been solved for it (``gpi_jax.tables.check_table``).
     The default ``radius=1`` (27 nodes) tracked best in ``benchmarks/tune_hybrid.py`` (radius 2 and
     3 scored 1.6-1.8 higher course C on the default table).
 
@@ -94,7 +97,11 @@ class QuadraticTableTerminal:
 
     n_params = 24
 
-    def __init__(self, table: Any, *, radius: int = 1, scale: float = 1.0) -> None:
+    def __init__(self, table: Any, *, radius: int = 1, scale: float = 1.0, problem: Any = None) -> None:
+        if problem is not None:
+            from gpi_jax.tables import check_table
+
+            check_table(table, problem)  # the terminal must be the value of the problem the NLP solves
         value = np.asarray(table.value, dtype=float)
         t_ax, x_ax, y_ax, th_ax = (np.asarray(a, dtype=float).ravel() for a in table.axes)
         if value.shape != (t_ax.size, x_ax.size, y_ax.size, th_ax.size):
@@ -123,7 +130,7 @@ class QuadraticTableTerminal:
         r = self.radius
         i0 = int(np.clip(np.rint((e_guess[0] - x_ax[0]) / (x_ax[1] - x_ax[0])), r, X - 1 - r))
         j0 = int(np.clip(np.rint((e_guess[1] - y_ax[0]) / (y_ax[1] - y_ax[0])), r, Y - 1 - r))
-        l0 = int(np.rint((e_guess[2] - th_ax[0]) / (th_ax[1] - th_ax[0])))
+        l0 = int(np.rint(periodic_index(float(e_guess[2]), th_ax)))  # nearest node, any spacing
         ii, jj, ll = i0 + self._off[:, 0], j0 + self._off[:, 1], (l0 + self._off[:, 2]) % H
         vals = self.scale * self.value[int(k) % self.value.shape[0], ii, jj, ll]
         f0 = np.array(self.features(*e_guess[:3]))

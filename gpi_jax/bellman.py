@@ -61,16 +61,17 @@ def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -
 
 
 def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array) -> jax.Array:
-    """The continuation filtered along eth for every w: ``[H, W, Xp, Yp]`` (``Xp = X + 2 Px``, ``Yp = Y + 2 Py``)."""
+    """The continuation filtered along eth for every (source heading, w): ``[H, W, Xp, Yp]``.
+
+    ``Xp = X + 2 Px``, ``Yp = Y + 2 Py``; source heading ``l`` reads destination headings
+    ``l + st[k, l, w] + c`` of the periodically padded ``cont``.
+    """
     H = model.state_cost.shape[2]
     pt = model.pad[2]
-    st, kt = model.st[k], model.kt[k]
-
-    def one_w(s, kern):
-        return sum(kern[c] * lax.dynamic_slice_in_dim(cont, pt + s + c, H, axis=2) for c in range(kern.shape[0]))
-
-    z = jax.vmap(one_w)(st, kt)  # [W, Xp, Yp, H]
-    return jnp.transpose(z, (3, 0, 1, 2))
+    st, kt = model.st[k], model.kt[k]  # [H, W], [H, W, Wt]
+    idx = pt + jnp.arange(H)[:, None, None] + st[..., None] + jnp.arange(kt.shape[-1])  # [H, W, Wt]
+    planes = jnp.take(cont, idx.reshape(-1), axis=2).reshape(cont.shape[:2] + idx.shape)  # [Xp, Yp, H, W, Wt]
+    return jnp.einsum("xyhwc,hwc->hwxy", planes, kt, precision=lax.Precision.HIGHEST)
 
 
 def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) -> jax.Array:
@@ -140,7 +141,6 @@ def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
     fx_w, fy_w, nt = Wx + model.span[0], Wy + model.span[1], Wt + model.span[2]
     xp, hp, yp = cont.shape
     rx, ry = X + fx_w - 1, Y + fy_w - 1
-    st, kt = model.st[k], model.kt[k]  # [W], [W, Wt]
     hi = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
     # XLA's CPU argmin over more than about 21 values along a middle axis is several times slower
     # per element (924 controls, w over 42: 48 against 8.6 ms per step in two halves), so w is
@@ -150,6 +150,7 @@ def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
 
     def per_l(l):
         sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
+        st, kt = model.st[k, l], model.kt[k, l]  # [W], [W, Wt]
         # Windows are clamped to the padded arrays; the kernel offsets follow the clamped starts.
         x0 = jnp.minimum(px + sx.min(), xp - rx)
         y0 = jnp.minimum(py + sy.min(), yp - ry)

@@ -27,20 +27,15 @@ CONTROLLERS = ("p", "cec", "gpi", "hybrid")
 #: 03:59): N = 11-20 scored 47.58-47.84 on the course, 47.93-48.03 over seeds 0-49 and no collision
 #: step there; N = 10 scored 47.91, 48.40 and 1 collision step; N = 6 and 8 about 50.3 (earlier).
 HYBRID_HORIZON = 14
-# Fields that must agree between a table and the simulated world (costs may differ).
-PHYSICS_FIELDS = ("dt", "sigma", "v_bounds", "w_bounds", "map_bounds", "obstacles", "ref_amplitude",
-                  "ref_period", "ref_ratio", "ref_phase")
+
+
+#: The fields of the objective (taken from the table); the others are the course world's physics.
+COST_FIELDS = ("cost", "w_pos", "w_head", "smoothing", "Q", "R", "q", "gamma", "collision_cost", "safety_margin")
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def table_mismatch(table_problem, problem) -> list[str]:
-    """Physics fields on which a table's problem differs from the simulated one."""
-    return [f"{name}: table {getattr(table_problem, name)} vs simulator {getattr(problem, name)}"
-            for name in PHYSICS_FIELDS if getattr(table_problem, name) != getattr(problem, name)]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,10 +69,12 @@ def make_controller(name: str, problem, table, args):
         return p_controller(problem)
     if name in ("gpi", "hybrid") and table is None:
         raise ValueError(f"controller {name!r} needs --table")
-    if name == "gpi":
-        from gpi_jax.policy import TablePolicy
+    from gpi_jax.policy import TablePolicy
 
-        return TablePolicy(table, args.gpi_mode)
+    # With --allow-mismatch the table policy keeps the table's own problem; otherwise it is checked.
+    checked = None if args.allow_mismatch else problem
+    if name == "gpi":
+        return TablePolicy(table, args.gpi_mode, problem=checked)
     import cec
 
     kwargs = {}
@@ -87,13 +84,10 @@ def make_controller(name: str, problem, table, args):
         kwargs["solver"] = args.solver
     if name == "cec":
         return cec.CECController(problem, **kwargs)
-    from gpi_jax.policy import TablePolicy
-
-    # Hybrid: the CEC with the table's own cost weights, so that its terminal cost, a smooth local
-    # fit of the table's V refitted at every solve, is in the same units as its stage costs.
+    # Hybrid: the CEC with the table's value as terminal cost, in the same cost as its stages.
     kwargs.setdefault("horizon", HYBRID_HORIZON)
-    return cec.CECController(table.problem, weights="problem", terminal=cec.QuadraticTableTerminal(table),
-                             fallback=TablePolicy(table, "lookup"), **kwargs)
+    return cec.CECController(problem, terminal=cec.QuadraticTableTerminal(table, problem=checked),
+                             fallback=TablePolicy(table, "lookup", problem=checked), **kwargs)
 
 
 def _interval(values):
@@ -123,19 +117,27 @@ def main(argv: list[str] | None = None) -> int:
 
     from gpi_jax.problem import Problem
 
-    try:
-        problem = Problem() if args.sigma is None else Problem(sigma=[float(s) for s in args.sigma.split(",")])
-    except ValueError as exc:
-        ap.error(f"--sigma: {exc}")
     table = None
     if args.table is not None:
-        from gpi_jax.tables import TableError, load_table
+        from gpi_jax.tables import TableError, load_table, table_mismatch
 
         try:
             table = load_table(args.table)
         except TableError as exc:
             ap.exit(2, f"{ap.prog}: error: {exc}\n")
-        diff = table_mismatch(table.problem, problem)
+        if table.problem.cost_name.startswith("user:"):
+            ap.exit(2, f"{ap.prog}: error: table {args.table} was solved with the user cost "
+                       f"{table.problem.cost_name!r}; compare it from Python with the Problem that holds it\n")
+    # The course world (PROBLEM.md, --sigma) with the table's cost: every controller minimises the
+    # cost the table was solved for; a table of other physics is refused below.
+    try:
+        problem = Problem() if args.sigma is None else Problem(sigma=[float(s) for s in args.sigma.split(",")])
+        if table is not None:
+            problem = problem.replace(**{name: getattr(table.problem, name) for name in COST_FIELDS})
+    except ValueError as exc:
+        ap.error(f"--sigma: {exc}")
+    if table is not None:
+        diff = table_mismatch(table, problem)
         if diff and not args.allow_mismatch:
             ap.exit(2, f"{ap.prog}: error: table {args.table} was solved for another problem ({'; '.join(diff)}); "
                        f"pass --allow-mismatch to use it anyway\n")

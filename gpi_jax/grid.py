@@ -2,7 +2,11 @@
 
 * ``k``: the reference step, periodic with the reference period ``T``.
 * ``ex, ey``: uniform nodes on ``[-extent, extent]`` (both ends included).
-* ``eth``: ``nth`` uniform nodes on ``[-pi, pi)``, periodic, no duplicated end.
+* ``eth``: ``nth`` nodes on ``[-pi, pi)``, periodic, no duplicated end: uniform
+  (``-pi + 2 pi j / nth``), concentrated near ``eth = 0`` (``theta_concentration``
+  ``c > 0``: ``s - c sin s`` of uniform ``s`` centred on 0, so the spacing is
+  ``(1 - c)`` times the uniform one at 0 and ``(1 + c)`` times at ``pi``), or given
+  by the user (``theta_nodes``).
 * controls: an ``nv x nw`` tensor grid over ``U``, flattened v-major:
   ``index = iv * nw + iw``.
 
@@ -19,7 +23,7 @@ import numpy as np
 
 from gpi_jax.problem import Problem
 
-__all__ = ["Grid", "EDGE_RULES"]
+__all__ = ["Grid", "EDGE_RULES", "periodic_index"]
 
 #: What happens to successor mass beyond the ``(ex, ey)`` extent:
 #: ``"clamp"`` moves it to the nearest edge node (value and occupancy of that node);
@@ -36,6 +40,21 @@ def _check_count(name: str, value: int, minimum: int) -> int:
     return int(value)
 
 
+def periodic_index(angle, nodes, xp=np):
+    """Fractional node index of ``angle`` [rad] on the periodic axis ``nodes [H]`` (increasing in ``[-pi, pi)``).
+
+    The map is piecewise linear between nodes, so linear interpolation in index space is linear
+    interpolation in angle. It is continuous across the seam: ``angle + 2 pi`` maps to index ``+ H``,
+    so a row of nearby points keeps nearby indices (take them modulo ``H`` to address nodes).
+    """
+    H = nodes.shape[0]
+    two_pi = 2.0 * np.pi
+    turns = xp.floor((angle - nodes[0]) / two_pi)
+    a = angle - two_pi * turns  # in [nodes[0], nodes[0] + 2 pi)
+    ext = xp.concatenate([nodes, nodes[:1] + two_pi])
+    return xp.interp(a, ext, xp.arange(H + 1, dtype=ext.dtype)) + H * turns
+
+
 @dataclasses.dataclass(frozen=True)
 class Grid:
     """Frozen, hashable grid description (safe as a static jit argument).
@@ -46,6 +65,9 @@ class Grid:
         extent: half-widths ``(Ex, Ey)`` [m] of the ``(ex, ey)`` box.
         nt: nodes along ``k``; must equal the problem's reference period.
         edge_rule: one of :data:`EDGE_RULES`.
+        theta_concentration: ``c`` in ``[0, 1)``; 0 is the uniform heading axis.
+        theta_nodes: user heading nodes [rad], strictly increasing in ``[-pi, pi)``
+            (``nth`` must equal their count); overrides ``theta_concentration``.
     """
 
     nx: int = 41
@@ -56,6 +78,8 @@ class Grid:
     extent: tuple[float, float] = (1.0, 1.0)
     nt: int = 100
     edge_rule: str = "clamp"
+    theta_concentration: float = 0.0
+    theta_nodes: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         for name, minimum in (("nx", 3), ("ny", 3), ("nth", 3), ("nv", 2), ("nw", 2), ("nt", 2)):
@@ -68,6 +92,19 @@ class Grid:
         object.__setattr__(self, "extent", (float(ext[0]), float(ext[1])))
         if self.edge_rule not in EDGE_RULES:
             raise ValueError(f"edge_rule must be one of {EDGE_RULES}, got {self.edge_rule!r}")
+        c = float(self.theta_concentration)
+        if not (math.isfinite(c) and 0.0 <= c < 1.0):
+            raise ValueError(f"theta_concentration must lie in [0, 1), got {self.theta_concentration}")
+        object.__setattr__(self, "theta_concentration", c)
+        if self.theta_nodes is not None:
+            nodes = np.ravel(np.asarray(self.theta_nodes, dtype=float))
+            if nodes.size != self.nth:
+                raise ValueError(f"theta_nodes holds {nodes.size} nodes but nth={self.nth}")
+            if not (np.all(np.isfinite(nodes)) and np.all(np.diff(nodes) > 0)
+                    and nodes[0] >= -math.pi and nodes[-1] < math.pi):
+                raise ValueError("theta_nodes must be finite and strictly increasing in [-pi, pi) [rad], "
+                                 f"got {nodes.tolist()}")
+            object.__setattr__(self, "theta_nodes", tuple(float(t) for t in nodes))
 
     @classmethod
     def for_problem(cls, problem: Problem, **kwargs) -> Grid:
@@ -93,9 +130,28 @@ class Grid:
         return self.nv * self.nw
 
     @property
+    def uniform_theta(self) -> bool:
+        """Whether the heading nodes are uniformly spaced."""
+        return self.theta_nodes is None and self.theta_concentration == 0.0
+
+    @property
     def spacing(self) -> tuple[float, float, float]:
-        """Node spacing ``(hx [m], hy [m], hth [rad])``."""
+        """Node spacing ``(hx [m], hy [m], hth [rad])``; ``hth`` is the mean ``2 pi / nth`` (:meth:`theta_spacing`)."""
         return (2 * self.extent[0] / (self.nx - 1), 2 * self.extent[1] / (self.ny - 1), 2 * math.pi / self.nth)
+
+    def theta_axis(self) -> np.ndarray:
+        """Heading nodes ``[H]`` [rad], increasing in ``[-pi, pi)``."""
+        if self.theta_nodes is not None:
+            return np.asarray(self.theta_nodes, dtype=float)
+        if self.theta_concentration == 0.0:
+            return -math.pi + self.spacing[2] * np.arange(self.nth)
+        s = 2 * math.pi * (np.arange(self.nth) - self.nth // 2) / self.nth  # uniform, a node at 0
+        return s - self.theta_concentration * np.sin(s)
+
+    def theta_spacing(self) -> np.ndarray:
+        """``[H]``: gap from each heading node to the next one (periodically) [rad]."""
+        th = self.theta_axis()
+        return np.diff(np.append(th, th[0] + 2 * math.pi))
 
     def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Node coordinates ``(t [T] int, x [X], y [Y], theta [H])``."""
@@ -103,7 +159,7 @@ class Grid:
             np.arange(self.nt),
             np.linspace(-self.extent[0], self.extent[0], self.nx),
             np.linspace(-self.extent[1], self.extent[1], self.ny),
-            -math.pi + self.spacing[2] * np.arange(self.nth),
+            self.theta_axis(),
         )
 
     def control_axes(self, problem: Problem) -> tuple[np.ndarray, np.ndarray]:

@@ -25,8 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax import problem as pb
-from gpi_jax.tables import Table, load_table
-from gpi_jax.transitions import kernel_1d, kernel_width
+from gpi_jax.grid import periodic_index
+from gpi_jax.problem import Problem
+from gpi_jax.tables import Table, check_table, load_table
+from gpi_jax.transitions import _quadrature, interp_kernel, kernel_1d, kernel_width
 
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
@@ -62,15 +64,26 @@ def _interp(table: jax.Array, fx, fy, ft):
 
 
 class TablePolicy:
-    """A controller from a loaded :class:`gpi_jax.tables.Table` (see module docstring for modes)."""
+    """A controller from a loaded :class:`gpi_jax.tables.Table` (see module docstring for modes).
 
-    def __init__(self, table: Table, mode: str = "lookahead") -> None:
+    Args:
+        table: the loaded table.
+        mode: one of :data:`POLICY_MODES`.
+        problem: the problem the controller is used with; it must be the one the table was solved
+            for (checked, :class:`gpi_jax.tables.TableError` naming the fields that differ). ``None``
+            uses the table's own, which a user cost cannot be rebuilt from: pass it then.
+    """
+
+    def __init__(self, table: Table, mode: str = "lookahead", *, problem: Problem | None = None) -> None:
         if mode not in POLICY_MODES:
             raise ValueError(f"mode must be one of {POLICY_MODES}, got {mode!r}")
-        self.table, self.mode, self.problem = table, mode, table.problem
+        if problem is not None:
+            check_table(table, problem)
+        self.table, self.mode, self.problem = table, mode, problem or table.problem
         grid = table.grid
-        self._origin = jnp.asarray([table.axes[1][0], table.axes[2][0], table.axes[3][0]], jnp.float32)
-        self._spacing = jnp.asarray(grid.spacing, jnp.float32)
+        self._origin = jnp.asarray([table.axes[1][0], table.axes[2][0]], jnp.float32)
+        self._spacing = jnp.asarray(grid.spacing[:2], jnp.float32)
+        self._theta = jnp.asarray(table.axes[3], jnp.float32)  # [H], any spacing
         self._policy = jnp.asarray(table.policy)  # [T, X, Y, H, 2]
         self._controls = jnp.asarray(table.controls, jnp.float32)  # [A, 2]
         if mode == "lookahead":
@@ -80,8 +93,10 @@ class TablePolicy:
             cont = self.problem.collision_cost * occ[..., None] + self.problem.gamma * table.value
             self._cont = jnp.asarray(cont, jnp.float32)  # [T, X, Y, H]
             self._quad_nodes = int(table.solver.get("quad_nodes", 3))
-            # Noise standard deviations in node units; each axis' kernel has a static width.
-            self._sig = tuple(float(sg) / float(h) for sg, h in zip(self.problem.sigma, grid.spacing, strict=True))
+            # Noise standard deviations in node units (x, y; the heading's in units of its narrowest
+            # gap, which bounds the width there); each axis' kernel has a static width.
+            spacing = (*grid.spacing[:2], float(np.min(grid.theta_spacing())))
+            self._sig = tuple(float(sg) / float(h) for sg, h in zip(self.problem.sigma, spacing, strict=True))
             self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
             self._penalty = self.problem.collision_cost if grid.edge_rule == "penalty" else 0.0
         self._single = jax.jit(self.batch)
@@ -89,13 +104,22 @@ class TablePolicy:
         self._single(np.int32(0), np.zeros(3, np.float32)).block_until_ready()
 
     def _frac(self, ex, ey, eth):
+        """Fractional node indices of an error state (the heading's continuous across the seam)."""
         return ((ex - self._origin[0]) / self._spacing[0], (ey - self._origin[1]) / self._spacing[1],
-                (eth - self._origin[2]) / self._spacing[2])
+                periodic_index(eth, self._theta, jnp))
 
     def _kernel(self, f: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
-        """Node indices ``[A, W]`` (unclamped) and probabilities ``[A, W]`` of fractional index ``f [A]``."""
+        """Node indices ``[A, W]`` (unclamped) and probabilities ``[A, W]`` around successor ``f [A]``.
+
+        ``f`` is a fractional index for x and y, and the heading [rad] for ``axis == 2``.
+        """
         width = self._widths[axis]
-        base, wts, _ = kernel_1d(f, self._sig[axis], self._quad_nodes, xp=jnp, width=width)
+        if axis < 2:
+            base, wts, _ = kernel_1d(f, self._sig[axis], self._quad_nodes, xp=jnp, width=width)
+        else:
+            z, wq = _quadrature(self.problem.sigma[2], self._quad_nodes)
+            pos = periodic_index(f[:, None] + self.problem.sigma[2] * jnp.asarray(z, jnp.float32), self._theta, jnp)
+            base, wts, _ = interp_kernel(pos, jnp.asarray(wq, jnp.float32), xp=jnp, width=width)
         return base[:, None] + jnp.arange(width), wts
 
     def q_values(self, k: jax.Array, state: jax.Array) -> jax.Array:
@@ -111,10 +135,11 @@ class TablePolicy:
         rx, ry, alpha = pb.reference(p, t, jnp)
         ex, ey, eth = state[0] - rx, state[1] - ry, pb.wrap_angle(state[2] - alpha, jnp)
         v, w = self._controls[:, 0], self._controls[:, 1]  # [A]
-        fx, fy, ft = self._frac(*pb.error_step(p, t, ex, ey, eth, v, w, jnp))  # [A], noise-free successor
+        sx_, sy_, sth_ = pb.error_step(p, t, ex, ey, eth, v, w, jnp)  # [A], noise-free successor
+        fx, fy, _ = self._frac(sx_, sy_, sth_)
         cont = self._cont[(t + 1) % self.table.grid.nt]  # [X, Y, H]
         X, Y, H = cont.shape
-        (ix, wx), (iy, wy), (it, wt) = (self._kernel(f, axis) for axis, f in enumerate((fx, fy, ft)))
+        (ix, wx), (iy, wy), (it, wt) = (self._kernel(f, axis) for axis, f in enumerate((fx, fy, sth_)))
         vals = cont[jnp.clip(ix, 0, X - 1)[:, :, None, None], jnp.clip(iy, 0, Y - 1)[:, None, :, None],
                     (it % H)[:, None, None, :]]  # [A, Wx, Wy, Wt]; x, y clamped onto the edge nodes
         expect = jnp.einsum("axyt,ax,ay,at->a", vals, wx, wy, wt)
@@ -149,6 +174,6 @@ class TablePolicy:
         return float(u[0]), float(u[1])
 
 
-def load_policy(path, mode: str = "lookahead") -> TablePolicy:
-    """A controller from a GPI table file (see the module docstring for the modes)."""
-    return TablePolicy(load_table(path), mode=mode)
+def load_policy(path, mode: str = "lookahead", *, problem: Problem | None = None) -> TablePolicy:
+    """A controller from a GPI table file (see the module docstring and :class:`TablePolicy`)."""
+    return TablePolicy(load_table(path), mode=mode, problem=problem)

@@ -29,11 +29,37 @@ __all__ = [
     "error_step",
     "stage_cost",
     "state_cost",
+    "smooth_abs",
     "control_cost",
     "collides",
+    "COST_KINDS",
+    "cost_record",
+    "RecordedCost",
 ]
 
+#: Built-in state costs: ``"norm"``, the scored metric's own shape (smoothed
+#: ``w_pos ||e_p|| + w_head |wrap(eth)|``), and ``"quadratic"``
+#: (``ep' Q ep + q (1 - cos eth)^2``). A callable ``cost(ex, ey, eth, xp)`` is a user state cost.
+COST_KINDS = ("norm", "quadratic")
+
 Pair = tuple[float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordedCost:
+    """A user state cost known only by its record in a table (name and fingerprint on the grid).
+
+    A loaded table cannot rebuild the user's function: its ``problem.cost`` is this stand-in,
+    which refuses to be evaluated. Pass the :class:`Problem` that holds the function to the
+    table's consumers instead (they check it against this record).
+    """
+
+    name: str  # "user:<function name>"
+    digest: str  # SHA-256 of the state cost on the table's grid
+
+    def __call__(self, *args: Any) -> Any:
+        raise ValueError(f"this table was solved with the user cost {self.name!r}; pass the Problem that holds "
+                         "that function (e.g. load_policy(path, problem=...))")
 
 
 def _as_matrix(value: Any, name: str) -> tuple[Pair, Pair]:
@@ -59,21 +85,34 @@ class Problem:
     """Frozen, hashable description of the tracking problem.
 
     World, reference, dynamics and noise default to ``shared/PROBLEM.md``. The
-    cost weights default to the GPI set chosen by ``benchmarks/tune_gpi.py``
-    (``Q = 30 I, R = I, q = 3000, gamma = 0.9``, collision cost 1000, planner
-    safety margin 0.05 m; the CEC's tuned weights are the same); the seed report's
-    values (starting:
-    ``Q = R = I, q = 1, gamma = 0.5``; tuned CEC: ``Q = 10 I, R = 15 I,
-    q = 10, gamma = 0.9``) are one ``replace`` away. ``Q`` and ``R`` accept a
-    scalar (times identity), a diagonal pair or a 2x2 matrix and are stored as
-    2x2 tuples.
+    stage cost is ``state_cost(e) + u' R u``; its state part is chosen by ``cost``:
+
+    * ``"norm"`` (default): ``w_pos * s(||e_p||) + w_head * s(|wrap(eth)|)`` with the
+      smoothed absolute value ``s(a) = sqrt(a^2 + eps^2) - eps``, ``eps = smoothing``:
+      the shape of the scored metric ``C``, differentiable for the CEC's NLP; ``s``
+      undercuts ``|a|`` by at most ``eps``;
+    * ``"quadratic"``: ``ep' Q ep + q (1 - cos eth)^2`` (the seed report's shape;
+      its starting values ``Q = R = I, q = 1, gamma = 0.5`` and tuned CEC values
+      ``Q = 10 I, R = 15 I, q = 10, gamma = 0.9`` are one ``replace`` away);
+    * a callable ``cost(ex, ey, eth, xp) -> array``, written once against the array
+      namespace ``xp`` (numpy, jax.numpy, casadi) like the rest of this module, and
+      ``2 pi`` periodic in ``eth`` (the CEC passes unwrapped heading errors).
+
+    The defaults of the weights, ``gamma``, the collision cost and the safety margin
+    come from ``benchmarks/tune_gpi.py`` and ``benchmarks/tune_cec.py`` (README).
+    ``Q`` and ``R`` accept a scalar (times identity), a diagonal pair or a 2x2
+    matrix and are stored as 2x2 tuples.
 
     Attributes:
         dt: time step [s].
         sigma: motion-noise standard deviations ``(x [m], y [m], theta [rad])``.
-        Q: position-error weight, 2x2.
-        R: control weight, 2x2.
-        q: heading-error weight on ``(1 - cos eth)^2``.
+        cost: ``"norm"``, ``"quadratic"`` or a user state-cost callable (see above).
+        w_pos: ``"norm"`` cost: weight of the position error [1/m].
+        w_head: ``"norm"`` cost: weight of the heading error [1/rad].
+        smoothing: ``"norm"`` cost: ``eps`` of the smoothed absolute value [m and rad].
+        Q: ``"quadratic"`` cost: position-error weight, 2x2.
+        R: control weight, 2x2 (every cost kind).
+        q: ``"quadratic"`` cost: heading-error weight on ``(1 - cos eth)^2``.
         gamma: discount factor in (0, 1).
         v_bounds: ``(v_min, v_max)`` [m/s].
         w_bounds: ``(w_min, w_max)`` [rad/s].
@@ -92,8 +131,12 @@ class Problem:
 
     dt: float = 0.5
     sigma: tuple[float, float, float] = (0.04, 0.04, 0.004)
+    cost: Any = "norm"
+    w_pos: float = 1.0
+    w_head: float = 1.0
+    smoothing: float = 0.01
     Q: Any = ((30.0, 0.0), (0.0, 30.0))
-    R: Any = ((1.0, 0.0), (0.0, 1.0))
+    R: Any = ((0.05, 0.0), (0.0, 0.05))
     q: float = 3000.0
     gamma: float = 0.9
     v_bounds: Pair = (0.0, 1.0)
@@ -121,6 +164,18 @@ class Problem:
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
         if not (math.isfinite(self.q) and self.q >= 0):
             raise ValueError(f"q must be >= 0, got {self.q}")
+        if not (callable(self.cost) or self.cost in COST_KINDS):
+            raise ValueError(f"cost must be one of {COST_KINDS} or a callable cost(ex, ey, eth, xp), got {self.cost!r}")
+        for name in ("w_pos", "w_head"):
+            val = float(getattr(self, name))
+            if not (math.isfinite(val) and val >= 0):
+                raise ValueError(f"{name} must be a finite weight >= 0, got {val}")
+            set_(self, name, val)
+        if not (math.isfinite(self.smoothing) and self.smoothing > 0):
+            raise ValueError(f"smoothing must be a finite eps > 0 [m, rad], got {self.smoothing}")
+        set_(self, "smoothing", float(self.smoothing))
+        if callable(self.cost) and not isinstance(self.cost, RecordedCost):
+            _check_user_cost(self.cost)
         if not (math.isfinite(self.safety_margin) and self.safety_margin >= 0):
             raise ValueError(f"safety_margin must be >= 0 [m], got {self.safety_margin}")
         if not (math.isfinite(self.collision_cost) and self.collision_cost >= 0):
@@ -148,11 +203,24 @@ class Problem:
         return dataclasses.replace(self, **changes)
 
     def as_attrs(self) -> dict[str, Any]:
-        """Flat dict of every parameter, as stored in HDF5 attributes."""
+        """Flat dict of every numeric parameter, as stored in HDF5 attributes.
+
+        ``cost`` is left out: it is recorded by :func:`cost_record`, which also fingerprints a
+        user cost on the grid.
+        """
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
+            if f.name == "cost":
+                continue
             out[f.name] = np.asarray(getattr(self, f.name), dtype=float if f.name != "ref_period" else int)
         return out
+
+    @property
+    def cost_name(self) -> str:
+        """``"norm"``, ``"quadratic"``, or ``"user:<function name>"``."""
+        if isinstance(self.cost, RecordedCost):
+            return self.cost.name
+        return f"user:{getattr(self.cost, '__name__', type(self.cost).__name__)}" if callable(self.cost) else self.cost
 
     @property
     def omega(self) -> float:
@@ -215,10 +283,61 @@ def error_step(problem: Problem, k: Any, ex: Any, ey: Any, eth: Any, v: Any, w: 
     return px + rx0 - rx1, py + ry0 - ry1, wrap_angle(th - a1, xp)
 
 
+def _check_user_cost(fn: Any) -> None:
+    """Raises ValueError unless ``fn(ex, ey, eth, np)`` gives finite values of the broadcast shape."""
+    ex, ey, eth = np.array([0.0, 0.3, -1.0]), np.array([0.0, -0.2, 0.5]), np.array([0.0, 3.0, -2.0])
+    try:
+        val = np.broadcast_to(np.asarray(fn(ex, ey, eth, np), dtype=float), ex.shape)
+    except Exception as exc:  # noqa: BLE001 - any failure is the user's function's
+        raise ValueError(f"user cost {fn!r} failed on numpy arrays of shape (3,): "
+                         f"{type(exc).__name__}: {exc}") from None
+    if not np.all(np.isfinite(val)):
+        raise ValueError(f"user cost {fn!r} must return finite values, got {val.tolist()}")
+
+
+def smooth_abs(a: Any, eps: float, xp: Any = np) -> Any:
+    """``sqrt(a^2 + eps^2) - eps``: ``|a|`` rounded off within ``eps`` of 0 (never above ``|a|``)."""
+    return xp.sqrt(a * a + eps * eps) - eps
+
+
 def state_cost(problem: Problem, ex: Any, ey: Any, eth: Any, xp: Any = np) -> Any:
-    """``ep' Q ep + q (1 - cos eth)^2``."""
+    """The state part of the stage cost (``problem.cost``, see :class:`Problem`)."""
+    if callable(problem.cost):
+        return problem.cost(ex, ey, eth, xp)
+    if problem.cost == "norm":
+        eps = problem.smoothing
+        pos = xp.sqrt(ex * ex + ey * ey + eps * eps) - eps
+        return problem.w_pos * pos + problem.w_head * smooth_abs(wrap_angle(eth, xp), eps, xp)
     (q00, q01), (_, q11) = problem.Q
     return q00 * ex * ex + 2.0 * q01 * ex * ey + q11 * ey * ey + problem.q * (1.0 - xp.cos(eth)) ** 2
+
+
+def cost_record(problem: Problem, grid_axes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> dict[str, Any]:
+    """What a table records of the cost: kind, its parameters and, on the grid, a fingerprint.
+
+    Args:
+        grid_axes: ``(x [X], y [Y], theta [H])`` node coordinates; with them the record holds
+            ``digest``, a SHA-256 of the state cost on every node (float64), which identifies a
+            user cost by its values.
+
+    Returns:
+        ``{"kind", "w_pos", "w_head", "smoothing", "Q", "q", "R"[, "digest"]}`` (only the
+        parameters the kind uses, plus ``R``).
+    """
+    import hashlib
+
+    rec: dict[str, Any] = {"kind": problem.cost_name, "R": problem.R}
+    if problem.cost == "norm":
+        rec.update(w_pos=problem.w_pos, w_head=problem.w_head, smoothing=problem.smoothing)
+    elif problem.cost == "quadratic":
+        rec.update(Q=problem.Q, q=problem.q)
+    if grid_axes is not None:
+        x, y, th = (np.asarray(a, dtype=float) for a in grid_axes)
+        vals = np.asarray(state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :], np), float)
+        vals = np.ascontiguousarray(np.broadcast_to(vals, (x.size, y.size, th.size)))
+        rec["digest"] = hashlib.sha256(vals.tobytes()).hexdigest()
+    return rec
 
 
 def control_cost(problem: Problem, v: Any, w: Any) -> Any:

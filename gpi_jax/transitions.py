@@ -32,10 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax import problem as pb
-from gpi_jax.grid import Grid
+from gpi_jax.grid import Grid, periodic_index
 from gpi_jax.problem import Problem
 
-__all__ = ["TransitionModel", "build_model", "kernel_1d", "kernel_width", "to_csr", "csr_blocks", "MDPMatrices"]
+__all__ = ["TransitionModel", "build_model", "kernel_1d", "interp_kernel", "periodic_index", "heading_kernel",
+           "kernel_width", "to_csr", "csr_blocks", "MDPMatrices"]
 
 
 def _quadrature(s: float, quad_nodes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -70,10 +71,18 @@ def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp
         ``(base [...] int, weights [..., W] float, truncated [...] float)``: the
         probability of node ``base + a`` is ``weights[..., a]``; rows sum to 1.
     """
+    z, wq = _quadrature(s, quad_nodes)
+    return interp_kernel(mu[..., None] + s * z, wq, max_width, xp=xp, width=width)
+
+
+def interp_kernel(pos, wq, max_width: int | None = None, *, xp=np, width: int | None = None):
+    """Kernel of points at fractional node indices ``pos [..., n]`` with probabilities ``wq [n]``.
+
+    Each point splits its probability linearly between the two nodes around it. Arguments and
+    return value as :func:`kernel_1d` (which calls this with ``pos = mu + s z``).
+    """
     if width is not None and max_width is not None:
         raise ValueError(f"give width or max_width, not both (got {width} and {max_width})")
-    z, wq = _quadrature(s, quad_nodes)
-    pos = mu[..., None] + s * z  # [..., n]
     base = xp.floor(pos.min(-1)).astype(int)
     rel = pos - base[..., None]
     i0 = xp.floor(rel).astype(int)
@@ -85,7 +94,7 @@ def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp
     weights = ((wq * (1 - f))[..., None] * (i0[..., None] == cols)).sum(-2) + (
         (wq * f)[..., None] * (i0[..., None] + 1 == cols)
     ).sum(-2)
-    truncated = xp.zeros(mu.shape)
+    truncated = xp.zeros(pos.shape[:-1])
     if fixed:
         return base, weights, truncated
     # Trailing columns that carry no mass in any row (f == 0 there) are dropped.
@@ -104,6 +113,23 @@ def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp
     return base, weights, truncated
 
 
+def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: int, max_width: int | None = None):
+    """Heading kernel from every source node: ``eth_l + dth[k, w] + sigma_th z`` interpolated on the heading axis.
+
+    Exact for any node spacing (uniform, concentrated or the user's): each quadrature point splits its
+    probability between its two neighbouring nodes in proportion to the distances.
+
+    Returns:
+        ``(offset [T, H, W] int, weights [T, H, W, Wt], truncated [T, H, W])``: the probability of
+        destination node ``(l + offset[k, l, w] + c) mod H`` is ``weights[k, l, w, c]``.
+    """
+    th = grid.theta_axis()
+    z, wq = _quadrature(problem.sigma[2], quad_nodes)
+    pos = th[None, :, None, None] + dth[:, None, :, None] + problem.sigma[2] * z  # [T, H, W, n] rad
+    base, weights, truncated = interp_kernel(periodic_index(pos, th), wq, max_width)
+    return base - np.arange(grid.nth)[None, :, None], weights, truncated
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class TransitionModel:
@@ -111,16 +137,18 @@ class TransitionModel:
 
     Successor probability of node ``(i + sx + a, j + sy + b, l + st + c)`` from
     node ``(i, j, l)`` under control ``(iv, iw)`` at step ``k`` is
-    ``kx[k, l, iv, a] * ky[k, l, iv, b] * kt[k, iw, c]`` (x, y indices clamped
-    to the grid, ``l`` modulo ``H``).
+    ``kx[k, l, iv, a] * ky[k, l, iv, b] * kt[k, l, iw, c]`` (x, y indices clamped
+    to the grid, heading indices modulo ``H``; ``sx, sy`` at ``[k, l, iv]``, ``st`` at
+    ``[k, l, iw]``). On a uniform heading axis ``st`` and ``kt`` are the same for every
+    source heading ``l``; on a non-uniform one they are not.
     """
 
     sx: jax.Array  # [T, H, V] int32, base x offset in nodes
     kx: jax.Array  # [T, H, V, Wx] float32 (or float64, see build_model)
     sy: jax.Array  # [T, H, V] int32
     ky: jax.Array  # [T, H, V, Wy] float32
-    st: jax.Array  # [T, W] int32, base eth offset in nodes
-    kt: jax.Array  # [T, W, Wt] float32
+    st: jax.Array  # [T, H, W] int32, base eth offset in nodes from the source heading
+    kt: jax.Array  # [T, H, W, Wt] float32
     occupancy: jax.Array  # [T, X, Y] float32, 1 where the node's world position is outside F
     state_cost: jax.Array  # [X, Y, H] float32
     control_cost: jax.Array  # [V, W] float32
@@ -189,11 +217,11 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
                          "jax.config.update('jax_enable_x64', True) before building the model")
     if int(quad_nodes) != quad_nodes or quad_nodes < 1:
         raise ValueError(f"quad_nodes must be an integer >= 1, got {quad_nodes}")
-    hx, hy, ht = grid.spacing
+    hx, hy, _ = grid.spacing
     dx, dy, dth = displacements(problem, grid)
     sx, kx, tx = kernel_1d(dx / hx, problem.sigma[0] / hx, quad_nodes, max_width)
     sy, ky, ty = kernel_1d(dy / hy, problem.sigma[1] / hy, quad_nodes, max_width)
-    st, kt, tt = kernel_1d(dth / ht, problem.sigma[2] / ht, quad_nodes, max_width)
+    st, kt, tt = heading_kernel(problem, grid, dth, quad_nodes, max_width)
     # A row whose three kernels drop m1, m2, m3 keeps (1-m1)(1-m2)(1-m3).
     truncated = float(1 - (1 - tx.max()) * (1 - ty.max()) * (1 - tt.max()))
     px = max(0, -int(sx.min()), int(sx.max()) + kx.shape[-1] - 1)
@@ -251,8 +279,8 @@ def csr_blocks(grid: Grid, model: TransitionModel, *, k_block: int = 1):
         k, i, j, l, iv, iw = (a.ravel() for a in (k, i, j, l, iv, iw))  # state-major, then v, w
         xi = i[:, None] + sx[k, l, iv][:, None] + a_  # [P, Wx] unclamped
         yj = j[:, None] + sy[k, l, iv][:, None] + b_
-        tl = (l[:, None] + st[k, iw][:, None] + c_) % H
-        px, py, pt = kx[k, l, iv], ky[k, l, iv], kt[k, iw]
+        tl = (l[:, None] + st[k, l, iw][:, None] + c_) % H
+        px, py, pt = kx[k, l, iv], ky[k, l, iv], kt[k, l, iw]
         out_x = (xi < 0) | (xi >= X)
         out_y = (yj < 0) | (yj >= Y)
         xi, yj = np.clip(xi, 0, X - 1), np.clip(yj, 0, Y - 1)

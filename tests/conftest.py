@@ -44,9 +44,10 @@ TINY_GRID_KW = dict(nx=5, ny=5, nth=6, nv=3, nw=3, extent=(0.6, 0.6))
 # degenerate test case. With a 0.3 m amplitude the reference moves ~0.4 m per step (comparable
 # to dt * v_max = 0.5 m), some successors are clamped and some are not, and the obstacle and the
 # map border below are hit with probabilities strictly between 0 and 1.
-# Cost weights are pinned (not the tuned defaults) so that values stay ~1e2-1e3, where float32
-# resolves the tolerances these tests ask for.
-TINY_PROBLEM_KW = dict(ref_period=4, ref_amplitude=(0.3, 0.3), obstacles=((0.5, 0.4, 0.25),),
+# The cost is pinned (the quadratic kind and its weights, not the tuned defaults) so that values
+# stay ~1e2-1e3, where float32 resolves the tolerances these tests ask for, and so that the brute
+# force below can write the cost out independently.
+TINY_PROBLEM_KW = dict(cost="quadratic", ref_period=4, ref_amplitude=(0.3, 0.3), obstacles=((0.5, 0.4, 0.25),),
                        map_bounds=(-3.0, 0.8, -3.0, 3.0), Q=10.0, R=(1.0, 0.1), q=10.0, collision_cost=200.0,
                        safety_margin=0.025)
 
@@ -135,8 +136,8 @@ def brute_force_mdp(problem: Problem, grid: Grid, model):
                                     pxy = kx[k, l, iv, a] * ky[k, l, iv, b]
                                     hit = occ[kn, ii, jj] or (penalty and (out_x or out_y))
                                     for cc in range(Wt):
-                                        ll = (l + st[k, iw] + cc) % H
-                                        p = pxy * kt[k, iw, cc]
+                                        ll = (l + st[k, l, iw] + cc) % H
+                                        p = pxy * kt[k, l, iw, cc]
                                         col = ((kn * X + ii) * Y + jj) * H + ll
                                         P[row, col] += p
                                         if hit:

@@ -144,8 +144,9 @@ def test_nlp_prediction_equals_error_step_rollout(problem, shooting):
 
 
 def test_nlp_cost_is_discounted_stage_cost(problem):
-    ctrl = CECController(problem, solver="ipopt", shooting="single", Q=7.0, R=2.0, q=30.0, gamma=0.8)
-    cp = ctrl.cost_problem
+    cp = problem.replace(cost="quadratic", Q=7.0, R=2.0, q=30.0, gamma=0.8)
+    ctrl = CECController(cp, solver="ipopt", shooting="single")
+    assert ctrl.problem is cp  # the NLP's weights are the Problem's, no second set
     N = ctrl.horizon
     rng = np.random.default_rng(4)
     k, state = 20, np.array(pb.reference(problem, 20)) + (0.2, -0.1, 0.4)
@@ -303,7 +304,7 @@ def test_terminal_from_table_rejects_bad_tables():
 def test_table_terminal_plugs_into_the_nlp(problem):
     # A table of the state cost itself: the NLP with the interpolated terminal must build, solve
     # and return a valid control (a smooth terminal keeps the default behaviour close).
-    cp = problem.replace(Q=30.0, q=3000.0)
+    cp = problem.replace(cost="quadratic", Q=30.0, q=3000.0)
     T, xs, ys = problem.ref_period, np.linspace(-1.5, 1.5, 31), np.linspace(-1.5, 1.5, 31)
     ths = -math.pi + 2 * math.pi / 36 * np.arange(36)
     _, XX, YY, TH = np.meshgrid(np.arange(T), xs, ys, ths, indexing="ij")
@@ -428,6 +429,7 @@ def test_a_call_that_does_not_follow_the_last_one_starts_cold(problem):
 def test_buffered_solve_equals_a_plain_casadi_call(problem, solver):
     # The controller solves through a FunctionBuffer on arrays bound once (bounds written at build);
     # a plain nlpsol call with every input given must find the same point.
+    problem = problem.replace(smoothing=0.05)  # sqpmethod's cold solves need the rounder norm cost
     ctrl = CECController(problem, solver=solver)
     run_course(problem, ctrl, steps=8)
     assert ctrl.log[-1]["success"]  # (sqpmethod's first cold solves hit its iteration limit)

@@ -97,7 +97,7 @@ def test_horizons_of_cec_and_hybrid(table_path):
     from gpi_jax.tables import load_table
 
     table = load_table(table_path)
-    args = argparse.Namespace(horizon=None, solver=None)
+    args = argparse.Namespace(horizon=None, solver=None, allow_mismatch=False, gpi_mode="lookup")
     assert compare.make_controller("cec", table.problem, table, args).horizon == 10
     assert compare.make_controller("hybrid", table.problem, table, args).horizon == compare.HYBRID_HORIZON == 14
     args.horizon = 7

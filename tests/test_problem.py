@@ -177,7 +177,7 @@ def test_error_step_matches_world_motion_property(k, e, u, noise):
 
 
 def test_stage_cost_formula():
-    p = Problem(Q=((2.0, 0.5), (0.5, 3.0)), R=(4.0, 5.0), q=7.0)
+    p = Problem(cost="quadratic", Q=((2.0, 0.5), (0.5, 3.0)), R=(4.0, 5.0), q=7.0)
     ex, ey, eth, v, w = 0.3, -0.2, 1.1, 0.6, -0.4
     want = (2 * ex * ex + 2 * 0.5 * ex * ey + 3 * ey * ey + 7 * (1 - math.cos(eth)) ** 2
             + 4 * v * v + 5 * w * w)

@@ -45,11 +45,13 @@ def _greedy_gap(Q, policy):
 # Against brute force
 # --------------------------------------------------------------------------- #
 
-@pytest.fixture(scope="module", params=["clamp", "penalty"])
+@pytest.fixture(scope="module", params=["clamp", "penalty", "non-uniform heading", "user heading nodes"])
 def brute_case(request, tiny_problem, tiny_model, tiny_brute):
     if request.param == "clamp":
         return tiny_problem, tiny_model, tiny_brute
-    g = Grid.for_problem(tiny_problem, **TINY_GRID_KW, edge_rule="penalty")
+    kw = {"penalty": dict(edge_rule="penalty"), "non-uniform heading": dict(theta_concentration=0.6),
+          "user heading nodes": dict(theta_nodes=(-3.0, -0.9, -0.2, 0.0, 0.05, 1.7))}[request.param]
+    g = Grid.for_problem(tiny_problem, **{**TINY_GRID_KW, **kw})
     m = build_model(tiny_problem, g)
     P, cost, occ = brute_force_mdp(tiny_problem, g, m)
     V, Q = dense_value_iteration(P, cost, tiny_problem.gamma, g.n_states, g.n_controls)
@@ -384,7 +386,7 @@ def test_improve_step_ties_take_the_first_control(tiny_problem):
 
     model = build_model(tiny_problem, Grid.for_problem(tiny_problem, **{**TINY_GRID_KW, "nv": 2, "nw": 45}))
     st, kt = np.asarray(model.st).copy(), np.asarray(model.kt).copy()
-    st[:, 40], kt[:, 40] = st[:, 3], kt[:, 3]
+    st[:, :, 40], kt[:, :, 40] = st[:, :, 3], kt[:, :, 3]
     sv = {name: np.asarray(getattr(model, name)).copy() for name in ("sx", "kx", "sy", "ky")}
     for a in sv.values():
         a[:, :, 1] = a[:, :, 0]
@@ -411,7 +413,8 @@ def test_improve_step_window_at_the_pad_edge(tiny_model):
     sx, sy, sth = np.asarray(m.sx).copy(), np.asarray(m.sy).copy(), np.asarray(m.st).copy()
     sx[:, 1, :], sy[:, 2, :] = m.pad[0] - m.kx.shape[-1] + 1, m.pad[1] - m.ky.shape[-1] + 1
     sx[:, 3, 0], sy[:, 3, 0] = -m.pad[0], -m.pad[1]  # and one spread as wide as the pad allows
-    sth[1, :], sth[0, 0], sth[0, -1] = m.pad[2] - m.kt.shape[-1] + 1, -m.pad[2], m.pad[2] - m.kt.shape[-1] + 1
+    sth[1, :, :] = m.pad[2] - m.kt.shape[-1] + 1
+    sth[0, :, 0], sth[0, :, -1] = -m.pad[2], m.pad[2] - m.kt.shape[-1] + 1
     span = (int(np.ptp(sx, -1).max()), int(np.ptp(sy, -1).max()), int(np.ptp(sth, -1).max()))
     m = dataclasses.replace(m, sx=jnp.asarray(sx), sy=jnp.asarray(sy), st=jnp.asarray(sth), span=span)
     X, Y, H = m.state_cost.shape

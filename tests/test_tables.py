@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
-from gpi_jax.tables import FORMAT_VERSION, TableError, load_table, save_table
+from gpi_jax.policy import TablePolicy
+from gpi_jax.tables import FORMAT_VERSION, TableError, check_table, load_table, save_table, table_mismatch
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +44,8 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
         assert f["policy_index"].dtype == np.int32
         assert int(f.attrs["format_version"]) == FORMAT_VERSION
         for field in dataclasses.fields(Problem):
-            assert f"problem/{field.name}" in f.attrs
+            assert f"problem/{field.name}" in f.attrs or field.name == "cost"
+        assert f.attrs["cost/kind"] == "norm" and len(f.attrs["cost/digest"]) == 64
     assert not [p for p in path.parent.iterdir() if p.name != "t.h5"], "temporary file left behind"
 
 
@@ -92,3 +94,43 @@ def test_failed_write_leaves_no_file(solved, tmp_path):
     with pytest.raises(AttributeError):
         save_table(tmp_path / "t.h5", problem, grid, bad)
     assert list(tmp_path.iterdir()) == []
+
+
+def _far_cost(ex, ey, eth, xp):
+    """A user cost: squared distance plus a heading term, written once for every namespace."""
+    return ex * ex + 2.0 * ey * ey + (1.0 - xp.cos(eth))
+
+
+def test_the_cost_and_a_non_uniform_heading_axis_round_trip(tmp_path):
+    problem = Problem(ref_period=4, cost=_far_cost, R=0.2)
+    grid = Grid.for_problem(problem, nx=5, ny=5, nth=7, nv=3, nw=3, extent=0.6, theta_concentration=0.6)
+    path = save_table(tmp_path / "u.h5", problem, grid,
+                      solve_model(build_model(problem, grid), SolverSettings(tol=1e-3), progress=False))
+    table = load_table(path)
+    assert table.grid == grid and not table.grid.uniform_theta
+    np.testing.assert_array_equal(table.axes[3], grid.theta_axis())
+    assert table.problem.cost_name == "user:_far_cost" and table.cost["kind"] == "user:_far_cost"
+    with pytest.raises(ValueError, match="pass the Problem"):  # the function itself is not in the file
+        table.problem.cost(0.0, 0.0, 0.0, np)
+    check_table(table, problem)  # the same function matches by its values on the grid
+
+    def other(ex, ey, eth, xp):
+        return ex * ex + ey * ey
+
+    other.__name__ = "_far_cost"  # same name, other values: refused by the fingerprint
+    with pytest.raises(TableError, match="digest"):
+        check_table(table, problem.replace(cost=other))
+
+
+@pytest.mark.parametrize("change, field", [(dict(R=0.3), "cost R"), (dict(w_head=2.0), "cost w_head"),
+                                           (dict(cost="quadratic"), "cost kind"), (dict(gamma=0.8), "gamma"),
+                                           (dict(sigma=(0.05, 0.03, 0.02)), "sigma"),
+                                           (dict(obstacles=((0.0, 0.0, 0.3),)), "obstacles")])
+def test_a_table_used_with_another_problem_is_refused_naming_the_field(solved, tmp_path, change, field):
+    problem, grid, result = solved
+    table = load_table(save_table(tmp_path / "t.h5", problem, grid, result))
+    assert table_mismatch(table, problem) == []
+    with pytest.raises(TableError, match=field):
+        check_table(table, problem.replace(**change))
+    with pytest.raises(TableError, match=field):
+        TablePolicy(table, "lookup", problem=problem.replace(**change))

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from gpi_jax import Grid, Problem, build_model, to_csr
 from gpi_jax import problem as pb
 from gpi_jax.bellman import q_values_step
-from gpi_jax.transitions import kernel_1d, kernel_width
+from gpi_jax.transitions import heading_kernel, kernel_1d, kernel_width
 
 # --------------------------------------------------------------------------- #
 # kernel_1d
@@ -101,11 +101,35 @@ def test_kernel_1d_max_width_truncation():
 # Monte Carlo against the true (world) dynamics
 # --------------------------------------------------------------------------- #
 
-@pytest.fixture(scope="module")
-def mc_model():
+_MC_HEADINGS = {"uniform": {}, "concentrated": {"theta_concentration": 0.8},
+                # user nodes: irregular, 2 mrad apart near 0 (the noise's scale), 1.1 rad at the seam
+                "user": {"theta_nodes": (-3.1, -2.0, -1.0, -0.4, -0.1, -0.02, -0.004, -0.002, 0.0, 0.002,
+                                         0.006, 0.03, 0.12, 0.5, 1.2, 2.0)}}
+
+
+@pytest.fixture(scope="module", params=list(_MC_HEADINGS))
+def mc_model(request):
     p = Problem()
-    g = Grid.for_problem(p, nx=21, ny=21, nth=21, nv=3, nw=3, extent=(1.5, 1.5))
+    kw = _MC_HEADINGS[request.param]
+    nth = len(kw["theta_nodes"]) if "theta_nodes" in kw else 21
+    g = Grid.for_problem(p, nx=21, ny=21, nth=nth, nv=3, nw=3, extent=(1.5, 1.5), **kw)
     return p, g, build_model(p, g)
+
+
+def test_heading_axes_are_increasing_periodic_and_concentrated():
+    uni = Grid(nth=41)
+    con = Grid(nth=41, theta_concentration=0.75)
+    np.testing.assert_allclose(uni.theta_spacing(), 2 * math.pi / 41, rtol=1e-12)
+    th, gap = con.theta_axis(), con.theta_spacing()
+    assert np.all(gap > 0) and gap.sum() == pytest.approx(2 * math.pi)
+    assert th[41 // 2] == 0.0 and np.allclose(th, -th[::-1])  # a node at 0, symmetric
+    assert gap.min() == pytest.approx(0.25 * 2 * math.pi / 41, rel=0.03)  # (1 - c) x uniform at 0
+    with pytest.raises(ValueError, match="theta_nodes"):
+        Grid(nth=3, theta_nodes=(0.0, -1.0, 1.0))
+    with pytest.raises(ValueError, match="nth=4"):
+        Grid(nth=4, theta_nodes=(-1.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="theta_concentration"):
+        Grid(theta_concentration=1.0)
 
 
 @pytest.mark.parametrize("case", range(8))
@@ -123,7 +147,7 @@ def test_successor_moments_match_monte_carlo(mc_model, case):
 
     sx, kx = int(m.sx[k, l, iv]), np.asarray(m.kx[k, l, iv], np.float64)
     sy, ky = int(m.sy[k, l, iv]), np.asarray(m.ky[k, l, iv], np.float64)
-    s_t, kt = int(m.st[k, iw]), np.asarray(m.kt[k, iw], np.float64)
+    s_t, kt = int(m.st[k, l, iw]), np.asarray(m.kt[k, l, iw], np.float64)
     # start node (i, j) near the centre such that no successor mass is clamped
     ok = [(i, j) for i in range(X) for j in range(Y)
           if 0 <= i + sx and i + sx + len(kx) - 1 < X and 0 <= j + sy and j + sy + len(ky) - 1 < Y
@@ -139,7 +163,8 @@ def test_successor_moments_match_monte_carlo(mc_model, case):
     cxx = (joint * (xn[:, None] - mx) ** 2).sum()
     cyy = (joint * (yn[None, :] - my) ** 2).sum()
     cxy = (joint * (xn[:, None] - mx) * (yn[None, :] - my)).sum()
-    dth_nodes = (s_t + np.arange(len(kt))) * ht  # eth successor relative to the start node
+    n = l + s_t + np.arange(len(kt))  # destination heading nodes, unwrapped index
+    dth_nodes = ths[n % H] + 2 * math.pi * (n // H) - ths[l]  # eth successor relative to the start node
     mt = (kt * dth_nodes).sum()
     ctt = (kt * (dth_nodes - mt) ** 2).sum()
 
@@ -162,6 +187,8 @@ def test_successor_moments_match_monte_carlo(mc_model, case):
     # Interpolation bound: linear interpolation onto nodes keeps the mean and adds between 0 and
     # h^2/4 of variance per axis (h the node spacing), so the model variance must lie in
     # [sigma^2, sigma^2 + h^2/4]; 5% slack on each side for float32 and the Monte Carlo error.
+    # On a non-uniform heading axis h is the widest gap among the destination nodes.
+    ht = float(np.max(np.diff(dth_nodes))) if len(kt) > 1 else ht
     for var_model, var_mc, s, h in ((cxx, mc_cov[0, 0], p.sigma[0], hx), (cyy, mc_cov[1, 1], p.sigma[1], hy),
                                     (ctt, eth_rel.var(), p.sigma[2], ht)):
         assert s * s * 0.95 <= var_model <= (s * s + h * h / 4) * 1.05
@@ -172,7 +199,7 @@ def test_model_shapes_and_normalisation(mc_model):
     p, g, m = mc_model
     T, X, Y, H = g.shape
     assert m.sx.shape == (T, H, g.nv) and m.kx.shape[:3] == (T, H, g.nv)
-    assert m.st.shape == (T, g.nw) and m.kt.shape[:2] == (T, g.nw)
+    assert m.st.shape == (T, H, g.nw) and m.kt.shape[:3] == (T, H, g.nw)
     assert m.occupancy.shape == (T, X, Y) and m.state_cost.shape == (X, Y, H)
     assert m.control_cost.shape == (g.nv, g.nw)
     for kern in (m.kx, m.ky, m.kt):
@@ -308,3 +335,21 @@ def test_collision_cost_raises_q_by_hit_probability(tiny_problem, rule):
         q2 = np.asarray(_q_values(m2, v_next, jnp.int32(k)), np.float64)
         # float32 Q-values up to ~1e3: differences are good to a few ulps (~1e-4)
         np.testing.assert_allclose(q2 - q1, delta * p_hit[k], atol=2e-3)
+
+
+@given(st.floats(-3.0, 3.0), st.sampled_from(sorted(_MC_HEADINGS)))
+def test_heading_kernel_without_noise_is_the_linear_interpolation_between_the_two_nodes(d, axis):
+    # sigma_th = 0: each row is one point, split between its two neighbouring nodes by distance
+    # (any spacing); the row's mean over the destination angles is the point itself.
+    kw = _MC_HEADINGS[axis]
+    nth = len(kw["theta_nodes"]) if "theta_nodes" in kw else 21
+    p = Problem(sigma=(0.04, 0.04, 0.0))
+    g = Grid.for_problem(p, nth=nth, **kw)
+    th = g.theta_axis()
+    off, kern, _ = heading_kernel(p, g, np.full((p.ref_period, 1), d), 3)
+    for l in range(nth):
+        n = l + off[0, l, 0] + np.arange(kern.shape[-1])
+        ang = th[n % nth] + 2 * math.pi * (n // nth)
+        w = kern[0, l, 0]
+        assert np.all(w >= 0) and w.sum() == pytest.approx(1.0, abs=1e-12) and np.count_nonzero(w) <= 2
+        assert (w * ang).sum() == pytest.approx(th[l] + d, abs=1e-9)
