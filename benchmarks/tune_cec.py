@@ -33,16 +33,17 @@ from gpi_jax.simulate import run_course, run_seeds
 HERE = Path(__file__).resolve().parent
 
 
-def closed_loop_row(problem, ctrl, n_seeds: int) -> dict:
-    """Course-stream metrics of ``ctrl``, then seeds ``0 .. n_seeds - 1`` (fallbacks counted per part)."""
+def closed_loop_row(problem, ctrl, n_seeds: int, first_seed: int = 0) -> dict:
+    """Course-stream metrics of ``ctrl``, then seeds ``first_seed ..`` (``n_seeds`` of them; fallbacks per part)."""
     t0 = time.perf_counter()
     course = run_course(problem, ctrl)
     ms = float(np.median(1e3 * course.step_seconds))
     ctrl.reset()
     n_fb = ctrl.n_fallbacks
-    seeds = run_seeds(problem, ctrl, range(n_seeds)).metrics if n_seeds else None
+    seeds = run_seeds(problem, ctrl, range(first_seed, first_seed + n_seeds)).metrics if n_seeds else None
     return dict(C=course.C, PA=course.PA, collisions=course.collisions, step_ms_median=ms, seeds=n_seeds,
-                seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
+                first_seed=first_seed, seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
+                seeds_C_per_seed=[float(c) for c in seeds["C"]] if seeds else [],
                 seeds_collision_steps=int(np.sum(seeds["collisions"])) if seeds else 0,
                 seeds_runs_with_collision=int(np.sum(seeds["collisions"] > 0)) if seeds else 0,
                 seeds_fallbacks=ctrl.n_fallbacks - n_fb, seconds=time.perf_counter() - t0)
@@ -61,21 +62,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backoff", type=float, nargs="*", default=[0.0, 1.5, 2.0, 2.5, 3.0],
                     help="back-off in noise standard deviations times sqrt(stage)")
     ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--R", type=float, nargs="*", default=[Problem().R[0][0]], help="Problem R = value * I")
+    ap.add_argument("--smoothing", type=float, nargs="*", default=[Problem().smoothing], help="Problem.smoothing")
+    ap.add_argument("--gamma", type=float, nargs="*", default=[Problem().gamma], help="Problem.gamma")
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_cec.json")
     args = ap.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    problem = Problem()
     rows = []
-    print(f"{'margin':>7} {'backoff':>7} {'course C':>9} {'coll':>5} {'seeds mean C':>13} {'coll steps':>10} "
+    print(f"{'R':>5} {'eps':>5} {'gamma':>5} {'margin':>7} {'backoff':>7} "
+          f"{'course C':>9} {'coll':>5} {'seeds mean C':>13} {'coll steps':>10} "
           f"{'runs hit':>8} {'fallbacks':>9} {'ms median':>9} {'s':>6}")
-    for margin, backoff in itertools.product(args.margin, args.backoff):
+    for R, eps, gamma, margin, backoff in itertools.product(args.R, args.smoothing, args.gamma, args.margin,
+                                                           args.backoff):
+        problem = Problem(R=R, smoothing=eps, gamma=gamma)
         ctrl = CECController(problem, horizon=args.horizon, safety_margin=margin, backoff=backoff)
-        row = dict(safety_margin=margin, backoff=backoff, horizon=args.horizon,
-                   **closed_loop_row(problem, ctrl, args.seeds))
+        row = dict(R=R, smoothing=eps, gamma=gamma, safety_margin=margin, backoff=backoff, horizon=args.horizon,
+                   **closed_loop_row(problem, ctrl, args.seeds, args.first_seed))
         seeds, ms = row["seeds"], row["step_ms_median"]
         rows.append(row)
-        print(f"{margin:7.2f} {backoff:7.2f} {row['C']:9.2f} {row['collisions']:5d} "
+        print(f"{R:5g} {eps:5g} {gamma:5g} {margin:7.2f} {backoff:7.2f} {row['C']:9.2f} {row['collisions']:5d} "
               f"{row['seeds_C_mean'] if seeds else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "
               f"{row['seeds_runs_with_collision']:8d} {row['seeds_fallbacks']:9d} {ms:9.2f} {row['seconds']:6.0f}",
               flush=True)

@@ -1,11 +1,13 @@
-"""Sweep of the GPI cost weights: closed-loop tracking of the resulting table policy.
+"""Sweep of the GPI table policy: cost weights, heading axis and grid, judged in closed loop.
 
-For each (Q, R, q, gamma) the problem is solved on an ``nx^3`` error grid and the
-table policy is run on the course stream (240 steps, noise on) and on extra seeds.
-The defaults of :class:`gpi_jax.Problem` were chosen from this sweep (README).
+For every combination of the options below the problem is solved on the grid, and the table
+policy (``--mode``, default ``lookup``) runs on the course stream (240 steps, noise on) and on
+seeds ``--first-seed .. --first-seed + seeds - 1``. Tune on seeds 0-49 (the default); validate a
+choice on held-out seeds with ``--first-seed 50 --seeds 200``. Writes ``benchmarks/out/tune_gpi.json``.
 
-    python benchmarks/tune_gpi.py                     # the sweep behind the defaults (nx=41, 50 seeds)
-    python benchmarks/tune_gpi.py --nx 31 --q 1 10 --Rv 0.5 1 2 --gamma 0.9 0.95 --margin 0 --collision-cost 200
+    python benchmarks/tune_gpi.py                                   # heading axes at the default cost
+    python benchmarks/tune_gpi.py --nth 41 --conc 0.75 --R 0.02 0.05 0.1 --collision-cost 30 100 300
+    python benchmarks/tune_gpi.py --nth 41 --conc 0.75 --first-seed 50 --seeds 200   # held out
 """
 
 from __future__ import annotations
@@ -25,49 +27,55 @@ from gpi_jax.simulate import run_course, run_seeds
 from gpi_jax.tables import load_table, save_table
 
 HERE = Path(__file__).resolve().parent
+P0, G0 = Problem(), Grid()
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--nx", type=int, default=41)
-    ap.add_argument("--extent", type=float, default=1.5)
-    ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
+    ap.add_argument("--nx", type=int, nargs="*", default=[41])
+    ap.add_argument("--nth", type=int, nargs="*", default=[41, 81])
+    ap.add_argument("--conc", type=float, nargs="*", default=[0.0, 0.75], help="Grid.theta_concentration")
+    ap.add_argument("--extent", type=float, nargs="*", default=[G0.extent[0]])
+    ap.add_argument("--cost", nargs="*", default=[P0.cost], help="norm or quadratic")
+    ap.add_argument("--w-head", type=float, nargs="*", default=[P0.w_head])
+    ap.add_argument("--R", type=float, nargs="*", default=[P0.R[0][0]], help="R = value * I")
+    ap.add_argument("--gamma", type=float, nargs="*", default=[P0.gamma])
+    ap.add_argument("--collision-cost", type=float, nargs="*", default=[P0.collision_cost])
+    ap.add_argument("--margin", type=float, nargs="*", default=[P0.safety_margin], help="Problem.safety_margin [m]")
+    ap.add_argument("--seeds", type=int, default=50)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--mode", default="lookup")
-    ap.add_argument("--Q", type=float, nargs="*", default=[10.0])
-    ap.add_argument("--Rv", type=float, nargs="*", default=[1.0])
-    ap.add_argument("--Rw-ratio", type=float, nargs="*", default=[0.1])
-    ap.add_argument("--q", type=float, nargs="*", default=[30.0, 60.0])
-    ap.add_argument("--gamma", type=float, nargs="*", default=[0.9])
-    ap.add_argument("--collision-cost", type=float, nargs="*", default=[200.0, 1000.0])
-    ap.add_argument("--margin", type=float, nargs="*", default=[0.0, 0.025])
     ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_gpi.json")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.parent / "tune_gpi_tmp.h5"
     rows = []
-    for Q, rv, ratio, q, gamma, lam, margin in itertools.product(args.Q, args.Rv, args.Rw_ratio, args.q, args.gamma,
-                                                               args.collision_cost, args.margin):
-        problem = Problem(Q=Q, R=(rv, rv * ratio), q=q, gamma=gamma, collision_cost=lam, safety_margin=margin)
-        grid = Grid.for_problem(problem, nx=args.nx, ny=args.nx, nth=args.nx, extent=args.extent)
+    combos = itertools.product(args.nx, args.nth, args.conc, args.extent, args.cost, args.w_head, args.R, args.gamma,
+                               args.collision_cost, args.margin)
+    for nx, nth, conc, extent, cost, w_head, R, gamma, lam, margin in combos:
+        problem = Problem(cost=cost, w_head=w_head, R=R, gamma=gamma, collision_cost=lam, safety_margin=margin)
+        grid = Grid.for_problem(problem, nx=nx, ny=nx, nth=nth, extent=extent, theta_concentration=conc)
         t0 = time.perf_counter()
         res = solve_model(build_model(problem, grid), SolverSettings(), progress=False)
-        path = save_table(args.out.parent / "tune_tmp.h5", problem, grid, res)
-        policy = TablePolicy(load_table(path), args.mode)
+        solve_s = time.perf_counter() - t0
+        policy = TablePolicy(load_table(save_table(tmp, problem, grid, res)), args.mode, problem=problem)
         course = run_course(problem, policy)
-        seeds = run_seeds(problem, policy, range(args.seeds)).metrics if args.seeds else None
-        row = dict(Q=Q, R=(rv, rv * ratio), q=q, gamma=gamma, collision_cost=lam, safety_margin=margin,
-                   C=course.C, PA=course.PA, collisions=course.collisions,
-                   seeds_C_mean=float(np.mean(seeds["C"])) if seeds else None,
-                   seeds_collisions=int(np.sum(seeds["collisions"])) if seeds else 0,
-                   solve_s=time.perf_counter() - t0)
+        seeds = run_seeds(problem, policy, range(args.first_seed, args.first_seed + args.seeds)).metrics
+        row = dict(nx=nx, nth=nth, theta_concentration=conc, extent=extent, cost=cost, w_head=w_head, R=R,
+                   gamma=gamma, collision_cost=lam, safety_margin=margin, mode=args.mode, C=course.C,
+                   collisions=course.collisions, first_seed=args.first_seed, seeds=args.seeds,
+                   seeds_C_mean=float(np.mean(seeds["C"])), seeds_C_per_seed=[float(c) for c in seeds["C"]],
+                   seeds_collision_steps=int(np.sum(seeds["collisions"])), solve_s=solve_s, passes=res.passes,
+                   converged=res.converged)
         rows.append(row)
-        print(f"Q={Q:5g} R=({rv:g},{rv * ratio:g}) q={q:5g} gamma={gamma:4g} lambda={lam:g} margin={margin:g}: "
-              f"C={course.C:6.1f} PA={course.PA:6.1f} "
-              f"coll={course.collisions}  seeds C={row['seeds_C_mean'] or float('nan'):6.1f} "
-              f"coll={row['seeds_collisions']}", flush=True)
-    (args.out.parent / "tune_tmp.h5").unlink(missing_ok=True)
-    args.out.write_text(json.dumps(dict(nx=args.nx, extent=args.extent, mode=args.mode, rows=rows), indent=1))
-    best = min(rows, key=lambda r: (r["collisions"] + r["seeds_collisions"] > 0, r["C"]))
-    print("best (no collisions first, then C):", best)
+        print(f"nx={nx} nth={nth} conc={conc:g} ext={extent:g} {cost} w_head={w_head:g} R={R:g} gamma={gamma:g} "
+              f"lambda={lam:g} margin={margin:g}: course C={course.C:6.2f} coll={course.collisions}  "
+              f"seeds C={row['seeds_C_mean']:6.2f} coll={row['seeds_collision_steps']}  solve {solve_s:5.1f} s",
+              flush=True)
+    tmp.unlink(missing_ok=True)
+    args.out.write_text(json.dumps(dict(command="python benchmarks/tune_gpi.py " + " ".join(argv or sys.argv[1:]),
+                                        rows=rows), indent=1))
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -23,9 +23,7 @@ from pathlib import Path
 
 from tune_cec import closed_loop_row, save_rows  # same directory: this file runs as a script
 
-from cec import CECController, QuadraticTableTerminal
-from gpi_jax.compare import HYBRID_HORIZON
-from gpi_jax.policy import TablePolicy
+from cec import HYBRID_HORIZON, CECController, hybrid_controller
 from gpi_jax.tables import TableError, load_table
 
 HERE = Path(__file__).resolve().parent
@@ -42,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--margin", type=float, nargs="*", default=[CEC_DEFAULTS["safety_margin"]],
                     help="obstacle margin at stage 0 [m] (CECController's safety_margin)")
     ap.add_argument("--horizon", type=int, default=HYBRID_HORIZON, help="of the hybrid and of the plain CEC beside it")
-    ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
+    ap.add_argument("--seeds", type=int, default=50, help="extra seeds (besides the course stream)")
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_hybrid.json")
     args = ap.parse_args(argv)
     try:
@@ -62,22 +61,21 @@ def main(argv: list[str] | None = None) -> int:
 
     # The plain CEC on the first table's problem: the bar the hybrid has to clear.
     problem = tables[0][1].problem
-    plain = CECController(problem, horizon=args.horizon)
+    plain = CECController(problem, horizon=args.horizon, backoff=args.backoff[0], safety_margin=args.margin[0])
     row = dict(table=None, radius=None, scale=None, backoff=plain.backoff, safety_margin=plain.safety_margin,
-               **closed_loop_row(problem, plain, args.seeds))
+               **closed_loop_row(problem, plain, args.seeds, args.first_seed))
     rows.append(row)
     show("plain CEC", "-", "-", plain.backoff, plain.safety_margin, row)
     grid = itertools.product(tables, args.radius, args.scale, args.backoff, args.margin)
     for (path, table), radius, scale, backoff, margin in grid:
         try:
-            terminal = QuadraticTableTerminal(table, radius=radius, scale=scale)
-            ctrl = CECController(table.problem, horizon=args.horizon, weights="problem", terminal=terminal,
-                                 fallback=TablePolicy(table, "lookup"), backoff=backoff, safety_margin=margin)
+            ctrl = hybrid_controller(table, horizon=args.horizon, radius=radius, scale=scale, backoff=backoff,
+                                     safety_margin=margin)
         except ValueError as exc:
             print(f"{path.name:>28} {radius:>6} {scale:>5} {backoff:>7} {margin:>6} skipped: {exc}")
             continue
         row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale, backoff=backoff,
-                   safety_margin=margin, **closed_loop_row(table.problem, ctrl, args.seeds))
+                   safety_margin=margin, **closed_loop_row(table.problem, ctrl, args.seeds, args.first_seed))
         rows.append(row)
         show(path.name, radius, scale, backoff, margin, row)
     save_rows(args.out, rows, "tune_hybrid.py", argv)

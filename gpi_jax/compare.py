@@ -23,12 +23,6 @@ import sys
 from pathlib import Path
 
 CONTROLLERS = ("p", "cec", "gpi", "hybrid")
-#: The hybrid's horizon. ``benchmarks/tune_hybrid.py --horizon N`` on the default table (2026-12-14,
-#: 03:59): N = 11-20 scored 47.58-47.84 on the course, 47.93-48.03 over seeds 0-49 and no collision
-#: step there; N = 10 scored 47.91, 48.40 and 1 collision step; N = 6 and 8 about 50.3 (earlier).
-HYBRID_HORIZON = 14
-
-
 #: The fields of the objective (taken from the table); the others are the course world's physics.
 COST_FIELDS = ("cost", "w_pos", "w_head", "smoothing", "Q", "R", "q", "gamma", "collision_cost", "safety_margin")
 
@@ -50,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--gpi-mode", default="lookup", choices=("lookup", "nearest", "lookahead"),
                     help="how the table policy acts")
     ap.add_argument("--horizon", type=int, default=None,
-                    help=f"horizon of cec and hybrid (default: the CEC's 10, the hybrid's {HYBRID_HORIZON})")
+                    help="horizon of cec and hybrid (default: the CEC's 10, the hybrid's cec.HYBRID_HORIZON)")
     ap.add_argument("--solver", default=None, help="CEC NLP solver (default: the controller's)")
     ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
     ap.add_argument("--allow-mismatch", action="store_true",
@@ -85,9 +79,7 @@ def make_controller(name: str, problem, table, args):
     if name == "cec":
         return cec.CECController(problem, **kwargs)
     # Hybrid: the CEC with the table's value as terminal cost, in the same cost as its stages.
-    kwargs.setdefault("horizon", HYBRID_HORIZON)
-    return cec.CECController(problem, terminal=cec.QuadraticTableTerminal(table, problem=checked),
-                             fallback=TablePolicy(table, "lookup", problem=checked), **kwargs)
+    return cec.hybrid_controller(table, checked, **kwargs)
 
 
 def _interval(values):

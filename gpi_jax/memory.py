@@ -28,9 +28,10 @@ def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, 
     tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + policy index on the device
     step = f * H * grid.nw * xp * yp * 3  # eth-filtered continuation and its transposed copy
     per_heading = f * A * X * Y * 3  # one heading's Q-values and reductions
-    evaluate = f * X * Y * H * 25 * 3 if eval_sweeps else 0  # gathered neighbours, indices, weights
+    # gathered neighbours, indices, weights; the heading-filtered planes of every (source heading, w)
+    evaluate = f * X * Y * H * 25 * 3 + f * xp * yp * H * grid.nw * 4 if eval_sweeps else 0
     host = S * (4 + 8 + 4) + S * (f + 4)  # numpy copies written to HDF5 (value, policy, index) + result copies
-    model = f * T * H * grid.nv * 16 + f * T * X * Y
+    model = f * T * H * grid.nv * 16 + f * T * H * grid.nw * 8 + f * T * X * Y
     return int(tables + step + per_heading + evaluate + host + model + _RUNTIME_BYTES)
 
 

@@ -287,7 +287,8 @@ def _check_user_cost(fn: Any) -> None:
     """Raises ValueError unless ``fn(ex, ey, eth, np)`` gives finite values of the broadcast shape."""
     ex, ey, eth = np.array([0.0, 0.3, -1.0]), np.array([0.0, -0.2, 0.5]), np.array([0.0, 3.0, -2.0])
     try:
-        val = np.broadcast_to(np.asarray(fn(ex, ey, eth, np), dtype=float), ex.shape)
+        with np.errstate(all="ignore"):  # a non-finite result is reported below, not warned about
+            val = np.broadcast_to(np.asarray(fn(ex, ey, eth, np), dtype=float), ex.shape)
     except Exception as exc:  # noqa: BLE001 - any failure is the user's function's
         raise ValueError(f"user cost {fn!r} failed on numpy arrays of shape (3,): "
                          f"{type(exc).__name__}: {exc}") from None

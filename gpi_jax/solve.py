@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-DEFAULTS = dict(nx=41, nv=11, nw=21, extent=1.5, tol=1e-3, max_iter=50, quad_nodes=3)
+DEFAULTS = dict(nx=41, tol=1e-3, max_iter=50, quad_nodes=3)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,10 +49,13 @@ def _float(check, what: str):
 
 
 def _floats(n: int, check, what: str):
+    """Parser of 1 or ``n`` comma-separated numbers (one is repeated ``n`` times); ``n = 0``: any count."""
     one = _float(check, what)
 
     def parse(text: str) -> tuple[float, ...]:
         parts = [p for p in text.replace(",", " ").split() if p]
+        if n == 0 and parts:
+            return tuple(one(p) for p in parts)
         if len(parts) not in (1, n):
             raise argparse.ArgumentTypeError(f"expected 1 or {n} comma-separated numbers, got {text!r}")
         vals = tuple(one(p) for p in parts)
@@ -61,11 +64,11 @@ def _floats(n: int, check, what: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from gpi_jax.grid import EDGE_RULES
-    from gpi_jax.problem import Problem
+    from gpi_jax.grid import EDGE_RULES, Grid
+    from gpi_jax.problem import COST_KINDS, Problem
     from gpi_jax.solver import SWEEPS
 
-    p0 = Problem()
+    p0, g0 = Problem(), Grid()
     ap = _Parser(prog="python -m gpi_jax.solve",
                  description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
                  epilog="Set JAX_COMPILATION_CACHE_DIR (a private directory) to reuse compiled code across runs.",
@@ -73,10 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
     g = ap.add_argument_group("grid")
     g.add_argument("--nx", type=_positive_int(3), default=DEFAULTS["nx"], help="nodes along ex (>= 3)")
     g.add_argument("--ny", type=_positive_int(3), default=None, help="nodes along ey (default: same as --nx)")
-    g.add_argument("--nth", type=_positive_int(3), default=None, help="nodes along eth (default: same as --nx)")
-    g.add_argument("--nv", type=_positive_int(2), default=DEFAULTS["nv"], help="control nodes along v")
-    g.add_argument("--nw", type=_positive_int(2), default=DEFAULTS["nw"], help="control nodes along w")
-    g.add_argument("--extent", type=_floats(2, lambda v: v > 0, "> 0"), default=(DEFAULTS["extent"],) * 2,
+    g.add_argument("--nth", type=_positive_int(3), default=g0.nth, help="nodes along eth (independent of --nx)")
+    g.add_argument("--theta-concentration", type=_float(lambda v: 0 <= v < 1, "in [0, 1)"),
+                   default=g0.theta_concentration,
+                   help="heading nodes concentrated near eth = 0: spacing (1 - c) x uniform there; 0 = uniform")
+    g.add_argument("--theta-nodes", type=_floats(0, lambda v: abs(v) <= 4, "an angle [rad]"), default=None,
+                   help="explicit heading nodes 'T1,T2,...' [rad], increasing in [-pi, pi) (sets --nth)")
+    g.add_argument("--nv", type=_positive_int(2), default=g0.nv, help="control nodes along v")
+    g.add_argument("--nw", type=_positive_int(2), default=g0.nw, help="control nodes along w")
+    g.add_argument("--extent", type=_floats(2, lambda v: v > 0, "> 0"), default=g0.extent,
                    help="half-width of the (ex, ey) box [m]; one value or 'EX,EY'")
     g.add_argument("--edge-rule", choices=EDGE_RULES, default="clamp",
                    help="successors beyond the extent: clamp to the edge node, or also pay the collision cost")
@@ -84,11 +92,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Gauss-Hermite nodes per noise dimension")
     c = ap.add_argument_group("problem")
     c.add_argument("--gamma", type=_float(lambda v: 0 < v < 1, "in (0, 1)"), default=p0.gamma, help="discount")
+    c.add_argument("--cost", choices=COST_KINDS, default=p0.cost,
+                   help="state cost: smoothed w_pos |e_p| + w_head |eth| (norm) or ep'Q ep + q (1 - cos eth)^2")
+    c.add_argument("--w-pos", type=_float(lambda v: v >= 0, ">= 0"), default=p0.w_pos,
+                   help="norm cost: position weight [1/m]")
+    c.add_argument("--w-head", type=_float(lambda v: v >= 0, ">= 0"), default=p0.w_head,
+                   help="norm cost: heading weight [1/rad]")
+    c.add_argument("--smoothing", type=_float(lambda v: v > 0, "> 0"), default=p0.smoothing,
+                   help="norm cost: eps of the smoothed absolute value sqrt(a^2 + eps^2) - eps")
     c.add_argument("--Q", type=_floats(2, lambda v: v >= 0, ">= 0"), default=(p0.Q[0][0], p0.Q[1][1]),
-                   help="position weight: scalar (times I) or 'QX,QY' diagonal")
+                   help="quadratic cost: position weight, scalar (times I) or 'QX,QY' diagonal")
     c.add_argument("--R", type=_floats(2, lambda v: v >= 0, ">= 0"), default=(p0.R[0][0], p0.R[1][1]),
                    help="control weight: scalar (times I) or 'RV,RW' diagonal")
-    c.add_argument("--q", type=_float(lambda v: v >= 0, ">= 0"), default=p0.q, help="heading weight")
+    c.add_argument("--q", type=_float(lambda v: v >= 0, ">= 0"), default=p0.q, help="quadratic cost: heading weight")
     c.add_argument("--sigma", type=_floats(3, lambda v: v >= 0, ">= 0"), default=p0.sigma,
                    help="noise standard deviations 'SX,SY,STH' (one value applies to all three)")
     c.add_argument("--collision-cost", type=_float(lambda v: v >= 0, ">= 0"), default=p0.collision_cost,
@@ -123,10 +139,13 @@ def main(argv: list[str] | None = None) -> int:
     from gpi_jax.problem import Problem
 
     try:
-        problem = Problem(gamma=args.gamma, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
+        problem = Problem(gamma=args.gamma, cost=args.cost, w_pos=args.w_pos, w_head=args.w_head,
+                          smoothing=args.smoothing, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
                           collision_cost=args.collision_cost, safety_margin=args.safety_margin)
-        grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny or args.nx, nth=args.nth or args.nx,
-                                nv=args.nv, nw=args.nw, extent=args.extent, edge_rule=args.edge_rule)
+        nth = len(args.theta_nodes) if args.theta_nodes else args.nth
+        grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny or args.nx, nth=nth, nv=args.nv, nw=args.nw,
+                                extent=args.extent, edge_rule=args.edge_rule,
+                                theta_concentration=args.theta_concentration, theta_nodes=args.theta_nodes)
     except (ValueError, TypeError) as exc:
         ap.error(str(exc))
     need = estimate_solve_bytes(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep, dtype=args.dtype)
@@ -134,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     if need > limit:
         ap.exit(2, f"{ap.prog}: error: grid {grid.shape} x {grid.n_controls} controls needs about "
                    f"{need / 2**30:.1f} GiB, more than the {limit / 2**30:.1f} GiB allowed; use a smaller grid\n")
-    out = args.out or Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_th{grid.nth}_v{grid.nv}_w{grid.nw}.h5"
+    th = f"th{grid.nth}" + ("" if grid.uniform_theta else "c" if grid.theta_nodes is None else "u")
+    out = args.out or Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_{th}_v{grid.nv}_w{grid.nw}.h5"
 
     from gpi_jax.solver import SolverSettings, solve_model
     from gpi_jax.tables import save_table

@@ -99,7 +99,9 @@ def test_horizons_of_cec_and_hybrid(table_path):
     table = load_table(table_path)
     args = argparse.Namespace(horizon=None, solver=None, allow_mismatch=False, gpi_mode="lookup")
     assert compare.make_controller("cec", table.problem, table, args).horizon == 10
-    assert compare.make_controller("hybrid", table.problem, table, args).horizon == compare.HYBRID_HORIZON == 14
+    import cec
+
+    assert compare.make_controller("hybrid", table.problem, table, args).horizon == cec.HYBRID_HORIZON
     args.horizon = 7
     assert compare.make_controller("hybrid", table.problem, table, args).horizon == 7
     assert compare.make_controller("cec", table.problem, table, args).horizon == 7

@@ -261,3 +261,56 @@ def test_grid_period_mismatch_and_bad_quadrature(tiny_problem):
     g = Grid.for_problem(tiny_problem, nx=5, ny=5, nth=6, nv=2, nw=2)
     with pytest.raises(ValueError, match=r"quad_nodes.*0"):
         build_model(tiny_problem, g, quad_nodes=0)
+
+
+# --------------------------------------------------------------------------- #
+# Stage costs: one definition, three array namespaces
+# --------------------------------------------------------------------------- #
+
+def _user_cost(ex, ey, eth, xp):
+    """A user state cost written once against xp: a Huber-like position term and a chord heading term."""
+    r2 = ex * ex + ey * ey
+    return xp.sqrt(1.0 + r2) - 1.0 + 0.5 * (1.0 - xp.cos(eth))
+
+
+_E = [(0.3, -0.2, 1.1), (0.0, 0.0, 0.0), (-1.2, 0.7, -3.0), (0.01, 0.0, 3.1), (0.5, 0.5, 7.0)]
+
+
+@pytest.mark.parametrize("cost", ["norm", "quadratic", _user_cost])
+@pytest.mark.parametrize("e", _E)
+def test_state_cost_agrees_in_numpy_jax_and_casadi(cost, e):
+    import casadi as ca
+
+    p = Problem(cost=cost)
+    want = float(pb.state_cost(p, *e, np))
+    got_jax = float(pb.state_cost(p, *(jnp.float32(c) for c in e), jnp))
+    sym = ca.SX.sym("e", 3)
+    f = ca.Function("c", [sym], [pb.state_cost(p, sym[0], sym[1], sym[2], ca)])
+    assert got_jax == pytest.approx(want, rel=1e-5, abs=1e-6)
+    assert float(f(ca.DM(e))) == pytest.approx(want, rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.parametrize("e", _E)
+def test_norm_cost_is_the_metric_smoothed(e):
+    # w_pos * s(||e_p||) + w_head * s(|wrap(eth)|), s(a) = sqrt(a^2 + eps^2) - eps, written out here.
+    p = Problem(cost="norm", w_pos=2.0, w_head=0.5, smoothing=0.02)
+    ex, ey, eth = e
+    head = math.remainder(eth, 2 * math.pi)
+    want = 2.0 * (math.sqrt(ex * ex + ey * ey + 0.02**2) - 0.02) + 0.5 * (math.sqrt(head * head + 0.02**2) - 0.02)
+    assert pb.state_cost(p, ex, ey, eth) == pytest.approx(want, rel=1e-12, abs=1e-15)
+    # never above the exact norm, and within eps of it per term
+    exact = 2.0 * math.hypot(ex, ey) + 0.5 * abs(head)
+    assert exact - 2.5 * 0.02 - 1e-12 <= pb.state_cost(p, ex, ey, eth) <= exact + 1e-12
+
+
+def test_bad_costs_are_refused_naming_the_field():
+    with pytest.raises(ValueError, match="cost must be one of"):
+        Problem(cost="l1")
+    with pytest.raises(ValueError, match="w_head"):
+        Problem(w_head=-1.0)
+    with pytest.raises(ValueError, match="smoothing"):
+        Problem(smoothing=0.0)
+    with pytest.raises(ValueError, match="user cost"):
+        Problem(cost=lambda ex, ey, eth, xp: xp.log(ex))  # non-finite at ex <= 0
+    with pytest.raises(ValueError, match="user cost"):
+        Problem(cost=lambda ex, ey: ex)  # wrong signature

@@ -1,0 +1,58 @@
+"""Median whole-call time of the default CEC against the previous default, in one process, alternating.
+
+The previous default minimised the quadratic cost (``Q = 30 I``, ``R = I``, ``q = 3000``); the
+default now minimises the smoothed norm cost of :class:`gpi_jax.Problem`. Both run the course
+stream ``--rounds`` times each, alternating, so that both see the same spells of the host; the
+ratio of the medians is what carries over to another machine. Writes
+``benchmarks/out/cec_call_time.json``.
+
+    python benchmarks/cec_call_time.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cec import CECController
+from gpi_jax import Problem
+from gpi_jax.simulate import run_course
+
+HERE = Path(__file__).resolve().parent
+VARIANTS = {"default (norm cost)": Problem(),
+            "previous default (quadratic cost)": Problem(cost="quadratic", Q=30.0, R=1.0, q=3000.0)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=HERE / "out" / "cec_call_time.json")
+    args = ap.parse_args(argv)
+    ctrls = {name: CECController(p) for name, p in VARIANTS.items()}
+    times: dict[str, list[float]] = {name: [] for name in ctrls}
+    courses: dict[str, float] = {}
+    for _ in range(args.rounds):
+        for name, ctrl in ctrls.items():
+            ctrl.reset()
+            run = run_course(VARIANTS[name], ctrl)
+            times[name].extend(run.step_seconds.tolist())
+            courses[name] = run.C
+    med = {name: 1e3 * float(np.median(t)) for name, t in times.items()}
+    new, old = med["default (norm cost)"], med["previous default (quadratic cost)"]
+    for name in ctrls:
+        print(f"{name:>36}: median call {med[name]:.3f} ms, p95 {1e3 * np.percentile(times[name], 95):.3f} ms, "
+              f"course C {courses[name]:.2f}")
+    print(f"ratio default / previous: {new / old:.3f}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(dict(median_ms=med, ratio=new / old, course_C=courses, rounds=args.rounds,
+                                        command="python benchmarks/cec_call_time.py " + " ".join(argv or sys.argv[1:])),
+                                   indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The hybrid controller: the CEC with a GPI table's value as its terminal cost.
+
+One cost everywhere: the NLP's stage costs are the table's :class:`gpi_jax.Problem` costs, and its
+terminal cost at stage ``N`` is a smooth local fit of the table's ``V(k + N, .)``
+(:class:`cec.terminal.QuadraticTableTerminal`), so the short horizon is closed by the value of
+the stochastic problem instead of the state cost alone. When a solve fails and no plan is left,
+the table's own ``lookup`` policy acts.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cec.controller import CECController
+from cec.terminal import QuadraticTableTerminal
+
+__all__ = ["HYBRID_HORIZON", "hybrid_controller"]
+
+#: The hybrid's horizon (``benchmarks/tune_hybrid.py --horizon ...``, README).
+HYBRID_HORIZON = 14
+
+
+def hybrid_controller(table: Any, problem: Any = None, *, horizon: int = HYBRID_HORIZON, radius: int = 1,
+                      scale: float = 1.0, **cec_options: Any) -> CECController:
+    """The CEC of ``problem`` with ``table``'s value as terminal cost and its lookup policy as fallback.
+
+    Args:
+        table: a loaded :class:`gpi_jax.tables.Table`.
+        problem: the problem to control; the table must have been solved for it (checked, naming the
+            fields that differ). ``None`` takes the table's own (not possible for a user cost).
+        horizon: ``N``.
+        radius, scale: of the terminal fit (:class:`cec.terminal.QuadraticTableTerminal`).
+        cec_options: further :class:`cec.CECController` arguments (solver, margins, ...).
+    """
+    from gpi_jax.policy import TablePolicy
+
+    if problem is None:
+        problem = table.problem
+    terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem)
+    return CECController(problem, horizon=horizon, terminal=terminal,
+                         fallback=TablePolicy(table, "lookup", problem=problem), **cec_options)
