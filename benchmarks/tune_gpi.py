@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cost", nargs="*", default=[P0.cost], help="norm or quadratic")
     ap.add_argument("--w-head", type=float, nargs="*", default=[P0.w_head])
     ap.add_argument("--R", type=float, nargs="*", default=[P0.R[0][0]], help="R = value * I")
+    ap.add_argument("--smoothing", type=float, nargs="*", default=[P0.smoothing], help="Problem.smoothing")
     ap.add_argument("--gamma", type=float, nargs="*", default=[P0.gamma])
     ap.add_argument("--collision-cost", type=float, nargs="*", default=[P0.collision_cost])
     ap.add_argument("--margin", type=float, nargs="*", default=[P0.safety_margin], help="Problem.safety_margin [m]")
@@ -50,10 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.parent / "tune_gpi_tmp.h5"
     rows = []
-    combos = itertools.product(args.nx, args.nth, args.conc, args.extent, args.cost, args.w_head, args.R, args.gamma,
-                               args.collision_cost, args.margin)
-    for nx, nth, conc, extent, cost, w_head, R, gamma, lam, margin in combos:
-        problem = Problem(cost=cost, w_head=w_head, R=R, gamma=gamma, collision_cost=lam, safety_margin=margin)
+    combos = itertools.product(args.nx, args.nth, args.conc, args.extent, args.cost, args.w_head, args.R,
+                               args.smoothing, args.gamma, args.collision_cost, args.margin)
+    for nx, nth, conc, extent, cost, w_head, R, eps, gamma, lam, margin in combos:
+        problem = Problem(cost=cost, w_head=w_head, R=R, smoothing=eps, gamma=gamma, collision_cost=lam,
+                          safety_margin=margin)
         grid = Grid.for_problem(problem, nx=nx, ny=nx, nth=nth, extent=extent, theta_concentration=conc)
         t0 = time.perf_counter()
         res = solve_model(build_model(problem, grid), SolverSettings(), progress=False)
@@ -62,13 +64,15 @@ def main(argv: list[str] | None = None) -> int:
         course = run_course(problem, policy)
         seeds = run_seeds(problem, policy, range(args.first_seed, args.first_seed + args.seeds)).metrics
         row = dict(nx=nx, nth=nth, theta_concentration=conc, extent=extent, cost=cost, w_head=w_head, R=R,
+                   smoothing=eps,
                    gamma=gamma, collision_cost=lam, safety_margin=margin, mode=args.mode, C=course.C,
                    collisions=course.collisions, first_seed=args.first_seed, seeds=args.seeds,
                    seeds_C_mean=float(np.mean(seeds["C"])), seeds_C_per_seed=[float(c) for c in seeds["C"]],
                    seeds_collision_steps=int(np.sum(seeds["collisions"])), solve_s=solve_s, passes=res.passes,
                    converged=res.converged)
         rows.append(row)
-        print(f"nx={nx} nth={nth} conc={conc:g} ext={extent:g} {cost} w_head={w_head:g} R={R:g} gamma={gamma:g} "
+        print(f"nx={nx} nth={nth} conc={conc:g} ext={extent:g} {cost} w_head={w_head:g} R={R:g} eps={eps:g} "
+              f"gamma={gamma:g} "
               f"lambda={lam:g} margin={margin:g}: course C={course.C:6.2f} coll={course.collisions}  "
               f"seeds C={row['seeds_C_mean']:6.2f} coll={row['seeds_collision_steps']}  solve {solve_s:5.1f} s",
               flush=True)

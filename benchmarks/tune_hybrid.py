@@ -24,6 +24,7 @@ from pathlib import Path
 from tune_cec import closed_loop_row, save_rows  # same directory: this file runs as a script
 
 from cec import HYBRID_HORIZON, CECController, hybrid_controller
+from cec.hybrid import HYBRID_BOX, HYBRID_CLEARANCE
 from gpi_jax.tables import TableError, load_table
 
 HERE = Path(__file__).resolve().parent
@@ -33,12 +34,18 @@ CEC_DEFAULTS = {name: par.default for name, par in inspect.signature(CECControll
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--table", type=Path, nargs="+", required=True, help="GPI tables (HDF5) to try")
-    ap.add_argument("--radius", type=int, nargs="*", default=[1, 2, 3], help="fit half-width in nodes")
+    ap.add_argument("--radius", type=int, nargs="*", default=[1], help="node fit (--box 0 0 0): half-width in nodes")
     ap.add_argument("--scale", type=float, nargs="*", default=[1.0], help="terminal-cost multiplier")
+    ap.add_argument("--box", type=float, nargs="*", default=None,
+                    help="fit neighbourhoods: triples bx by bth (m, m, rad), e.g. 0.1 0.1 0.2 0.2 0.2 0.4; "
+                         "0 0 0 fits the (2 radius + 1)^3 nodes instead")
     ap.add_argument("--backoff", type=float, nargs="*", default=[CEC_DEFAULTS["backoff"]],
                     help="obstacle-margin growth (CECController's backoff)")
     ap.add_argument("--margin", type=float, nargs="*", default=[CEC_DEFAULTS["safety_margin"]],
                     help="obstacle margin at stage 0 [m] (CECController's safety_margin)")
+    ap.add_argument("--no-split", action="store_true", help="fit V itself, not V - state cost")
+    ap.add_argument("--clearance", type=float, nargs="*", default=[HYBRID_CLEARANCE],
+                    help="leave fit samples this close to a disc out [m]; -1: keep all")
     ap.add_argument("--horizon", type=int, default=HYBRID_HORIZON, help="of the hybrid and of the plain CEC beside it")
     ap.add_argument("--seeds", type=int, default=50, help="extra seeds (besides the course stream)")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
@@ -55,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
 
     def show(name, radius, scale, backoff, margin, row):
-        print(f"{name:>28} {radius:>6} {scale:>5} {backoff:>7} {margin:>6} {row['C']:9.2f} {row['collisions']:5d} "
+        print(f"{name:>28} {radius:>18} {scale:>5} {backoff:>7} {margin:>6} {row['C']:9.2f} {row['collisions']:5d} "
               f"{row['seeds_C_mean'] if row['seeds'] else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "
               f"{row['seeds_fallbacks']:9d} {row['step_ms_median']:9.2f}", flush=True)
 
@@ -66,14 +73,22 @@ def main(argv: list[str] | None = None) -> int:
                **closed_loop_row(problem, plain, args.seeds, args.first_seed))
     rows.append(row)
     show("plain CEC", "-", "-", plain.backoff, plain.safety_margin, row)
-    grid = itertools.product(tables, args.radius, args.scale, args.backoff, args.margin)
-    for (path, table), radius, scale, backoff, margin in grid:
+    vals = args.box if args.box is not None else list(HYBRID_BOX)
+    if len(vals) % 3:
+        ap.error(f"--box takes triples, got {len(vals)} numbers")
+    boxes = [tuple(vals[i:i + 3]) for i in range(0, len(vals), 3)]
+    # A box fits over a fixed physical neighbourhood; 0 0 0 over the (2 radius + 1)^3 nodes.
+    fits = [(r, None) for b in boxes if not any(b) for r in args.radius] + [(None, b) for b in boxes if any(b)]
+    grid = itertools.product(tables, fits, args.scale, args.backoff, args.margin, args.clearance)
+    for (path, table), (radius, box), scale, backoff, margin, clear in grid:
         try:
-            ctrl = hybrid_controller(table, horizon=args.horizon, radius=radius, scale=scale, backoff=backoff,
-                                     safety_margin=margin)
+            ctrl = hybrid_controller(table, horizon=args.horizon, radius=radius or 1, box=box, scale=scale,
+                                     backoff=backoff, safety_margin=margin, split_state_cost=not args.no_split,
+                                     clearance=None if clear < 0 else clear)
         except ValueError as exc:
-            print(f"{path.name:>28} {radius:>6} {scale:>5} {backoff:>7} {margin:>6} skipped: {exc}")
+            print(f"{path.name:>28} {radius!s:>14} {scale:>5} {backoff:>7} {margin:>6} skipped: {exc}")
             continue
+        radius = (str(radius) if box is None else "box " + ",".join(f"{b:g}" for b in box)) + f" c{clear:g}"
         row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale, backoff=backoff,
                    safety_margin=margin, **closed_loop_row(table.problem, ctrl, args.seeds, args.first_seed))
         rows.append(row)

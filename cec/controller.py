@@ -149,7 +149,7 @@ class CECController:
         backoff: growth of the margin with the stage, in noise standard deviations (``sigma_xy``, the
             problem's position noise) times ``sqrt(t)``: the open-loop spread of the position after
             ``t`` noisy steps. It keeps plans that stop next to a disc (to turn in place) out of the
-            noise's reach; 0 gives a constant margin. Defaults (0.05 m, 2.5) from
+            noise's reach; 0 gives a constant margin. Defaults (0.05 m, 2.75) from
             ``benchmarks/tune_cec.py``.
         soft_penalty: slack penalty; ``None`` makes the whole ``safety_margin`` hard (map borders
             then shrink by ``safety_margin`` too).
@@ -177,7 +177,7 @@ class CECController:
 
     def __init__(self, problem: Problem, *, horizon: int = 10, solver: str = "fatrop",
                  safety_margin: float = 0.05, hard_margin: float = 0.0, soft_penalty: float | None = 1e3,
-                 backoff: float = 2.5, terminal: Any = None,
+                 backoff: float = 2.75, terminal: Any = None,
                  fallback: Controller | None = None, warm_start: bool = True, shooting: str | None = None,
                  max_iter: int | None = None, solver_options: dict | None = None,
                  default_control: tuple[float, float] = (0.0, 0.0)) -> None:

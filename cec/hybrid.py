@@ -18,10 +18,16 @@ __all__ = ["HYBRID_HORIZON", "hybrid_controller"]
 
 #: The hybrid's horizon (``benchmarks/tune_hybrid.py --horizon ...``, README).
 HYBRID_HORIZON = 14
+#: Half-widths (m, m, rad) of the neighbourhood the terminal quadratic is fitted over.
+HYBRID_BOX = (0.3, 0.3, 0.6)
+#: Samples of the fit closer than this to a disc [m] are left out (None: none are).
+HYBRID_CLEARANCE = 0.3
 
 
 def hybrid_controller(table: Any, problem: Any = None, *, horizon: int = HYBRID_HORIZON, radius: int = 1,
-                      scale: float = 1.0, **cec_options: Any) -> CECController:
+                      scale: float = 1.0, box: tuple[float, float, float] | None = HYBRID_BOX,
+                      split_state_cost: bool = True, clearance: float | None = HYBRID_CLEARANCE,
+                      **cec_options: Any) -> CECController:
     """The CEC of ``problem`` with ``table``'s value as terminal cost and its lookup policy as fallback.
 
     Args:
@@ -29,13 +35,16 @@ def hybrid_controller(table: Any, problem: Any = None, *, horizon: int = HYBRID_
         problem: the problem to control; the table must have been solved for it (checked, naming the
             fields that differ). ``None`` takes the table's own (not possible for a user cost).
         horizon: ``N``.
-        radius, scale: of the terminal fit (:class:`cec.terminal.QuadraticTableTerminal`).
+        radius, scale, box, split_state_cost, clearance: of the terminal fit
+            (:class:`cec.terminal.QuadraticTableTerminal`; ``box`` ``None`` fits the
+            ``(2 radius + 1)^3`` nodes around the terminal guess instead).
         cec_options: further :class:`cec.CECController` arguments (solver, margins, ...).
     """
     from gpi_jax.policy import TablePolicy
 
     if problem is None:
         problem = table.problem
-    terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem)
+    terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem, box=box,
+                                      split_state_cost=split_state_cost, clearance=clearance)
     return CECController(problem, horizon=horizon, terminal=terminal,
                          fallback=TablePolicy(table, "lookup", problem=problem), **cec_options)

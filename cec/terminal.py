@@ -87,9 +87,17 @@ class QuadraticTableTerminal:
     periodic features ``f(e) = (ex, ey, sin eth, 1 - cos eth)``; the Hessian is projected onto
     the positive semi-definite cone, so the terminal cost is smooth and convex in ``f``. The fit
     enters the NLP as parameters (``f0``, gradient, Hessian), so the NLP is still built once.
+    With ``box = (bx [m], by [m], bth [rad])`` the fit instead samples the table's multilinear
+    interpolant at ``points^3`` points spread over ``e_guess +- box``: a neighbourhood of a fixed
+    physical size, whatever the node spacing (on a heading axis concentrated near 0, three nodes
+    span only a few hundredths of a radian, and a fit over them extrapolates wildly).
+    With ``split_state_cost``, the quadratic is fitted to ``V - state_cost`` and the problem's exact
+    state cost is added back in the NLP: ``V = l + gamma E[V']`` inherits the kink of a norm-shaped
+    ``l`` at ``e = 0``, which no quadratic follows, while the expectation is smooth.
+    With ``clearance`` [m], samples whose world position is within that distance of a disc are left
+    out of the fit (and the fit is zero when most are): V's collision wall is the NLP constraints' job.
     With ``problem`` given, the table must have been solved for it (``gpi_jax.tables.check_table``).
-    The default ``radius=1`` (27 nodes) tracked best in ``benchmarks/tune_hybrid.py`` (radius 2 and
-    3 scored 1.6-1.8 higher course C on the default table).
+    ``benchmarks/tune_hybrid.py`` chooses the neighbourhood (README).
 
     Attributes:
         n_params: parameters appended to the NLP's parameter vector (4 + 4 + 16).
@@ -97,11 +105,18 @@ class QuadraticTableTerminal:
 
     n_params = 24
 
-    def __init__(self, table: Any, *, radius: int = 1, scale: float = 1.0, problem: Any = None) -> None:
+    def __init__(self, table: Any, *, radius: int = 1, scale: float = 1.0, problem: Any = None,
+                 box: tuple[float, float, float] | None = None, points: int = 5,
+                 split_state_cost: bool = False, clearance: float | None = None) -> None:
         if problem is not None:
             from gpi_jax.tables import check_table
 
             check_table(table, problem)  # the terminal must be the value of the problem the NLP solves
+        if split_state_cost and problem is None:
+            raise ValueError("split_state_cost needs the problem (its state cost is added exactly)")
+        if clearance is not None and (problem is None or not (math.isfinite(clearance) and clearance >= 0)):
+            raise ValueError(f"clearance needs the problem and a finite value >= 0 [m], got {clearance}")
+        self.problem, self.split, self.clearance = problem, bool(split_state_cost), clearance
         value = np.asarray(table.value, dtype=float)
         t_ax, x_ax, y_ax, th_ax = (np.asarray(a, dtype=float).ravel() for a in table.axes)
         if value.shape != (t_ax.size, x_ax.size, y_ax.size, th_ax.size):
@@ -112,6 +127,16 @@ class QuadraticTableTerminal:
         self.axes = (x_ax, y_ax, th_ax)
         off = np.arange(-self.radius, self.radius + 1)
         self._off = np.stack(np.meshgrid(off, off, off, indexing="ij"), -1).reshape(-1, 3)  # [M, 3]
+        self.box = None
+        if box is not None:
+            b = np.asarray(box, dtype=float).ravel()
+            if b.shape != (3,) or not np.all(np.isfinite(b)) or np.any(b <= 0):
+                raise ValueError(f"box must be three half-widths > 0 (m, m, rad), got {box}")
+            if int(points) != points or points < 3:
+                raise ValueError(f"points must be an integer >= 3, got {points}")
+            self.box = tuple(float(v) for v in b)
+            lin = np.linspace(-1.0, 1.0, int(points))
+            self._stencil = np.stack(np.meshgrid(lin, lin, lin, indexing="ij"), -1).reshape(-1, 3) * b  # [M, 3]
 
     @staticmethod
     def features(ex: Any, ey: Any, eth: Any, xp: Any = np) -> list[Any]:
@@ -121,20 +146,52 @@ class QuadraticTableTerminal:
         """CasADi terminal cost of ``e [3]`` given fitted parameters ``tp [24]``."""
         f = ca.vertcat(*self.features(e[0], e[1], e[2], ca)) - tp[0:4]
         H = ca.reshape(tp[8:24], 4, 4)
-        return ca.dot(tp[4:8], f) + 0.5 * ca.bilin(H, f, f)
+        out = ca.dot(tp[4:8], f) + 0.5 * ca.bilin(H, f, f)
+        if self.split:
+            from gpi_jax.problem import state_cost
 
-    def parameters(self, k: int, e_guess: np.ndarray) -> np.ndarray:
-        """Least-squares fit of ``scale * V(k, .)`` around ``e_guess``; returns ``(f0, g, H)`` flattened."""
+            out = out + self.scale * state_cost(self.problem, e[0], e[1], e[2], ca)
+        return out
+
+    def _samples(self, k: int, e_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``[M, 3]`` around ``e_guess`` and ``V(k, .)`` there ``[M]`` (nodes, or the box's stencil)."""
         x_ax, y_ax, th_ax = self.axes
         X, Y, H = x_ax.size, y_ax.size, th_ax.size
+        vk = self.value[int(k) % self.value.shape[0]]
+        if self.box is not None:
+            pts = np.asarray(e_guess[:3], dtype=float) + self._stencil
+            return pts, _multilinear(vk, self.axes, pts)
         r = self.radius
         i0 = int(np.clip(np.rint((e_guess[0] - x_ax[0]) / (x_ax[1] - x_ax[0])), r, X - 1 - r))
         j0 = int(np.clip(np.rint((e_guess[1] - y_ax[0]) / (y_ax[1] - y_ax[0])), r, Y - 1 - r))
         l0 = int(np.rint(periodic_index(float(e_guess[2]), th_ax)))  # nearest node, any spacing
         ii, jj, ll = i0 + self._off[:, 0], j0 + self._off[:, 1], (l0 + self._off[:, 2]) % H
-        vals = self.scale * self.value[int(k) % self.value.shape[0], ii, jj, ll]
+        return np.stack([x_ax[ii], y_ax[jj], th_ax[ll]], -1), vk[ii, jj, ll]
+
+    def parameters(self, k: int, e_guess: np.ndarray) -> np.ndarray:
+        """Least-squares fit of ``scale * V(k, .)`` around ``e_guess``; returns ``(f0, g, H)`` flattened."""
+        pts, vals = self._samples(k, e_guess)
         f0 = np.array(self.features(*e_guess[:3]))
-        F = np.stack(self.features(x_ax[ii], y_ax[jj], th_ax[ll]), -1) - f0  # [M, 4]
+        if self.clearance is not None:
+            # Near a disc V rises steeply (the collision cost): a quadratic through that wall has
+            # gradients the NLP's own obstacle constraints should not be given. Fit only the samples
+            # whose world position keeps the clearance, and none at all if most do not.
+            from gpi_jax.problem import reference
+
+            rx, ry, _ = reference(self.problem, int(k))
+            px, py = pts[:, 0] + rx, pts[:, 1] + ry
+            free = np.ones(px.shape, bool)
+            for cx, cy, rad in self.problem.obstacles:
+                free &= np.hypot(px - cx, py - cy) > rad + self.clearance
+            if free.sum() < 0.5 * free.size:
+                return np.concatenate([f0, np.zeros(4 + 16)])
+            pts, vals = pts[free], vals[free]
+        if self.split:  # fit only the smooth rest V - state cost; the kinked state cost is added exactly
+            from gpi_jax.problem import state_cost
+
+            vals = vals - state_cost(self.problem, pts[:, 0], pts[:, 1], pts[:, 2])
+        vals = self.scale * vals
+        F = np.stack(self.features(pts[:, 0], pts[:, 1], pts[:, 2]), -1) - f0  # [M, 4]
         iu = np.triu_indices(4)
         quad = F[:, iu[0]] * F[:, iu[1]]  # [M, 10]
         A = np.concatenate([np.ones((F.shape[0], 1)), F, quad], axis=1)
@@ -146,3 +203,22 @@ class QuadraticTableTerminal:
         w, v = np.linalg.eigh(Hm)
         Hm = (v * np.maximum(w, 0.0)) @ v.T
         return np.concatenate([f0, g, Hm.ravel(order="F")])
+
+
+def _multilinear(vk: np.ndarray, axes: tuple[np.ndarray, np.ndarray, np.ndarray], pts: np.ndarray) -> np.ndarray:
+    """Multilinear interpolation of ``vk [X, Y, H]`` at ``pts [M, 3]`` (x, y clamped; heading periodic, any spacing)."""
+    x_ax, y_ax, th_ax = axes
+    fx = np.interp(pts[:, 0], x_ax, np.arange(x_ax.size))
+    fy = np.interp(pts[:, 1], y_ax, np.arange(y_ax.size))
+    ft = periodic_index(pts[:, 2], th_ax)
+    out = np.zeros(pts.shape[0])
+    i0, j0, l0 = (np.floor(f).astype(int) for f in (fx, fy, ft))
+    ax, ay, at = fx - i0, fy - j0, ft - l0
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for ct in (0, 1):
+                w = (ax if cx else 1 - ax) * (ay if cy else 1 - ay) * (at if ct else 1 - at)
+                ii = np.minimum(i0 + cx, x_ax.size - 1)
+                jj = np.minimum(j0 + cy, y_ax.size - 1)
+                out += w * vk[ii, jj, (l0 + ct) % th_ax.size]
+    return out

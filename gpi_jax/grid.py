@@ -78,7 +78,7 @@ class Grid:
     extent: tuple[float, float] = (1.0, 1.0)
     nt: int = 100
     edge_rule: str = "clamp"
-    theta_concentration: float = 0.0
+    theta_concentration: float = 0.85
     theta_nodes: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:

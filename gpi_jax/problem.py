@@ -134,11 +134,11 @@ class Problem:
     cost: Any = "norm"
     w_pos: float = 1.0
     w_head: float = 1.0
-    smoothing: float = 0.01
+    smoothing: float = 0.05
     Q: Any = ((30.0, 0.0), (0.0, 30.0))
     R: Any = ((0.05, 0.0), (0.0, 0.05))
     q: float = 3000.0
-    gamma: float = 0.9
+    gamma: float = 0.95
     v_bounds: Pair = (0.0, 1.0)
     w_bounds: Pair = (-1.0, 1.0)
     map_bounds: tuple[float, float, float, float] = (-3.0, 3.0, -3.0, 3.0)
@@ -147,7 +147,7 @@ class Problem:
     ref_period: int = 100
     ref_ratio: float = 3.0
     ref_phase: float = math.pi / 2
-    collision_cost: float = 1000.0
+    collision_cost: float = 100.0
     safety_margin: float = 0.05
 
     def __post_init__(self) -> None:

@@ -455,3 +455,37 @@ def test_controller_survives_pickle_and_deepcopy(problem):
         assert clone(1, x) == ctrl(1, x) and clone.log[-1]["success"]
         ctrl.reset()
         ctrl(0, x)
+
+
+def test_split_box_fit_adds_the_exact_norm_cost_to_a_fitted_smooth_rest(problem):
+    # V = state cost (the kinked norm) + a convex quadratic in (ex, ey): with split_state_cost the box
+    # fit sees only the quadratic (plus the multilinear interpolation error of the kink between
+    # nodes), and the terminal is the exact state cost plus that quadratic, kink included.
+    from gpi_jax import Grid
+
+    g, Hm = np.zeros(4), np.zeros((4, 4))
+    g[:2], Hm[:2, :2] = (0.3, -0.2), np.array([[2.0, 0.4], [0.4, 1.0]])
+    grid = Grid(nx=41, ny=41, nth=41, extent=1.0)
+    _, xs, ys, ths = grid.axes()
+    _, XX, YY, TH = np.meshgrid(np.arange(problem.ref_period), xs, ys, ths, indexing="ij")
+    F = np.stack(QuadraticTableTerminal.features(XX, YY, TH), -1)
+    smooth = F @ g + 0.5 * np.einsum("...i,ij,...j->...", F, Hm, F)
+    tab = types.SimpleNamespace(value=pb.state_cost(problem, XX, YY, TH) + smooth, axes=(np.arange(100), xs, ys, ths))
+    with pytest.raises(ValueError, match="split_state_cost needs the problem"):
+        QuadraticTableTerminal(tab, box=(0.2, 0.2, 0.3), split_state_cost=True)
+    term = QuadraticTableTerminal.__new__(QuadraticTableTerminal)
+    QuadraticTableTerminal.__init__(term, tab, box=(0.2, 0.2, 0.3))
+    term.problem, term.split, term.clearance = problem, True, None  # a synthetic table has no check_table
+    e_sym, p_sym = ca.SX.sym("e", 3), ca.SX.sym("p", term.n_params)
+    f = ca.Function("f", [e_sym, p_sym], [term.expr(e_sym, p_sym)])
+    guess = np.array([0.1, -0.05, 0.02])
+    tp = term.parameters(3, guess)
+
+    def exact(e):
+        fe = np.array(QuadraticTableTerminal.features(*e))
+        return float(pb.state_cost(problem, *e)) + g @ fe + 0.5 * fe @ Hm @ fe
+
+    base = float(f(guess, tp)) - exact(guess)
+    for de in ([0.0, 0.0, 0.0], [0.15, 0.0, 0.0], [-0.1, 0.12, 0.0], [0.0, 0.0, 0.25], [-0.1, 0.05, -0.2]):
+        e = guess + de
+        assert float(f(e, tp)) - base == pytest.approx(exact(e), abs=0.02)  # the kink interpolated at h = 0.05
