@@ -1,6 +1,7 @@
 """Median whole-call time of the default CEC against the previous default, in one process, alternating.
 
-The previous default minimised the quadratic cost (``Q = 30 I``, ``R = I``, ``q = 3000``); the
+The previous default minimised the quadratic cost (``Q = 30 I``, ``R = I``, ``q = 3000``,
+``gamma = 0.9``, back-off 2.5); the
 default now minimises the smoothed norm cost of :class:`gpi_jax.Problem`. Both run the course
 stream ``--rounds`` times each, alternating, so that both see the same spells of the host; the
 ratio of the medians is what carries over to another machine. Writes
@@ -23,8 +24,10 @@ from gpi_jax import Problem
 from gpi_jax.simulate import run_course
 
 HERE = Path(__file__).resolve().parent
-VARIANTS = {"default (norm cost)": Problem(),
-            "previous default (quadratic cost)": Problem(cost="quadratic", Q=30.0, R=1.0, q=3000.0)}
+# name: (problem, CECController options)
+VARIANTS = {"default (norm cost)": (Problem(), {}),
+            "previous default (quadratic cost)": (Problem(cost="quadratic", Q=30.0, R=1.0, q=3000.0, gamma=0.9),
+                                                  {"backoff": 2.5})}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,13 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=HERE / "out" / "cec_call_time.json")
     args = ap.parse_args(argv)
-    ctrls = {name: CECController(p) for name, p in VARIANTS.items()}
+    ctrls = {name: CECController(p, **kw) for name, (p, kw) in VARIANTS.items()}
     times: dict[str, list[float]] = {name: [] for name in ctrls}
     courses: dict[str, float] = {}
     for _ in range(args.rounds):
         for name, ctrl in ctrls.items():
             ctrl.reset()
-            run = run_course(VARIANTS[name], ctrl)
+            run = run_course(VARIANTS[name][0], ctrl)
             times[name].extend(run.step_seconds.tolist())
             courses[name] = run.C
     med = {name: 1e3 * float(np.median(t)) for name, t in times.items()}

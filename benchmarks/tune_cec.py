@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backoff", type=float, nargs="*", default=[0.0, 1.5, 2.0, 2.5, 3.0],
                     help="back-off in noise standard deviations times sqrt(stage)")
     ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--hard-margin", type=float, default=0.0, help="CECController's hard_margin [m]")
     ap.add_argument("--R", type=float, nargs="*", default=[Problem().R[0][0]], help="Problem R = value * I")
     ap.add_argument("--smoothing", type=float, nargs="*", default=[Problem().smoothing], help="Problem.smoothing")
     ap.add_argument("--gamma", type=float, nargs="*", default=[Problem().gamma], help="Problem.gamma")
@@ -77,8 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     for R, eps, gamma, margin, backoff in itertools.product(args.R, args.smoothing, args.gamma, args.margin,
                                                            args.backoff):
         problem = Problem(R=R, smoothing=eps, gamma=gamma)
-        ctrl = CECController(problem, horizon=args.horizon, safety_margin=margin, backoff=backoff)
+        ctrl = CECController(problem, horizon=args.horizon, safety_margin=margin, backoff=backoff,
+                             hard_margin=args.hard_margin)
         row = dict(R=R, smoothing=eps, gamma=gamma, safety_margin=margin, backoff=backoff, horizon=args.horizon,
+                   hard_margin=args.hard_margin,
                    **closed_loop_row(problem, ctrl, args.seeds, args.first_seed))
         seeds, ms = row["seeds"], row["step_ms_median"]
         rows.append(row)

@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--margin", type=float, nargs="*", default=[CEC_DEFAULTS["safety_margin"]],
                     help="obstacle margin at stage 0 [m] (CECController's safety_margin)")
     ap.add_argument("--no-split", action="store_true", help="fit V itself, not V - state cost")
+    ap.add_argument("--hard-margin", type=float, default=0.0, help="CECController's hard_margin [m] (both)")
     ap.add_argument("--clearance", type=float, nargs="*", default=[HYBRID_CLEARANCE],
                     help="leave fit samples this close to a disc out [m]; -1: keep all")
     ap.add_argument("--horizon", type=int, default=HYBRID_HORIZON, help="of the hybrid and of the plain CEC beside it")
@@ -68,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # The plain CEC on the first table's problem: the bar the hybrid has to clear.
     problem = tables[0][1].problem
-    plain = CECController(problem, horizon=args.horizon, backoff=args.backoff[0], safety_margin=args.margin[0])
+    plain = CECController(problem, horizon=args.horizon, backoff=args.backoff[0], safety_margin=args.margin[0],
+                          hard_margin=args.hard_margin)
     row = dict(table=None, radius=None, scale=None, backoff=plain.backoff, safety_margin=plain.safety_margin,
                **closed_loop_row(problem, plain, args.seeds, args.first_seed))
     rows.append(row)
@@ -84,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             ctrl = hybrid_controller(table, horizon=args.horizon, radius=radius or 1, box=box, scale=scale,
                                      backoff=backoff, safety_margin=margin, split_state_cost=not args.no_split,
-                                     clearance=None if clear < 0 else clear)
+                                     clearance=None if clear < 0 else clear, hard_margin=args.hard_margin)
         except ValueError as exc:
             print(f"{path.name:>28} {radius!s:>14} {scale:>5} {backoff:>7} {margin:>6} skipped: {exc}")
             continue

@@ -14,10 +14,12 @@ from typing import Any
 from cec.controller import CECController
 from cec.terminal import QuadraticTableTerminal
 
-__all__ = ["HYBRID_HORIZON", "hybrid_controller"]
+__all__ = ["HYBRID_BACKOFF", "HYBRID_BOX", "HYBRID_CLEARANCE", "HYBRID_HORIZON", "hybrid_controller"]
 
 #: The hybrid's horizon (``benchmarks/tune_hybrid.py --horizon ...``, README).
-HYBRID_HORIZON = 14
+HYBRID_HORIZON = 10
+#: The hybrid's obstacle back-off (CECController's ``backoff``), one step safer than the plain CEC's.
+HYBRID_BACKOFF = 2.85
 #: Half-widths (m, m, rad) of the neighbourhood the terminal quadratic is fitted over.
 HYBRID_BOX = (0.3, 0.3, 0.6)
 #: Samples of the fit closer than this to a disc [m] are left out (None: none are).
@@ -44,6 +46,7 @@ def hybrid_controller(table: Any, problem: Any = None, *, horizon: int = HYBRID_
 
     if problem is None:
         problem = table.problem
+    cec_options.setdefault("backoff", HYBRID_BACKOFF)
     terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem, box=box,
                                       split_state_cost=split_state_cost, clearance=clearance)
     return CECController(problem, horizon=horizon, terminal=terminal,

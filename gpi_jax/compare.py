@@ -6,7 +6,8 @@ Every controller runs the course stream (seed 10, noise on, 240 steps) and
 ``--seeds`` further seeds (``--first-seed`` on); the table shows the course row
 and, over the seeds, the mean of ``C`` with its 95% t-interval. All controllers
 see the same noise on a seed, so when ``cec`` runs, every other controller's C
-minus the CEC's is also given paired over the seeds. Writes ``compare.csv``,
+minus the CEC's is also given paired over the seeds (and the hybrid's minus the table
+policy's). Writes ``compare.csv``,
 ``compare.json``, ``paths.png`` (map, obstacles, reference, every path) and
 ``course.gif`` (animation of the course-stream runs) under ``--out``.
 A controller that fails (cannot be built, raises, or returns NaN) is reported
@@ -180,11 +181,12 @@ def main(argv: list[str] | None = None) -> int:
                        seeds_collision_steps=int(sm["collisions"].sum()),
                        seeds_runs_with_collision=int((sm["collisions"] > 0).sum()),
                        seeds_PA_mean=float(sm["PA"].mean()))
-            if name != "cec" and "cec" in seeds:
-                diff = sm["C"] - seeds["cec"].metrics["C"]
+            # Paired against the CEC (every controller) and, for the hybrid, against the table policy too.
+            for other in [o for o in ("cec", "gpi") if o in seeds and o != name and (o == "cec" or name == "hybrid")]:
+                diff = sm["C"] - seeds[other].metrics["C"]
                 mean, lo, hi = _interval(diff)
-                row.update(paired_vs_cec_C_mean=mean, paired_vs_cec_C_lo=lo, paired_vs_cec_C_hi=hi,
-                           seeds_better_than_cec=int((diff < 0).sum()))
+                row.update({f"paired_vs_{other}_C_mean": mean, f"paired_vs_{other}_C_lo": lo,
+                            f"paired_vs_{other}_C_hi": hi, f"seeds_better_than_{other}": int((diff < 0).sum())})
         rows.append(row)
 
     head = f"{'controller':>10} {'C':>7} {'PA':>7} {'coll':>4} {'rms':>6} {'max':>6} {'|eth|':>6} " \
@@ -202,10 +204,12 @@ def main(argv: list[str] | None = None) -> int:
                      f" {row['seeds_collision_steps']:8d}")
         print(line)
     for row in rows:
-        if "paired_vs_cec_C_mean" in row:
-            print(f"{row['controller']} C minus cec C, paired over the seeds: {row['paired_vs_cec_C_mean']:+.3f} "
-                  f"[{row['paired_vs_cec_C_lo']:+.3f}, {row['paired_vs_cec_C_hi']:+.3f}] (95% CI), "
-                  f"lower on {row['seeds_better_than_cec']} of {args.seeds} seeds")
+        for other in ("cec", "gpi"):
+            if f"paired_vs_{other}_C_mean" in row:
+                print(f"{row['controller']} C minus {other} C, paired over the seeds: "
+                      f"{row[f'paired_vs_{other}_C_mean']:+.3f} [{row[f'paired_vs_{other}_C_lo']:+.3f}, "
+                      f"{row[f'paired_vs_{other}_C_hi']:+.3f}] (95% CI), "
+                      f"lower on {row[f'seeds_better_than_{other}']} of {args.seeds} seeds")
     for name, msg in failures.items():
         print(f"{name}: FAILED: {msg}")
 

@@ -136,8 +136,17 @@ def test_lookahead_agrees_with_the_solver_on_nodes(tmp_path):
         assert q_solver[a] <= q_solver.min() + 1e-3
 
 
+def _heading_index(angle, nodes):
+    """Fractional index of ``angle`` between the bracketing periodic heading nodes (any spacing), by search."""
+    a = nodes[0] + (angle - nodes[0]) % (2 * np.pi)
+    ext = list(nodes) + [nodes[0] + 2 * np.pi]
+    m = max(i for i in range(len(nodes)) if ext[i] <= a)
+    return m + (a - ext[m]) / (ext[m + 1] - ext[m])
+
+
 @pytest.mark.parametrize("edge_rule", ["clamp", "penalty"])
-def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule):
+@pytest.mark.parametrize("concentration", [0.0, 0.6])
+def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule, concentration):
     """Q-values off the nodes against a sum over every quadrature point of an 8-corner interpolation."""
     import jax.numpy as jnp
 
@@ -145,12 +154,13 @@ def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule):
     from gpi_jax.transitions import occupancy
 
     problem = Problem(gamma=0.6, sigma=(0.15, 0.1, 0.2))  # wide noise: kernels of 4-5 nodes, edges reached
-    grid = Grid.for_problem(problem, nx=6, ny=5, nth=7, nv=2, nw=3, extent=(0.5, 0.4), edge_rule=edge_rule)
+    grid = Grid.for_problem(problem, nx=6, ny=5, nth=7, nv=2, nw=3, extent=(0.5, 0.4), edge_rule=edge_rule,
+                            theta_concentration=concentration)
     res = solve_model(build_model(problem, grid), SolverSettings(tol=1e-4), progress=False)
     table = load_table(save_table(tmp_path / "t.h5", problem, grid, res))
     pol = TablePolicy(table, "lookahead")
     _, xs, ys, ths = grid.axes()
-    hx, hy, ht = grid.spacing
+    hx, hy, _ = grid.spacing
     cont = problem.collision_cost * occupancy(problem, grid)[..., None] + problem.gamma * table.value
     z, wq = np.polynomial.hermite_e.hermegauss(3)
     wq = wq / wq.sum()
@@ -168,7 +178,7 @@ def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule):
                     for c, zc in enumerate(z):
                         noise = (za * problem.sigma[0], zb * problem.sigma[1], zc * problem.sigma[2])
                         nx_, ny_, nt_ = pb.error_step(problem, k, e[0], e[1], e[2], v, w, noise=noise)
-                        fx, fy, ft = (nx_ - xs[0]) / hx, (ny_ - ys[0]) / hy, (nt_ - ths[0]) / ht
+                        fx, fy, ft = (nx_ - xs[0]) / hx, (ny_ - ys[0]) / hy, _heading_index(nt_, ths)
                         val = 0.0
                         for i in (int(np.floor(fx)), int(np.floor(fx)) + 1):
                             for j in (int(np.floor(fy)), int(np.floor(fy)) + 1):

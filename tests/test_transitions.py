@@ -101,7 +101,7 @@ def test_kernel_1d_max_width_truncation():
 # Monte Carlo against the true (world) dynamics
 # --------------------------------------------------------------------------- #
 
-_MC_HEADINGS = {"uniform": {}, "concentrated": {"theta_concentration": 0.8},
+_MC_HEADINGS = {"uniform": {"theta_concentration": 0.0}, "concentrated": {"theta_concentration": 0.8},
                 # user nodes: irregular, 2 mrad apart near 0 (the noise's scale), 1.1 rad at the seam
                 "user": {"theta_nodes": (-3.1, -2.0, -1.0, -0.4, -0.1, -0.02, -0.004, -0.002, 0.0, 0.002,
                                          0.006, 0.03, 0.12, 0.5, 1.2, 2.0)}}
@@ -117,7 +117,7 @@ def mc_model(request):
 
 
 def test_heading_axes_are_increasing_periodic_and_concentrated():
-    uni = Grid(nth=41)
+    uni = Grid(nth=41, theta_concentration=0.0)
     con = Grid(nth=41, theta_concentration=0.75)
     np.testing.assert_allclose(uni.theta_spacing(), 2 * math.pi / 41, rtol=1e-12)
     th, gap = con.theta_axis(), con.theta_spacing()
