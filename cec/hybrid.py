@@ -19,7 +19,7 @@ __all__ = ["HYBRID_BACKOFF", "HYBRID_BOX", "HYBRID_CLEARANCE", "HYBRID_HORIZON",
 #: The hybrid's horizon (``benchmarks/tune_hybrid.py --horizon ...``, README).
 HYBRID_HORIZON = 10
 #: The hybrid's obstacle back-off (CECController's ``backoff``), one step safer than the plain CEC's.
-HYBRID_BACKOFF = 2.85
+HYBRID_BACKOFF = 2.8
 #: Half-widths (m, m, rad) of the neighbourhood the terminal quadratic is fitted over.
 HYBRID_BOX = (0.3, 0.3, 0.6)
 #: Samples of the fit closer than this to a disc [m] are left out (None: none are).

@@ -40,7 +40,22 @@ _REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual"
 
 
 class TableError(ValueError):
-    """A table file that cannot be used: missing, truncated, wrong format or incomplete."""
+    """A table file that cannot be used: missing, truncated, corrupt, wrong format, incomplete or inconsistent."""
+
+
+def _checksum(attrs: dict[str, Any], data: dict[str, np.ndarray]) -> str:
+    """SHA-256 over every attribute (but ``checksum``) and every dataset: name, dtype, shape and bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for key in sorted(k for k in attrs if k != "checksum"):
+        val = attrs[key]
+        raw = val.encode() if isinstance(val, str) else np.ascontiguousarray(val).tobytes()
+        h.update(f"{key}|{np.asarray(val).dtype.str}|{np.shape(val)}|".encode() + raw)
+    for key in sorted(data):
+        arr = np.ascontiguousarray(data[key])
+        h.update(f"{key}|{arr.dtype.str}|{arr.shape}|".encode() + arr.tobytes())
+    return h.hexdigest()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +108,12 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     import h5py
 
     path = Path(path)
+    value, policy = np.asarray(result.value), np.asarray(result.policy)
+    if value.shape != grid.shape or policy.shape != grid.shape:
+        raise ValueError(f"result value {value.shape} and policy {policy.shape} must both have the grid's shape "
+                         f"{grid.shape}")
+    if not np.all(np.isfinite(value)):
+        raise ValueError("result value holds non-finite entries; a table of them is refused (nothing written)")
     path.parent.mkdir(parents=True, exist_ok=True)
     controls = grid.controls(problem)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -120,13 +141,15 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
             solver.update(extra_solver_attrs or {})
             for name, val in solver.items():
                 f.attrs[f"solver/{name}"] = val
-            f.create_dataset("value", data=result.value.astype(np.float32))
-            f.create_dataset("policy_index", data=result.policy.astype(np.int32))
-            f.create_dataset("policy", data=controls[result.policy].astype(np.float32))
-            f.create_dataset("controls", data=controls)
-            f.create_dataset("residual_history", data=np.asarray(result.residual_history, dtype=np.float64))
-            for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True):
-                f.create_dataset(f"axes/{name}", data=ax)
+            data = {"value": value.astype(np.float32), "policy_index": policy.astype(np.int32),
+                    "policy": controls[policy].astype(np.float32), "controls": controls,
+                    "residual_history": np.asarray(result.residual_history, dtype=np.float64)}
+            data.update({f"axes/{name}": ax for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True)})
+            for name, arr in data.items():
+                f.create_dataset(name, data=arr)
+            # Written last, over the attributes as h5py reads them back and the arrays as written
+            # (HDF5 keeps their dtypes and bytes), so that load_table recomputes the same digest.
+            f.attrs["checksum"] = _checksum(_read_attrs(f), data)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -147,8 +170,19 @@ def _attrs_with_prefix(attrs, prefix: str) -> dict[str, Any]:
     return out
 
 
-def load_table(path: str | os.PathLike) -> Table:
-    """Reads a table; raises :class:`TableError` naming the problem if the file is unusable."""
+def _read_attrs(f) -> dict[str, Any]:
+    return {key: f.attrs[key] for key in f.attrs}
+
+
+def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> Table:
+    """Reads a table; raises :class:`TableError` naming the problem if the file is unusable.
+
+    Everything is checked: the checksum of all attributes and datasets, every dataset's dtype and
+    shape against the grid, the axes against the grid, finite values, policy indices in range and
+    ``policy == controls[policy_index]``, the problem and grid attributes through the validation of
+    :class:`Problem` and :class:`Grid`, and that the solve converged (``allow_unconverged=True``
+    reads a table that did not).
+    """
     import h5py
 
     path = Path(path)
@@ -156,39 +190,53 @@ def load_table(path: str | os.PathLike) -> Table:
         raise TableError(f"table file {str(path)!r} does not exist")
     try:
         f = h5py.File(path, "r")
-    except OSError as exc:
+    except Exception as exc:  # noqa: BLE001 - h5py raises several kinds on a damaged file
         raise TableError(f"table file {str(path)!r} is not a readable HDF5 file "
                          f"(truncated or corrupt?): {exc}") from None
-    with f:
-        version = f.attrs.get("format_version")
-        if version is None:
-            raise TableError(f"table file {str(path)!r} has no format_version attribute; not a gpi_jax table")
-        if not (np.ndim(version) == 0 and float(version) == FORMAT_VERSION):
-            raise TableError(f"table file {str(path)!r} has format version {version}; this gpi_jax reads "
-                             f"version {FORMAT_VERSION} (older tables do not record their cost: solve again)")
-        missing = [name for name in _DATASETS if name not in f]
-        if missing:
-            raise TableError(f"table file {str(path)!r} lacks dataset(s) {', '.join(missing)}")
-        problem_attrs = _attrs_with_prefix(f.attrs, "problem/")
-        grid_attrs = _attrs_with_prefix(f.attrs, "grid/")
-        solver = _attrs_with_prefix(f.attrs, "solver/")
-        cost = _attrs_with_prefix(f.attrs, "cost/")
-        if "kind" not in cost or "R" not in cost:
-            raise TableError(f"table file {str(path)!r} lacks the cost attributes cost/kind and cost/R")
-        for label, fields, have in (("problem", dataclasses.fields(Problem), problem_attrs),
-                                    ("grid", dataclasses.fields(Grid), grid_attrs)):
-            lacking = [fl.name for fl in fields if fl.name not in have and fl.name != "cost"]
-            if lacking:
-                raise TableError(f"table file {str(path)!r} lacks {label} attribute(s) {', '.join(lacking)}")
-        lacking = [name for name in _REQUIRED_SOLVER_ATTRS if name not in solver]
+    try:
+        with f:
+            return _load_open(f, path, allow_unconverged)
+    except TableError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a damaged file fails in many places; all are the file's fault
+        raise TableError(f"table file {str(path)!r} could not be read (corrupt?): "
+                         f"{type(exc).__name__}: {exc}") from None
+
+
+def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
+    version = f.attrs.get("format_version")
+    if version is None:
+        raise TableError(f"table file {str(path)!r} has no format_version attribute; not a gpi_jax table")
+    if not (np.ndim(version) == 0 and float(version) == FORMAT_VERSION):
+        raise TableError(f"table file {str(path)!r} has format version {version}; this gpi_jax reads "
+                         f"version {FORMAT_VERSION} (older tables do not record their cost: solve again)")
+    missing = [name for name in _DATASETS if name not in f]
+    if missing:
+        raise TableError(f"table file {str(path)!r} lacks dataset(s) {', '.join(missing)}")
+    problem_attrs = _attrs_with_prefix(f.attrs, "problem/")
+    grid_attrs = _attrs_with_prefix(f.attrs, "grid/")
+    solver = _attrs_with_prefix(f.attrs, "solver/")
+    cost = _attrs_with_prefix(f.attrs, "cost/")
+    if "kind" not in cost or "R" not in cost:
+        raise TableError(f"table file {str(path)!r} lacks the cost attributes cost/kind and cost/R")
+    for label, fields, have in (("problem", dataclasses.fields(Problem), problem_attrs),
+                                ("grid", dataclasses.fields(Grid), grid_attrs)):
+        lacking = [fl.name for fl in fields if fl.name not in have and fl.name != "cost"]
         if lacking:
-            raise TableError(f"table file {str(path)!r} lacks solver attribute(s) {', '.join(lacking)}")
-        try:
-            data = {name: f[name][()] for name in _DATASETS}
-        except OSError as exc:
-            raise TableError(f"table file {str(path)!r} could not be read (truncated?): {exc}") from None
-        versions = _attrs_with_prefix(f.attrs, "versions/")
-        created = str(f.attrs.get("created", ""))
+            raise TableError(f"table file {str(path)!r} lacks {label} attribute(s) {', '.join(lacking)}")
+    lacking = [name for name in _REQUIRED_SOLVER_ATTRS if name not in solver]
+    if lacking:
+        raise TableError(f"table file {str(path)!r} lacks solver attribute(s) {', '.join(lacking)}")
+    try:
+        data = {name: f[name][()] for name in _DATASETS}
+    except OSError as exc:
+        raise TableError(f"table file {str(path)!r} could not be read (truncated?): {exc}") from None
+    attrs = _read_attrs(f)
+    if "checksum" not in attrs or attrs["checksum"] != _checksum(attrs, data):
+        raise TableError(f"table file {str(path)!r}: checksum mismatch (the file was changed or damaged "
+                         "after it was written)")
+    versions = _attrs_with_prefix(f.attrs, "versions/")
+    created = str(f.attrs.get("created", ""))
     problem_attrs["obstacles"] = tuple(tuple(o) for o in np.reshape(problem_attrs["obstacles"], (-1, 3)).tolist())
     kind = str(cost["kind"])
     problem_attrs["cost"] = RecordedCost(kind, str(cost.get("digest", ""))) if kind.startswith("user:") else kind
@@ -198,17 +246,49 @@ def load_table(path: str | os.PathLike) -> Table:
         grid = Grid(**grid_attrs)
     except (TypeError, ValueError) as exc:
         raise TableError(f"table file {str(path)!r} holds an invalid problem or grid: {exc}") from None
-    expected = grid.shape
-    if data["value"].shape != expected or data["policy_index"].shape != expected \
-            or data["policy"].shape != expected + (2,):
-        raise TableError(f"table file {str(path)!r}: dataset shapes {data['value'].shape} do not match "
-                         f"its grid {expected}")
+    _check_contents(path, problem, grid, data, solver, allow_unconverged)
     return Table(
         value=data["value"], policy=data["policy"], policy_index=data["policy_index"], controls=data["controls"],
         residual_history=data["residual_history"],
         axes=(data["axes/t"], data["axes/x"], data["axes/y"], data["axes/theta"]),
         problem=problem, grid=grid, cost=cost, solver=solver, versions=versions, created=created, path=str(path),
     )
+
+
+def _check_contents(path: Path, problem: Problem, grid: Grid, data: dict[str, np.ndarray], solver: dict[str, Any],
+                    allow_unconverged: bool) -> None:
+    """Raises :class:`TableError` unless the datasets are what the grid and the problem imply."""
+    where = f"table file {str(path)!r}"
+    try:
+        grid.check(problem)
+    except ValueError as exc:
+        raise TableError(f"{where}: {exc}") from None
+    S, A = grid.shape, grid.n_controls
+    want = {"value": (np.float32, S), "policy": (np.float32, S + (2,)), "policy_index": (np.int32, S),
+            "controls": (np.float64, (A, 2))}
+    for name, (dtype, shape) in want.items():
+        arr = data[name]
+        if arr.dtype != dtype or arr.shape != shape:
+            raise TableError(f"{where}: dataset {name} is {arr.dtype} {arr.shape}, expected "
+                             f"{np.dtype(dtype)} {shape} for its grid")
+    for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True):
+        if not np.array_equal(data[f"axes/{name}"], ax):
+            raise TableError(f"{where}: axes/{name} does not match the grid attributes")
+    if not np.array_equal(data["controls"], grid.controls(problem)):
+        raise TableError(f"{where}: controls do not match the grid and the control bounds")
+    for name in ("value", "policy"):
+        if not np.all(np.isfinite(data[name])):
+            raise TableError(f"{where}: dataset {name} holds non-finite values")
+    idx = data["policy_index"]
+    if idx.min() < 0 or idx.max() >= A:
+        raise TableError(f"{where}: policy_index outside [0, {A}) (got {idx.min()} .. {idx.max()})")
+    if not np.array_equal(data["policy"], data["controls"][idx].astype(np.float32)):
+        raise TableError(f"{where}: policy is not controls[policy_index]")
+    if not isinstance(solver.get("converged"), (bool, np.bool_, int)):
+        raise TableError(f"{where}: solver/converged is {solver.get('converged')!r}, expected a bool")
+    if not bool(solver["converged"]) and not allow_unconverged:
+        raise TableError(f"{where}: the solve did not converge (residual {solver.get('residual')}); "
+                         "pass allow_unconverged=True to use it anyway")
 
 
 def table_mismatch(table: Table, problem: Problem) -> list[str]:

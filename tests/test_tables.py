@@ -90,10 +90,11 @@ def test_missing_attribute_is_refused(solved, tmp_path, drop):
 
 def test_failed_write_leaves_no_file(solved, tmp_path):
     problem, grid, result = solved
-    bad = dataclasses.replace(result, value=None)
-    with pytest.raises(AttributeError):
-        save_table(tmp_path / "t.h5", problem, grid, bad)
-    assert list(tmp_path.iterdir()) == []
+    for bad, match in ((dataclasses.replace(result, value=None), "shape"),
+                       (dataclasses.replace(result, value=np.full(grid.shape, np.nan, np.float32)), "non-finite")):
+        with pytest.raises(ValueError, match=match):
+            save_table(tmp_path / "t.h5", problem, grid, bad)
+        assert list(tmp_path.iterdir()) == []
 
 
 def _far_cost(ex, ey, eth, xp):

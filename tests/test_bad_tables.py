@@ -1,0 +1,127 @@
+"""Tables are checked for their contents on load: every refusal is a TableError naming the problem."""
+
+from __future__ import annotations
+
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
+
+from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
+from gpi_jax.tables import TableError, _checksum, _read_attrs, load_table, save_table
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory):
+    problem = Problem(ref_period=4)
+    grid = Grid.for_problem(problem, nx=5, ny=5, nth=6, nv=3, nw=3, extent=0.6)
+    res = solve_model(build_model(problem, grid), SolverSettings(), progress=False)
+    return save_table(tmp_path_factory.mktemp("good") / "t.h5", problem, grid, res)
+
+
+def _tampered(good, tmp_path, edit, *, reseal=True):
+    """A copy of the good table changed by ``edit(h5py.File)``; ``reseal`` writes a matching checksum,
+    as a buggy writer would, so that the content checks behind the checksum are reached."""
+    path = tmp_path / "bad.h5"
+    shutil.copy(good, path)
+    with h5py.File(path, "r+") as f:
+        edit(f)
+        if reseal:
+            f.attrs["checksum"] = _checksum(_read_attrs(f), {k: f[k][()] for k in
+                                                          ("value", "policy", "policy_index", "controls",
+                                                           "residual_history", "axes/t", "axes/x", "axes/y",
+                                                           "axes/theta")})
+    return path
+
+
+def _replace(name, fn):
+    def edit(f):
+        data = fn(f[name][()])
+        del f[name]
+        f.create_dataset(name, data=data)
+    return edit
+
+
+def _set_attr(key, val):
+    def edit(f):
+        f.attrs[key] = val
+    return edit
+
+
+def _value_nan(v):
+    v = v.copy()
+    v[0, 1, 2, 3] = np.nan
+    return v
+
+
+def _value_inf(v):
+    v = v.copy()
+    v[1, 0, 0, 0] = np.inf
+    return v
+
+
+def _index_out(p):
+    p = p.copy()
+    p[0, 0, 0, 0] = 99999
+    return p
+
+
+CASES = {
+    "value holds NaN": (_replace("value", _value_nan), "non-finite"),
+    "value holds inf": (_replace("value", _value_inf), "non-finite"),
+    "value of the wrong dtype": (_replace("value", lambda v: v.astype(np.float64)), "dataset value is float64"),
+    "policy_index out of range": (_replace("policy_index", _index_out), "policy_index outside"),
+    "policy not controls[policy_index]": (_replace("policy", lambda p: p + 0.25), "policy is not controls"),
+    "axes disagree with the grid": (_replace("axes/x", lambda a: a * 1.1), "axes/x does not match"),
+    "controls of the wrong shape": (_replace("controls", lambda c: c[:-1]), "dataset controls"),
+    "ref_period unequal to the steps": (_set_attr("problem/ref_period", 5), "reference period"),
+    "format version 1.7": (_set_attr("format_version", 1.7), "format version 1.7"),
+    "unknown problem attribute": (_set_attr("problem/colour", 3.0), "invalid problem or grid"),
+    "invalid problem attribute": (_set_attr("problem/gamma", 2.0), "gamma"),
+    "invalid grid attribute": (_set_attr("grid/theta_concentration", 1.5), "theta_concentration"),
+    "not converged": (_set_attr("solver/converged", False), "did not converge"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_bad_contents_are_refused_naming_the_problem(good, tmp_path, case):
+    edit, match = CASES[case]
+    path = _tampered(good, tmp_path, edit)
+    with pytest.raises(TableError, match=match):
+        load_table(path)
+
+
+def test_any_change_after_writing_fails_the_checksum(good, tmp_path):
+    path = _tampered(good, tmp_path, _set_attr("problem/gamma", 0.9), reseal=False)
+    with pytest.raises(TableError, match="checksum"):
+        load_table(path)
+
+
+def test_an_unconverged_table_loads_when_asked_for(good, tmp_path):
+    path = _tampered(good, tmp_path, _set_attr("solver/converged", False))
+    assert load_table(path, allow_unconverged=True).solver["converged"] is False
+
+
+@hsettings(max_examples=30)
+@given(st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(0, 255)), min_size=1, max_size=40))
+def test_corrupted_bytes_are_refused_or_change_nothing(good, tmp_path_factory, hits):
+    # Random bytes anywhere in the file: the load refuses with TableError, or (bytes in unused space)
+    # gives exactly the original table.
+    raw = bytearray(good.read_bytes())
+    for pos, byte in hits:
+        raw[int(pos * len(raw))] = byte
+    path = tmp_path_factory.mktemp("fuzz") / "t.h5"
+    path.write_bytes(bytes(raw))
+    want = load_table(good)
+    try:
+        got = load_table(path)
+    except TableError:
+        return
+    for name in ("value", "policy", "policy_index", "controls", "residual_history"):
+        a, b = getattr(got, name), getattr(want, name)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    assert got.problem == want.problem and got.grid == want.grid and got.solver == want.solver
