@@ -212,6 +212,7 @@ class CECController:
         self.terminal = terminal
         self.log: list[dict[str, Any]] = []
         self.n_fallbacks = 0
+        self.n_bad_states = 0
         self._period = problem.ref_period
         self._ref_table = np.stack(pb.reference(problem, np.arange(self._period)), axis=0)  # [3, T]
         self._build(solver_options or {})
@@ -459,7 +460,19 @@ class CECController:
 
     # ------------------------------------------------------------------ call
     def __call__(self, k: int, state: np.ndarray) -> tuple[float, float]:
+        """``(v, w)`` at course step ``k`` (any integer) and world ``state [3]``.
+
+        A non-finite state gives ``problem.safe_control`` (logged with fallback ``"bad state"``,
+        counted in ``n_bad_states``); a state of another shape raises ``ValueError``.
+        """
         k = int(k)
+        state, finite = pb.checked_state(state)
+        if not finite:
+            self.n_bad_states += 1
+            self.reset()  # the shifted plan no longer describes where the robot is
+            self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "non-finite state", "success": False,
+                             "fallback": "bad state", "cost": math.nan})
+            return self.problem.safe_control
         if self._prev_k is not None and k != self._prev_k + 1:
             self.reset()  # a new run (or a jump in k): the shifted plan belongs to another time
         self._prev_k = k

@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             failures[name] = f"could not be built: {type(exc).__name__}: {exc}"
             bar.update(2)
             continue
-        run = run_course(problem, ctrl, steps=args.steps)
+        run = run_course(problem, ctrl, steps=args.steps, check=not args.allow_mismatch)
         bar.update(1)
         if run.error:
             failures[name] = run.error
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         course[name] = run
         if args.seeds:
             bar.set_description(f"{name}: {args.seeds} seeds")
-            seeds[name] = run_seeds(problem, ctrl, seed_list, steps=args.steps)
+            seeds[name] = run_seeds(problem, ctrl, seed_list, steps=args.steps, check=not args.allow_mismatch)
             errs = [e for e in seeds[name].errors if e]
             if errs:
                 failures[name] = f"{len(errs)} of {args.seeds} seed runs failed, first: {errs[0]}"
@@ -227,8 +227,9 @@ def main(argv: list[str] | None = None) -> int:
         plot_paths(problem, course, args.out / "paths.png")
         if not args.no_gif:
             animate_runs(problem, course, args.out / "course.gif")
-    print(f"wrote {args.out}/compare.csv, compare.json" + (", paths.png" if course else "")
-          + (", course.gif" if course and not args.no_gif else ""))
+    written = (["compare.csv"] if rows else []) + ["compare.json"] + (["paths.png"] if course else []) \
+        + (["course.gif"] if course and not args.no_gif else [])
+    print(f"wrote {', '.join(f'{args.out}/{name}' for name in written)}")
     return 1 if failures else 0
 
 

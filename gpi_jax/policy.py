@@ -99,6 +99,7 @@ class TablePolicy:
             self._sig = tuple(float(sg) / float(h) for sg, h in zip(self.problem.sigma, spacing, strict=True))
             self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
             self._penalty = self.problem.collision_cost if grid.edge_rule == "penalty" else 0.0
+        self.n_bad_states = 0  # calls with a non-finite state (answered with problem.safe_control)
         self._single = jax.jit(self.batch)
         # Compile now, not in the loop, with the argument types __call__ passes (jnp ones trace again).
         self._single(np.int32(0), np.zeros(3, np.float32)).block_until_ready()
@@ -169,8 +170,17 @@ class TablePolicy:
         return jnp.stack([jnp.clip(u[0], *p.v_bounds), jnp.clip(u[1], *p.w_bounds)])
 
     def __call__(self, k: int, state) -> tuple[float, float]:
+        """``(v, w)`` at course step ``k`` (any integer) and world ``state [3]``.
+
+        A non-finite state gives :attr:`gpi_jax.Problem.safe_control` and is counted in
+        ``n_bad_states``; a state of another shape raises ``ValueError``.
+        """
+        x, finite = pb.checked_state(state)
+        if not finite:
+            self.n_bad_states += 1
+            return self.problem.safe_control
         # numpy arguments take jit's C++ dispatch path: a jnp.asarray per call cost 0.1-0.15 ms.
-        u = np.asarray(self._single(np.int32(k), np.asarray(state, np.float32)))
+        u = np.asarray(self._single(np.int32(int(k) % self.table.grid.nt), x.astype(np.float32)))
         return float(u[0]), float(u[1])
 
 

@@ -35,6 +35,7 @@ __all__ = [
     "COST_KINDS",
     "cost_record",
     "RecordedCost",
+    "checked_state",
 ]
 
 #: Built-in state costs: ``"norm"``, the scored metric's own shape (smoothed
@@ -154,49 +155,47 @@ class Problem:
         set_ = object.__setattr__
         set_(self, "Q", _as_matrix(self.Q, "Q"))
         set_(self, "R", _as_matrix(self.R, "R"))
-        sigma = tuple(float(s) for s in np.ravel(self.sigma))
-        if len(sigma) != 3 or not all(math.isfinite(s) and s >= 0 for s in sigma):
-            raise ValueError(f"sigma must be three finite standard deviations >= 0, got {self.sigma}")
-        set_(self, "sigma", sigma)
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be > 0, got {self.dt}")
+        for name, positive in (("dt", True), ("q", False), ("w_pos", False), ("w_head", False),
+                               ("smoothing", True), ("safety_margin", False), ("collision_cost", False),
+                               ("ref_ratio", False), ("ref_phase", None)):
+            set_(self, name, _finite_number(name, getattr(self, name), positive))
         if not (0.0 < self.gamma < 1.0):
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
-        if not (math.isfinite(self.q) and self.q >= 0):
-            raise ValueError(f"q must be >= 0, got {self.q}")
+        set_(self, "gamma", float(self.gamma))
         if not (callable(self.cost) or self.cost in COST_KINDS):
             raise ValueError(f"cost must be one of {COST_KINDS} or a callable cost(ex, ey, eth, xp), got {self.cost!r}")
-        for name in ("w_pos", "w_head"):
-            val = float(getattr(self, name))
-            if not (math.isfinite(val) and val >= 0):
-                raise ValueError(f"{name} must be a finite weight >= 0, got {val}")
-            set_(self, name, val)
-        if not (math.isfinite(self.smoothing) and self.smoothing > 0):
-            raise ValueError(f"smoothing must be a finite eps > 0 [m, rad], got {self.smoothing}")
-        set_(self, "smoothing", float(self.smoothing))
         if callable(self.cost) and not isinstance(self.cost, RecordedCost):
             _check_user_cost(self.cost)
-        if not (math.isfinite(self.safety_margin) and self.safety_margin >= 0):
-            raise ValueError(f"safety_margin must be >= 0 [m], got {self.safety_margin}")
-        if not (math.isfinite(self.collision_cost) and self.collision_cost >= 0):
-            raise ValueError(f"collision_cost must be >= 0, got {self.collision_cost}")
         for name in ("v_bounds", "w_bounds"):
-            lo, hi = (float(b) for b in getattr(self, name))
+            lo, hi = _finite_tuple(name, getattr(self, name), 2)
             if not lo < hi:
                 raise ValueError(f"{name} must be (low, high) with low < high, got {(lo, hi)}")
             set_(self, name, (lo, hi))
-        xmin, xmax, ymin, ymax = (float(b) for b in self.map_bounds)
+        xmin, xmax, ymin, ymax = _finite_tuple("map_bounds", self.map_bounds, 4)
         if not (xmin < xmax and ymin < ymax):
             raise ValueError(f"map_bounds must be (x_min, x_max, y_min, y_max), got {self.map_bounds}")
         set_(self, "map_bounds", (xmin, xmax, ymin, ymax))
-        obstacles = tuple(tuple(float(c) for c in ob) for ob in self.obstacles)
-        if any(len(ob) != 3 or ob[2] <= 0 for ob in obstacles):
+        obstacles = tuple(_finite_tuple("obstacles", ob, 3) for ob in self.obstacles)
+        if any(ob[2] <= 0 for ob in obstacles):
             raise ValueError(f"obstacles must be (cx, cy, radius > 0) triples, got {self.obstacles}")
         set_(self, "obstacles", obstacles)
         if int(self.ref_period) != self.ref_period or self.ref_period < 2:
             raise ValueError(f"ref_period must be an integer >= 2, got {self.ref_period}")
         set_(self, "ref_period", int(self.ref_period))
-        set_(self, "ref_amplitude", tuple(float(a) for a in self.ref_amplitude))
+        set_(self, "ref_amplitude", _finite_tuple("ref_amplitude", self.ref_amplitude, 2))
+        sigma = _finite_tuple("sigma", self.sigma, 3)
+        if min(sigma) < 0:
+            raise ValueError(f"sigma must be three finite standard deviations >= 0, got {self.sigma}")
+        set_(self, "sigma", sigma)
+        # Absurd scales: a step or a noise draw larger than the map makes every grid meaningless
+        # (and the transition kernels as wide as memory allows).
+        size = math.hypot(xmax - xmin, ymax - ymin)
+        if self.dt * max(abs(v) for v in self.v_bounds) > size:
+            raise ValueError(f"dt = {self.dt} s moves the robot up to {self.dt * max(map(abs, self.v_bounds)):.3g} m "
+                             f"a step, more than the map's diagonal {size:.3g} m")
+        if max(sigma[:2]) > size / 4 or sigma[2] > math.pi:
+            raise ValueError(f"sigma {sigma} is absurd for a {size:.3g} m map: position noise must be <= "
+                             f"{size / 4:.3g} m, heading noise <= pi rad")
 
     def replace(self, **changes: Any) -> Problem:
         """Returns a copy with some fields changed (validated again)."""
@@ -223,9 +222,29 @@ class Problem:
         return f"user:{getattr(self.cost, '__name__', type(self.cost).__name__)}" if callable(self.cost) else self.cost
 
     @property
+    def safe_control(self) -> tuple[float, float]:
+        """The control every controller applies to a non-finite state: stop, do not turn (clipped to U)."""
+        return (min(max(0.0, self.v_bounds[0]), self.v_bounds[1]), min(max(0.0, self.w_bounds[0]), self.w_bounds[1]))
+
+    @property
     def omega(self) -> float:
         """Angular frequency ``a`` of the reference's x component [rad/s]."""
         return 2.0 * math.pi / (self.ref_period * self.dt)
+
+
+def checked_state(state: Any) -> tuple[np.ndarray, bool]:
+    """The controllers' contract for their input: ``(state [3] float64, finite)``.
+
+    Raises:
+        ValueError: ``state`` is not three numbers ``(x [m], y [m], theta [rad])``.
+    """
+    try:
+        x = np.asarray(state, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"state must be (x, y, theta) numbers, got {state!r}") from None
+    if x.shape != (3,):
+        raise ValueError(f"state must be (x, y, theta), shape (3,), got shape {x.shape}")
+    return x, bool(np.all(np.isfinite(x)))
 
 
 def wrap_angle(a: Any, xp: Any = np) -> Any:
@@ -281,6 +300,29 @@ def error_step(problem: Problem, k: Any, ex: Any, ey: Any, eth: Any, v: Any, w: 
     heading = eth + a0
     px, py, th = motion(problem, ex, ey, heading, v, w, xp, noise)
     return px + rx0 - rx1, py + ry0 - ry1, wrap_angle(th - a1, xp)
+
+
+def _finite_number(name: str, value: Any, positive: bool | None) -> float:
+    """``value`` as a float; finite, and ``> 0`` (``positive``), ``>= 0`` (``False``) or any (``None``)."""
+    try:
+        val = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(val) or (positive and val <= 0) or (positive is False and val < 0):
+        need = {True: " > 0", False: " >= 0", None: ""}[positive]
+        raise ValueError(f"{name} must be a finite number{need}, got {value!r}")
+    return val
+
+
+def _finite_tuple(name: str, value: Any, n: int) -> tuple[float, ...]:
+    """``value`` as ``n`` finite floats."""
+    try:
+        vals = tuple(float(v) for v in np.ravel(np.asarray(value, dtype=float)))
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must hold {n} numbers, got {value!r}") from None
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{name} must hold {n} finite numbers, got {value!r}")
+    return vals
 
 
 def _check_user_cost(fn: Any) -> None:

@@ -102,16 +102,29 @@ def _timing(step_seconds: np.ndarray) -> dict[str, float]:
                 step_ms_p99=float(np.percentile(ms, 99)), step_ms_max=float(ms.max()))
 
 
+def _check_controller(problem: Problem, controller: Controller) -> None:
+    """A table controller must have been solved for the simulated problem (TableError naming the fields)."""
+    table = getattr(controller, "table", None)
+    if table is not None:
+        from gpi_jax.tables import check_table
+
+        check_table(table, problem)
+
+
 def run_course(problem: Problem, controller: Controller, *, steps: int = COURSE_STEPS, seed: int = COURSE_SEED,
-               noise: bool = True, start=COURSE_START) -> Rollout:
+               noise: bool = True, start=COURSE_START, check: bool = True) -> Rollout:
     """Runs ``controller`` on the course loop and scores it.
 
     A controller that raises or returns a non-finite control ends the run; the
     rollout keeps the steps done so far and says why in ``error``. A controller
-    may expose ``last_fallback`` (bool) to report fallback use per call.
+    may expose ``last_fallback`` (bool) to report fallback use per call. A table
+    controller (one with a ``table``) is first checked against ``problem``
+    (``check=False`` skips that, for a deliberate mismatch).
     """
     if isinstance(steps, bool) or int(steps) != steps or steps < 1:
         raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+    if check:
+        _check_controller(problem, controller)
     w = course_noise(problem, seed, steps)
     if not noise:
         w = np.zeros_like(w)
@@ -192,7 +205,7 @@ def _batched_table_states(problem: Problem, policy, noise: np.ndarray, start) ->
 
 
 def run_seeds(problem: Problem, controller: Controller, seeds: Sequence[int], *, steps: int = COURSE_STEPS,
-              start=COURSE_START) -> SeedRuns:
+              start=COURSE_START, check: bool = True) -> SeedRuns:
     """Runs ``controller`` once per seed (noise on) and scores every run.
 
     Controllers with a pure-JAX ``batch(k, state)`` method (table policies) run all
@@ -201,12 +214,14 @@ def run_seeds(problem: Problem, controller: Controller, seeds: Sequence[int], *,
     seeds = np.asarray(list(seeds), dtype=int)
     if seeds.size == 0:
         raise ValueError("seeds must not be empty")
+    if check:
+        _check_controller(problem, controller)
     noise = np.stack([course_noise(problem, int(s), steps) for s in seeds])
     if hasattr(controller, "batch"):
         states, controls = _batched_table_states(problem, controller, noise, start)
         errors = tuple(None for _ in seeds)
     else:
-        runs = [run_course(problem, controller, steps=steps, seed=int(s), start=start) for s in seeds]
+        runs = [run_course(problem, controller, steps=steps, seed=int(s), start=start, check=False) for s in seeds]
         errors = tuple(r.error for r in runs)
         states = np.stack([r.states if r.error is None else np.full((steps + 1, 3), np.nan) for r in runs])
         controls = np.stack([r.controls if r.error is None else np.full((steps, 2), np.nan) for r in runs])
@@ -219,6 +234,9 @@ def p_controller(problem: Problem) -> Controller:
     """The course's proportional baseline: ``v = 0.55 |p - r|``, ``w = wrap(alpha - theta)`` (clipped by the loop)."""
 
     def control(k: int, state: np.ndarray) -> tuple[float, float]:
+        state, finite = pb.checked_state(state)
+        if not finite:
+            return problem.safe_control
         rx, ry, alpha = pb.reference(problem, k)
         v = 0.55 * float(np.hypot(state[0] - rx, state[1] - ry))
         w = float(pb.wrap_angle(alpha - state[2]))

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -61,6 +63,22 @@ def _floats(n: int, check, what: str):
         vals = tuple(one(p) for p in parts)
         return vals * n if len(vals) == 1 else vals
     return parse
+
+
+def _output_problem(out: Path) -> str:
+    """Why a table cannot be written to ``out`` ("" when it can): checked before any work."""
+    if out.is_dir():
+        return "is a directory; give a file name"
+    parent = out.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is not a directory"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"folder {parent} is not writable"
+    if out.exists() and not os.access(out, os.W_OK):
+        return "exists and is not writable"
+    return ""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
                    f"{need / 2**30:.1f} GiB, more than the {limit / 2**30:.1f} GiB allowed; use a smaller grid\n")
     th = f"th{grid.nth}" + ("" if grid.uniform_theta else "c" if grid.theta_nodes is None else "u")
     out = args.out or Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_{th}_v{grid.nv}_w{grid.nw}.h5"
+    problem_with_out = _output_problem(out)
+    if problem_with_out:  # found before the solve, so that no result is lost after it
+        ap.exit(2, f"{ap.prog}: error: --out {out}: {problem_with_out}\n")
 
     from gpi_jax.solver import SolverSettings, solve_model
     from gpi_jax.tables import save_table
@@ -166,9 +187,17 @@ def main(argv: list[str] | None = None) -> int:
 
         jax.config.update("jax_enable_x64", True)
     t0 = time.perf_counter()
-    model = build_model(problem, grid, quad_nodes=args.quad_nodes, dtype=args.dtype)
+    try:
+        model = build_model(problem, grid, quad_nodes=args.quad_nodes, dtype=args.dtype)
+    except ValueError as exc:  # e.g. costs that overflow the working precision
+        ap.exit(2, f"{ap.prog}: error: {exc}\n")
     build_s = time.perf_counter() - t0
-    result = solve_model(model, settings, progress=not args.no_progress)
+    # SIGTERM ends the solve as Ctrl-C does: no table, no temporary file left behind.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        result = solve_model(model, settings, progress=not args.no_progress)
+    except FloatingPointError as exc:
+        ap.exit(2, f"{ap.prog}: error: {exc}; nothing was written\n")
     t0 = time.perf_counter()
     path = save_table(out, problem, grid, result,
                       extra_solver_attrs={"quad_nodes": args.quad_nodes, "dtype": args.dtype,

@@ -217,6 +217,9 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
         model: from :func:`gpi_jax.build_model`.
         settings: solver knobs (defaults: backward value iteration, tol 1e-3).
         progress: show a progress bar (pass, residual, elapsed) on stderr.
+
+    Raises:
+        FloatingPointError: the value became non-finite (nothing is returned, so nothing is saved).
     """
     from tqdm.auto import tqdm
 
@@ -276,6 +279,9 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
                     # Return the value the pass started from: its residual is r and
                     # the policy just computed is greedy with respect to it.
                     value = src
+            if not math.isfinite(residual):
+                raise FloatingPointError(f"the value became non-finite in improvement pass {it + 1} (residual "
+                                         f"{residual}); the costs overflow the model's dtype")
             pass_seconds.append(time.perf_counter() - tp)
             history.append(residual)
             bar.set_postfix(residual=f"{residual:.3g}")

@@ -116,7 +116,8 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
         raise ValueError("result value holds non-finite entries; a table of them is refused (nothing written)")
     path.parent.mkdir(parents=True, exist_ok=True)
     controls = grid.controls(problem)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    _remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         with h5py.File(tmp, "w") as f:
@@ -150,12 +151,29 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
             # Written last, over the attributes as h5py reads them back and the arrays as written
             # (HDF5 keeps their dtypes and bytes), so that load_table recomputes the same digest.
             f.attrs["checksum"] = _checksum(_read_attrs(f), data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every table private
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Deletes temporary files of earlier writes of ``path`` whose process is gone (killed mid-write)."""
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)  # still running: its write may be in progress
+        except ProcessLookupError:
+            tmp.unlink(missing_ok=True)
+        except PermissionError:
+            pass
 
 
 def _attrs_with_prefix(attrs, prefix: str) -> dict[str, Any]:

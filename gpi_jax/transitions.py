@@ -230,8 +230,10 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
     span = (int(np.ptp(sx, axis=-1).max()), int(np.ptp(sy, axis=-1).max()), int(np.ptp(st, axis=-1).max()))
     _, x, y, th = grid.axes()
     v, w = grid.control_axes(problem)
-    cs = pb.state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :])
+    cs = np.broadcast_to(pb.state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :]),
+                         (grid.nx, grid.ny, grid.nth))
     cu = pb.control_cost(problem, v[:, None], w[None, :])
+    _check_cost_range(problem, cs, cu, dtype)
     f32 = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
     return TransitionModel(
@@ -240,6 +242,21 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
         pad=(px, py, pt), span=span, gamma=float(problem.gamma), collision_cost=float(problem.collision_cost),
         edge_rule=grid.edge_rule, truncated_mass=truncated,
     )
+
+
+def _check_cost_range(problem: Problem, cs: np.ndarray, cu: np.ndarray, dtype: str) -> None:
+    """Refuses costs whose values overflow the working precision (or are not finite) before any solve.
+
+    Values are bounded by ``max stage cost / (1 - gamma)``; that bound must stay a factor 1e3 below
+    the dtype's largest number, so sums of weighted successors cannot overflow either.
+    """
+    if not (np.all(np.isfinite(cs)) and np.all(np.isfinite(cu))):
+        raise ValueError("the stage cost is not finite on every grid node and control (check the cost and weights)")
+    bound = (float(np.max(cs)) + float(np.max(cu)) + problem.collision_cost) / (1.0 - problem.gamma)
+    limit = float(np.finfo(dtype).max) / 1e3
+    if bound > limit:
+        raise ValueError(f"values up to {bound:.3g} (max stage cost + collision_cost, over 1 - gamma) overflow "
+                         f"{dtype}: lower the weights or collision_cost, or use dtype='float64'")
 
 
 @dataclasses.dataclass(frozen=True)
