@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -147,9 +148,23 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _join_negative_lists(argv: list[str]) -> list[str]:
+    """``--sigma -0.1,0.1,0.1`` as ``--sigma=-0.1,0.1,0.1``: argparse takes a value starting with '-' for an option."""
+    out: list[str] = []
+    for tok in argv:
+        if out and out[-1] in _LIST_OPTIONS and re.match(r"^-[0-9.]", tok):
+            out[-1] = f"{out[-1]}={tok}"
+        else:
+            out.append(tok)
+    return out
+
+
+_LIST_OPTIONS = ("--sigma", "--extent", "--Q", "--R", "--theta-nodes")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
-    args = ap.parse_args(argv)
+    args = ap.parse_args(_join_negative_lists(sys.argv[1:] if argv is None else list(argv)))
     t_start = time.perf_counter()
 
     from gpi_jax.grid import Grid

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 
@@ -149,3 +150,13 @@ def test_the_simulator_refuses_a_table_controller_of_another_problem(small):
     with pytest.raises(TableError, match="gamma"):
         run_course(problem.replace(gamma=0.5), pol, steps=3)
     assert run_course(problem.replace(gamma=0.5), pol, steps=3, check=False).error is None
+
+
+@pytest.mark.parametrize("nx, nth", [(5, 6), (15, 21), (25, 41)])
+def test_the_memory_estimate_is_an_upper_bound_of_the_measured_peak(tmp_path, nx, nth):
+    out = subprocess.run([sys.executable, "-m", "gpi_jax.solve", "--nx", str(nx), "--nth", str(nth), "--no-progress",
+                          "--out", str(tmp_path / "t.h5")], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    line = next(ln for ln in out.stdout.splitlines() if ln.startswith("peak memory"))
+    peak, estimate = (float(tok) for tok in re.findall(r"([0-9.]+) GiB", line))
+    assert peak <= estimate, line
