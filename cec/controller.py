@@ -215,6 +215,9 @@ class CECController:
         self.n_bad_states = 0
         self._period = problem.ref_period
         self._ref_table = np.stack(pb.reference(problem, np.arange(self._period)), axis=0)  # [3, T]
+        (vlo, vhi), (wlo, whi) = problem.v_bounds, problem.w_bounds
+        vm = 0.5 * (vlo + vhi)
+        self._turn_guesses = ((vm, 0.5 * whi), (vm, 0.5 * wlo), (vlo, whi), (vlo, wlo))  # cold retries
         self._build(solver_options or {})
         self.reset()
 
@@ -451,8 +454,11 @@ class CECController:
             p = np.concatenate([p, self.terminal.parameters(kN, guess)])
         return p
 
-    def _initial_guess(self, p: np.ndarray) -> np.ndarray:
+    def _initial_guess(self, p: np.ndarray, u: tuple[float, float] | None = None) -> np.ndarray:
+        """The cold start: a constant control (``u``, default the middle of ``v``, no turn), rolled out."""
         x = self._x_guess.copy()
+        if u is not None:
+            x[self._u_index] = u
         if self._e_index is not None:  # roll the constant control guess out
             E = np.array(self._predict(x, p))
             x[self._e_index.ravel()] = E.ravel()
@@ -485,13 +491,16 @@ class CECController:
         lam0 = (self._warm_lam_x, self._warm_lam_g) if warm and self._dual_start else (None, None)
         t0 = time.perf_counter()
         status, success, iters, cost, x, lam = self._solve(x0, p, *lam0)
-        if not success and warm:
-            # A noise kick can leave the shifted plan a poor start; retry once from the cold guess
-            # before falling back.
-            retry = self._solve(self._initial_guess(p), p, None, None)
+        # A noise kick can leave the shifted plan a poor start, and a start far off the reference can
+        # leave the straight-ahead guess in a poor basin: before falling back, retry from the cold
+        # guess (after a warm start) and from turning guesses.
+        retries = ([None] if warm else []) + list(self._turn_guesses) if not success else []
+        for guess in retries:
+            retry = self._solve(self._initial_guess(p, guess), p, None, None)
             if retry[1]:
                 status, success, iters, cost, x, lam = retry
                 status += " (cold retry)"
+                break
         solve_s = time.perf_counter() - t0
 
         fb = None

@@ -160,3 +160,20 @@ def test_the_memory_estimate_is_an_upper_bound_of_the_measured_peak(tmp_path, nx
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("peak memory"))
     peak, estimate = (float(tok) for tok in re.findall(r"([0-9.]+) GiB", line))
     assert peak <= estimate, line
+
+
+def test_the_cec_never_raises_on_finite_states_far_off_the_reference():
+    import cec
+    from gpi_jax import problem as pb
+
+    problem = Problem()
+    ctrl = cec.CECController(problem)
+    rng = np.random.default_rng(3)
+    for _ in range(12):
+        k = int(rng.integers(10**12))  # any integer step
+        rx, ry, _ = pb.reference(problem, k)
+        d, a = rng.uniform(0.0, 2.5), rng.uniform(-np.pi, np.pi)
+        state = np.array([rx + d * np.cos(a), ry + d * np.sin(a), rng.uniform(-20.0, 20.0)])  # unwrapped heading
+        ctrl.reset()
+        v, w = ctrl(k, state)
+        assert problem.v_bounds[0] <= v <= problem.v_bounds[1] and problem.w_bounds[0] <= w <= problem.w_bounds[1]
