@@ -35,16 +35,22 @@ def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, 
     return int(tables + step + per_heading + evaluate + host + model + _RUNTIME_BYTES)
 
 
-def available_bytes() -> int:
-    """Memory available to this process now (MemAvailable, else physical memory) [bytes]."""
+def _proc_bytes(path: str, key: str) -> int | None:
+    """The ``key:`` line of a Linux ``/proc`` file (given in KiB) in bytes; None where there is none."""
     try:
-        with open("/proc/meminfo") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("MemAvailable:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    return None
+
+
+def available_bytes() -> int:
+    """Memory available to this process now (MemAvailable, else physical memory) [bytes]."""
+    avail = _proc_bytes("/proc/meminfo", "MemAvailable")
+    return avail if avail is not None else os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
 def peak_rss_bytes() -> int:
@@ -54,11 +60,5 @@ def peak_rss_bytes() -> int:
     counts the parent's memory at fork time, so a CLI started from a large process (a test runner)
     would report the parent's size.
     """
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    peak = _proc_bytes("/proc/self/status", "VmHWM")
+    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux

@@ -28,7 +28,7 @@ from gpi_jax import problem as pb
 from gpi_jax.grid import periodic_index
 from gpi_jax.problem import Problem
 from gpi_jax.tables import Table, check_table, load_table
-from gpi_jax.transitions import _quadrature, interp_kernel, kernel_1d, kernel_width
+from gpi_jax.transitions import gauss_hermite, interp_kernel, kernel_1d, kernel_width
 
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
@@ -118,7 +118,7 @@ class TablePolicy:
         if axis < 2:
             base, wts, _ = kernel_1d(f, self._sig[axis], self._quad_nodes, xp=jnp, width=width)
         else:
-            z, wq = _quadrature(self.problem.sigma[2], self._quad_nodes)
+            z, wq = gauss_hermite(self.problem.sigma[2], self._quad_nodes)
             pos = periodic_index(f[:, None] + self.problem.sigma[2] * jnp.asarray(z, jnp.float32), self._theta, jnp)
             base, wts, _ = interp_kernel(pos, jnp.asarray(wq, jnp.float32), xp=jnp, width=width)
         return base[:, None] + jnp.arange(width), wts

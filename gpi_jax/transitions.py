@@ -35,11 +35,11 @@ from gpi_jax import problem as pb
 from gpi_jax.grid import Grid, periodic_index
 from gpi_jax.problem import Problem
 
-__all__ = ["TransitionModel", "build_model", "kernel_1d", "interp_kernel", "periodic_index", "heading_kernel",
+__all__ = ["TransitionModel", "build_model", "gauss_hermite", "kernel_1d", "interp_kernel", "heading_kernel",
            "kernel_width", "to_csr", "csr_blocks", "MDPMatrices"]
 
 
-def _quadrature(s: float, quad_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+def gauss_hermite(s: float, quad_nodes: int) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Hermite nodes ``z`` and probabilities of a standard normal (one node at 0 if ``s == 0``)."""
     if s == 0:
         return np.zeros(1), np.ones(1)
@@ -49,7 +49,7 @@ def _quadrature(s: float, quad_nodes: int) -> tuple[np.ndarray, np.ndarray]:
 
 def kernel_width(s: float, quad_nodes: int) -> int:
     """Columns that any row of :func:`kernel_1d` can need for standard deviation ``s`` (node units)."""
-    z, _ = _quadrature(s, quad_nodes)
+    z, _ = gauss_hermite(s, quad_nodes)
     # rel = pos - floor(min pos) < 1 + span, so i0 <= ceil(span) and i0 + 1 <= ceil(span) + 1.
     return int(np.ceil(s * (z.max() - z.min()))) + 2
 
@@ -71,7 +71,7 @@ def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp
         ``(base [...] int, weights [..., W] float, truncated [...] float)``: the
         probability of node ``base + a`` is ``weights[..., a]``; rows sum to 1.
     """
-    z, wq = _quadrature(s, quad_nodes)
+    z, wq = gauss_hermite(s, quad_nodes)
     return interp_kernel(mu[..., None] + s * z, wq, max_width, xp=xp, width=width)
 
 
@@ -124,7 +124,7 @@ def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: in
         destination node ``(l + offset[k, l, w] + c) mod H`` is ``weights[k, l, w, c]``.
     """
     th = grid.theta_axis()
-    z, wq = _quadrature(problem.sigma[2], quad_nodes)
+    z, wq = gauss_hermite(problem.sigma[2], quad_nodes)
     pos = th[None, :, None, None] + dth[:, None, :, None] + problem.sigma[2] * z  # [T, H, W, n] rad
     base, weights, truncated = interp_kernel(periodic_index(pos, th), wq, max_width)
     return base - np.arange(grid.nth)[None, :, None], weights, truncated
