@@ -494,7 +494,7 @@ class CECController:
         # A noise kick can leave the shifted plan a poor start, and a start far off the reference can
         # leave the straight-ahead guess in a poor basin: before falling back, retry from the cold
         # guess (after a warm start) and from turning guesses.
-        retries = ([None] if warm else []) + list(self._turn_guesses) if not success else []
+        retries = [] if success else ([None] if warm else []) + list(self._turn_guesses)
         for guess in retries:
             retry = self._solve(self._initial_guess(p, guess), p, None, None)
             if retry[1]:

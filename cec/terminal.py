@@ -19,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from gpi_jax.grid import periodic_index
+from gpi_jax.grid import multilinear, periodic_index
 
 __all__ = ["terminal_from_table", "QuadraticTableTerminal"]
 
@@ -160,7 +160,8 @@ class QuadraticTableTerminal:
         vk = self.value[int(k) % self.value.shape[0]]
         if self.box is not None:
             pts = np.asarray(e_guess[:3], dtype=float) + self._stencil
-            return pts, _multilinear(vk, self.axes, pts)
+            fx, fy = ((pts[:, i] - ax[0]) / (ax[1] - ax[0]) for i, ax in enumerate((x_ax, y_ax)))
+            return pts, multilinear(vk, fx, fy, periodic_index(pts[:, 2], th_ax))
         r = self.radius
         i0 = int(np.clip(np.rint((e_guess[0] - x_ax[0]) / (x_ax[1] - x_ax[0])), r, X - 1 - r))
         j0 = int(np.clip(np.rint((e_guess[1] - y_ax[0]) / (y_ax[1] - y_ax[0])), r, Y - 1 - r))
@@ -204,21 +205,3 @@ class QuadraticTableTerminal:
         Hm = (v * np.maximum(w, 0.0)) @ v.T
         return np.concatenate([f0, g, Hm.ravel(order="F")])
 
-
-def _multilinear(vk: np.ndarray, axes: tuple[np.ndarray, np.ndarray, np.ndarray], pts: np.ndarray) -> np.ndarray:
-    """Multilinear interpolation of ``vk [X, Y, H]`` at ``pts [M, 3]`` (x, y clamped; heading periodic, any spacing)."""
-    x_ax, y_ax, th_ax = axes
-    fx = np.interp(pts[:, 0], x_ax, np.arange(x_ax.size))
-    fy = np.interp(pts[:, 1], y_ax, np.arange(y_ax.size))
-    ft = periodic_index(pts[:, 2], th_ax)
-    out = np.zeros(pts.shape[0])
-    i0, j0, l0 = (np.floor(f).astype(int) for f in (fx, fy, ft))
-    ax, ay, at = fx - i0, fy - j0, ft - l0
-    for cx in (0, 1):
-        for cy in (0, 1):
-            for ct in (0, 1):
-                w = (ax if cx else 1 - ax) * (ay if cy else 1 - ay) * (at if ct else 1 - at)
-                ii = np.minimum(i0 + cx, x_ax.size - 1)
-                jj = np.minimum(j0 + cy, y_ax.size - 1)
-                out += w * vk[ii, jj, (l0 + ct) % th_ax.size]
-    return out

@@ -23,7 +23,7 @@ import numpy as np
 
 from gpi_jax.problem import Problem
 
-__all__ = ["Grid", "EDGE_RULES", "periodic_index"]
+__all__ = ["Grid", "EDGE_RULES", "periodic_index", "multilinear"]
 
 #: What happens to successor mass beyond the ``(ex, ey)`` extent:
 #: ``"clamp"`` moves it to the nearest edge node (value and occupancy of that node);
@@ -53,6 +53,36 @@ def periodic_index(angle, nodes, xp=np):
     a = angle - two_pi * turns  # in [nodes[0], nodes[0] + 2 pi)
     ext = xp.concatenate([nodes, nodes[:1] + two_pi])
     return xp.interp(a, ext, xp.arange(H + 1, dtype=ext.dtype)) + H * turns
+
+
+def _corners(f, n: int, periodic: bool, xp):
+    """Lower/upper node indices and weights of fractional index ``f`` (clamped unless periodic)."""
+    i0 = xp.floor(f)
+    a = f - i0
+    i0 = i0.astype(int)
+    i1 = i0 + 1
+    if periodic:
+        return (i0 % n, i1 % n), (1 - a, a)
+    return (xp.clip(i0, 0, n - 1), xp.clip(i1, 0, n - 1)), (1 - a, a)
+
+
+def multilinear(values, fx, fy, ft, xp=np):
+    """Multilinear interpolation of ``values [X, Y, H, ...]`` at fractional node indices ``fx, fy, ft [...]``.
+
+    Corners beyond the x/y extent are clamped to the edge node; ``H`` is periodic (``ft`` from
+    :func:`periodic_index`, so any heading spacing). ``xp``: numpy or jax.numpy.
+    """
+    X, Y, H = values.shape[:3]
+    (ix, wx), (iy, wy), (it, wt) = (_corners(fx, X, False, xp), _corners(fy, Y, False, xp),
+                                    _corners(ft, H, True, xp))
+    out = 0.0
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for ct in (0, 1):
+                w = wx[cx] * wy[cy] * wt[ct]
+                val = values[ix[cx], iy[cy], it[ct]]
+                out = out + w.reshape(w.shape + (1,) * (val.ndim - w.ndim)) * val
+    return out
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax import problem as pb
-from gpi_jax.grid import periodic_index
+from gpi_jax.grid import multilinear, periodic_index
 from gpi_jax.problem import Problem
 from gpi_jax.tables import Table, check_table, load_table
 from gpi_jax.transitions import gauss_hermite, interp_kernel, kernel_1d, kernel_width
@@ -33,34 +33,6 @@ from gpi_jax.transitions import gauss_hermite, interp_kernel, kernel_1d, kernel_
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
 POLICY_MODES = ("lookup", "nearest", "lookahead")
-
-
-def _corners(f: jax.Array, n: int, periodic: bool):
-    """Lower/upper node indices and weights of fractional index ``f`` (clamped unless periodic)."""
-    i0 = jnp.floor(f)
-    a = f - i0
-    i0 = i0.astype(jnp.int32)
-    i1 = i0 + 1
-    if periodic:
-        return (i0 % n, i1 % n), (1 - a, a)
-    return (jnp.clip(i0, 0, n - 1), jnp.clip(i1, 0, n - 1)), (1 - a, a)
-
-
-def _interp(table: jax.Array, fx, fy, ft):
-    """Multilinear interpolation of ``table [X, Y, H, ...]`` at fractional node indices.
-
-    Corners beyond the x/y extent are clamped to the edge node; ``H`` is periodic.
-    """
-    X, Y, H = table.shape[:3]
-    (ix, wx), (iy, wy), (it, wt) = _corners(fx, X, False), _corners(fy, Y, False), _corners(ft, H, True)
-    out = 0.0
-    for cx in (0, 1):
-        for cy in (0, 1):
-            for ct in (0, 1):
-                w = wx[cx] * wy[cy] * wt[ct]
-                val = table[ix[cx], iy[cy], it[ct]]
-                out = out + w.reshape(w.shape + (1,) * (val.ndim - w.ndim)) * val
-    return out
 
 
 class TablePolicy:
@@ -166,7 +138,7 @@ class TablePolicy:
                 j = jnp.clip(jnp.round(fy), 0, Y - 1).astype(jnp.int32)
                 u = pol[i, j, jnp.round(ft).astype(jnp.int32) % H]
             else:
-                u = _interp(pol, fx, fy, ft)
+                u = multilinear(pol, fx, fy, ft, jnp)
         return jnp.stack([jnp.clip(u[0], *p.v_bounds), jnp.clip(u[1], *p.w_bounds)])
 
     def __call__(self, k: int, state) -> tuple[float, float]:

@@ -12,7 +12,7 @@ from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
-from gpi_jax.tables import TableError, _checksum, _read_attrs, load_table, save_table
+from gpi_jax.tables import _DATASETS, TableError, _checksum, _read_attrs, load_table, save_table
 
 
 @pytest.fixture(scope="module")
@@ -31,10 +31,7 @@ def _tampered(good, tmp_path, edit, *, reseal=True):
     with h5py.File(path, "r+") as f:
         edit(f)
         if reseal:
-            f.attrs["checksum"] = _checksum(_read_attrs(f), {k: f[k][()] for k in
-                                                          ("value", "policy", "policy_index", "controls",
-                                                           "residual_history", "axes/t", "axes/x", "axes/y",
-                                                           "axes/theta")})
+            f.attrs["checksum"] = _checksum(_read_attrs(f), {k: f[k][()] for k in _DATASETS})
     return path
 
 
