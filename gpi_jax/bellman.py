@@ -20,8 +20,9 @@ Evaluation per step. The displacement depends on ``(k, eth, u)`` only, so the
 kernel is the same over the whole ``(ex, ey)`` plane, and it factors: x and y
 kernels depend on ``(eth, v)``, the ``eth`` kernel on ``w``. :func:`improve_step`
 works one source heading at a time on the box of destinations any control can
-reach, with three convolutions (x per ``v``, y per ``v``, then the destination
-headings mixed per ``w``), then the minimum over controls.
+reach, with three convolutions (x per ``v``, y per ``v``, and the destination
+headings mixed per ``w``, in the order :func:`choose_kernel` finds cheaper for
+the shapes), then the minimum over controls.
 :func:`q_values_step` and :func:`evaluate_step` filter ``eth`` first and then
 sum shifted planes directly; they are the independent reference for the tests.
 The order of the filters does not change the operator, only the rounding.
@@ -35,7 +36,8 @@ from jax import lax
 
 from gpi_jax.transitions import TransitionModel
 
-__all__ = ["continuation", "improve_step", "evaluate_step", "q_values_step"]
+__all__ = ["KERNELS", "choose_kernel", "continuation", "evaluate_step", "improve_step", "kernel_costs",
+           "q_values_step"]
 
 
 def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
@@ -121,56 +123,133 @@ def _q_per_heading(model: TransitionModel, z: jax.Array, k: jax.Array) -> jax.Ar
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 
 
-def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
-    """Minimum over controls and its first minimiser, ``([H, X, Y], [H, X, Y] int32)``; ``cont`` is ``[Xp, Hp, Yp]``.
+KERNELS = ("auto", "box", "windows")
 
-    From source heading ``l``, the x offsets of all ``v`` fit one window of ``X + Wx - 1 + span_x``
-    rows, the y offsets one of ``Y + Wy - 1 + span_y`` columns, and every ``w`` lands in one window of
-    ``Wt + span_t`` destination headings (10 at nx = 41, against 21 values of ``w``). On that box three
-    convolutions do the expectation: along x with one output channel per ``v`` (each ``v``'s kernel
-    placed at its offset), along y per ``v`` (grouped), and a 1 x 1 one that mixes the destination
-    headings into one channel per ``w``. XLA's CPU convolutions run them 1.3-3.8x faster than the
-    shifted sums or banded matrix products they replaced, and compile faster.
+
+def kernel_costs(model: TransitionModel) -> dict[str, int]:
+    """Work per source heading of each improvement formulation: multiply-adds plus values copied.
+
+    ``"box"`` filters x (one output channel per ``v``, each ``v``'s kernel placed at its offset in
+    a window ``Wx + span_x`` wide) and y (``Wy + span_y``) on all ``nt = Wt + span_t`` destination
+    headings any ``w`` reaches, then mixes those per ``w``. ``"windows"`` first mixes the
+    ``Wt`` destination headings of each ``w``, then cuts each ``v``'s own window out of the mixed
+    planes and filters it at the kernels' true widths. Its work per backup does not grow with the
+    spans (which grow with resolution); the box's does.
     """
-    H = model.state_cost.shape[2]
-    X, Y = model.state_cost.shape[:2]
-    cu = model.control_cost  # [V, W]
-    nv, nw = cu.shape
+    X, Y, _ = model.state_cost.shape
+    nv, nw = model.control_cost.shape
+    Wx, Wy, Wt = model.widths
+    fx, fy, nt = Wx + model.span[0], Wy + model.span[1], Wt + model.span[2]
+    rx, ry = X + fx - 1, Y + fy - 1
+    box = nv * X * nt * (fx * ry + fy * Y + nw * Y)
+    windows = nw * (Wt * rx * ry + nv * ((X + Wx - 1) * (Y + Wy - 1) * (1 + Wx) + X * Y * Wy))
+    return {"box": box, "windows": windows}
+
+
+def choose_kernel(model: TransitionModel, kernel: str = "auto") -> str:
+    """The formulation :func:`improve_step` uses: ``kernel`` itself, or the cheaper by :func:`kernel_costs`."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel != "auto":
+        return kernel
+    costs = kernel_costs(model)
+    return min(costs, key=costs.get)
+
+
+_HI = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
+
+
+def _box_start(model: TransitionModel, shape, k, l):
+    """Start ``(x0, t0, y0)`` of the box of destinations source heading ``l`` reaches.
+
+    ``shape`` is the padded continuation's ``(Xp, Hp, Yp)``. The box is clamped to it; kernel
+    offsets are taken from the clamped start.
+    """
+    X, Y, _ = model.state_cost.shape
+    px, py, pt = model.pad
+    Wx, Wy, Wt = model.widths
+    xp, hp, yp = shape
+    x0 = jnp.minimum(px + model.sx[k, l].min(), xp - (X + Wx - 1 + model.span[0]))
+    y0 = jnp.minimum(py + model.sy[k, l].min(), yp - (Y + Wy - 1 + model.span[1]))
+    t0 = jnp.minimum(pt + l + model.st[k, l].min(), hp - (Wt + model.span[2]))
+    return x0, t0, y0
+
+
+def _q_box(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
+    """``[V, X, W, Y]`` expected continuations from heading ``l``; ``cont`` is ``[Xp, Hp, Yp]``."""
+    X, Y, _ = model.state_cost.shape
+    nv, nw = model.control_cost.shape
     px, py, pt = model.pad
     Wx, Wy, Wt = model.widths
     fx_w, fy_w, nt = Wx + model.span[0], Wy + model.span[1], Wt + model.span[2]
-    xp, hp, yp = cont.shape
     rx, ry = X + fx_w - 1, Y + fy_w - 1
-    hi = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
-    # XLA's CPU argmin over more than about 21 values along a middle axis is several times slower
-    # per element (924 controls, w over 42: 48 against 8.6 ms per step in two halves), so w is
-    # reduced in balanced chunks of at most 21.
+    x0, t0, y0 = _box_start(model, cont.shape, k, l)
+    win = lax.dynamic_slice(cont, (x0, t0, y0), (rx, nt, ry))
+    fx = _placed(model.kx[k, l], px + model.sx[k, l] - x0, fx_w)  # [V, fx_w]
+    fy = _placed(model.ky[k, l], py + model.sy[k, l] - y0, fy_w)  # [V, fy_w]
+    ft = _placed(model.kt[k, l], pt + l + model.st[k, l] - t0, nt)  # [W, nt]
+    e1 = lax.conv_general_dilated(win.reshape(1, 1, rx, nt * ry), fx[:, None, :, None], (1, 1), "VALID",
+                                  precision=_HI)  # [1, V, X, nt * ry]
+    e2 = lax.conv_general_dilated(e1.reshape(1, nv, X * nt, ry), fy[:, None, None, :], (1, 1), "VALID",
+                                  feature_group_count=nv, precision=_HI)  # [1, V, X * nt, Y]
+    q = lax.conv_general_dilated(e2.reshape(nv * X, nt, Y), ft[:, :, None], (1,), "VALID",
+                                 precision=_HI)  # [V * X, W, Y]
+    return q.reshape(nv, X, nw, Y)
+
+
+def _q_windows(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
+    """``[W, V, X, Y]`` expected continuations from heading ``l``; ``cont`` is ``[Hp, Xp, Yp]``."""
+    X, Y, _ = model.state_cost.shape
+    nv, nw = model.control_cost.shape
+    px, py, pt = model.pad
+    Wx, Wy, Wt = model.widths
+    rx, ry = X + Wx - 1 + model.span[0], Y + Wy - 1 + model.span[1]
+    x0, _, y0 = _box_start(model, (cont.shape[1], cont.shape[0], cont.shape[2]), k, l)
+    # Each w's Wt consecutive destination planes, cut to the box in x and y (one block per w is
+    # faster than one slice per plane), mixed by its heading kernel.
+    planes = jax.vmap(lambda t: lax.dynamic_slice(cont, (t, x0, y0), (Wt, rx, ry)))(pt + l + model.st[k, l])
+    kt = model.kt[k, l]  # [W, Wt]
+    z = sum(planes[:, c] * kt[:, c, None, None] for c in range(Wt))  # [W, rx, ry]
+    # Each v's own window of the mixed planes, filtered at the kernels' true widths.
+    cut = lambda a, b: lax.dynamic_slice(z, (jnp.int32(0), a, b), (nw, X + Wx - 1, Y + Wy - 1))  # noqa: E731
+    win = jax.vmap(cut, out_axes=1)(px + model.sx[k, l] - x0, py + model.sy[k, l] - y0)  # [W, V, X+Wx-1, Y+Wy-1]
+    e1 = lax.conv_general_dilated(win, model.kx[k, l][:, None, :, None], (1, 1), "VALID",
+                                  feature_group_count=nv, precision=_HI)  # [W, V, X, Y + Wy - 1]
+    return lax.conv_general_dilated(e1, model.ky[k, l][:, None, None, :], (1, 1), "VALID",
+                                    feature_group_count=nv, precision=_HI)  # [W, V, X, Y]
+
+
+def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, kernel: str):
+    """Minimum over controls and its first minimiser, ``([H, X, Y], [H, X, Y] int32)``.
+
+    One source heading at a time (``lax.map``): the destinations its controls reach form one box
+    (see :func:`kernel_costs` for the two ways to take the expectation over it). On XLA's CPU
+    backend the convolutions used beat shifted sums, banded or blocked matrix products and
+    batching several headings per call.
+    """
+    T = model.occupancy.shape[0]
+    H = model.state_cost.shape[2]
+    cu = model.control_cost  # [V, W]
+    nv, nw = cu.shape
+    cont = continuation(model, v_next, (k + 1) % T)  # [Xp, Yp, Hp]
+    if kernel == "box":
+        cont, w_axis, q_of = jnp.transpose(cont, (0, 2, 1)), 2, _q_box
+    else:
+        cont, w_axis, q_of = jnp.transpose(cont, (2, 0, 1)), 0, _q_windows
+    # XLA's CPU argmin over more than about 21 values is several times slower per element, so w
+    # is reduced in balanced chunks of at most 21.
     n_chunks = -(-nw // 21)
     w_chunk = -(-nw // n_chunks)
 
     def per_l(l):
-        sx, kx, sy, ky = model.sx[k, l], model.kx[k, l], model.sy[k, l], model.ky[k, l]
-        st, kt = model.st[k, l], model.kt[k, l]  # [W], [W, Wt]
-        # Windows are clamped to the padded arrays; the kernel offsets follow the clamped starts.
-        x0 = jnp.minimum(px + sx.min(), xp - rx)
-        y0 = jnp.minimum(py + sy.min(), yp - ry)
-        t0 = jnp.minimum(pt + l + st.min(), hp - nt)
-        win = lax.dynamic_slice(cont, (x0, t0, y0), (rx, nt, ry))  # [rx, nt, ry]
-        fx = _placed(kx, px + sx - x0, fx_w)  # [V, fx_w]
-        fy = _placed(ky, py + sy - y0, fy_w)  # [V, fy_w]
-        ft = _placed(kt, pt + l + st - t0, nt)  # [W, nt]
-        e1 = lax.conv_general_dilated(win.reshape(1, 1, rx, nt * ry), fx[:, None, :, None], (1, 1), "VALID",
-                                      precision=hi)  # [1, V, X, nt * ry]
-        e2 = lax.conv_general_dilated(e1.reshape(1, nv, X * nt, ry), fy[:, None, None, :], (1, 1), "VALID",
-                                      feature_group_count=nv, precision=hi)  # [1, V, X * nt, Y]
-        q = lax.conv_general_dilated(e2.reshape(nv * X, nt, Y), ft[:, :, None], (1,), "VALID",
-                                     precision=hi)  # [V * X, W, Y]
-        q = q.reshape(nv, X, nw, Y) + cu[:, None, :, None]
+        # The control cost is laid out inside the loop body: a transposed copy made outside and
+        # captured by the loop runs the windows kernel three times slower on XLA's CPU backend.
+        q = q_of(model, cont, k, l) + (cu[:, None, :, None] if kernel == "box" else cu.T[:, :, None, None])
         qm = qa = None
         for w0 in range(0, nw, w_chunk):
-            part = q[:, :, w0:w0 + w_chunk]
-            qm, qa = _strict_min(qm, qa, part.min(2), part.argmin(2).astype(jnp.int32) + w0)  # [V, X, Y]
-        # Then over v (8% faster than an argmin and a gather): the first minimiser of v * W + w.
+            part = lax.slice_in_dim(q, w0, min(w0 + w_chunk, nw), axis=w_axis)
+            qm, qa = _strict_min(qm, qa, part.min(w_axis), part.argmin(w_axis).astype(jnp.int32) + w0)  # [V, X, Y]
+        # Then over v (faster than an argmin and a gather): the first minimiser of v * W + w.
         best = idx = None
         for v in range(nv):
             best, idx = _strict_min(best, idx, qm[v], qa[v] + v * nw)
@@ -179,20 +258,20 @@ def _min_per_heading(model: TransitionModel, cont: jax.Array, k: jax.Array):
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 
 
-def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array):
+def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, kernel: str = "auto"):
     """Bellman optimality backup at step ``k``.
 
     Args:
         v_next: ``[X, Y, H]`` value at step ``k + 1``.
         k: scalar int step.
+        kernel: one of :data:`KERNELS` (see :func:`kernel_costs`); the operator is the same, only
+            the rounding differs.
 
     Returns:
         ``(value [X, Y, H] float32, policy [X, Y, H] int32)``: ``(T V)_k`` and its
         greedy control index (first minimiser).
     """
-    T = model.occupancy.shape[0]
-    cont = continuation(model, v_next, (k + 1) % T)
-    best, arg = _min_per_heading(model, jnp.transpose(cont, (0, 2, 1)), k)  # [H, X, Y]
+    best, arg = _min_per_heading(model, v_next, k, choose_kernel(model, kernel))
     value = model.state_cost + jnp.transpose(best, (1, 2, 0))
     return value, jnp.transpose(arg, (1, 2, 0))
 

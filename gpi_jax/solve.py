@@ -83,6 +83,7 @@ def _output_problem(out: Path) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from gpi_jax.bellman import KERNELS
     from gpi_jax.grid import EDGE_RULES, Grid
     from gpi_jax.problem import COST_KINDS, Problem
     from gpi_jax.solver import SWEEPS
@@ -90,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     p0, g0 = Problem(), Grid()
     ap = _Parser(prog="python -m gpi_jax.solve",
                  description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
-                 epilog="Set JAX_COMPILATION_CACHE_DIR (a private directory) to reuse compiled code across runs.",
+                 epilog="Compiled code is cached on disk (--compile-cache) so that the next run of the same "
+                        "shapes starts at once; JAX trusts that directory's contents, so it must stay private.",
                  formatter_class=_Formatter)
     g = ap.add_argument_group("grid")
     g.add_argument("--nx", type=_positive_int(3), default=DEFAULTS["nx"], help="nodes along ex (>= 3)")
@@ -140,6 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="working precision (float64 turns on JAX's x64 mode; about half as fast; "
                         "tables are stored as float32 either way)")
+    s.add_argument("--kernel", choices=KERNELS, default="auto",
+                   help="improvement formulation (auto: the one with fewer multiply-adds for the grid)")
+    s.add_argument("--compile-cache", type=Path, default=None,
+                   help="private directory for JAX's compilation cache (default: $XDG_CACHE_HOME/gpi_jax/xla)")
+    s.add_argument("--no-compile-cache", action="store_true", help="compile afresh; write no cache")
     s.add_argument("--max-memory-gb", type=_float(lambda v: v > 0, "> 0"), default=None,
                    help="refuse grids whose estimated peak memory exceeds this (default: memory available now)")
     o = ap.add_argument_group("output")
@@ -192,11 +199,18 @@ def main(argv: list[str] | None = None) -> int:
     if problem_with_out:  # found before the solve, so that no result is lost after it
         ap.exit(2, f"{ap.prog}: error: --out {out}: {problem_with_out}\n")
 
+    from gpi_jax.cache import enable_compile_cache
     from gpi_jax.solver import SolverSettings, solve_model
     from gpi_jax.tables import save_table
     from gpi_jax.transitions import build_model
 
-    settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps, sweep=args.sweep)
+    if not args.no_compile_cache:
+        try:
+            enable_compile_cache(args.compile_cache)
+        except (OSError, ValueError) as exc:
+            ap.exit(2, f"{ap.prog}: error: --compile-cache: {exc} (or pass --no-compile-cache)\n")
+    settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps, sweep=args.sweep,
+                              kernel=args.kernel)
     if args.dtype == "float64":
         import jax
 
@@ -226,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"controls    {grid.n_controls} ({grid.nv} x {grid.nw})")
     print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.passes} improvement passes "
           f"({result.improvement_steps / grid.nt:.2f} periods of step backups), "
-          f"{result.eval_sweeps} evaluation sweeps: {status}")
+          f"{result.eval_sweeps} evaluation sweeps, {result.kernel} kernel: {status}")
     rounding = "" if args.dtype == "float64" else " plus float32 rounding (about 1e-7 x max |V| per backup)"
     print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}{rounding})")
     print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "

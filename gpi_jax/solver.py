@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from gpi_jax.bellman import evaluate_step, improve_step
+from gpi_jax.bellman import KERNELS, choose_kernel, evaluate_step, improve_step
 from gpi_jax.transitions import TransitionModel
 
 __all__ = ["SolverSettings", "SolveResult", "solve_model", "SWEEPS"]
@@ -68,6 +68,8 @@ class SolverSettings:
         eval_sweeps: evaluation sweeps between improvement passes (0: value iteration).
         sweep: ``"backward"`` (Gauss-Seidel over k) or ``"synchronous"``.
         chunk: steps per compiled call (progress granularity); a divisor of T is used.
+        kernel: improvement formulation, one of :data:`gpi_jax.bellman.KERNELS` (``"auto"``: the
+            one :func:`gpi_jax.bellman.kernel_costs` finds cheaper for the grid).
     """
 
     tol: float = 1e-3
@@ -75,6 +77,7 @@ class SolverSettings:
     eval_sweeps: int = 0
     sweep: str = "backward"
     chunk: int = 10
+    kernel: str = "auto"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tol) and self.tol > 0):
@@ -87,6 +90,8 @@ class SolverSettings:
             raise ValueError(f"eval_sweeps must be an integer >= 0, got {self.eval_sweeps!r}")
         if self.sweep not in SWEEPS:
             raise ValueError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
 
     @property
     def method(self) -> str:
@@ -111,6 +116,7 @@ class SolveResult:
         pass_seconds: wall time of each improvement pass (compile excluded).
         wall_seconds: total solver wall time, compile included.
         settings: the settings used.
+        kernel: the improvement formulation used (``settings.kernel`` resolved).
     """
 
     value: np.ndarray  # [T, X, Y, H]
@@ -126,14 +132,15 @@ class SolveResult:
     pass_seconds: tuple[float, ...]
     wall_seconds: float
     settings: SolverSettings
+    kernel: str
 
 
 def _block(value, k_lo, length):
     return lax.dynamic_slice_in_dim(value, k_lo, length, axis=0)
 
 
-@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel"), donate_argnames=("value", "policy"))
-def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
+@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "kernel"), donate_argnames=("value", "policy"))
+def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, kernel):
     """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
 
     Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
@@ -146,7 +153,7 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
     def body(v_next, k):
         if not gauss_seidel:
             v_next = src[(k + 1) % T]
-        vk, pk = improve_step(model, v_next, k)
+        vk, pk = improve_step(model, v_next, k, kernel=kernel)
         return vk, (vk, pk)
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
@@ -175,11 +182,11 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
     return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
 
 
-@functools.partial(jax.jit, donate_argnames=("policy",))
-def _seam_check(model, value, policy, k):
+@functools.partial(jax.jit, static_argnames=("kernel",), donate_argnames=("policy",))
+def _seam_check(model, value, policy, k, *, kernel):
     """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
     T = value.shape[0]
-    vk, pk = improve_step(model, value[(k + 1) % T], k)
+    vk, pk = improve_step(model, value[(k + 1) % T], k, kernel=kernel)
     return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
 
 
@@ -236,11 +243,12 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
 
     t0 = time.perf_counter()
     k0 = jnp.int32(T - 1)
-    improve = _compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
+    kernel = choose_kernel(model, settings.kernel)
+    improve = _compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, kernel=kernel)
     evaluate = None
     if settings.eval_sweeps:
         evaluate = _compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
-    check = _compiled(_seam_check, model, value, policy, k0) if gs else None
+    check = _compiled(_seam_check, model, value, policy, k0, kernel=kernel) if gs else None
     compile_seconds = time.perf_counter() - t0
 
     history: list[float] = []
@@ -305,5 +313,5 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
         residual=residual, residual_history=tuple(history), error_bound=float(bound), passes=len(history),
         improvement_steps=n_steps,
         eval_sweeps=n_eval, compile_seconds=compile_seconds, pass_seconds=tuple(pass_seconds),
-        wall_seconds=time.perf_counter() - t_start, settings=settings,
+        wall_seconds=time.perf_counter() - t_start, settings=settings, kernel=kernel,
     )

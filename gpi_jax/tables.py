@@ -138,7 +138,8 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
             solver = {"method": s.method, "sweep": s.sweep, "eval_sweeps": s.eval_sweeps, "passes": result.passes,
                       "residual": result.residual, "converged": result.converged, "tol": s.tol,
                       "max_iter": s.max_iter, "error_bound": result.error_bound,
-                      "wall_seconds": result.wall_seconds, "compile_seconds": result.compile_seconds}
+                      "wall_seconds": result.wall_seconds, "compile_seconds": result.compile_seconds,
+                      "kernel": result.kernel}
             solver.update(extra_solver_attrs or {})
             for name, val in solver.items():
                 f.attrs[f"solver/{name}"] = val

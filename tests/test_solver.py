@@ -13,10 +13,10 @@ from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
-from gpi_jax import Grid, SolverSettings, build_model
-from gpi_jax.bellman import evaluate_step, improve_step, q_values_step
+from gpi_jax import Grid, Problem, SolverSettings, build_model
+from gpi_jax.bellman import choose_kernel, evaluate_step, improve_step, kernel_costs, q_values_step
 
-_improve = jax.jit(improve_step)
+_improve = jax.jit(improve_step, static_argnames="kernel")
 _evaluate = jax.jit(evaluate_step)
 _q_values = jax.jit(q_values_step)
 
@@ -361,8 +361,9 @@ def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, 
     np.testing.assert_array_equal(again.value, first.value)
 
 
+@pytest.mark.parametrize("kernel", ["box", "windows"])
 @pytest.mark.parametrize("controls", [None, (2, 45)])
-def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls):
+def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls, kernel):
     # improve_step's convolutions against q_values_step's eth-first direct sums, ties included;
     # 45 values of w are minimised over in three chunks.
     model = tiny_model
@@ -374,12 +375,13 @@ def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls)
     v_next = v_next.at[0, 0, 0].set(v_next[0, 0, 1])  # some exact ties between neighbouring nodes
     for k in range(T):
         want = np.asarray(_q_values(model, v_next, jnp.int32(k))).reshape(X, Y, H, -1)
-        got_v, got_p = _improve(model, v_next, jnp.int32(k))
+        got_v, got_p = _improve(model, v_next, jnp.int32(k), kernel=kernel)
         np.testing.assert_allclose(got_v, want.min(-1), rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(got_p, want.argmin(-1))
 
 
-def test_improve_step_ties_take_the_first_control(tiny_problem):
+@pytest.mark.parametrize("kernel", ["box", "windows"])
+def test_improve_step_ties_take_the_first_control(tiny_problem, kernel):
     # Two copies of one control, in different v and in different chunks of w, tie exactly; the
     # policy is the first of them (argmin's rule), across the w chunks and the v fold.
     import dataclasses
@@ -399,11 +401,12 @@ def test_improve_step_ties_take_the_first_control(tiny_problem):
     for k in range(2):
         q = np.asarray(_q_values(model, v_next, jnp.int32(k)))
         assert np.array_equal(q[..., 0, 3], q[..., 1, 40])  # the four copies really tie
-        _, pol = _improve(model, v_next, jnp.int32(k))
+        _, pol = _improve(model, v_next, jnp.int32(k), kernel=kernel)
         np.testing.assert_array_equal(pol, 3)
 
 
-def test_improve_step_window_at_the_pad_edge(tiny_model):
+@pytest.mark.parametrize("kernel", ["box", "windows"])
+def test_improve_step_window_at_the_pad_edge(tiny_model, kernel):
     # A heading whose x and y offsets all sit at the largest one needs a window clamped to the
     # padded plane's far edge; the placed kernels must follow the clamped start. A step whose eth
     # offsets all sit at the largest one does the same along eth.
@@ -421,6 +424,34 @@ def test_improve_step_window_at_the_pad_edge(tiny_model):
     v_next = jnp.asarray(np.random.default_rng(2).uniform(0, 50, (X, Y, H)), jnp.float32)
     for k in (0, 1):
         want = q_values_step(m, v_next, jnp.int32(k)).reshape(X, Y, H, -1)
-        got = improve_step(m, v_next, jnp.int32(k))
+        got = improve_step(m, v_next, jnp.int32(k), kernel=kernel)
         np.testing.assert_allclose(got[0], want.min(-1), rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(got[1], want.argmin(-1))
+
+
+def test_kernel_choice_follows_the_spans():
+    # The box order pays for the spread of offsets over controls (spans), the windows order does
+    # not: a coarse uniform grid has small spans (box), a concentrated heading axis a wide one.
+    problem = Problem()
+    coarse = build_model(problem, Grid.for_problem(problem, nx=9, ny=9, nth=9, theta_concentration=0.0))
+    dense = build_model(problem, Grid.for_problem(problem, nx=15, ny=15, nth=41, theta_concentration=0.9))
+    assert coarse.span[2] < dense.span[2]
+    for model in (coarse, dense):
+        costs = kernel_costs(model)
+        assert choose_kernel(model) == min(costs, key=costs.get)
+    assert choose_kernel(coarse) == "box"
+    assert choose_kernel(dense) == "windows"
+    assert choose_kernel(dense, "box") == "box"
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        choose_kernel(dense, "fast")
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        SolverSettings(kernel="fast")
+
+
+@pytest.mark.parametrize("kernel", ["box", "windows"])
+def test_both_kernels_solve_to_the_same_table(tiny_model, kernel):
+    ref = solve(tiny_model, SolverSettings(tol=1e-5, max_iter=100), progress=False)
+    got = solve(tiny_model, SolverSettings(tol=1e-5, max_iter=100, kernel=kernel), progress=False)
+    assert got.kernel == kernel
+    np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-5)
+    np.testing.assert_array_equal(got.policy, ref.policy)
