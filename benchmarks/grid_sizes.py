@@ -1,14 +1,20 @@
-"""Time and memory of the GPI solve against grid size (CPU).
+"""Time and memory of the GPI solve against grid size (CPU), and the improvement kernels raced.
 
 Each configuration runs in a fresh process, so peak memory is its own. For each:
 model-build, compile and per-pass times, passes, total wall time (build +
-compile + passes + HDF5 write), peak memory, and state-action backups per second
-(one backup = one state, one control, with its whole noise expectation).
-Also compares backward (Gauss-Seidel over k) and synchronous sweeps by passes
-needed, on a small grid.
+compile + passes + HDF5 write), peak memory, CPU time over wall time during the
+passes, and state-action backups per second (one backup = one state, one
+control, with its whole noise expectation).
 
-    python benchmarks/grid_sizes.py                  # 11, 21, 31, 41, 61, 81 and the seed configurations
-    python benchmarks/grid_sizes.py --sizes 11 21    # a subset
+Kernel race (same process, same model, same value table): one improvement step
+of every kernel in ``gpi_jax.bellman.KERNELS`` timed (median of several steps),
+given as backups/s and as the ratio to the windows kernel, and the step outputs
+compared (largest difference in float32 ulp, controls that differ and whether
+each is a tie). With ``--equal-up-to N`` the whole solve is also repeated with
+the box kernel on grids of at most N nodes per axis and the tables compared.
+
+    python benchmarks/grid_sizes.py                         # the default sizes
+    python benchmarks/grid_sizes.py --sizes 21 41 41x161    # NX or NXxNTH
 """
 
 from __future__ import annotations
@@ -24,35 +30,119 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+DEFAULT_SIZES = ["11", "21", "31", "41", "61", "81", "21x81", "41x161", "81x161"]
+
+
+def _ulp_diff(a, b) -> int:
+    """Largest distance in float32 ulp between two float32 arrays of the same sign pattern."""
+    import numpy as np
+
+    ia, ib = (np.asarray(x, np.float32).view(np.int32).astype(np.int64) for x in (a, b))
+    return int(np.abs(ia - ib).max())
+
+
+def _ties(model, v_next, k, pa, pb, rel=3e-6) -> tuple[int, int]:
+    """``(differing controls, of which ties)``: a tie when the two controls' Q differ by rounding only.
+
+    ``rel``: a few float32 roundings of the sums of one backup, relative to the larger Q.
+    """
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gpi_jax.bellman import q_values_step
+
+    diff = np.argwhere(pa != pb)
+    if len(diff) == 0:
+        return 0, 0
+    q = np.asarray(q_values_step(model, jnp.asarray(v_next), jnp.int32(k)))
+    q = q.reshape(q.shape[:3] + (-1,))
+    i, j, h = diff.T
+    qa, qb = q[i, j, h, pa[i, j, h]], q[i, j, h, pb[i, j, h]]
+    tie = np.abs(qa - qb) <= rel * np.maximum(np.abs(qa), np.abs(qb))
+    return len(diff), int(tie.sum())
+
+
+def race(model, value, *, steps: int = 5) -> dict:
+    """Times one improvement step of each kernel on ``value [X, Y, H]`` and compares their outputs."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from gpi_jax.bellman import KERNELS, improve_step
+
+    T = model.occupancy.shape[0]
+    X, Y, H = model.state_cost.shape
+    n = X * Y * H * model.control_cost.size
+    out, res = {}, {}
+    for kern in [k for k in KERNELS if k != "auto"]:
+        f = jax.jit(lambda m, v, k, kern=kern: improve_step(m, v, k, kernel=kern))
+        jax.block_until_ready(f(model, value, jnp.int32(0)))
+        times = []
+        for r in range(steps):
+            k = jnp.int32((r * 37) % T)
+            t = time.perf_counter()
+            jax.block_until_ready(f(model, value, k))
+            times.append(time.perf_counter() - t)
+        res[kern] = [np.asarray(a) for a in f(model, value, jnp.int32(1))]
+        step = sorted(times)[len(times) // 2]
+        out[kern] = dict(step_s=step, backups_per_s=n / step)
+    for kern in out:
+        out[kern]["ratio_to_windows"] = out[kern]["step_s"] / out["windows"]["step_s"]
+    (va, pa), (vb, pb) = res["box"], res["windows"]
+    nd, nt = _ties(model, value, 1, pa, pb) if X * Y * H * model.control_cost.size <= 40_000_000 else (-1, -1)
+    out["step_max_ulp"] = _ulp_diff(va, vb)
+    out["step_policy_differs"], out["step_policy_ties"] = nd, nt
+    return out
 
 
 def run_one(cfg: dict, queue) -> None:
     """Builds, solves and writes one configuration; puts a metrics dict on ``queue``."""
     t_all = time.perf_counter()
+    import jax.numpy as jnp
+    import numpy as np
+
     from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
+    from gpi_jax.bellman import choose_kernel
     from gpi_jax.memory import peak_rss_bytes
     from gpi_jax.tables import save_table
 
     problem = Problem()
-    grid = Grid.for_problem(problem, nx=cfg["nx"], ny=cfg["nx"], nth=cfg["nx"], nv=cfg["nv"], nw=cfg["nw"],
+    grid = Grid.for_problem(problem, nx=cfg["nx"], ny=cfg["nx"], nth=cfg["nth"], nv=cfg["nv"], nw=cfg["nw"],
                             extent=cfg["extent"])
     t0 = time.perf_counter()
     model = build_model(problem, grid)
     build_s = time.perf_counter() - t0
-    settings = SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], eval_sweeps=cfg.get("eval_sweeps", 0))
+    settings = SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], eval_sweeps=cfg.get("eval_sweeps", 0),
+                              kernel=cfg.get("kernel", "auto"))
     res = solve_model(model, settings, progress=False)
+    passes_s = sum(res.pass_seconds)
+    cpu_over_wall = res.pass_cpu_seconds / passes_s if passes_s > 0 else float("nan")
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         save_table(Path(tmp) / "t.h5", problem, grid, res)
     write_s = time.perf_counter() - t0
     per_pass = sorted(res.pass_seconds)[len(res.pass_seconds) // 2]
-    queue.put(dict(
+    row = dict(
         cfg, states=grid.n_states, controls=grid.n_controls, build_s=build_s, compile_s=res.compile_seconds,
         pass_s=list(res.pass_seconds), median_pass_s=per_pass, passes=res.passes, converged=res.converged,
-        residual=res.residual, residual_history=list(res.residual_history), write_s=write_s,
-        total_s=time.perf_counter() - t_all, peak_gib=peak_rss_bytes() / 2**30,
-        backups_per_s=grid.n_states * grid.n_controls / per_pass,
-    ))
+        improvement_steps=res.improvement_steps, residual=res.residual, residual_history=list(res.residual_history),
+        write_s=write_s, total_s=time.perf_counter() - t_all, peak_gib=peak_rss_bytes() / 2**30,
+        cpu_over_wall=cpu_over_wall, kernel=res.kernel, auto_kernel=choose_kernel(model),
+        backups_per_s=grid.n_states * grid.n_controls * res.improvement_steps / grid.nt / passes_s,
+    )
+    if cfg.get("race"):
+        row["race"] = race(model, jnp.asarray(res.value[1 % grid.nt]))
+    if cfg.get("equal"):
+        box = solve_model(model, SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], kernel="box"),
+                          progress=False)
+        ks = np.unique(np.argwhere(box.policy != res.policy)[:, 0])
+        counts = [_ties(model, jnp.asarray(res.value[(k + 1) % grid.nt]), k, box.policy[k], res.policy[k])
+                  for k in ks]
+        row["equal"] = dict(max_ulp=_ulp_diff(box.value, res.value), passes_box=box.passes,
+                            policy_differs=sum(c[0] for c in counts), policy_ties=sum(c[1] for c in counts),
+                            max_abs=float(np.abs(box.value - res.value).max()),
+                            max_rel=float(np.abs(box.value - res.value).max() / np.abs(res.value).max()))
+    queue.put(row)
 
 
 def measure(cfg: dict) -> dict:
@@ -72,35 +162,47 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    main = [r for r in rows if r["label"] == f"nx={r['nx']}"]
+    main = [r for r in rows if r.get("race")]
     s = np.array([r["states"] for r in main], float)
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    for ax, key, label in ((axes[0], "total_s", "total wall time [s]"), (axes[1], "peak_gib", "peak memory [GiB]"),
-                           (axes[2], "backups_per_s", "state-action backups / s")):
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for ax, key, label in ((axes[0], "total_s", "total wall time [s]"), (axes[1], "peak_gib", "peak memory [GiB]")):
         y = np.array([r[key] for r in main], float)
         ax.loglog(s, y, "o-")
         for r, xi, yi in zip(main, s, y, strict=True):
             ax.annotate(r["label"], (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=8)
-        if len(s) >= 2 and key != "backups_per_s":
-            big = s >= 1e6 if (s >= 1e6).sum() >= 2 else np.ones_like(s, bool)
-            slope = np.polyfit(np.log(s[big]), np.log(y[big]), 1)[0]
-            ax.set_title(f"{label}\nscaling exponent {slope:.2f} (states >= 1e6)" if big.sum() < len(s)
-                         else f"{label}\nscaling exponent {slope:.2f}")
-        else:
-            ax.set_title(label)
+        ax.set_title(label)
         ax.set_xlabel("states (T x X x Y x H)")
         ax.grid(True, which="both", alpha=0.3)
+    ax = axes[2]
+    for kern, style in (("windows", "o-"), ("box", "s--")):
+        ax.semilogx(s, [r["race"][kern]["backups_per_s"] / 1e9 for r in main], style, label=f"{kern} kernel")
+    for r, xi in zip(main, s, strict=True):
+        ax.annotate(r["label"], (xi, r["race"]["windows"]["backups_per_s"] / 1e9), textcoords="offset points",
+                    xytext=(4, 4), fontsize=8)
+    ax.axhline(1.0, color="grey", lw=0.8, ls=":")
+    ax.set_title("improvement step throughput [G state-action backups / s]")
+    ax.set_xlabel("states (T x X x Y x H)")
+    ax.set_ylim(bottom=0)
+    ax.legend()
+    ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(f"gpi_jax grid sizes on {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
 
+def _size(text: str) -> tuple[int, int]:
+    nx, _, nth = text.partition("x")
+    return int(nx), int(nth or nx)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=int, nargs="*", default=[11, 21, 31, 41, 61, 81])
+    ap.add_argument("--sizes", nargs="*", default=DEFAULT_SIZES, help="NX (nth = NX) or NXxNTH")
     ap.add_argument("--no-seed", action="store_true", help="skip the seed report's two configurations")
     ap.add_argument("--no-sweeps", action="store_true", help="skip the backward-vs-synchronous comparison")
-    ap.add_argument("--extent", type=float, default=1.5)
+    ap.add_argument("--equal-up-to", type=int, default=41,
+                    help="also solve with the box kernel and compare tables on grids up to this nx")
+    ap.add_argument("--extent", type=float, default=1.0)
     ap.add_argument("--out", type=Path, default=HERE / "out")
     ap.add_argument("--replot", action="store_true", help="only redraw the PNG from an existing JSON")
     args = ap.parse_args()
@@ -109,24 +211,43 @@ def main() -> int:
         plot(json.loads((args.out / "grid_sizes.json").read_text())["rows"], args.out / "grid_sizes.png")
         return 0
     base = dict(nv=11, nw=21, extent=args.extent, sweep="backward", max_iter=50)
-    cfgs = [dict(base, nx=n, label=f"nx={n}") for n in args.sizes]
+    cfgs = []
+    for text in args.sizes:
+        nx, nth = _size(text)
+        cfgs.append(dict(base, nx=nx, nth=nth, label=f"{nx}x{nth}", race=True,
+                         equal=max(nx, nth) <= args.equal_up_to))
     if not args.no_seed:
-        # The seed report's GPI grids: 13^3 cells with 11 x 21 controls, 26^3 with 22 x 42, over the whole map.
-        cfgs += [dict(base, nx=13, label="seed 13^3, 11x21"), dict(base, nx=26, nv=22, nw=42, label="seed 26^3, 22x42")]
+        # The seed report's GPI grids: 13^3 cells with 11 x 21 controls, 26^3 with 22 x 42.
+        cfgs += [dict(base, nx=13, nth=13, label="seed 13^3, 11x21"),
+                 dict(base, nx=26, nth=26, nv=22, nw=42, label="seed 26^3, 22x42")]
     if not args.no_sweeps:
-        cfgs += [dict(base, nx=11, sweep="synchronous", max_iter=500, label="nx=11 synchronous"),
-                 dict(base, nx=11, sweep="backward", label="nx=11 backward"),
-                 dict(base, nx=11, sweep="backward", eval_sweeps=2, label="nx=11 backward gpi m=2")]
+        cfgs += [dict(base, nx=11, nth=11, sweep="synchronous", max_iter=500, label="11 synchronous"),
+                 dict(base, nx=41, nth=41, label="41 backward vi"),
+                 dict(base, nx=41, nth=41, eval_sweeps=1, label="41 backward gpi m=1"),
+                 dict(base, nx=41, nth=41, eval_sweeps=3, label="41 backward gpi m=3")]
     rows = []
     for cfg in cfgs:
         print(f"running {cfg['label']} ...", file=sys.stderr, flush=True)
         r = measure(cfg)
         rows.append(r)
-        print(f"{r['label']:>22}: states {r['states']:>11,}  build {r['build_s']:5.1f}s  compile {r['compile_s']:4.1f}s"
-              f"  pass {r['median_pass_s']:6.2f}s x {r['passes']:>3}  write {r['write_s']:4.1f}s"
-              f"  total {r['total_s']:6.1f}s  peak {r['peak_gib']:5.2f} GiB"
-              f"  {r['backups_per_s'] / 1e9:5.3f} G backups/s"
-              f"  residual {r['residual']:.2g}", flush=True)
+        line = (f"{r['label']:>18}: states {r['states']:>11,}  build {r['build_s']:5.1f}s  compile "
+                f"{r['compile_s']:4.1f}s  pass {r['median_pass_s']:6.2f}s x {r['passes']:>3}"
+                f"  write {r['write_s']:4.1f}s"
+                f"  total {r['total_s']:6.1f}s  peak {r['peak_gib']:5.2f} GiB  cpu/wall {r['cpu_over_wall']:.2f}"
+                f"  {r['backups_per_s'] / 1e9:5.3f} G backups/s ({r['kernel']})")
+        if "race" in r:
+            rc = r["race"]
+            line += (f"\n{'':>20}race: windows {rc['windows']['backups_per_s'] / 1e9:.3f} G/s, box "
+                     f"{rc['box']['backups_per_s'] / 1e9:.3f} G/s "
+                     f"(box / windows time {rc['box']['ratio_to_windows']:.2f});"
+                     f" max {rc['step_max_ulp']} ulp apart, {rc['step_policy_differs']} controls differ "
+                     f"({rc['step_policy_ties']} ties)")
+        if "equal" in r:
+            e = r["equal"]
+            line += (f"\n{'':>20}full solve with the box kernel: {e['passes_box']} passes, tables {e['max_ulp']} ulp "
+                     f"apart (max |dV| {e['max_abs']:.2g}, {e['max_rel']:.1e} of max |V|), {e['policy_differs']} "
+                     f"controls differ ({e['policy_ties']} ties under the windows table's V)")
+        print(line, flush=True)
     meta = dict(machine=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
                 python=sys.version.split()[0], time=time.strftime("%Y-%m-%d %H:%M:%S"))
     try:

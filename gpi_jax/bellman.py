@@ -146,14 +146,22 @@ def kernel_costs(model: TransitionModel) -> dict[str, int]:
     return {"box": box, "windows": windows}
 
 
+# A unit of the windows kernel's counted work takes about twice as long as one of the box's on
+# XLA's CPU backend (its slices and grouped convolutions run below the box's dense ones), so the
+# windows kernel is chosen where it does less than half the work. benchmarks/grid_sizes.py races
+# both: the box wins on coarse grids, the windows kernel from about 21^3 on.
+_WINDOWS_WORK_FACTOR = 2.0
+
+
 def choose_kernel(model: TransitionModel, kernel: str = "auto") -> str:
-    """The formulation :func:`improve_step` uses: ``kernel`` itself, or the cheaper by :func:`kernel_costs`."""
+    """The formulation :func:`improve_step` uses: ``kernel`` itself, or for ``"auto"`` the faster by
+    :func:`kernel_costs` (the windows kernel where it counts less than half the box's work)."""
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     if kernel != "auto":
         return kernel
     costs = kernel_costs(model)
-    return min(costs, key=costs.get)
+    return "windows" if _WINDOWS_WORK_FACTOR * costs["windows"] < costs["box"] else "box"
 
 
 _HI = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
@@ -243,7 +251,7 @@ def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, ke
 
     def per_l(l):
         # The control cost is laid out inside the loop body: a transposed copy made outside and
-        # captured by the loop runs the windows kernel three times slower on XLA's CPU backend.
+        # captured by the loop makes XLA's CPU backend run the windows kernel far slower.
         q = q_of(model, cont, k, l) + (cu[:, None, :, None] if kernel == "box" else cu.T[:, :, None, None])
         qm = qa = None
         for w0 in range(0, nw, w_chunk):

@@ -114,6 +114,8 @@ class SolveResult:
         eval_sweeps: evaluation sweeps run in total.
         compile_seconds: time spent compiling (near 0 when this process compiled the same shapes before).
         pass_seconds: wall time of each improvement pass (compile excluded).
+        pass_cpu_seconds: CPU time of the process (all threads) over the same passes; divided by
+            ``sum(pass_seconds)`` it says how many cores the passes kept busy.
         wall_seconds: total solver wall time, compile included.
         settings: the settings used.
         kernel: the improvement formulation used (``settings.kernel`` resolved).
@@ -130,6 +132,7 @@ class SolveResult:
     eval_sweeps: int
     compile_seconds: float
     pass_seconds: tuple[float, ...]
+    pass_cpu_seconds: float
     wall_seconds: float
     settings: SolverSettings
     kernel: str
@@ -253,13 +256,14 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
 
     history: list[float] = []
     pass_seconds: list[float] = []
+    pass_cpu = 0.0
     n_eval = 0
     n_steps = 0
     residual = math.inf
     bar = tqdm(total=None, unit="step", desc="gpi", disable=not progress, dynamic_ncols=True, leave=False)
     try:
         for it in range(settings.max_iter):
-            tp = time.perf_counter()
+            tp, cp = time.perf_counter(), time.process_time()
             bar.set_description(f"pass {it + 1}/{settings.max_iter} improve")
             delta = 0.0
             if not gs:
@@ -291,6 +295,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
                 raise FloatingPointError(f"the value became non-finite in improvement pass {it + 1} (residual "
                                          f"{residual}); the costs overflow the model's dtype")
             pass_seconds.append(time.perf_counter() - tp)
+            pass_cpu += time.process_time() - cp
             history.append(residual)
             bar.set_postfix(residual=f"{residual:.3g}")
             if residual <= settings.tol or it + 1 == settings.max_iter:
@@ -313,5 +318,6 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
         residual=residual, residual_history=tuple(history), error_bound=float(bound), passes=len(history),
         improvement_steps=n_steps,
         eval_sweeps=n_eval, compile_seconds=compile_seconds, pass_seconds=tuple(pass_seconds),
+        pass_cpu_seconds=pass_cpu,
         wall_seconds=time.perf_counter() - t_start, settings=settings, kernel=kernel,
     )

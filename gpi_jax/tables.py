@@ -4,15 +4,19 @@ Layout of a table file (all readable with plain ``h5py``)::
 
     value          float32 [T, X, Y, H]     V(k, ex, ey, eth)
     policy         float32 [T, X, Y, H, 2]  greedy (v, w)
-    policy_index   int32   [T, X, Y, H]     index into controls
+    policy_index   uint8/16/32 [T, X, Y, H] index into controls (the smallest type that holds A - 1)
     controls       float64 [A, 2]           (v, w) per control index
     residual_history float64 [passes]       Bellman residual per improvement pass
     axes/t, axes/x, axes/y, axes/theta      node coordinates
     attrs: format_version, problem/<field>, cost/<key>, grid/<field>, solver/<field>,
            versions (gpi_jax, jax, numpy, h5py), created (ISO 8601, UTC)
 
-Files are written to a temporary file in the target folder and renamed into
-place, so a reader never sees a half-written table.
+The first 512 bytes are an HDF5 user block (HDF5 skips it) holding the *seal*:
+``gpi_jax table\nsha256 <64 hex digits>\n`` then zeros, the digest of every byte after the
+block. :func:`load_table` checks the seal before HDF5 parses anything, so a damaged or changed
+file is refused with a :class:`TableError` and never reaches the HDF5 library (which may crash
+on some corruptions). Files are written to a temporary file in the target folder, sealed and
+renamed into place, so a reader never sees a half-written table.
 """
 
 from __future__ import annotations
@@ -30,10 +34,15 @@ from gpi_jax.grid import Grid
 from gpi_jax.problem import Problem, RecordedCost, cost_record
 from gpi_jax.solver import SolveResult
 
-__all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_table"]
+__all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_table",
+           "policy_index_dtype"]
 
 #: 2: the cost is recorded (``cost/<key>``) and the heading axis may be non-uniform.
-FORMAT_VERSION = 2
+#: 3: the file is sealed by a digest in its user block; ``policy_index`` is the smallest unsigned type.
+FORMAT_VERSION = 3
+_USERBLOCK = 512
+_SEAL_MAGIC = b"gpi_jax table\nsha256 "
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _DATASETS = ("value", "policy", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
 _REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol")
@@ -43,19 +52,47 @@ class TableError(ValueError):
     """A table file that cannot be used: missing, truncated, corrupt, wrong format, incomplete or inconsistent."""
 
 
-def _checksum(attrs: dict[str, Any], data: dict[str, np.ndarray]) -> str:
-    """SHA-256 over every attribute (but ``checksum``) and every dataset: name, dtype, shape and bytes."""
+def _file_digest(path: Path) -> str:
+    """SHA-256 of every byte of ``path`` after the user block, read in slabs."""
     import hashlib
 
     h = hashlib.sha256()
-    for key in sorted(k for k in attrs if k != "checksum"):
-        val = attrs[key]
-        raw = val.encode() if isinstance(val, str) else np.ascontiguousarray(val).tobytes()
-        h.update(f"{key}|{np.asarray(val).dtype.str}|{np.shape(val)}|".encode() + raw)
-    for key in sorted(data):
-        arr = np.ascontiguousarray(data[key])
-        h.update(f"{key}|{arr.dtype.str}|{arr.shape}|".encode() + arr.tobytes())
+    with open(path, "rb") as fh:
+        fh.seek(_USERBLOCK)
+        while chunk := fh.read(1 << 24):
+            h.update(chunk)
     return h.hexdigest()
+
+
+def _seal(path: Path) -> None:
+    """Writes the seal (the digest of the rest of the file) into the user block of ``path``."""
+    block = (_SEAL_MAGIC + _file_digest(path).encode() + b"\n").ljust(_USERBLOCK, b"\0")
+    with open(path, "r+b") as fh:
+        fh.write(block)
+
+
+def _check_seal(path: Path) -> None:
+    """Raises :class:`TableError` unless the seal of ``path`` matches its bytes."""
+    with open(path, "rb") as fh:
+        block = fh.read(_USERBLOCK)
+    where = f"table file {str(path)!r}"
+    if block.startswith(_HDF5_SIGNATURE):
+        raise TableError(f"{where} has no seal: it was written by an older gpi_jax (format 2 or 1) or by "
+                         "another program; solve again")
+    n = len(_SEAL_MAGIC)
+    digest = block[n:n + 64]
+    if len(block) < _USERBLOCK or not block.startswith(_SEAL_MAGIC) or block[n + 64:] != b"\n".ljust(
+            _USERBLOCK - n - 64, b"\0"):
+        raise TableError(f"{where} is not a gpi_jax table (no seal in its first {_USERBLOCK} bytes), or it is "
+                         "damaged there")
+    if digest.decode("ascii", "replace") != _file_digest(path):
+        raise TableError(f"{where}: seal mismatch (the file was changed, truncated or damaged after it was "
+                         "written)")
+
+
+def policy_index_dtype(n_controls: int) -> np.dtype:
+    """The smallest unsigned integer type that holds ``n_controls - 1``."""
+    return np.dtype(np.min_scalar_type(max(n_controls - 1, 0)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +102,7 @@ class Table:
     Attributes:
         value: ``[T, X, Y, H]`` float32.
         policy: ``[T, X, Y, H, 2]`` float32, greedy ``(v, w)``.
-        policy_index: ``[T, X, Y, H]`` int32 into ``controls``.
+        policy_index: ``[T, X, Y, H]`` unsigned integers into ``controls`` (:func:`policy_index_dtype`).
         controls: ``[A, 2]``.
         residual_history: ``[passes]``.
         axes: ``(t [T], x [X], y [Y], theta [H])``.
@@ -120,7 +157,7 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", userblock_size=_USERBLOCK) as f:
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
             for name, val in _versions().items():
@@ -143,15 +180,15 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
             solver.update(extra_solver_attrs or {})
             for name, val in solver.items():
                 f.attrs[f"solver/{name}"] = val
-            data = {"value": value.astype(np.float32), "policy_index": policy.astype(np.int32),
-                    "policy": controls[policy].astype(np.float32), "controls": controls,
+            # No copies of arrays already in the stored dtype (the policy table is 2x the value's size).
+            data = {"value": np.asarray(value, np.float32),
+                    "policy_index": policy.astype(policy_index_dtype(len(controls)), copy=False),
+                    "policy": np.take(controls.astype(np.float32), policy, axis=0), "controls": controls,
                     "residual_history": np.asarray(result.residual_history, dtype=np.float64)}
             data.update({f"axes/{name}": ax for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True)})
             for name, arr in data.items():
                 f.create_dataset(name, data=arr)
-            # Written last, over the attributes as h5py reads them back and the arrays as written
-            # (HDF5 keeps their dtypes and bytes), so that load_table recomputes the same digest.
-            f.attrs["checksum"] = _checksum(_read_attrs(f), data)
+        _seal(Path(tmp))
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every table private
@@ -189,14 +226,10 @@ def _attrs_with_prefix(attrs, prefix: str) -> dict[str, Any]:
     return out
 
 
-def _read_attrs(f) -> dict[str, Any]:
-    return {key: f.attrs[key] for key in f.attrs}
-
-
 def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> Table:
     """Reads a table; raises :class:`TableError` naming the problem if the file is unusable.
 
-    Everything is checked: the checksum of all attributes and datasets, every dataset's dtype and
+    Everything is checked: the seal (the digest of the file's bytes), every dataset's dtype and
     shape against the grid, the axes against the grid, finite values, policy indices in range and
     ``policy == controls[policy_index]``, the problem and grid attributes through the validation of
     :class:`Problem` and :class:`Grid`, and that the solve converged (``allow_unconverged=True``
@@ -207,6 +240,7 @@ def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> T
     path = Path(path)
     if not path.is_file():
         raise TableError(f"table file {str(path)!r} does not exist")
+    _check_seal(path)
     try:
         f = h5py.File(path, "r")
     except Exception as exc:  # noqa: BLE001 - h5py raises several kinds on a damaged file
@@ -250,10 +284,6 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
         data = {name: f[name][()] for name in _DATASETS}
     except OSError as exc:
         raise TableError(f"table file {str(path)!r} could not be read (truncated?): {exc}") from None
-    attrs = _read_attrs(f)
-    if "checksum" not in attrs or attrs["checksum"] != _checksum(attrs, data):
-        raise TableError(f"table file {str(path)!r}: checksum mismatch (the file was changed or damaged "
-                         "after it was written)")
     versions = _attrs_with_prefix(f.attrs, "versions/")
     created = str(f.attrs.get("created", ""))
     problem_attrs["obstacles"] = tuple(tuple(o) for o in np.reshape(problem_attrs["obstacles"], (-1, 3)).tolist())
@@ -283,7 +313,7 @@ def _check_contents(path: Path, problem: Problem, grid: Grid, data: dict[str, np
     except ValueError as exc:
         raise TableError(f"{where}: {exc}") from None
     S, A = grid.shape, grid.n_controls
-    want = {"value": (np.float32, S), "policy": (np.float32, S + (2,)), "policy_index": (np.int32, S),
+    want = {"value": (np.float32, S), "policy": (np.float32, S + (2,)), "policy_index": (policy_index_dtype(A), S),
             "controls": (np.float64, (A, 2))}
     for name, (dtype, shape) in want.items():
         arr = data[name]
@@ -299,8 +329,8 @@ def _check_contents(path: Path, problem: Problem, grid: Grid, data: dict[str, np
         if not np.all(np.isfinite(data[name])):
             raise TableError(f"{where}: dataset {name} holds non-finite values")
     idx = data["policy_index"]
-    if idx.min() < 0 or idx.max() >= A:
-        raise TableError(f"{where}: policy_index outside [0, {A}) (got {idx.min()} .. {idx.max()})")
+    if idx.max() >= A:
+        raise TableError(f"{where}: policy_index outside [0, {A}) (got up to {idx.max()})")
     if not np.array_equal(data["policy"], data["controls"][idx].astype(np.float32)):
         raise TableError(f"{where}: policy is not controls[policy_index]")
     if not isinstance(solver.get("converged"), (bool, np.bool_, int)):

@@ -8,8 +8,10 @@ share as little code as possible with the package under test.
 from __future__ import annotations
 
 import math
+import os
 import pathlib
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -17,6 +19,10 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+# The solve CLI caches compiled code under $XDG_CACHE_HOME; keep the tests' (and their
+# subprocesses') out of the user's own cache.
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="gpi_jax_test_cache_")
 
 import jax  # noqa: E402
 

@@ -12,7 +12,7 @@ from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
-from gpi_jax.tables import _DATASETS, TableError, _checksum, _read_attrs, load_table, save_table
+from gpi_jax.tables import TableError, _seal, load_table, save_table
 
 
 @pytest.fixture(scope="module")
@@ -24,14 +24,14 @@ def good(tmp_path_factory):
 
 
 def _tampered(good, tmp_path, edit, *, reseal=True):
-    """A copy of the good table changed by ``edit(h5py.File)``; ``reseal`` writes a matching checksum,
-    as a buggy writer would, so that the content checks behind the checksum are reached."""
+    """A copy of the good table changed by ``edit(h5py.File)``; ``reseal`` writes a matching seal,
+    as a buggy writer would, so that the content checks behind the seal are reached."""
     path = tmp_path / "bad.h5"
     shutil.copy(good, path)
     with h5py.File(path, "r+") as f:
         edit(f)
-        if reseal:
-            f.attrs["checksum"] = _checksum(_read_attrs(f), {k: f[k][()] for k in _DATASETS})
+    if reseal:
+        _seal(path)
     return path
 
 
@@ -63,7 +63,7 @@ def _value_inf(v):
 
 def _index_out(p):
     p = p.copy()
-    p[0, 0, 0, 0] = 99999
+    p[0, 0, 0, 0] = 250  # past the 9 controls, inside uint8
     return p
 
 
@@ -92,10 +92,34 @@ def test_bad_contents_are_refused_naming_the_problem(good, tmp_path, case):
         load_table(path)
 
 
-def test_any_change_after_writing_fails_the_checksum(good, tmp_path):
+def test_any_change_after_writing_breaks_the_seal(good, tmp_path):
     path = _tampered(good, tmp_path, _set_attr("problem/gamma", 0.9), reseal=False)
-    with pytest.raises(TableError, match="checksum"):
+    with pytest.raises(TableError, match="seal mismatch"):
         load_table(path)
+
+
+def test_a_table_without_a_seal_is_refused_before_hdf5_reads_it(good, tmp_path):
+    # An HDF5 file of the right layout, but written without the seal (an older gpi_jax, or h5py).
+    plain = tmp_path / "plain.h5"
+    with h5py.File(good, "r") as src, h5py.File(plain, "w") as dst:
+        for key, val in src.attrs.items():
+            dst.attrs[key] = val
+        for name in ("value", "policy", "policy_index", "controls", "residual_history"):
+            dst.create_dataset(name, data=src[name][()])
+    with pytest.raises(TableError, match="has no seal"):
+        load_table(plain)
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not a table at all")
+    with pytest.raises(TableError, match="not a gpi_jax table"):
+        load_table(junk)
+
+
+def test_policy_index_is_stored_in_the_smallest_type(good):
+    from gpi_jax.tables import policy_index_dtype
+
+    assert load_table(good).policy_index.dtype == np.uint8  # 9 controls
+    assert policy_index_dtype(256) == np.uint8 and policy_index_dtype(257) == np.uint16
+    assert policy_index_dtype(70_000) == np.uint32
 
 
 def test_an_unconverged_table_loads_when_asked_for(good, tmp_path):
@@ -106,8 +130,8 @@ def test_an_unconverged_table_loads_when_asked_for(good, tmp_path):
 @hsettings(max_examples=30)
 @given(st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(0, 255)), min_size=1, max_size=40))
 def test_corrupted_bytes_are_refused_or_change_nothing(good, tmp_path_factory, hits):
-    # Random bytes anywhere in the file: the load refuses with TableError, or (bytes in unused space)
-    # gives exactly the original table.
+    # Random bytes anywhere in the file: the seal refuses them with TableError before HDF5 parses
+    # the file (some corruptions crash the HDF5 library), unless the bytes written were the ones there.
     raw = bytearray(good.read_bytes())
     for pos, byte in hits:
         raw[int(pos * len(raw))] = byte

@@ -438,7 +438,7 @@ def test_kernel_choice_follows_the_spans():
     assert coarse.span[2] < dense.span[2]
     for model in (coarse, dense):
         costs = kernel_costs(model)
-        assert choose_kernel(model) == min(costs, key=costs.get)
+        assert choose_kernel(model) == ("windows" if 2 * costs["windows"] < costs["box"] else "box")
     assert choose_kernel(coarse) == "box"
     assert choose_kernel(dense) == "windows"
     assert choose_kernel(dense, "box") == "box"

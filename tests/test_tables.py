@@ -8,7 +8,7 @@ import pytest
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.policy import TablePolicy
-from gpi_jax.tables import FORMAT_VERSION, TableError, check_table, load_table, save_table, table_mismatch
+from gpi_jax.tables import FORMAT_VERSION, TableError, _seal, check_table, load_table, save_table, table_mismatch
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
     with h5py.File(path) as f:  # plain h5py sees the contract
         assert f["value"].dtype == np.float32 and f["value"].shape == grid.shape
         assert f["policy"].shape == grid.shape + (2,)
-        assert f["policy_index"].dtype == np.int32
+        assert f["policy_index"].dtype == np.uint8  # the smallest type for the grid's controls
         assert int(f.attrs["format_version"]) == FORMAT_VERSION
         for field in dataclasses.fields(Problem):
             assert f"problem/{field.name}" in f.attrs or field.name == "cost"
@@ -66,6 +66,7 @@ def test_other_format_version_is_refused(solved, tmp_path):
     path = save_table(tmp_path / "t.h5", *solved)
     with h5py.File(path, "a") as f:
         f.attrs["format_version"] = FORMAT_VERSION + 1
+    _seal(path)  # as a writer of another version would
     with pytest.raises(TableError, match="format version"):
         load_table(path)
 
@@ -75,6 +76,7 @@ def test_missing_dataset_is_refused(solved, tmp_path, drop):
     path = save_table(tmp_path / "t.h5", *solved)
     with h5py.File(path, "a") as f:
         del f[drop]
+    _seal(path)
     with pytest.raises(TableError, match=drop):
         load_table(path)
 
@@ -84,6 +86,7 @@ def test_missing_attribute_is_refused(solved, tmp_path, drop):
     path = save_table(tmp_path / "t.h5", *solved)
     with h5py.File(path, "a") as f:
         del f.attrs[drop]
+    _seal(path)
     with pytest.raises(TableError, match=drop.split("/")[1]):
         load_table(path)
 
