@@ -120,8 +120,8 @@ def plot_value_slice(table, k: int, theta_index: int, path=None, *, ax=None, wha
     """
     plt = _plt()
     _, xs, ys, ths = table.axes
-    data = {"value": table.value[k, :, :, theta_index], "v": table.policy[k, :, :, theta_index, 0],
-            "w": table.policy[k, :, :, theta_index, 1]}[what]
+    controls = table.controls[table.policy_index[k, :, :, theta_index]]  # [X, Y, 2]
+    data = {"value": table.value[k, :, :, theta_index], "v": controls[..., 0], "w": controls[..., 1]}[what]
     own = ax is None
     if own:
         fig, ax = plt.subplots(figsize=(5.5, 4.5))

@@ -3,8 +3,8 @@
 Layout of a table file (all readable with plain ``h5py``)::
 
     value          float32 [T, X, Y, H]     V(k, ex, ey, eth)
-    policy         float32 [T, X, Y, H, 2]  greedy (v, w)
-    policy_index   uint8/16/32 [T, X, Y, H] index into controls (the smallest type that holds A - 1)
+    policy_index   uint8/16/32 [T, X, Y, H] greedy control: index into controls (the smallest
+                                            type that holds A - 1); (v, w) = controls[policy_index]
     controls       float64 [A, 2]           (v, w) per control index
     residual_history float64 [passes]       Bellman residual per improvement pass
     axes/t, axes/x, axes/y, axes/theta      node coordinates
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import os
 import tempfile
 from pathlib import Path
@@ -38,12 +39,13 @@ __all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", 
            "policy_index_dtype"]
 
 #: 2: the cost is recorded (``cost/<key>``) and the heading axis may be non-uniform.
-#: 3: the file is sealed by a digest in its user block; ``policy_index`` is the smallest unsigned type.
+#: 3: the file is sealed by a digest in its user block; ``policy_index`` is the smallest unsigned type;
+#: the greedy ``(v, w)`` is not stored twice (``Table.policy`` is ``controls[policy_index]``).
 FORMAT_VERSION = 3
 _USERBLOCK = 512
 _SEAL_MAGIC = b"gpi_jax table\nsha256 "
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
-_DATASETS = ("value", "policy", "policy_index", "controls", "residual_history",
+_DATASETS = ("value", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
 _REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol")
 
@@ -101,7 +103,6 @@ class Table:
 
     Attributes:
         value: ``[T, X, Y, H]`` float32.
-        policy: ``[T, X, Y, H, 2]`` float32, greedy ``(v, w)``.
         policy_index: ``[T, X, Y, H]`` unsigned integers into ``controls`` (:func:`policy_index_dtype`).
         controls: ``[A, 2]``.
         residual_history: ``[passes]``.
@@ -116,7 +117,6 @@ class Table:
     """
 
     value: np.ndarray  # [T, X, Y, H]
-    policy: np.ndarray  # [T, X, Y, H, 2]
     policy_index: np.ndarray  # [T, X, Y, H]
     controls: np.ndarray  # [A, 2]
     residual_history: np.ndarray  # [passes]
@@ -128,6 +128,11 @@ class Table:
     versions: dict[str, str]
     created: str
     path: str
+
+    @functools.cached_property
+    def policy(self) -> np.ndarray:
+        """``[T, X, Y, H, 2]`` float32, the greedy ``(v, w)``: ``controls[policy_index]``."""
+        return np.take(self.controls.astype(np.float32), self.policy_index, axis=0)
 
 
 def _versions() -> dict[str, str]:
@@ -183,7 +188,7 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
             # No copies of arrays already in the stored dtype (the policy table is 2x the value's size).
             data = {"value": np.asarray(value, np.float32),
                     "policy_index": policy.astype(policy_index_dtype(len(controls)), copy=False),
-                    "policy": np.take(controls.astype(np.float32), policy, axis=0), "controls": controls,
+                    "controls": controls,
                     "residual_history": np.asarray(result.residual_history, dtype=np.float64)}
             data.update({f"axes/{name}": ax for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True)})
             for name, arr in data.items():
@@ -230,10 +235,9 @@ def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> T
     """Reads a table; raises :class:`TableError` naming the problem if the file is unusable.
 
     Everything is checked: the seal (the digest of the file's bytes), every dataset's dtype and
-    shape against the grid, the axes against the grid, finite values, policy indices in range and
-    ``policy == controls[policy_index]``, the problem and grid attributes through the validation of
-    :class:`Problem` and :class:`Grid`, and that the solve converged (``allow_unconverged=True``
-    reads a table that did not).
+    shape against the grid, the axes against the grid, finite values, policy indices in range, the
+    problem and grid attributes through the validation of :class:`Problem` and :class:`Grid`, and
+    that the solve converged (``allow_unconverged=True`` reads a table that did not).
     """
     import h5py
 
@@ -297,7 +301,7 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
         raise TableError(f"table file {str(path)!r} holds an invalid problem or grid: {exc}") from None
     _check_contents(path, problem, grid, data, solver, allow_unconverged)
     return Table(
-        value=data["value"], policy=data["policy"], policy_index=data["policy_index"], controls=data["controls"],
+        value=data["value"], policy_index=data["policy_index"], controls=data["controls"],
         residual_history=data["residual_history"],
         axes=(data["axes/t"], data["axes/x"], data["axes/y"], data["axes/theta"]),
         problem=problem, grid=grid, cost=cost, solver=solver, versions=versions, created=created, path=str(path),
@@ -313,7 +317,7 @@ def _check_contents(path: Path, problem: Problem, grid: Grid, data: dict[str, np
     except ValueError as exc:
         raise TableError(f"{where}: {exc}") from None
     S, A = grid.shape, grid.n_controls
-    want = {"value": (np.float32, S), "policy": (np.float32, S + (2,)), "policy_index": (policy_index_dtype(A), S),
+    want = {"value": (np.float32, S), "policy_index": (policy_index_dtype(A), S),
             "controls": (np.float64, (A, 2))}
     for name, (dtype, shape) in want.items():
         arr = data[name]
@@ -325,14 +329,11 @@ def _check_contents(path: Path, problem: Problem, grid: Grid, data: dict[str, np
             raise TableError(f"{where}: axes/{name} does not match the grid attributes")
     if not np.array_equal(data["controls"], grid.controls(problem)):
         raise TableError(f"{where}: controls do not match the grid and the control bounds")
-    for name in ("value", "policy"):
-        if not np.all(np.isfinite(data[name])):
-            raise TableError(f"{where}: dataset {name} holds non-finite values")
+    if not np.all(np.isfinite(data["value"])):
+        raise TableError(f"{where}: dataset value holds non-finite values")
     idx = data["policy_index"]
     if idx.max() >= A:
         raise TableError(f"{where}: policy_index outside [0, {A}) (got up to {idx.max()})")
-    if not np.array_equal(data["policy"], data["controls"][idx].astype(np.float32)):
-        raise TableError(f"{where}: policy is not controls[policy_index]")
     if not isinstance(solver.get("converged"), (bool, np.bool_, int)):
         raise TableError(f"{where}: solver/converged is {solver.get('converged')!r}, expected a bool")
     if not bool(solver["converged"]) and not allow_unconverged:

@@ -72,7 +72,6 @@ CASES = {
     "value holds inf": (_replace("value", _value_inf), "non-finite"),
     "value of the wrong dtype": (_replace("value", lambda v: v.astype(np.float64)), "dataset value is float64"),
     "policy_index out of range": (_replace("policy_index", _index_out), "policy_index outside"),
-    "policy not controls[policy_index]": (_replace("policy", lambda p: p + 0.25), "policy is not controls"),
     "axes disagree with the grid": (_replace("axes/x", lambda a: a * 1.1), "axes/x does not match"),
     "controls of the wrong shape": (_replace("controls", lambda c: c[:-1]), "dataset controls"),
     "ref_period unequal to the steps": (_set_attr("problem/ref_period", 5), "reference period"),
@@ -104,7 +103,7 @@ def test_a_table_without_a_seal_is_refused_before_hdf5_reads_it(good, tmp_path):
     with h5py.File(good, "r") as src, h5py.File(plain, "w") as dst:
         for key, val in src.attrs.items():
             dst.attrs[key] = val
-        for name in ("value", "policy", "policy_index", "controls", "residual_history"):
+        for name in ("value", "policy_index", "controls", "residual_history"):
             dst.create_dataset(name, data=src[name][()])
     with pytest.raises(TableError, match="has no seal"):
         load_table(plain)
@@ -142,7 +141,7 @@ def test_corrupted_bytes_are_refused_or_change_nothing(good, tmp_path_factory, h
         got = load_table(path)
     except TableError:
         return
-    for name in ("value", "policy", "policy_index", "controls", "residual_history"):
+    for name in ("value", "policy_index", "controls", "residual_history"):
         a, b = getattr(got, name), getattr(want, name)
         assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
     assert got.problem == want.problem and got.grid == want.grid and got.solver == want.solver

@@ -40,7 +40,7 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
     assert table.created
     with h5py.File(path) as f:  # plain h5py sees the contract
         assert f["value"].dtype == np.float32 and f["value"].shape == grid.shape
-        assert f["policy"].shape == grid.shape + (2,)
+        assert "policy" not in f  # stored once, as policy_index
         assert f["policy_index"].dtype == np.uint8  # the smallest type for the grid's controls
         assert int(f.attrs["format_version"]) == FORMAT_VERSION
         for field in dataclasses.fields(Problem):
