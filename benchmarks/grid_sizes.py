@@ -98,6 +98,9 @@ def race(model, value, *, steps: int = 5) -> dict:
 def run_one(cfg: dict, queue) -> None:
     """Builds, solves and writes one configuration; puts a metrics dict on ``queue``."""
     t_all = time.perf_counter()
+    import jax
+
+    jax.config.update("jax_num_cpu_devices", cfg.get("devices", 1))  # before JAX starts its backend
     import jax.numpy as jnp
     import numpy as np
 
@@ -113,7 +116,7 @@ def run_one(cfg: dict, queue) -> None:
     model = build_model(problem, grid)
     build_s = time.perf_counter() - t0
     settings = SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], eval_sweeps=cfg.get("eval_sweeps", 0),
-                              kernel=cfg.get("kernel", "auto"))
+                              kernel=cfg.get("kernel", "auto"), devices=cfg.get("devices", 1))
     res = solve_model(model, settings, progress=False)
     passes_s = sum(res.pass_seconds)
     cpu_over_wall = res.pass_cpu_seconds / passes_s if passes_s > 0 else float("nan")
@@ -128,11 +131,12 @@ def run_one(cfg: dict, queue) -> None:
         improvement_steps=res.improvement_steps, residual=res.residual, residual_history=list(res.residual_history),
         write_s=write_s, total_s=time.perf_counter() - t_all, peak_gib=peak_rss_bytes() / 2**30,
         cpu_over_wall=cpu_over_wall, kernel=res.kernel, auto_kernel=choose_kernel(model),
+        device=str(jax.devices()[0].device_kind), n_devices=len(jax.devices()),
         backups_per_s=grid.n_states * grid.n_controls * res.improvement_steps / grid.nt / passes_s,
     )
-    if cfg.get("race"):
+    if cfg.get("do_race"):
         row["race"] = race(model, jnp.asarray(res.value[1 % grid.nt]))
-    if cfg.get("equal"):
+    if cfg.get("do_equal"):
         box = solve_model(model, SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], kernel="box"),
                           progress=False)
         ks = np.unique(np.argwhere(box.policy != res.policy)[:, 0])
@@ -202,6 +206,8 @@ def main() -> int:
     ap.add_argument("--no-sweeps", action="store_true", help="skip the backward-vs-synchronous comparison")
     ap.add_argument("--equal-up-to", type=int, default=41,
                     help="also solve with the box kernel and compare tables on grids up to this nx")
+    ap.add_argument("--devices", type=int, nargs="*", default=[1],
+                    help="also solve each size sharded over this many devices (forced CPU devices on a CPU)")
     ap.add_argument("--extent", type=float, default=1.0)
     ap.add_argument("--out", type=Path, default=HERE / "out")
     ap.add_argument("--replot", action="store_true", help="only redraw the PNG from an existing JSON")
@@ -214,8 +220,10 @@ def main() -> int:
     cfgs = []
     for text in args.sizes:
         nx, nth = _size(text)
-        cfgs.append(dict(base, nx=nx, nth=nth, label=f"{nx}x{nth}", race=True,
-                         equal=max(nx, nth) <= args.equal_up_to))
+        cfgs.append(dict(base, nx=nx, nth=nth, label=f"{nx}x{nth}", do_race=True,
+                         do_equal=max(nx, nth) <= args.equal_up_to))
+        cfgs += [dict(base, nx=nx, nth=nth, devices=d, label=f"{nx}x{nth} on {d} devices")
+                 for d in args.devices if d != 1]
     if not args.no_seed:
         # The seed report's GPI grids: 13^3 cells with 11 x 21 controls, 26^3 with 22 x 42.
         cfgs += [dict(base, nx=13, nth=13, label="seed 13^3, 11x21"),
@@ -247,6 +255,10 @@ def main() -> int:
             line += (f"\n{'':>20}full solve with the box kernel: {e['passes_box']} passes, tables {e['max_ulp']} ulp "
                      f"apart (max |dV| {e['max_abs']:.2g}, {e['max_rel']:.1e} of max |V|), {e['policy_differs']} "
                      f"controls differ ({e['policy_ties']} ties under the windows table's V)")
+        one = next((o for o in rows if o.get("do_race") and o["nx"] == r["nx"] and o["nth"] == r["nth"]), None)
+        if r.get("devices", 1) != 1 and one is not None:
+            line += (f"\n{'':>20}{r['devices']} devices / 1 device: pass time "
+                     f"{r['median_pass_s'] / one['median_pass_s']:.2f}")
         print(line, flush=True)
     meta = dict(machine=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
                 python=sys.version.split()[0], time=time.strftime("%Y-%m-%d %H:%M:%S"))

@@ -30,10 +30,14 @@ The order of the filters does not change the operator, only the rounding.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.sharding import Mesh
 
+from gpi_jax.sharding import map_headings
 from gpi_jax.transitions import TransitionModel
 
 __all__ = ["KERNELS", "choose_kernel", "continuation", "evaluate_step", "improve_step", "kernel_costs",
@@ -227,46 +231,49 @@ def _q_windows(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
                                     feature_group_count=nv, precision=_HI)  # [W, V, X, Y]
 
 
-def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, kernel: str):
+def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, kernel: str, mesh):
     """Minimum over controls and its first minimiser, ``([H, X, Y], [H, X, Y] int32)``.
 
-    One source heading at a time (``lax.map``): the destinations its controls reach form one box
-    (see :func:`kernel_costs` for the two ways to take the expectation over it). On XLA's CPU
-    backend the convolutions used beat shifted sums, banded or blocked matrix products and
-    batching several headings per call.
+    One source heading at a time (:func:`gpi_jax.sharding.map_headings`, over the devices of
+    ``mesh`` when one is given): the destinations its controls reach form one box (see
+    :func:`kernel_costs` for the two ways to take the expectation over it). On XLA's CPU backend the
+    convolutions used beat shifted sums, banded or blocked matrix products and batching several
+    headings per call.
     """
     T = model.occupancy.shape[0]
     H = model.state_cost.shape[2]
+    cont = continuation(model, v_next, (k + 1) % T)  # [Xp, Yp, Hp]
+    cont = jnp.transpose(cont, (0, 2, 1) if kernel == "box" else (2, 0, 1))
+    return map_headings(functools.partial(_min_one_heading, kernel=kernel), H, mesh, model, cont, k)
+
+
+def _min_one_heading(l, model: TransitionModel, cont: jax.Array, k, *, kernel: str):
+    """``(best [X, Y], first minimiser [X, Y] int32)`` over all controls from source heading ``l``."""
     cu = model.control_cost  # [V, W]
     nv, nw = cu.shape
-    cont = continuation(model, v_next, (k + 1) % T)  # [Xp, Yp, Hp]
+    # The control cost is laid out here, inside the loop body: a transposed copy made outside and
+    # captured by the loop makes XLA's CPU backend run the windows kernel far slower.
     if kernel == "box":
-        cont, w_axis, q_of = jnp.transpose(cont, (0, 2, 1)), 2, _q_box
+        q, w_axis = _q_box(model, cont, k, l) + cu[:, None, :, None], 2  # [V, X, W, Y]
     else:
-        cont, w_axis, q_of = jnp.transpose(cont, (2, 0, 1)), 0, _q_windows
+        q, w_axis = _q_windows(model, cont, k, l) + cu.T[:, :, None, None], 0  # [W, V, X, Y]
     # XLA's CPU argmin over more than about 21 values is several times slower per element, so w
     # is reduced in balanced chunks of at most 21.
     n_chunks = -(-nw // 21)
     w_chunk = -(-nw // n_chunks)
-
-    def per_l(l):
-        # The control cost is laid out inside the loop body: a transposed copy made outside and
-        # captured by the loop makes XLA's CPU backend run the windows kernel far slower.
-        q = q_of(model, cont, k, l) + (cu[:, None, :, None] if kernel == "box" else cu.T[:, :, None, None])
-        qm = qa = None
-        for w0 in range(0, nw, w_chunk):
-            part = lax.slice_in_dim(q, w0, min(w0 + w_chunk, nw), axis=w_axis)
-            qm, qa = _strict_min(qm, qa, part.min(w_axis), part.argmin(w_axis).astype(jnp.int32) + w0)  # [V, X, Y]
-        # Then over v (faster than an argmin and a gather): the first minimiser of v * W + w.
-        best = idx = None
-        for v in range(nv):
-            best, idx = _strict_min(best, idx, qm[v], qa[v] + v * nw)
-        return best, idx
-
-    return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
+    qm = qa = None
+    for w0 in range(0, nw, w_chunk):
+        part = lax.slice_in_dim(q, w0, min(w0 + w_chunk, nw), axis=w_axis)
+        qm, qa = _strict_min(qm, qa, part.min(w_axis), part.argmin(w_axis).astype(jnp.int32) + w0)  # [V, X, Y]
+    # Then over v (faster than an argmin and a gather): the first minimiser of v * W + w.
+    best = idx = None
+    for v in range(nv):
+        best, idx = _strict_min(best, idx, qm[v], qa[v] + v * nw)
+    return best, idx
 
 
-def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, kernel: str = "auto"):
+def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, kernel: str = "auto",
+                 mesh: Mesh | None = None):
     """Bellman optimality backup at step ``k``.
 
     Args:
@@ -274,12 +281,14 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, ker
         k: scalar int step.
         kernel: one of :data:`KERNELS` (see :func:`kernel_costs`); the operator is the same, only
             the rounding differs.
+        mesh: source headings are split over its devices (:func:`gpi_jax.sharding.heading_mesh`);
+            the result is the same bit for bit.
 
     Returns:
         ``(value [X, Y, H] float32, policy [X, Y, H] int32)``: ``(T V)_k`` and its
         greedy control index (first minimiser).
     """
-    best, arg = _min_per_heading(model, v_next, k, choose_kernel(model, kernel))
+    best, arg = _min_per_heading(model, v_next, k, choose_kernel(model, kernel), mesh)
     value = model.state_cost + jnp.transpose(best, (1, 2, 0))
     return value, jnp.transpose(arg, (1, 2, 0))
 

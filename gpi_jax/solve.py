@@ -147,6 +147,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--compile-cache", type=Path, default=None,
                    help="private directory for JAX's compilation cache (default: $XDG_CACHE_HOME/gpi_jax/xla)")
     s.add_argument("--no-compile-cache", action="store_true", help="compile afresh; write no cache")
+    s.add_argument("--devices", type=_positive_int(1), default=None,
+                   help="devices the source headings are split over (default: all local devices)")
+    s.add_argument("--cpu-devices", type=_positive_int(1), default=None,
+                   help="on a CPU, run as this many JAX devices (one thread each) before JAX starts")
+    s.add_argument("--checkpoint", type=Path, default=None,
+                   help="write the solve state here after every pass (and within passes, see --checkpoint-every)")
+    s.add_argument("--checkpoint-every", type=_float(lambda v: v >= 0, ">= 0"), default=600.0,
+                   help="seconds between checkpoints within a pass")
+    s.add_argument("--resume", action="store_true", help="continue the solve saved in --checkpoint")
     s.add_argument("--max-memory-gb", type=_float(lambda v: v > 0, "> 0"), default=None,
                    help="refuse grids whose estimated peak memory exceeds this (default: memory available now)")
     o = ap.add_argument_group("output")
@@ -173,6 +182,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(_join_negative_lists(sys.argv[1:] if argv is None else list(argv)))
     t_start = time.perf_counter()
+    if args.resume and args.checkpoint is None:
+        ap.error("--resume needs --checkpoint PATH")
+    if args.cpu_devices:
+        import jax
+
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # takes effect: no backend started yet
 
     from gpi_jax.grid import Grid
     from gpi_jax.memory import available_bytes, estimate_solve_bytes, peak_rss_bytes
@@ -199,7 +214,11 @@ def main(argv: list[str] | None = None) -> int:
     if problem_with_out:  # found before the solve, so that no result is lost after it
         ap.exit(2, f"{ap.prog}: error: --out {out}: {problem_with_out}\n")
 
+    from jax import devices as jax_devices
+
     from gpi_jax.cache import enable_compile_cache
+    from gpi_jax.checkpoint import CheckpointError
+    from gpi_jax.sharding import heading_mesh
     from gpi_jax.solver import SolverSettings, solve_model
     from gpi_jax.tables import save_table
     from gpi_jax.transitions import build_model
@@ -209,8 +228,13 @@ def main(argv: list[str] | None = None) -> int:
             enable_compile_cache(args.compile_cache)
         except (OSError, ValueError) as exc:
             ap.exit(2, f"{ap.prog}: error: --compile-cache: {exc} (or pass --no-compile-cache)\n")
-    settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps, sweep=args.sweep,
-                              kernel=args.kernel)
+    try:
+        settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps,
+                                  sweep=args.sweep, kernel=args.kernel, devices=args.devices)
+        n_devices = len(jax_devices()) if args.devices is None else args.devices
+        heading_mesh(args.devices)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.dtype == "float64":
         import jax
 
@@ -223,10 +247,16 @@ def main(argv: list[str] | None = None) -> int:
     build_s = time.perf_counter() - t0
     # SIGTERM ends the solve as Ctrl-C does: no table, no temporary file left behind.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
+    identity = {f"problem/{k}": v for k, v in problem.as_attrs().items()}
+    identity.update({f"grid/{f}": getattr(grid, f) for f in grid.__dataclass_fields__})
+    identity.update({"quad_nodes": args.quad_nodes, "dtype": args.dtype})
     try:
-        result = solve_model(model, settings, progress=not args.no_progress)
+        result = solve_model(model, settings, progress=not args.no_progress, checkpoint=args.checkpoint,
+                             checkpoint_every=args.checkpoint_every, resume=args.resume, identity=identity)
     except FloatingPointError as exc:
         ap.exit(2, f"{ap.prog}: error: {exc}; nothing was written\n")
+    except CheckpointError as exc:
+        ap.exit(2, f"{ap.prog}: error: --resume: {exc}\n")
     t0 = time.perf_counter()
     path = save_table(out, problem, grid, result,
                       extra_solver_attrs={"quad_nodes": args.quad_nodes, "dtype": args.dtype,
@@ -240,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"controls    {grid.n_controls} ({grid.nv} x {grid.nw})")
     print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.passes} improvement passes "
           f"({result.improvement_steps / grid.nt:.2f} periods of step backups), "
-          f"{result.eval_sweeps} evaluation sweeps, {result.kernel} kernel: {status}")
+          f"{result.eval_sweeps} evaluation sweeps, {result.kernel} kernel on {n_devices} "
+          f"device{'s' if n_devices > 1 else ''}: {status}")
     rounding = "" if args.dtype == "float64" else " plus float32 rounding (about 1e-7 x max |V| per backup)"
     print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}{rounding})")
     print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "

@@ -43,7 +43,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +53,8 @@ import numpy as np
 from jax import lax
 
 from gpi_jax.bellman import KERNELS, choose_kernel, evaluate_step, improve_step
+from gpi_jax.checkpoint import load_checkpoint, model_fingerprint, save_checkpoint
+from gpi_jax.sharding import heading_mesh
 from gpi_jax.transitions import TransitionModel
 
 __all__ = ["SolverSettings", "SolveResult", "solve_model", "SWEEPS"]
@@ -69,7 +73,9 @@ class SolverSettings:
         sweep: ``"backward"`` (Gauss-Seidel over k) or ``"synchronous"``.
         chunk: steps per compiled call (progress granularity); a divisor of T is used.
         kernel: improvement formulation, one of :data:`gpi_jax.bellman.KERNELS` (``"auto"``: the
-            one :func:`gpi_jax.bellman.kernel_costs` finds cheaper for the grid).
+            one :func:`gpi_jax.bellman.choose_kernel` picks for the grid).
+        devices: devices the source headings of each improvement step are split over
+            (:mod:`gpi_jax.sharding`; the table is the same bit for bit); ``None`` uses all.
     """
 
     tol: float = 1e-3
@@ -78,6 +84,7 @@ class SolverSettings:
     sweep: str = "backward"
     chunk: int = 10
     kernel: str = "auto"
+    devices: int | None = 1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tol) and self.tol > 0):
@@ -92,6 +99,9 @@ class SolverSettings:
             raise ValueError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
         if self.kernel not in KERNELS:
             raise ValueError(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
+        if self.devices is not None and (isinstance(self.devices, bool) or int(self.devices) != self.devices
+                                         or self.devices < 1):
+            raise ValueError(f"devices must be an integer >= 1 or None (all), got {self.devices!r}")
 
     @property
     def method(self) -> str:
@@ -142,8 +152,9 @@ def _block(value, k_lo, length):
     return lax.dynamic_slice_in_dim(value, k_lo, length, axis=0)
 
 
-@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "kernel"), donate_argnames=("value", "policy"))
-def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, kernel):
+@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "kernel", "mesh"),
+                   donate_argnames=("value", "policy"))
+def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, kernel, mesh):
     """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
 
     Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
@@ -156,7 +167,7 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, ker
     def body(v_next, k):
         if not gauss_seidel:
             v_next = src[(k + 1) % T]
-        vk, pk = improve_step(model, v_next, k, kernel=kernel)
+        vk, pk = improve_step(model, v_next, k, kernel=kernel, mesh=mesh)
         return vk, (vk, pk)
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
@@ -185,11 +196,11 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
     return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
 
 
-@functools.partial(jax.jit, static_argnames=("kernel",), donate_argnames=("policy",))
-def _seam_check(model, value, policy, k, *, kernel):
+@functools.partial(jax.jit, static_argnames=("kernel", "mesh"), donate_argnames=("policy",))
+def _seam_check(model, value, policy, k, *, kernel, mesh):
     """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
     T = value.shape[0]
-    vk, pk = improve_step(model, value[(k + 1) % T], k, kernel=kernel)
+    vk, pk = improve_step(model, value[(k + 1) % T], k, kernel=kernel, mesh=mesh)
     return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
 
 
@@ -219,105 +230,190 @@ def _chunk_length(T: int, chunk: int) -> int:
     return max(d for d in range(1, min(T, chunk) + 1) if T % d == 0)
 
 
-def solve_model(model: TransitionModel, settings: SolverSettings | None = None, *,
-                progress: bool = True) -> SolveResult:
+@dataclasses.dataclass
+class _State:
+    """The mutable state of one solve (what a checkpoint holds)."""
+
+    value: jax.Array  # [T, X, Y, H]
+    policy: jax.Array  # [T, X, Y, H] int32
+    src: jax.Array | None  # [T, X, Y, H]: the value a synchronous pass reads
+    it: int = 0  # improvement pass under way (0-based)
+    block: int = 0  # next block of steps of that pass
+    delta: float = 0.0  # synchronous pass: largest change so far
+    history: list = dataclasses.field(default_factory=list)
+    pass_seconds: list = dataclasses.field(default_factory=list)
+    pass_cpu: float = 0.0
+    n_steps: int = 0
+    n_eval: int = 0
+
+    _ARRAYS = ("value", "policy", "src")
+    _COUNTERS = ("it", "block", "delta", "history", "pass_seconds", "pass_cpu", "n_steps", "n_eval")
+
+    def save(self, path, identity) -> None:
+        arrays = {n: np.asarray(getattr(self, n)) for n in self._ARRAYS if getattr(self, n) is not None}
+        save_checkpoint(path, arrays, {n: getattr(self, n) for n in self._COUNTERS}, identity)
+
+    @classmethod
+    def load(cls, path, identity) -> _State:
+        arrays, counters = load_checkpoint(path, identity)
+        return cls(value=jnp.asarray(arrays["value"]), policy=jnp.asarray(arrays["policy"]),
+                   src=jnp.asarray(arrays["src"]) if "src" in arrays else None, **counters)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Programs:
+    """The compiled step programs of one solve and the block layout they run over."""
+
+    improve: Any
+    evaluate: Any
+    check: Any
+    length: int
+    his: tuple[int, ...]  # top step of each block, backward order
+
+
+def _compile(model: TransitionModel, settings: SolverSettings, kernel: str, mesh) -> _Programs:
+    T = model.occupancy.shape[0]
+    X, Y, H = model.state_cost.shape
+    gs = settings.sweep == "backward"
+    length = _chunk_length(T, settings.chunk)
+    value = jnp.zeros((T, X, Y, H), model.state_cost.dtype)
+    policy = jnp.zeros((T, X, Y, H), jnp.int32)
+    src = None if gs else value
+    k0 = jnp.int32(T - 1)
+    improve = _compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, kernel=kernel,
+                        mesh=mesh)
+    evaluate = None
+    if settings.eval_sweeps:
+        evaluate = _compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
+    check = _compiled(_seam_check, model, value, policy, k0, kernel=kernel, mesh=mesh) if gs else None
+    return _Programs(improve, evaluate, check, length, tuple(range(T - 1, -1, -length)))
+
+
+def _improvement_pass(model, settings: SolverSettings, prog: _Programs, st: _State, bar, save) -> float:
+    """Runs (the rest of) improvement pass ``st.it``; returns its residual. ``save(st)`` may checkpoint."""
+    T = model.occupancy.shape[0]
+    gs = settings.sweep == "backward"
+    if st.block == 0:
+        st.delta = 0.0
+        if not gs:
+            st.src, st.value = st.value, jnp.empty_like(st.value)
+    seam = T - 1
+    while st.block < len(prog.his):
+        k_hi = prog.his[st.block]
+        st.value, st.policy, d = prog.improve(model, st.value, st.policy, st.src, jnp.int32(k_hi))
+        bar.update(prog.length)
+        st.n_steps += prog.length
+        st.block += 1
+        if not gs:
+            st.delta = max(st.delta, float(d.max()))
+        elif st.it > 0 and settings.eval_sweeps == 0 and k_hi - prog.length >= 0 \
+                and model.gamma * float(d[0]) <= settings.tol:
+            # The table entered this pass consistent except at one step (the seam); the steps
+            # redone so far moved the seam down to k_hi - length, where the residual is at most
+            # gamma * (change at k_hi - length + 1) <= tol: the rest of the pass cannot matter.
+            seam = k_hi - prog.length
+            break
+        if st.block < len(prog.his):
+            save(st)
+    st.block = len(prog.his)
+    if gs:
+        r, st.policy = prog.check(model, st.value, st.policy, jnp.int32(seam))
+        return float(r)
+    return st.delta
+
+
+def _evaluation_sweeps(model, settings: SolverSettings, prog: _Programs, st: _State, bar) -> None:
+    for m in range(settings.eval_sweeps):
+        bar.set_description(f"pass {st.it + 1}/{settings.max_iter} evaluate {m + 1}/{settings.eval_sweeps}")
+        if settings.sweep != "backward":
+            st.src, st.value = st.value, jnp.empty_like(st.value)
+        for k_hi in prog.his:
+            st.value = prog.evaluate(model, st.value, st.policy, st.src, jnp.int32(k_hi))
+            bar.update(prog.length)
+        st.n_eval += 1
+
+
+def solve_model(model: TransitionModel, settings: SolverSettings | None = None, *, progress: bool = True,
+                checkpoint: str | os.PathLike | None = None, checkpoint_every: float = 600.0, resume: bool = False,
+                identity: dict[str, Any] | None = None) -> SolveResult:
     """Solves the discounted problem on the grid by GPI (value iteration when ``eval_sweeps == 0``).
 
     Args:
         model: from :func:`gpi_jax.build_model`.
         settings: solver knobs (defaults: backward value iteration, tol 1e-3).
         progress: show a progress bar (pass, residual, elapsed) on stderr.
+        checkpoint: file the solve state is written to (atomically) after every improvement pass
+            that does not finish the solve, and within a pass every ``checkpoint_every`` seconds.
+        resume: continue from ``checkpoint``; the result equals an uninterrupted solve's.
+        identity: fields the checkpoint must match besides the model, the sweep, the evaluation
+            sweeps, the chunk and the kernel (the solve CLI passes every Problem and Grid field).
 
     Raises:
         FloatingPointError: the value became non-finite (nothing is returned, so nothing is saved).
+        gpi_jax.checkpoint.CheckpointError: ``resume`` from a checkpoint of another solve.
     """
     from tqdm.auto import tqdm
 
     settings = settings or SolverSettings()
+    if resume and checkpoint is None:
+        raise ValueError("resume=True needs the checkpoint path")
     t_start = time.perf_counter()
     T = model.occupancy.shape[0]
-    X, Y, H = model.state_cost.shape
-    gs = settings.sweep == "backward"
-    length = _chunk_length(T, settings.chunk)
-    his = list(range(T - 1, -1, -length))  # top step of each block, backward order
-    value = jnp.zeros((T, X, Y, H), model.state_cost.dtype)
-    policy = jnp.zeros((T, X, Y, H), jnp.int32)
-    src = None if gs else jnp.zeros_like(value)
-
-    t0 = time.perf_counter()
-    k0 = jnp.int32(T - 1)
     kernel = choose_kernel(model, settings.kernel)
-    improve = _compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, kernel=kernel)
-    evaluate = None
-    if settings.eval_sweeps:
-        evaluate = _compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
-    check = _compiled(_seam_check, model, value, policy, k0, kernel=kernel) if gs else None
+    mesh = heading_mesh(settings.devices)
+    ident = dict(identity or {}, model=model_fingerprint(model), sweep=settings.sweep,
+                 eval_sweeps=settings.eval_sweeps, chunk=_chunk_length(T, settings.chunk), kernel=kernel)
+    if resume:
+        st = _State.load(checkpoint, ident)
+    else:
+        value = jnp.zeros((T,) + model.state_cost.shape, model.state_cost.dtype)
+        st = _State(value=value, policy=jnp.zeros(value.shape, jnp.int32),
+                    src=None if settings.sweep == "backward" else jnp.zeros_like(value))
+    t0 = time.perf_counter()
+    prog = _compile(model, settings, kernel, mesh)
     compile_seconds = time.perf_counter() - t0
+    last_save = [time.perf_counter()]
 
-    history: list[float] = []
-    pass_seconds: list[float] = []
-    pass_cpu = 0.0
-    n_eval = 0
-    n_steps = 0
-    residual = math.inf
+    def save(state: _State, force: bool = False) -> None:
+        if checkpoint is not None and (force or time.perf_counter() - last_save[0] >= checkpoint_every):
+            state.save(checkpoint, ident)
+            last_save[0] = time.perf_counter()
+
+    residual = st.history[-1] if st.history and st.block == len(prog.his) else math.inf
     bar = tqdm(total=None, unit="step", desc="gpi", disable=not progress, dynamic_ncols=True, leave=False)
     try:
-        for it in range(settings.max_iter):
-            tp, cp = time.perf_counter(), time.process_time()
-            bar.set_description(f"pass {it + 1}/{settings.max_iter} improve")
-            delta = 0.0
-            if not gs:
-                src, value = value, jnp.empty_like(value)
-            seam = T - 1
-            for k_hi in his:
-                value, policy, d = improve(model, value, policy, src, jnp.int32(k_hi))
-                bar.update(length)
-                n_steps += length
-                if not gs:
-                    delta = max(delta, float(d.max()))
-                elif it > 0 and settings.eval_sweeps == 0 and k_hi - length >= 0 \
-                        and model.gamma * float(d[0]) <= settings.tol:
-                    # The table entered this pass consistent except at one step (the seam); the steps
-                    # redone so far moved the seam down to k_hi - length, where the residual is at most
-                    # gamma * (change at k_hi - length + 1) <= tol: the rest of the pass cannot matter.
-                    seam = k_hi - length
-                    break
-            if gs:
-                r, policy = check(model, value, policy, jnp.int32(seam))
-                residual = float(r)
-            else:
-                residual = delta
-                if residual <= settings.tol or it + 1 == settings.max_iter:
-                    # Return the value the pass started from: its residual is r and
-                    # the policy just computed is greedy with respect to it.
-                    value = src
-            if not math.isfinite(residual):
-                raise FloatingPointError(f"the value became non-finite in improvement pass {it + 1} (residual "
-                                         f"{residual}); the costs overflow the model's dtype")
-            pass_seconds.append(time.perf_counter() - tp)
-            pass_cpu += time.process_time() - cp
-            history.append(residual)
-            bar.set_postfix(residual=f"{residual:.3g}")
-            if residual <= settings.tol or it + 1 == settings.max_iter:
+        while st.it < settings.max_iter:
+            if st.block < len(prog.his):  # (the rest of) the improvement pass; else resumed after it
+                tp, cp = time.perf_counter(), time.process_time()
+                bar.set_description(f"pass {st.it + 1}/{settings.max_iter} improve")
+                residual = _improvement_pass(model, settings, prog, st, bar, save)
+                if not math.isfinite(residual):
+                    raise FloatingPointError(f"the value became non-finite in improvement pass {st.it + 1} "
+                                             f"(residual {residual}); the costs overflow the model's dtype")
+                st.pass_seconds.append(time.perf_counter() - tp)
+                st.pass_cpu += time.process_time() - cp
+                st.history.append(residual)
+                bar.set_postfix(residual=f"{residual:.3g}")
+            if residual <= settings.tol:
                 break
-            for m in range(settings.eval_sweeps):
-                bar.set_description(f"pass {it + 1}/{settings.max_iter} evaluate {m + 1}/{settings.eval_sweeps}")
-                if not gs:
-                    src, value = value, jnp.empty_like(value)
-                for k_hi in his:
-                    value = evaluate(model, value, policy, src, jnp.int32(k_hi))
-                    bar.update(length)
-                n_eval += 1
-        value.block_until_ready()
+            if st.it + 1 == settings.max_iter:
+                save(st, force=True)  # a later solve with a larger max_iter resumes here
+                break
+            _evaluation_sweeps(model, settings, prog, st, bar)
+            st.it, st.block = st.it + 1, 0
+            save(st, force=True)
+        st.value.block_until_ready()
     finally:
         bar.close()
+    # A synchronous pass returns the value it started from: its residual is the pass's largest
+    # change, and the policy just computed is greedy with respect to it.
+    value = st.value if settings.sweep == "backward" else st.src
     gamma = model.gamma
-    bound = residual / (1 - gamma**T) if gs else residual / (1 - gamma)
+    bound = residual / (1 - gamma**T) if settings.sweep == "backward" else residual / (1 - gamma)
     return SolveResult(
-        value=np.asarray(value), policy=np.asarray(policy), converged=bool(residual <= settings.tol),
-        residual=residual, residual_history=tuple(history), error_bound=float(bound), passes=len(history),
-        improvement_steps=n_steps,
-        eval_sweeps=n_eval, compile_seconds=compile_seconds, pass_seconds=tuple(pass_seconds),
-        pass_cpu_seconds=pass_cpu,
+        value=np.asarray(value), policy=np.asarray(st.policy), converged=bool(residual <= settings.tol),
+        residual=residual, residual_history=tuple(st.history), error_bound=float(bound), passes=len(st.history),
+        improvement_steps=st.n_steps, eval_sweeps=st.n_eval, compile_seconds=compile_seconds,
+        pass_seconds=tuple(st.pass_seconds), pass_cpu_seconds=st.pass_cpu,
         wall_seconds=time.perf_counter() - t_start, settings=settings, kernel=kernel,
     )
