@@ -166,12 +166,12 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    main = [r for r in rows if r.get("race")]
+    main = sorted((r for r in rows if r.get("race")), key=lambda r: r["states"])
     s = np.array([r["states"] for r in main], float)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for ax, key, label in ((axes[0], "total_s", "total wall time [s]"), (axes[1], "peak_gib", "peak memory [GiB]")):
         y = np.array([r[key] for r in main], float)
-        ax.loglog(s, y, "o-")
+        ax.loglog(s, y, "o:")
         for r, xi, yi in zip(main, s, y, strict=True):
             ax.annotate(r["label"], (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=8)
         ax.set_title(label)
@@ -179,7 +179,8 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.grid(True, which="both", alpha=0.3)
     ax = axes[2]
     for kern, style in (("windows", "o-"), ("box", "s--")):
-        ax.semilogx(s, [r["race"][kern]["backups_per_s"] / 1e9 for r in main], style, label=f"{kern} kernel")
+        ax.semilogx(s, [r["race"][kern]["backups_per_s"] / 1e9 for r in main], style.replace("-", ":"),
+                    label=f"{kern} kernel")
     for r, xi in zip(main, s, strict=True):
         ax.annotate(r["label"], (xi, r["race"]["windows"]["backups_per_s"] / 1e9), textcoords="offset points",
                     xytext=(4, 4), fontsize=8)

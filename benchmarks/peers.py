@@ -223,6 +223,10 @@ def gpi_worker(cfg: dict, folder: str, queue) -> None:
 
         from gpi_jax import SolverSettings, build_model, solve_model
 
+        if cfg.get("compile_cache"):
+            from gpi_jax.cache import enable_compile_cache
+
+            enable_compile_cache(cfg["compile_cache"])
         problem, grid = make_problem_grid(cfg)
         model = build_model(problem, grid, dtype=cfg.get("dtype", "float32"))
         tol = cfg["tol"] * (1 - problem.gamma ** grid.nt)
@@ -459,6 +463,16 @@ def run_benchmark(sizes, *, nv: int = 11, nw: int = 21, extent=(1.5, 1.5), tol: 
             g = _run(gpi_worker, (cfg, str(folder)), isolate)
             if not g.get("ok"):
                 raise RuntimeError(f"gpi_jax failed at n={n}: {g.get('error')}\n{g.get('trace', '')}")
+            # Two more fresh processes with a persistent compile cache: the first fills it (cold,
+            # cache empty), the second reads it (cold, cache warm: what a second CLI run costs).
+            with tempfile.TemporaryDirectory() as cache:
+                empty = _run(gpi_worker, (dict(cfg, compile_cache=str(Path(cache) / "xla")), str(folder)), isolate)
+                cached = _run(gpi_worker, (dict(cfg, compile_cache=str(Path(cache) / "xla")), str(folder)), isolate)
+            for key, r in (("cache_empty", empty), ("cache_warm", cached)):
+                if r.get("ok"):
+                    g[f"{key}_wall_s"], g[f"{key}_compile_s"] = r["wall_s"], r["compile_s"]
+                    log(f"  gpi_jax in a fresh process, compile cache {key.split('_')[1]}: {r['wall_s']:.2f} s "
+                        f"(compile {r['compile_s']:.2f})")
             log(f"  gpi_jax ({g['dtype']}): {g['wall_s']:.2f} s cold (compile {g['compile_s']:.2f}, passes "
                 f"{g['passes_s']:.2f}), {g['warm_wall_s']:.2f} s warm, "
                 f"{g['iterations']} passes, peak {g.get('peak_gib') or float('nan'):.2f} GiB")
@@ -480,9 +494,14 @@ def run_benchmark(sizes, *, nv: int = 11, nw: int = 21, extent=(1.5, 1.5), tol: 
                     r["ratio_to_gpi"] = r["wall_s"] / g["wall_s"]
                     r["ratio_to_gpi_passes"] = r["wall_s"] / max(g["passes_s"], 1e-9)
                     r["ratio_to_gpi_warm"] = r["wall_s"] / max(g["warm_wall_s"], 1e-9)
+                    for key in ("cache_empty", "cache_warm"):
+                        if f"{key}_wall_s" in g:
+                            r[f"ratio_to_gpi_{key}"] = r["wall_s"] / max(g[f"{key}_wall_s"], 1e-9)
                     last[name] = dict(states=S, controls=A, wall_s=r["wall_s"], peak_gib=r.get("peak_gib"))
                     log(f"  {name}: {r['wall_s']:.2f} s (setup {r['setup_s']:.2f}), {r['iterations']} it, "
-                        f"x{r['ratio_to_gpi']:.1f} gpi_jax (x{r['ratio_to_gpi_warm']:.1f} warm), "
+                        f"x{r['ratio_to_gpi']:.1f} gpi_jax (x{r['ratio_to_gpi_warm']:.1f} warm, "
+                        f"x{r.get('ratio_to_gpi_cache_empty', math.nan):.1f} fresh process with an empty cache, "
+                        f"x{r.get('ratio_to_gpi_cache_warm', math.nan):.1f} with a warm one), "
                         f"max|dV| {r['max_abs_v_diff']:.2e} "
                         f"(rel {r['max_rel_v_diff']:.1e}), vs V* {r.get('max_abs_err_vs_ref', math.nan):.1e}, "
                         f"same control {100 * r['same_control_share']:.3f}% "

@@ -285,7 +285,6 @@ class CECController:
         Rw = ca.reshape(P[3:3 + 3 * (N + 1)], 3, N + 1)
         kN = P[3 + 3 * (N + 1)]
         TP = P[4 + 3 * (N + 1):]
-        self._np = P.numel()
         xs, xlab, lbx, ubx, x_guess = [], [], [], [], []
         gs, glab, lbg, ubg, geq = [], [], [], [], []
         (vlo, vhi), (wlo, whi) = self.problem.v_bounds, self.problem.w_bounds

@@ -1,35 +1,41 @@
-"""gpi-jax: JAX dynamic programming for stochastic tracking on dense grids."""
+"""gpi-jax: JAX dynamic programming for stochastic tracking on dense grids.
 
-from gpi_jax.grid import EDGE_RULES, Grid
-from gpi_jax.policy import TablePolicy, load_policy
-from gpi_jax.problem import Problem
-from gpi_jax.simulate import p_controller, run_course, run_seeds
-from gpi_jax.solver import SolveResult, SolverSettings, solve_model
-from gpi_jax.tables import Table, TableError, load_table, save_table
-from gpi_jax.transitions import MDPMatrices, TransitionModel, build_model, csr_blocks, to_csr
+The public names load their modules on first use, so that importing one part (``gpi_jax.problem``
+from the CEC, say) does not load the solver.
+"""
 
-__version__ = "0.1.0"
+from __future__ import annotations
 
-__all__ = [
-    "EDGE_RULES",
-    "Grid",
-    "MDPMatrices",
-    "Problem",
-    "SolveResult",
-    "SolverSettings",
-    "Table",
-    "TableError",
-    "TablePolicy",
-    "TransitionModel",
-    "build_model",
-    "csr_blocks",
-    "load_policy",
-    "load_table",
-    "p_controller",
-    "run_course",
-    "run_seeds",
-    "save_table",
-    "solve_model",
-    "to_csr",
-    "__version__",
-]
+import importlib
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("gpi-jax")
+except PackageNotFoundError:  # a source tree that was not installed
+    __version__ = "0+unknown"
+
+_EXPORTS = {
+    "EDGE_RULES": "grid", "Grid": "grid",
+    "Problem": "problem",
+    "TransitionModel": "transitions", "MDPMatrices": "transitions", "build_model": "transitions",
+    "csr_blocks": "transitions", "to_csr": "transitions",
+    "SolveResult": "solver", "SolverSettings": "solver", "solve_model": "solver",
+    "Table": "tables", "TableError": "tables", "load_table": "tables", "save_table": "tables",
+    "TablePolicy": "policy", "load_policy": "policy",
+    "p_controller": "simulate", "run_course": "simulate", "run_seeds": "simulate",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'gpi_jax' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"gpi_jax.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -231,7 +231,7 @@ def _q_windows(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
                                     feature_group_count=nv, precision=_HI)  # [W, V, X, Y]
 
 
-def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, kernel: str, mesh):
+def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, kernel: str, mesh, batch: int):
     """Minimum over controls and its first minimiser, ``([H, X, Y], [H, X, Y] int32)``.
 
     One source heading at a time (:func:`gpi_jax.sharding.map_headings`, over the devices of
@@ -244,7 +244,7 @@ def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, ke
     H = model.state_cost.shape[2]
     cont = continuation(model, v_next, (k + 1) % T)  # [Xp, Yp, Hp]
     cont = jnp.transpose(cont, (0, 2, 1) if kernel == "box" else (2, 0, 1))
-    return map_headings(functools.partial(_min_one_heading, kernel=kernel), H, mesh, model, cont, k)
+    return map_headings(functools.partial(_min_one_heading, kernel=kernel), H, mesh, model, cont, k, batch=batch)
 
 
 def _min_one_heading(l, model: TransitionModel, cont: jax.Array, k, *, kernel: str):
@@ -273,7 +273,7 @@ def _min_one_heading(l, model: TransitionModel, cont: jax.Array, k, *, kernel: s
 
 
 def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, kernel: str = "auto",
-                 mesh: Mesh | None = None):
+                 mesh: Mesh | None = None, heading_batch: int = 1):
     """Bellman optimality backup at step ``k``.
 
     Args:
@@ -283,12 +283,13 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, ker
             the rounding differs.
         mesh: source headings are split over its devices (:func:`gpi_jax.sharding.heading_mesh`);
             the result is the same bit for bit.
+        heading_batch: source headings evaluated at once (see :func:`gpi_jax.sharding.map_headings`).
 
     Returns:
         ``(value [X, Y, H] float32, policy [X, Y, H] int32)``: ``(T V)_k`` and its
         greedy control index (first minimiser).
     """
-    best, arg = _min_per_heading(model, v_next, k, choose_kernel(model, kernel), mesh)
+    best, arg = _min_per_heading(model, v_next, k, choose_kernel(model, kernel), mesh, heading_batch)
     value = model.state_cost + jnp.transpose(best, (1, 2, 0))
     return value, jnp.transpose(arg, (1, 2, 0))
 

@@ -2,20 +2,46 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import resource
 
 from gpi_jax.grid import Grid
 from gpi_jax.problem import Problem
 
-__all__ = ["estimate_solve_bytes", "available_bytes", "peak_rss_bytes"]
+__all__ = ["MemoryEstimate", "available_bytes", "device_memory_bytes", "estimate_memory", "estimate_solve_bytes",
+           "peak_rss_bytes"]
 
 _RUNTIME_BYTES = 400 * 2**20  # JAX/XLA runtime, compiled code, Python
 
 
-def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",
-                         dtype: str = "float32") -> int:
-    """Rough upper estimate of the peak memory of building, solving and saving a table [bytes]."""
+@dataclasses.dataclass(frozen=True)
+class MemoryEstimate:
+    """Upper estimate of a solve's peak memory.
+
+    Attributes:
+        host: bytes in host memory outside the devices (model build, result copies, HDF5 write,
+            the runtime).
+        per_device: bytes on each device: the value and policy tables (replicated: sharding splits
+            the work over headings, not the tables), the model, one step's workspace.
+        devices: device count the solve is split over.
+        on_host: whether the devices live in host memory (CPU devices), so that the total host
+            memory is ``host + devices * per_device``.
+    """
+
+    host: int
+    per_device: int
+    devices: int
+    on_host: bool
+
+    @property
+    def total_host(self) -> int:
+        return self.host + (self.devices * self.per_device if self.on_host else 0)
+
+
+def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",
+                    dtype: str = "float32", devices: int = 1, on_host: bool = True) -> MemoryEstimate:
+    """Upper estimate of the memory of building, solving and saving a table, split by where it lives."""
     f = 8 if dtype == "float64" else 4  # bytes per working float
     T, X, Y, H = grid.shape
     S = grid.n_states
@@ -25,14 +51,32 @@ def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, 
     step_m = problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8
     xp, yp = (n + 2 * ((step_m + 6 * sig) / h + 4)
               for n, sig, h in ((X, problem.sigma[0], hx), (Y, problem.sigma[1], hy)))
-    tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + policy index on the device
-    step = f * H * grid.nw * xp * yp * 3  # eth-filtered continuation and its transposed copy
+    tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + int32 policy index
+    step = f * H * grid.nw * xp * yp * 3  # the continuation, its transposed copy, per-heading planes
     per_heading = f * A * X * Y * 3  # one heading's Q-values and reductions
     # gathered neighbours, indices, weights; the heading-filtered planes of every (source heading, w)
     evaluate = f * X * Y * H * 25 * 3 + f * xp * yp * H * grid.nw * 4 if eval_sweeps else 0
-    host = S * (4 + 8 + 4) + S * (f + 4)  # numpy copies written to HDF5 (value, policy, index) + result copies
     model = f * T * H * grid.nv * 16 + f * T * H * grid.nw * 8 + f * T * X * Y
-    return int(tables + step + per_heading + evaluate + host + model + _RUNTIME_BYTES)
+    host_copies = S * (f + 4) * 2  # the result as numpy arrays, and the stored dtypes written to HDF5
+    per_device = tables + step + per_heading + evaluate + model
+    return MemoryEstimate(host=int(host_copies + model + _RUNTIME_BYTES), per_device=int(per_device),
+                          devices=int(devices), on_host=bool(on_host))
+
+
+def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",
+                         dtype: str = "float32", devices: int = 1) -> int:
+    """Upper estimate of the host memory of a solve on ``devices`` CPU devices [bytes]."""
+    return estimate_memory(problem, grid, eval_sweeps=eval_sweeps, sweep=sweep, dtype=dtype,
+                           devices=devices).total_host
+
+
+def device_memory_bytes(device) -> int | None:
+    """Memory the device reports (``bytes_limit``), or ``None`` (CPU devices report none)."""
+    try:
+        stats = device.memory_stats()
+    except Exception:  # noqa: BLE001 - backends without the query
+        return None
+    return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
 
 
 def _proc_bytes(path: str, key: str) -> int | None:

@@ -33,7 +33,6 @@ __all__ = [
     "control_cost",
     "collides",
     "COST_KINDS",
-    "cost_record",
     "RecordedCost",
     "checked_state",
 ]
@@ -204,7 +203,7 @@ class Problem:
     def as_attrs(self) -> dict[str, Any]:
         """Flat dict of every numeric parameter, as stored in HDF5 attributes.
 
-        ``cost`` is left out: it is recorded by :func:`cost_record`, which also fingerprints a
+        ``cost`` is left out: it is recorded by :func:`gpi_jax.tables.cost_record`, which also fingerprints a
         user cost on the grid.
         """
         out: dict[str, Any] = {}
@@ -353,34 +352,6 @@ def state_cost(problem: Problem, ex: Any, ey: Any, eth: Any, xp: Any = np) -> An
         return problem.w_pos * pos + problem.w_head * smooth_abs(wrap_angle(eth, xp), eps, xp)
     (q00, q01), (_, q11) = problem.Q
     return q00 * ex * ex + 2.0 * q01 * ex * ey + q11 * ey * ey + problem.q * (1.0 - xp.cos(eth)) ** 2
-
-
-def cost_record(problem: Problem, grid_axes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                ) -> dict[str, Any]:
-    """What a table records of the cost: kind, its parameters and, on the grid, a fingerprint.
-
-    Args:
-        grid_axes: ``(x [X], y [Y], theta [H])`` node coordinates; with them the record holds
-            ``digest``, a SHA-256 of the state cost on every node (float64), which identifies a
-            user cost by its values.
-
-    Returns:
-        ``{"kind", "w_pos", "w_head", "smoothing", "Q", "q", "R"[, "digest"]}`` (only the
-        parameters the kind uses, plus ``R``).
-    """
-    import hashlib
-
-    rec: dict[str, Any] = {"kind": problem.cost_name, "R": problem.R}
-    if problem.cost == "norm":
-        rec.update(w_pos=problem.w_pos, w_head=problem.w_head, smoothing=problem.smoothing)
-    elif problem.cost == "quadratic":
-        rec.update(Q=problem.Q, q=problem.q)
-    if grid_axes is not None:
-        x, y, th = (np.asarray(a, dtype=float) for a in grid_axes)
-        vals = np.asarray(state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :], np), float)
-        vals = np.ascontiguousarray(np.broadcast_to(vals, (x.size, y.size, th.size)))
-        rec["digest"] = hashlib.sha256(vals.tobytes()).hexdigest()
-    return rec
 
 
 def control_cost(problem: Problem, v: Any, w: Any) -> Any:

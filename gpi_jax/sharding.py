@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.sharding import Mesh, PartitionSpec
 
-__all__ = ["AXIS", "heading_mesh", "map_headings"]
+__all__ = ["AXIS", "default_heading_batch", "heading_mesh", "map_headings"]
 
 AXIS = "heading"
 
@@ -53,23 +53,31 @@ def heading_mesh(devices: int | Sequence[jax.Device] | None = None) -> Mesh | No
     return Mesh(chosen, (AXIS,), axis_types=(jax.sharding.AxisType.Auto,))
 
 
-def map_headings(fn: Callable, n: int, mesh: Mesh | None, *operands):
+def map_headings(fn: Callable, n: int, mesh: Mesh | None, *operands, batch: int = 1):
     """``fn(l, *operands)`` for every heading ``l < n``, stacked along a new leading axis.
 
     On one device a ``lax.map``; on a mesh each device maps over its block of headings. The
-    operands are replicated (every device reads all of them).
+    operands are replicated (every device reads all of them). ``batch > 1`` evaluates that many
+    headings at once (``lax.map(batch_size=...)``): on a GPU that fills the device; on a CPU it is
+    slower (``benchmarks/grid_sizes.py``).
     """
+    batch_size = batch if batch > 1 else None
     if mesh is None:
-        return lax.map(lambda l: fn(l, *operands), jnp.arange(n, dtype=jnp.int32))
+        return lax.map(lambda l: fn(l, *operands), jnp.arange(n, dtype=jnp.int32), batch_size=batch_size)
     n_dev = mesh.shape[AXIS]
     block = -(-n // n_dev)
 
     def local(*ops):
         first = lax.axis_index(AXIS).astype(jnp.int32) * block
         ids = jnp.minimum(first + jnp.arange(block, dtype=jnp.int32), n - 1)
-        return lax.map(lambda l: fn(l, *ops), ids)
+        return lax.map(lambda l: fn(l, *ops), ids, batch_size=batch_size)
 
     out = jax.shard_map(local, mesh=mesh, in_specs=PartitionSpec(), out_specs=PartitionSpec(AXIS))(*operands)
     if block * n_dev == n:
         return out
     return jax.tree_util.tree_map(lambda a: a[:n], out)
+
+
+def default_heading_batch() -> int:
+    """Headings per batch when not given: 1 on a CPU (where batching is slower), 8 on accelerators."""
+    return 1 if jax.devices()[0].platform == "cpu" else 8

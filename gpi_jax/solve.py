@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import re
@@ -13,8 +14,6 @@ import signal
 import sys
 import time
 from pathlib import Path
-
-DEFAULTS = dict(nx=41, tol=1e-3, max_iter=50, quad_nodes=3)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -82,20 +81,12 @@ def _output_problem(out: Path) -> str:
     return ""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from gpi_jax.bellman import KERNELS
-    from gpi_jax.grid import EDGE_RULES, Grid
-    from gpi_jax.problem import COST_KINDS, Problem
-    from gpi_jax.solver import SWEEPS
+def _grid_arguments(ap, g0) -> None:
+    from gpi_jax.grid import EDGE_RULES
+    from gpi_jax.transitions import QUAD_NODES
 
-    p0, g0 = Problem(), Grid()
-    ap = _Parser(prog="python -m gpi_jax.solve",
-                 description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
-                 epilog="Compiled code is cached on disk (--compile-cache) so that the next run of the same "
-                        "shapes starts at once; JAX trusts that directory's contents, so it must stay private.",
-                 formatter_class=_Formatter)
     g = ap.add_argument_group("grid")
-    g.add_argument("--nx", type=_positive_int(3), default=DEFAULTS["nx"], help="nodes along ex (>= 3)")
+    g.add_argument("--nx", type=_positive_int(3), default=g0.nx, help="nodes along ex (>= 3)")
     g.add_argument("--ny", type=_positive_int(3), default=None, help="nodes along ey (default: same as --nx)")
     g.add_argument("--nth", type=_positive_int(3), default=g0.nth, help="nodes along eth (independent of --nx)")
     g.add_argument("--theta-concentration", type=_float(lambda v: 0 <= v < 1, "in [0, 1)"),
@@ -107,10 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--nw", type=_positive_int(2), default=g0.nw, help="control nodes along w")
     g.add_argument("--extent", type=_floats(2, lambda v: v > 0, "> 0"), default=g0.extent,
                    help="half-width of the (ex, ey) box [m]; one value or 'EX,EY'")
-    g.add_argument("--edge-rule", choices=EDGE_RULES, default="clamp",
+    g.add_argument("--edge-rule", choices=EDGE_RULES, default=g0.edge_rule,
                    help="successors beyond the extent: clamp to the edge node, or also pay the collision cost")
-    g.add_argument("--quad-nodes", type=_positive_int(1), default=DEFAULTS["quad_nodes"],
+    g.add_argument("--quad-nodes", type=_positive_int(1), default=QUAD_NODES,
                    help="Gauss-Hermite nodes per noise dimension")
+
+
+def _problem_arguments(ap, p0) -> None:
+    from gpi_jax.problem import COST_KINDS
+
     c = ap.add_argument_group("problem")
     c.add_argument("--gamma", type=_float(lambda v: 0 < v < 1, "in (0, 1)"), default=p0.gamma, help="discount")
     c.add_argument("--cost", choices=COST_KINDS, default=p0.cost,
@@ -132,25 +128,41 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cost per unit probability of a successor outside the free space")
     c.add_argument("--safety-margin", type=_float(lambda v: v >= 0, ">= 0"), default=p0.safety_margin,
                    help="clearance [m] added to obstacles and map border in the planner's collision test")
+
+
+def _solver_arguments(ap, s0) -> None:
+    from gpi_jax.bellman import KERNELS
+    from gpi_jax.solver import SWEEPS
+
     s = ap.add_argument_group("solver")
-    s.add_argument("--tol", type=_float(lambda v: v > 0, "> 0"), default=DEFAULTS["tol"],
+    s.add_argument("--tol", type=_float(lambda v: v > 0, "> 0"), default=s0.tol,
                    help="stop when the sup-norm Bellman residual is <= tol")
-    s.add_argument("--max-iter", type=_positive_int(1), default=DEFAULTS["max_iter"], help="most improvement passes")
-    s.add_argument("--eval-sweeps", type=_positive_int(0), default=0,
+    s.add_argument("--max-iter", type=_positive_int(1), default=s0.max_iter, help="most improvement passes")
+    s.add_argument("--eval-sweeps", type=_positive_int(0), default=s0.eval_sweeps,
                    help="policy-evaluation sweeps between improvements (0: value iteration)")
-    s.add_argument("--sweep", choices=SWEEPS, default="backward", help="order of the k sweep")
+    s.add_argument("--sweep", choices=SWEEPS, default=s0.sweep, help="order of the k sweep")
     s.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="working precision (float64 turns on JAX's x64 mode; about half as fast; "
                         "tables are stored as float32 either way)")
-    s.add_argument("--kernel", choices=KERNELS, default="auto",
-                   help="improvement formulation (auto: the one with fewer multiply-adds for the grid)")
+    s.add_argument("--kernel", choices=KERNELS, default=s0.kernel,
+                   help="improvement formulation (auto: the one gpi_jax.bellman.choose_kernel picks for the grid)")
     s.add_argument("--compile-cache", type=Path, default=None,
                    help="private directory for JAX's compilation cache (default: $XDG_CACHE_HOME/gpi_jax/xla)")
     s.add_argument("--no-compile-cache", action="store_true", help="compile afresh; write no cache")
+
+
+def _scale_arguments(ap) -> None:
+    s = ap.add_argument_group("devices, processes, checkpoints")
     s.add_argument("--devices", type=_positive_int(1), default=None,
                    help="devices the source headings are split over (default: all local devices)")
     s.add_argument("--cpu-devices", type=_positive_int(1), default=None,
                    help="on a CPU, run as this many JAX devices (one thread each) before JAX starts")
+    s.add_argument("--distributed", action="store_true",
+                   help="one solve over several processes: jax.distributed.initialize() from the cluster's "
+                        "environment (SLURM, Open MPI, ...)")
+    s.add_argument("--coordinator", default=None, help="HOST:PORT of process 0, for other launchers")
+    s.add_argument("--num-processes", type=_positive_int(1), default=None, help="with --coordinator")
+    s.add_argument("--process-id", type=_positive_int(0), default=None, help="with --coordinator")
     s.add_argument("--checkpoint", type=Path, default=None,
                    help="write the solve state here after every pass (and within passes, see --checkpoint-every)")
     s.add_argument("--checkpoint-every", type=_float(lambda v: v >= 0, ">= 0"), default=600.0,
@@ -158,10 +170,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue the solve saved in --checkpoint")
     s.add_argument("--max-memory-gb", type=_float(lambda v: v > 0, "> 0"), default=None,
                    help="refuse grids whose estimated peak memory exceeds this (default: memory available now)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from gpi_jax.grid import Grid
+    from gpi_jax.problem import Problem
+    from gpi_jax.solver import SolverSettings
+
+    ap = _Parser(prog="python -m gpi_jax.solve",
+                 description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
+                 epilog="Compiled code is cached on disk (--compile-cache) so that the next run of the same "
+                        "shapes starts at once; JAX trusts that directory's contents, so it must stay private.",
+                 formatter_class=_Formatter)
+    _grid_arguments(ap, Grid())
+    _problem_arguments(ap, Problem())
+    _solver_arguments(ap, SolverSettings())
+    _scale_arguments(ap)
     o = ap.add_argument_group("output")
     o.add_argument("--out", type=Path, default=None, help="output file (default: tables/gpi_<grid>.h5)")
+    o.add_argument("--compress", action="store_true", help="gzip the table's per-step chunks (smaller, slower)")
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
+
+
 
 
 def _join_negative_lists(argv: list[str]) -> list[str]:
@@ -178,19 +209,29 @@ def _join_negative_lists(argv: list[str]) -> list[str]:
 _LIST_OPTIONS = ("--sigma", "--extent", "--Q", "--R", "--theta-nodes")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    args = ap.parse_args(_join_negative_lists(sys.argv[1:] if argv is None else list(argv)))
-    t_start = time.perf_counter()
-    if args.resume and args.checkpoint is None:
-        ap.error("--resume needs --checkpoint PATH")
+def _start_jax(ap, args) -> None:
+    """Device count and multi-process set-up: both must happen before JAX starts its backend."""
+    import jax
+
     if args.cpu_devices:
-        import jax
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+    explicit = (args.coordinator, args.num_processes, args.process_id)
+    if any(v is not None for v in explicit) and not all(v is not None for v in explicit):
+        ap.error("--coordinator, --num-processes and --process-id go together")
+    if args.distributed or args.coordinator:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU collectives across processes
+        try:
+            if args.coordinator:
+                jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                                           process_id=args.process_id)
+            else:
+                jax.distributed.initialize()  # the cluster's own variables (SLURM, Open MPI, cloud TPU, ...)
+        except (RuntimeError, ValueError) as exc:
+            ap.exit(2, f"{ap.prog}: error: jax.distributed.initialize failed: {str(exc).splitlines()[0]}\n")
 
-        jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # takes effect: no backend started yet
 
+def _problem_and_grid(ap, args):
     from gpi_jax.grid import Grid
-    from gpi_jax.memory import available_bytes, estimate_solve_bytes, peak_rss_bytes
     from gpi_jax.problem import Problem
 
     try:
@@ -203,53 +244,61 @@ def main(argv: list[str] | None = None) -> int:
                                 theta_concentration=args.theta_concentration, theta_nodes=args.theta_nodes)
     except (ValueError, TypeError) as exc:
         ap.error(str(exc))
-    need = estimate_solve_bytes(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep, dtype=args.dtype)
+    return problem, grid
+
+
+def _check_memory(ap, args, problem, grid, n_devices: int):
+    """Refuses (exit 2) a grid whose estimated peak memory exceeds the host's or a device's."""
+    import jax
+
+    from gpi_jax.memory import available_bytes, device_memory_bytes, estimate_memory
+
+    dev = jax.local_devices()[0]
+    est = estimate_memory(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep, dtype=args.dtype,
+                          devices=min(n_devices, jax.local_device_count()), on_host=dev.platform == "cpu")
     limit = args.max_memory_gb * 2**30 if args.max_memory_gb else available_bytes()
-    if need > limit:
-        ap.exit(2, f"{ap.prog}: error: grid {grid.shape} x {grid.n_controls} controls needs about "
-                   f"{need / 2**30:.1f} GiB, more than the {limit / 2**30:.1f} GiB allowed; use a smaller grid\n")
-    th = f"th{grid.nth}" + ("" if grid.uniform_theta else "c" if grid.theta_nodes is None else "u")
-    out = args.out or Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_{th}_v{grid.nv}_w{grid.nw}.h5"
-    problem_with_out = _output_problem(out)
-    if problem_with_out:  # found before the solve, so that no result is lost after it
-        ap.exit(2, f"{ap.prog}: error: --out {out}: {problem_with_out}\n")
+    what = f"grid {grid.shape} x {grid.n_controls} controls"
+    if est.total_host > limit:
+        ap.exit(2, f"{ap.prog}: error: {what} needs about {est.total_host / 2**30:.1f} GiB of host memory, more "
+                   f"than the {limit / 2**30:.1f} GiB allowed; use a smaller grid\n")
+    dev_limit = device_memory_bytes(dev)
+    if dev_limit is not None and est.per_device > dev_limit:
+        ap.exit(2, f"{ap.prog}: error: {what} needs about {est.per_device / 2**30:.1f} GiB on each device, more "
+                   f"than the {dev_limit / 2**30:.1f} GiB of {dev.device_kind}; use a smaller grid\n")
+    return est
 
-    from jax import devices as jax_devices
 
-    from gpi_jax.cache import enable_compile_cache
-    from gpi_jax.checkpoint import CheckpointError
+def _settings(ap, args):
+    import jax
+
     from gpi_jax.sharding import heading_mesh
-    from gpi_jax.solver import SolverSettings, solve_model
-    from gpi_jax.tables import save_table
-    from gpi_jax.transitions import build_model
+    from gpi_jax.solver import SolverSettings
 
-    if not args.no_compile_cache:
-        try:
-            enable_compile_cache(args.compile_cache)
-        except (OSError, ValueError) as exc:
-            ap.exit(2, f"{ap.prog}: error: --compile-cache: {exc} (or pass --no-compile-cache)\n")
     try:
         settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps,
                                   sweep=args.sweep, kernel=args.kernel, devices=args.devices)
-        n_devices = len(jax_devices()) if args.devices is None else args.devices
         heading_mesh(args.devices)
     except ValueError as exc:
         ap.error(str(exc))
-    if args.dtype == "float64":
-        import jax
+    return settings, len(jax.devices()) if args.devices is None else args.devices
 
-        jax.config.update("jax_enable_x64", True)
+
+def _solve(ap, args, problem, grid, settings):
+    from gpi_jax.checkpoint import CheckpointError
+    from gpi_jax.solver import solve_model
+    from gpi_jax.transitions import build_model
+
     t0 = time.perf_counter()
     try:
         model = build_model(problem, grid, quad_nodes=args.quad_nodes, dtype=args.dtype)
     except ValueError as exc:  # e.g. costs that overflow the working precision
         ap.exit(2, f"{ap.prog}: error: {exc}\n")
     build_s = time.perf_counter() - t0
+    identity = {f"problem/{k}": v for k, v in problem.as_attrs().items()}
+    identity.update({f"grid/{f.name}": getattr(grid, f.name) for f in dataclasses.fields(grid)})
+    identity.update({"quad_nodes": args.quad_nodes, "dtype": args.dtype})
     # SIGTERM ends the solve as Ctrl-C does: no table, no temporary file left behind.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    identity = {f"problem/{k}": v for k, v in problem.as_attrs().items()}
-    identity.update({f"grid/{f}": getattr(grid, f) for f in grid.__dataclass_fields__})
-    identity.update({"quad_nodes": args.quad_nodes, "dtype": args.dtype})
     try:
         result = solve_model(model, settings, progress=not args.no_progress, checkpoint=args.checkpoint,
                              checkpoint_every=args.checkpoint_every, resume=args.resume, identity=identity)
@@ -257,14 +306,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.exit(2, f"{ap.prog}: error: {exc}; nothing was written\n")
     except CheckpointError as exc:
         ap.exit(2, f"{ap.prog}: error: --resume: {exc}\n")
-    t0 = time.perf_counter()
-    path = save_table(out, problem, grid, result,
-                      extra_solver_attrs={"quad_nodes": args.quad_nodes, "dtype": args.dtype,
-                                          "truncated_mass": model.truncated_mass,
-                                          "improvement_steps": result.improvement_steps,
-                                          "model_build_seconds": build_s})
-    write_s = time.perf_counter() - t0
-    total = time.perf_counter() - t_start
+    return model, result, build_s
+
+
+def _report(args, grid, settings, result, n_devices, est, times, path) -> None:
+    from gpi_jax.memory import peak_rss_bytes
+
+    build_s, write_s, total = times
     status = "converged" if result.converged else f"NOT converged after max_iter={settings.max_iter}"
     print(f"states      {grid.n_states:,} ({grid.nt} x {grid.nx} x {grid.ny} x {grid.nth})")
     print(f"controls    {grid.n_controls} ({grid.nv} x {grid.nw})")
@@ -276,8 +324,53 @@ def main(argv: list[str] | None = None) -> int:
     print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}{rounding})")
     print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "
           f"passes {sum(result.pass_seconds):.1f} s, write {write_s:.1f} s")
-    print(f"peak memory {peak_rss_bytes() / 2**30:.2f} GiB (estimate was {need / 2**30:.2f} GiB)")
-    print(f"table       {path}")
+    print(f"peak memory {peak_rss_bytes() / 2**30:.2f} GiB (estimate was {est.total_host / 2**30:.2f} GiB)")
+    print(f"table       {path}" if path else "table       written by process 0")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(_join_negative_lists(sys.argv[1:] if argv is None else list(argv)))
+    t_start = time.perf_counter()
+    if args.resume and args.checkpoint is None:
+        ap.error("--resume needs --checkpoint PATH")
+    _start_jax(ap, args)
+    problem, grid = _problem_and_grid(ap, args)
+    settings, n_devices = _settings(ap, args)
+    est = _check_memory(ap, args, problem, grid, n_devices)
+    th = f"th{grid.nth}" + ("" if grid.uniform_theta else "c" if grid.theta_nodes is None else "u")
+    out = args.out or Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_{th}_v{grid.nv}_w{grid.nw}.h5"
+    problem_with_out = _output_problem(out)
+    if problem_with_out:  # found before the solve, so that no result is lost after it
+        ap.exit(2, f"{ap.prog}: error: --out {out}: {problem_with_out}\n")
+    if not args.no_compile_cache:
+        from gpi_jax.cache import enable_compile_cache
+
+        try:
+            enable_compile_cache(args.compile_cache)
+        except (OSError, ValueError) as exc:
+            ap.exit(2, f"{ap.prog}: error: --compile-cache: {exc} (or pass --no-compile-cache)\n")
+    if args.dtype == "float64":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    model, result, build_s = _solve(ap, args, problem, grid, settings)
+    t0 = time.perf_counter()
+    import jax
+
+    path = None
+    if jax.process_index() == 0:  # one table for the whole cluster
+        from gpi_jax.tables import save_table
+
+        path = save_table(out, problem, grid, result,
+                          extra_solver_attrs={"quad_nodes": args.quad_nodes, "dtype": args.dtype,
+                                              "truncated_mass": model.truncated_mass, "devices": n_devices,
+                                              "processes": jax.process_count(),
+                                              "improvement_steps": result.improvement_steps,
+                                              "model_build_seconds": build_s},
+                          compression="gzip" if args.compress else None)
+    _report(args, grid, settings, result, n_devices, est, (build_s, time.perf_counter() - t0,
+                                                            time.perf_counter() - t_start), path)
     return 0 if result.converged else 1
 
 

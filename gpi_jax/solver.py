@@ -41,7 +41,6 @@ values carry rounding of about that size; float64 removes both limits.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import os
 import time
@@ -50,11 +49,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
+from jax.sharding import NamedSharding, PartitionSpec
 
-from gpi_jax.bellman import KERNELS, choose_kernel, evaluate_step, improve_step
+from gpi_jax.bellman import KERNELS, choose_kernel
 from gpi_jax.checkpoint import load_checkpoint, model_fingerprint, save_checkpoint
-from gpi_jax.sharding import heading_mesh
+from gpi_jax.sharding import default_heading_batch, heading_mesh
+from gpi_jax.sweeps import Programs, chunk_length, compile_programs
 from gpi_jax.transitions import TransitionModel
 
 __all__ = ["SolverSettings", "SolveResult", "solve_model", "SWEEPS"]
@@ -76,6 +76,8 @@ class SolverSettings:
             one :func:`gpi_jax.bellman.choose_kernel` picks for the grid).
         devices: devices the source headings of each improvement step are split over
             (:mod:`gpi_jax.sharding`; the table is the same bit for bit); ``None`` uses all.
+        heading_batch: source headings evaluated at once per device (``None``: 1 on a CPU, 8 on
+            an accelerator, :func:`gpi_jax.sharding.default_heading_batch`).
     """
 
     tol: float = 1e-3
@@ -85,6 +87,7 @@ class SolverSettings:
     chunk: int = 10
     kernel: str = "auto"
     devices: int | None = 1
+    heading_batch: int | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tol) and self.tol > 0):
@@ -102,6 +105,10 @@ class SolverSettings:
         if self.devices is not None and (isinstance(self.devices, bool) or int(self.devices) != self.devices
                                          or self.devices < 1):
             raise ValueError(f"devices must be an integer >= 1 or None (all), got {self.devices!r}")
+        if self.heading_batch is not None and (isinstance(self.heading_batch, bool)
+                                               or int(self.heading_batch) != self.heading_batch
+                                               or self.heading_batch < 1):
+            raise ValueError(f"heading_batch must be an integer >= 1 or None, got {self.heading_batch!r}")
 
     @property
     def method(self) -> str:
@@ -148,86 +155,14 @@ class SolveResult:
     kernel: str
 
 
-def _block(value, k_lo, length):
-    return lax.dynamic_slice_in_dim(value, k_lo, length, axis=0)
+def _host(x) -> np.ndarray:
+    """A device array on the host; under ``jax.distributed`` a replicated array's local copy."""
+    return np.asarray(x if x.is_fully_addressable else x.addressable_data(0))
 
 
-@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "kernel", "mesh"),
-                   donate_argnames=("value", "policy"))
-def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, kernel, mesh):
-    """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
-
-    Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
-    Returns the updated ``(value, policy)`` and ``max |new - old|`` over the block.
-    """
-    T = value.shape[0]
-    k_lo = k_hi - length + 1
-    old_tab = value if gauss_seidel else src
-
-    def body(v_next, k):
-        if not gauss_seidel:
-            v_next = src[(k + 1) % T]
-        vk, pk = improve_step(model, v_next, k, kernel=kernel, mesh=mesh)
-        return vk, (vk, pk)
-
-    init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
-    _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
-    vs, ps = vs[::-1], ps[::-1]
-    delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)), axis=(1, 2, 3))  # [length], ascending k
-    value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
-    policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
-    return value, policy, delta
-
-
-@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel"), donate_argnames=("value",))
-def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
-    """Policy-evaluation backups, same order and reading rule as :func:`_improve_chunk`."""
-    T = value.shape[0]
-    k_lo = k_hi - length + 1
-
-    def body(v_next, k):
-        if not gauss_seidel:
-            v_next = src[(k + 1) % T]
-        vk = evaluate_step(model, v_next, k, policy[k])
-        return vk, vk
-
-    init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
-    _, vs = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
-    return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
-
-
-@functools.partial(jax.jit, static_argnames=("kernel", "mesh"), donate_argnames=("policy",))
-def _seam_check(model, value, policy, k, *, kernel, mesh):
-    """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
-    T = value.shape[0]
-    vk, pk = improve_step(model, value[(k + 1) % T], k, kernel=kernel, mesh=mesh)
-    return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
-
-
-_COMPILED: dict = {}
-_COMPILED_MAX = 16
-
-
-def _compiled(fn, *args, **static):
-    """``fn`` compiled ahead of time for these argument shapes; reused by later solves in this process.
-
-    Solving the same grid again (other ``Q``, ``R``, ``q``: they are arrays of the model) costs no
-    compilation; ``gamma``, the collision cost, the edge rule and the shapes are part of the key.
-    """
-    leaves, treedef = jax.tree_util.tree_flatten(args)
-    avals = tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves)
-    key = (fn, treedef, avals, tuple(sorted(static.items())))
-    exe = _COMPILED.get(key)
-    if exe is None:
-        exe = fn.lower(*args, **static).compile()
-        if len(_COMPILED) >= _COMPILED_MAX:
-            _COMPILED.pop(next(iter(_COMPILED)))
-        _COMPILED[key] = exe
-    return exe
-
-
-def _chunk_length(T: int, chunk: int) -> int:
-    return max(d for d in range(1, min(T, chunk) + 1) if T % d == 0)
+def _replicated(tree, mesh):
+    """``tree`` placed whole on every device of ``mesh`` (as every process must for a global mesh)."""
+    return tree if mesh is None else jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
 
 @dataclasses.dataclass
@@ -250,8 +185,15 @@ class _State:
     _COUNTERS = ("it", "block", "delta", "history", "pass_seconds", "pass_cpu", "n_steps", "n_eval")
 
     def save(self, path, identity) -> None:
-        arrays = {n: np.asarray(getattr(self, n)) for n in self._ARRAYS if getattr(self, n) is not None}
+        arrays = {n: _host(getattr(self, n)) for n in self._ARRAYS if getattr(self, n) is not None}
         save_checkpoint(path, arrays, {n: getattr(self, n) for n in self._COUNTERS}, identity)
+
+    @classmethod
+    def start(cls, model: TransitionModel, settings: SolverSettings) -> _State:
+        """The state before the first pass: ``V = 0``."""
+        value = jnp.zeros(model.occupancy.shape[:1] + model.state_cost.shape, model.state_cost.dtype)
+        return cls(value=value, policy=jnp.zeros(value.shape, jnp.int32),
+                   src=None if settings.sweep == "backward" else jnp.zeros_like(value))
 
     @classmethod
     def load(cls, path, identity) -> _State:
@@ -260,36 +202,7 @@ class _State:
                    src=jnp.asarray(arrays["src"]) if "src" in arrays else None, **counters)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Programs:
-    """The compiled step programs of one solve and the block layout they run over."""
-
-    improve: Any
-    evaluate: Any
-    check: Any
-    length: int
-    his: tuple[int, ...]  # top step of each block, backward order
-
-
-def _compile(model: TransitionModel, settings: SolverSettings, kernel: str, mesh) -> _Programs:
-    T = model.occupancy.shape[0]
-    X, Y, H = model.state_cost.shape
-    gs = settings.sweep == "backward"
-    length = _chunk_length(T, settings.chunk)
-    value = jnp.zeros((T, X, Y, H), model.state_cost.dtype)
-    policy = jnp.zeros((T, X, Y, H), jnp.int32)
-    src = None if gs else value
-    k0 = jnp.int32(T - 1)
-    improve = _compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, kernel=kernel,
-                        mesh=mesh)
-    evaluate = None
-    if settings.eval_sweeps:
-        evaluate = _compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
-    check = _compiled(_seam_check, model, value, policy, k0, kernel=kernel, mesh=mesh) if gs else None
-    return _Programs(improve, evaluate, check, length, tuple(range(T - 1, -1, -length)))
-
-
-def _improvement_pass(model, settings: SolverSettings, prog: _Programs, st: _State, bar, save) -> float:
+def _improvement_pass(model, settings: SolverSettings, prog: Programs, st: _State, bar, save) -> float:
     """Runs (the rest of) improvement pass ``st.it``; returns its residual. ``save(st)`` may checkpoint."""
     T = model.occupancy.shape[0]
     gs = settings.sweep == "backward"
@@ -305,9 +218,9 @@ def _improvement_pass(model, settings: SolverSettings, prog: _Programs, st: _Sta
         st.n_steps += prog.length
         st.block += 1
         if not gs:
-            st.delta = max(st.delta, float(d.max()))
+            st.delta = max(st.delta, float(_host(d).max()))
         elif st.it > 0 and settings.eval_sweeps == 0 and k_hi - prog.length >= 0 \
-                and model.gamma * float(d[0]) <= settings.tol:
+                and model.gamma * float(_host(d)[0]) <= settings.tol:
             # The table entered this pass consistent except at one step (the seam); the steps
             # redone so far moved the seam down to k_hi - length, where the residual is at most
             # gamma * (change at k_hi - length + 1) <= tol: the rest of the pass cannot matter.
@@ -318,11 +231,11 @@ def _improvement_pass(model, settings: SolverSettings, prog: _Programs, st: _Sta
     st.block = len(prog.his)
     if gs:
         r, st.policy = prog.check(model, st.value, st.policy, jnp.int32(seam))
-        return float(r)
+        return float(_host(r))
     return st.delta
 
 
-def _evaluation_sweeps(model, settings: SolverSettings, prog: _Programs, st: _State, bar) -> None:
+def _evaluation_sweeps(model, settings: SolverSettings, prog: Programs, st: _State, bar) -> None:
     for m in range(settings.eval_sweeps):
         bar.set_description(f"pass {st.it + 1}/{settings.max_iter} evaluate {m + 1}/{settings.eval_sweeps}")
         if settings.sweep != "backward":
@@ -331,6 +244,33 @@ def _evaluation_sweeps(model, settings: SolverSettings, prog: _Programs, st: _St
             st.value = prog.evaluate(model, st.value, st.policy, st.src, jnp.int32(k_hi))
             bar.update(prog.length)
         st.n_eval += 1
+
+
+def _run_passes(model, settings: SolverSettings, prog: Programs, st: _State, bar, save) -> float:
+    """Improvement passes (each followed by its evaluation sweeps) until converged or ``max_iter``."""
+    residual = st.history[-1] if st.history and st.block == len(prog.his) else math.inf
+    while st.it < settings.max_iter:
+        if st.block < len(prog.his):  # (the rest of) the improvement pass; else resumed after it
+            tp, cp = time.perf_counter(), time.process_time()
+            bar.set_description(f"pass {st.it + 1}/{settings.max_iter} improve")
+            residual = _improvement_pass(model, settings, prog, st, bar, save)
+            if not math.isfinite(residual):
+                raise FloatingPointError(f"the value became non-finite in improvement pass {st.it + 1} "
+                                         f"(residual {residual}); the costs overflow the model's dtype")
+            st.pass_seconds.append(time.perf_counter() - tp)
+            st.pass_cpu += time.process_time() - cp
+            st.history.append(residual)
+            bar.set_postfix(residual=f"{residual:.3g}")
+        if residual <= settings.tol:
+            break
+        if st.it + 1 == settings.max_iter:
+            save(st, force=True)  # a later solve with a larger max_iter resumes here
+            break
+        _evaluation_sweeps(model, settings, prog, st, bar)
+        st.it, st.block = st.it + 1, 0
+        save(st, force=True)
+    st.value.block_until_ready()
+    return residual
 
 
 def solve_model(model: TransitionModel, settings: SolverSettings | None = None, *, progress: bool = True,
@@ -362,15 +302,13 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     kernel = choose_kernel(model, settings.kernel)
     mesh = heading_mesh(settings.devices)
     ident = dict(identity or {}, model=model_fingerprint(model), sweep=settings.sweep,
-                 eval_sweeps=settings.eval_sweeps, chunk=_chunk_length(T, settings.chunk), kernel=kernel)
-    if resume:
-        st = _State.load(checkpoint, ident)
-    else:
-        value = jnp.zeros((T,) + model.state_cost.shape, model.state_cost.dtype)
-        st = _State(value=value, policy=jnp.zeros(value.shape, jnp.int32),
-                    src=None if settings.sweep == "backward" else jnp.zeros_like(value))
+                 eval_sweeps=settings.eval_sweeps, chunk=chunk_length(T, settings.chunk), kernel=kernel)
+    st = _State.load(checkpoint, ident) if resume else _State.start(model, settings)
+    model = _replicated(model, mesh)
+    st.value, st.policy, st.src = _replicated((st.value, st.policy, st.src), mesh)
     t0 = time.perf_counter()
-    prog = _compile(model, settings, kernel, mesh)
+    batch = settings.heading_batch or default_heading_batch()
+    prog = compile_programs(model, settings, kernel, mesh, batch)
     compile_seconds = time.perf_counter() - t0
     last_save = [time.perf_counter()]
 
@@ -379,30 +317,9 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
             state.save(checkpoint, ident)
             last_save[0] = time.perf_counter()
 
-    residual = st.history[-1] if st.history and st.block == len(prog.his) else math.inf
     bar = tqdm(total=None, unit="step", desc="gpi", disable=not progress, dynamic_ncols=True, leave=False)
     try:
-        while st.it < settings.max_iter:
-            if st.block < len(prog.his):  # (the rest of) the improvement pass; else resumed after it
-                tp, cp = time.perf_counter(), time.process_time()
-                bar.set_description(f"pass {st.it + 1}/{settings.max_iter} improve")
-                residual = _improvement_pass(model, settings, prog, st, bar, save)
-                if not math.isfinite(residual):
-                    raise FloatingPointError(f"the value became non-finite in improvement pass {st.it + 1} "
-                                             f"(residual {residual}); the costs overflow the model's dtype")
-                st.pass_seconds.append(time.perf_counter() - tp)
-                st.pass_cpu += time.process_time() - cp
-                st.history.append(residual)
-                bar.set_postfix(residual=f"{residual:.3g}")
-            if residual <= settings.tol:
-                break
-            if st.it + 1 == settings.max_iter:
-                save(st, force=True)  # a later solve with a larger max_iter resumes here
-                break
-            _evaluation_sweeps(model, settings, prog, st, bar)
-            st.it, st.block = st.it + 1, 0
-            save(st, force=True)
-        st.value.block_until_ready()
+        residual = _run_passes(model, settings, prog, st, bar, save)
     finally:
         bar.close()
     # A synchronous pass returns the value it started from: its residual is the pass's largest
@@ -411,7 +328,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     gamma = model.gamma
     bound = residual / (1 - gamma**T) if settings.sweep == "backward" else residual / (1 - gamma)
     return SolveResult(
-        value=np.asarray(value), policy=np.asarray(st.policy), converged=bool(residual <= settings.tol),
+        value=_host(value), policy=_host(st.policy), converged=bool(residual <= settings.tol),
         residual=residual, residual_history=tuple(st.history), error_bound=float(bound), passes=len(st.history),
         improvement_steps=st.n_steps, eval_sweeps=st.n_eval, compile_seconds=compile_seconds,
         pass_seconds=tuple(st.pass_seconds), pass_cpu_seconds=st.pass_cpu,

@@ -27,24 +27,24 @@ import functools
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gpi_jax.grid import Grid
-from gpi_jax.problem import Problem, RecordedCost, cost_record
-from gpi_jax.solver import SolveResult
+from gpi_jax.problem import Problem, RecordedCost, state_cost
+from gpi_jax.seal import USERBLOCK, check_seal, seal
+
+if TYPE_CHECKING:
+    from gpi_jax.solver import SolveResult
 
 __all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_table",
-           "policy_index_dtype"]
+           "cost_record", "policy_index_dtype"]
 
 #: 2: the cost is recorded (``cost/<key>``) and the heading axis may be non-uniform.
 #: 3: the file is sealed by a digest in its user block; ``policy_index`` is the smallest unsigned type;
 #: the greedy ``(v, w)`` is not stored twice (``Table.policy`` is ``controls[policy_index]``).
 FORMAT_VERSION = 3
-_USERBLOCK = 512
-_SEAL_MAGIC = b"gpi_jax table\nsha256 "
-_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _DATASETS = ("value", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
 _REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol")
@@ -54,42 +54,32 @@ class TableError(ValueError):
     """A table file that cannot be used: missing, truncated, corrupt, wrong format, incomplete or inconsistent."""
 
 
-def _file_digest(path: Path) -> str:
-    """SHA-256 of every byte of ``path`` after the user block, read in slabs."""
+def cost_record(problem: Problem, grid_axes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> dict[str, Any]:
+    """What a table records of the cost: kind, its parameters and, on the grid, a fingerprint.
+
+    Args:
+        grid_axes: ``(x [X], y [Y], theta [H])`` node coordinates; with them the record holds
+            ``digest``, a SHA-256 of the state cost on every node (float64), which identifies a
+            user cost by its values.
+
+    Returns:
+        ``{"kind", "w_pos", "w_head", "smoothing", "Q", "q", "R"[, "digest"]}`` (only the
+        parameters the kind uses, plus ``R``).
+    """
     import hashlib
 
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        fh.seek(_USERBLOCK)
-        while chunk := fh.read(1 << 24):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _seal(path: Path) -> None:
-    """Writes the seal (the digest of the rest of the file) into the user block of ``path``."""
-    block = (_SEAL_MAGIC + _file_digest(path).encode() + b"\n").ljust(_USERBLOCK, b"\0")
-    with open(path, "r+b") as fh:
-        fh.write(block)
-
-
-def _check_seal(path: Path) -> None:
-    """Raises :class:`TableError` unless the seal of ``path`` matches its bytes."""
-    with open(path, "rb") as fh:
-        block = fh.read(_USERBLOCK)
-    where = f"table file {str(path)!r}"
-    if block.startswith(_HDF5_SIGNATURE):
-        raise TableError(f"{where} has no seal: it was written by an older gpi_jax (format 2 or 1) or by "
-                         "another program; solve again")
-    n = len(_SEAL_MAGIC)
-    digest = block[n:n + 64]
-    if len(block) < _USERBLOCK or not block.startswith(_SEAL_MAGIC) or block[n + 64:] != b"\n".ljust(
-            _USERBLOCK - n - 64, b"\0"):
-        raise TableError(f"{where} is not a gpi_jax table (no seal in its first {_USERBLOCK} bytes), or it is "
-                         "damaged there")
-    if digest.decode("ascii", "replace") != _file_digest(path):
-        raise TableError(f"{where}: seal mismatch (the file was changed, truncated or damaged after it was "
-                         "written)")
+    rec: dict[str, Any] = {"kind": problem.cost_name, "R": problem.R}
+    if problem.cost == "norm":
+        rec.update(w_pos=problem.w_pos, w_head=problem.w_head, smoothing=problem.smoothing)
+    elif problem.cost == "quadratic":
+        rec.update(Q=problem.Q, q=problem.q)
+    if grid_axes is not None:
+        x, y, th = (np.asarray(a, dtype=float) for a in grid_axes)
+        vals = np.asarray(state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :], np), float)
+        vals = np.ascontiguousarray(np.broadcast_to(vals, (x.size, y.size, th.size)))
+        rec["digest"] = hashlib.sha256(vals.tobytes()).hexdigest()
+    return rec
 
 
 def policy_index_dtype(n_controls: int) -> np.dtype:
@@ -109,7 +99,7 @@ class Table:
         axes: ``(t [T], x [X], y [Y], theta [H])``.
         problem: the problem it was solved for (a user cost is a :class:`gpi_jax.problem.RecordedCost`).
         grid: the grid it was solved on.
-        cost: the cost record (:func:`gpi_jax.problem.cost_record` on the table's grid).
+        cost: the cost record (:func:`cost_record` on the table's grid).
         solver: solver figures (method, passes, residual, converged, ...).
         versions: package versions that wrote it.
         created: creation time (ISO 8601).
@@ -136,17 +126,22 @@ class Table:
 
 
 def _versions() -> dict[str, str]:
-    import h5py
-    import jax
+    from importlib.metadata import version
 
-    import gpi_jax
-
-    return {"gpi_jax": gpi_jax.__version__, "jax": jax.__version__, "numpy": np.__version__, "h5py": h5py.__version__}
+    return {name: version(dist) for name, dist in
+            (("gpi_jax", "gpi-jax"), ("jax", "jax"), ("numpy", "numpy"), ("h5py", "h5py"))}
 
 
 def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: SolveResult,
-               *, extra_solver_attrs: dict[str, Any] | None = None) -> Path:
-    """Writes a solve result atomically; returns the final path."""
+               *, extra_solver_attrs: dict[str, Any] | None = None, compression: str | None = None) -> Path:
+    """Writes a solve result atomically; returns the final path.
+
+    ``value`` and ``policy_index`` are chunked per step ``k`` and written one step at a time, so
+    no second full copy of either is made; ``compression="gzip"`` compresses those chunks (the
+    policy index compresses well, the values little; reading and writing get slower).
+    """
+    if compression not in (None, "gzip", "lzf"):
+        raise ValueError(f"compression must be None, 'gzip' or 'lzf', got {compression!r}")
     import h5py
 
     path = Path(path)
@@ -162,7 +157,7 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        with h5py.File(tmp, "w", userblock_size=_USERBLOCK) as f:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
             for name, val in _versions().items():
@@ -185,15 +180,17 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
             solver.update(extra_solver_attrs or {})
             for name, val in solver.items():
                 f.attrs[f"solver/{name}"] = val
-            # No copies of arrays already in the stored dtype (the policy table is 2x the value's size).
-            data = {"value": np.asarray(value, np.float32),
-                    "policy_index": policy.astype(policy_index_dtype(len(controls)), copy=False),
-                    "controls": controls,
-                    "residual_history": np.asarray(result.residual_history, dtype=np.float64)}
-            data.update({f"axes/{name}": ax for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True)})
-            for name, arr in data.items():
-                f.create_dataset(name, data=arr)
-        _seal(Path(tmp))
+            for name, arr, dtype in (("value", value, np.float32),
+                                     ("policy_index", policy, policy_index_dtype(len(controls)))):
+                ds = f.create_dataset(name, shape=grid.shape, dtype=dtype, chunks=(1,) + grid.shape[1:],
+                                      compression=compression)
+                for k in range(grid.nt):  # one step's slab at a time: no full converted copy
+                    ds[k] = arr[k].astype(dtype, copy=False)
+            f.create_dataset("controls", data=controls)
+            f.create_dataset("residual_history", data=np.asarray(result.residual_history, dtype=np.float64))
+            for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True):
+                f.create_dataset(f"axes/{name}", data=ax)
+        seal(Path(tmp))
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every table private
@@ -244,7 +241,7 @@ def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> T
     path = Path(path)
     if not path.is_file():
         raise TableError(f"table file {str(path)!r} does not exist")
-    _check_seal(path)
+    check_seal(path, TableError)
     try:
         f = h5py.File(path, "r")
     except Exception as exc:  # noqa: BLE001 - h5py raises several kinds on a damaged file

@@ -163,10 +163,6 @@ class TransitionModel:
     def widths(self) -> tuple[int, int, int]:
         return (self.kx.shape[-1], self.ky.shape[-1], self.kt.shape[-1])
 
-    @property
-    def nbytes(self) -> int:
-        return sum(int(np.prod(a.shape)) * a.dtype.itemsize for a in jax.tree_util.tree_leaves(self))
-
 
 def displacements(problem: Problem, grid: Grid):
     """Mean displacement of the error state.
@@ -198,7 +194,11 @@ def occupancy(problem: Problem, grid: Grid) -> np.ndarray:
     return pb.collides(problem, px, py, margin=problem.safety_margin).astype(np.float32)
 
 
-def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = 3,
+#: Gauss-Hermite nodes per noise dimension (the default of :func:`build_model`).
+QUAD_NODES = 3
+
+
+def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,
                 max_width: int | None = None, dtype: str = "float32") -> TransitionModel:
     """Builds the factored transition model (computed in NumPy float64, stored as ``dtype``).
 

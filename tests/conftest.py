@@ -36,12 +36,7 @@ hyp_settings.register_profile("gpi", deadline=None, max_examples=25, derandomize
 hyp_settings.load_profile("gpi")
 
 from gpi_jax import Grid, Problem, build_model  # noqa: E402
-from gpi_jax import solver as _solver  # noqa: E402
 from gpi_jax.problem import reference  # noqa: E402
-
-# The solver entry point was renamed ``solve`` -> ``solve_model`` (``gpi_jax.solve`` is now the CLI
-# module); accept either so the tests follow the package.
-solve = getattr(_solver, "solve_model", None) or _solver.solve
 
 TINY_GRID_KW = dict(nx=5, ny=5, nth=6, nv=3, nw=3, extent=(0.6, 0.6))
 

@@ -12,7 +12,8 @@ from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
-from gpi_jax.tables import TableError, _seal, load_table, save_table
+from gpi_jax.seal import seal as _seal
+from gpi_jax.tables import TableError, load_table, save_table
 
 
 @pytest.fixture(scope="module")

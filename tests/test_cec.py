@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from cec import SOLVERS, CECController, QuadraticTableTerminal, error_step_function, terminal_from_table
+from cec import SOLVERS, CECController, QuadraticTableTerminal, error_step_function
 from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
 from gpi_jax.simulate import run_course
@@ -263,60 +263,6 @@ def _synthetic_table(T=4, X=3, Y=4, H=6, seed=0):
     axes = (np.arange(T), np.linspace(-1.0, 1.0, X), np.linspace(-0.5, 1.0, Y),
             -math.pi + 2 * math.pi / H * np.arange(H))
     return types.SimpleNamespace(value=rng.uniform(0, 10, (T, X, Y, H)).astype(np.float32), axes=axes)
-
-
-def test_terminal_from_table_exact_at_nodes_and_periodic():
-    tab = _synthetic_table()
-    V = terminal_from_table(tab)
-    t, xs, ys, ths = tab.axes
-    T, H = len(t), len(ths)
-    for k in range(T):
-        for i, x in enumerate(xs):
-            for j, y in enumerate(ys):
-                for l, th in enumerate(ths):
-                    want = float(tab.value[k, i, j, l])
-                    assert float(V(k, [x, y, th])) == pytest.approx(want, abs=1e-5)
-                    assert float(V(k + T, [x, y, th + 2 * math.pi])) == pytest.approx(want, abs=1e-5)
-                    assert float(V(k - 2 * T, [x, y, th - 4 * math.pi])) == pytest.approx(want, abs=1e-5)
-    # Across the theta seam: halfway between the last node and the first node + 2 pi.
-    mid = ths[-1] + math.pi / H
-    for k in range(T):
-        want = 0.5 * (tab.value[k, 1, 2, -1] + tab.value[k, 1, 2, 0])
-        assert float(V(k, [xs[1], ys[2], mid])) == pytest.approx(want, abs=1e-5)
-        assert float(V(k, [xs[1], ys[2], mid - 2 * math.pi])) == pytest.approx(want, abs=1e-5)
-    # x, y clamped to the grid.
-    assert float(V(1, [xs[-1] + 5.0, ys[0] - 3.0, ths[2]])) == pytest.approx(float(tab.value[1, -1, 0, 2]), abs=1e-5)
-    # Between x nodes: linear.
-    xm = 0.5 * (xs[0] + xs[1])
-    want = 0.5 * (tab.value[2, 0, 1, 3] + tab.value[2, 1, 1, 3])
-    assert float(V(2, [xm, ys[1], ths[3]])) == pytest.approx(want, abs=1e-5)
-
-
-def test_terminal_from_table_rejects_bad_tables():
-    tab = _synthetic_table()
-    with pytest.raises(ValueError):
-        terminal_from_table(types.SimpleNamespace(value=tab.value[:, :2], axes=tab.axes))
-    bad = np.append(tab.axes[3][:-1], tab.axes[3][0] + 2 * math.pi)
-    with pytest.raises(ValueError):
-        terminal_from_table(types.SimpleNamespace(value=tab.value, axes=(*tab.axes[:3], bad)))
-
-
-def test_table_terminal_plugs_into_the_nlp(problem):
-    # A table of the state cost itself: the NLP with the interpolated terminal must build, solve
-    # and return a valid control (a smooth terminal keeps the default behaviour close).
-    cp = problem.replace(cost="quadratic", Q=30.0, q=3000.0)
-    T, xs, ys = problem.ref_period, np.linspace(-1.5, 1.5, 31), np.linspace(-1.5, 1.5, 31)
-    ths = -math.pi + 2 * math.pi / 36 * np.arange(36)
-    _, XX, YY, TH = np.meshgrid(np.arange(T), xs, ys, ths, indexing="ij")
-    tab = types.SimpleNamespace(value=pb.state_cost(cp, XX, YY, TH, np), axes=(np.arange(T), xs, ys, ths))
-    term = terminal_from_table(tab)
-    e = ca.DM([0.3, -0.2, 1.0])
-    assert float(term(7, e)) == pytest.approx(float(pb.state_cost(cp, 0.3, -0.2, 1.0, np)), rel=0.05)
-    ctrl = CECController(problem, solver="ipopt", terminal=term)
-    x = np.array([1.5, 0.0, np.pi / 2])
-    v, w = ctrl(0, x)
-    assert 0.0 <= v <= 1.0 and -1.0 <= w <= 1.0
-    assert len(ctrl.log) == 1
 
 
 def _feature_quadratic_table(g, Hm, T=3, n=9, H=24):

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from gpi_jax import Grid, Problem, SolverSettings, build_model, compare, solve_model
+from cec import compare
+from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.tables import save_table
 
 

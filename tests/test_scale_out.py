@@ -155,3 +155,43 @@ def test_cli_resume_of_another_grid_is_refused_in_one_line(tmp_path):
     run = _cli("--nx", "9", "--checkpoint", str(ckpt), "--resume", "--out", str(tmp_path / "b.h5"))
     assert run.returncode == 2
     assert run.stderr.count("\n") == 1 and "grid/nx: checkpoint 7 vs 9" in run.stderr
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_under_jax_distributed_write_the_one_process_table(one_device, tmp_path):
+    port, out = _free_port(), tmp_path / "two.h5"
+    procs = [subprocess.Popen([sys.executable, "-m", "gpi_jax.solve", *GRID, "--coordinator", f"127.0.0.1:{port}",
+                               "--num-processes", "2", "--process-id", str(i), "--out", str(out)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    runs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, runs, strict=True):
+        assert p.returncode == 0, err
+    assert "on 2 devices" in runs[0][0] and "written by process 0" in runs[1][0]
+    got = load_table(out)
+    assert got.solver["processes"] == 2
+    np.testing.assert_array_equal(got.value, one_device.value)
+    np.testing.assert_array_equal(got.policy_index, one_device.policy_index)
+
+
+def test_half_of_the_multi_process_flags_is_refused():
+    run = _cli("--coordinator", "127.0.0.1:1234")
+    assert run.returncode == 2 and "go together" in run.stderr
+
+
+@pytest.mark.parametrize("kernel", ["box", "windows"])
+def test_batched_headings_give_the_same_table(small, kernel):
+    # How accelerators run the step (several source headings per call), checked on the CPU.
+    _, _, model = small
+    one = solve_model(model, SolverSettings(kernel=kernel, heading_batch=1), progress=False)
+    four = solve_model(model, SolverSettings(kernel=kernel, heading_batch=4), progress=False)
+    np.testing.assert_allclose(four.value, one.value, rtol=1e-6, atol=1e-5)
+    np.testing.assert_array_equal(four.policy, one.policy)
+    with pytest.raises(ValueError, match="heading_batch"):
+        SolverSettings(heading_batch=0)

@@ -8,12 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_GRID_KW, brute_force_mdp, dense_value_iteration, solve
+from conftest import TINY_GRID_KW, brute_force_mdp, dense_value_iteration
 from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
-from gpi_jax import Grid, Problem, SolverSettings, build_model
+from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.bellman import choose_kernel, evaluate_step, improve_step, kernel_costs, q_values_step
 
 _improve = jax.jit(improve_step, static_argnames="kernel")
@@ -23,13 +23,13 @@ _q_values = jax.jit(q_values_step)
 
 @pytest.fixture(scope="module")
 def solved(tiny_model):
-    """Memoised ``solve(tiny_model, settings)`` (the tiny clamp model)."""
+    """Memoised ``solve_model(tiny_model, settings)`` (the tiny clamp model)."""
     cache = {}
 
     def run(**kw):
         s = SolverSettings(**kw)
         if s not in cache:
-            cache[s] = solve(tiny_model, s, progress=False)
+            cache[s] = solve_model(tiny_model, s, progress=False)
         return cache[s]
 
     return run
@@ -60,7 +60,7 @@ def brute_case(request, tiny_problem, tiny_model, tiny_brute):
 
 def test_solve_matches_brute_force_value_iteration(brute_case):
     problem, model, bf = brute_case
-    res = solve(model, SolverSettings(tol=1e-6, max_iter=200), progress=False)
+    res = solve_model(model, SolverSettings(tol=1e-6, max_iter=200), progress=False)
     V_star = bf["V"]
     scale = np.abs(V_star).max()
     assert scale > 100  # collisions and the control cost make this a non-trivial problem
@@ -164,9 +164,9 @@ def test_value_iteration_and_gpi_agree(tiny_problem, tiny_brute, solved, sweep):
 
 def test_chunking_does_not_change_results(tiny_model):
     for sweep in ("backward", "synchronous"):
-        ref = solve(tiny_model, SolverSettings(tol=1e-6, max_iter=5, sweep=sweep, chunk=10), progress=False)
+        ref = solve_model(tiny_model, SolverSettings(tol=1e-6, max_iter=5, sweep=sweep, chunk=10), progress=False)
         for chunk in (1, 2, 3):
-            got = solve(tiny_model, SolverSettings(tol=1e-6, max_iter=5, sweep=sweep, chunk=chunk),
+            got = solve_model(tiny_model, SolverSettings(tol=1e-6, max_iter=5, sweep=sweep, chunk=chunk),
                         progress=False)
             np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-3)
             assert got.residual_history == pytest.approx(ref.residual_history, rel=1e-5, abs=1e-3)
@@ -336,7 +336,7 @@ def test_float64_solve_matches_brute_force_to_1e5_absolute(tiny_problem, tiny_gr
         P, cost, _ = brute_force_mdp(tiny_problem, tiny_grid, model)
         V_star, _ = dense_value_iteration(P, cost, tiny_problem.gamma, tiny_grid.n_states, tiny_grid.n_controls,
                                           tol=1e-11)
-        res = solve(model, SolverSettings(tol=1e-7, max_iter=200), progress=False)
+        res = solve_model(model, SolverSettings(tol=1e-7, max_iter=200), progress=False)
     assert res.value.dtype == np.float64 and res.converged
     assert np.abs(V_star).max() > 100
     assert np.abs(res.value.reshape(-1) - V_star).max() <= 1e-5
@@ -352,12 +352,12 @@ def test_float64_needs_x64(tiny_problem, tiny_grid):
 def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, tiny_grid):
     # Other cost weights are other model arrays of the same shapes: no new compilation.
     grid = Grid.for_problem(tiny_problem, **{**TINY_GRID_KW, "nth": 7})
-    first = solve(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
+    first = solve_model(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
     other = tiny_problem.replace(Q=20.0)
-    second = solve(build_model(other, grid), SolverSettings(tol=1e-4), progress=False)
+    second = solve_model(build_model(other, grid), SolverSettings(tol=1e-4), progress=False)
     assert second.compile_seconds < 0.2 * first.compile_seconds
     assert not np.allclose(first.value, second.value)
-    again = solve(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
+    again = solve_model(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
     np.testing.assert_array_equal(again.value, first.value)
 
 
@@ -450,8 +450,8 @@ def test_kernel_choice_follows_the_spans():
 
 @pytest.mark.parametrize("kernel", ["box", "windows"])
 def test_both_kernels_solve_to_the_same_table(tiny_model, kernel):
-    ref = solve(tiny_model, SolverSettings(tol=1e-5, max_iter=100), progress=False)
-    got = solve(tiny_model, SolverSettings(tol=1e-5, max_iter=100, kernel=kernel), progress=False)
+    ref = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100), progress=False)
+    got = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100, kernel=kernel), progress=False)
     assert got.kernel == kernel
     np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-5)
     np.testing.assert_array_equal(got.policy, ref.policy)

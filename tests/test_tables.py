@@ -8,7 +8,8 @@ import pytest
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.policy import TablePolicy
-from gpi_jax.tables import FORMAT_VERSION, TableError, _seal, check_table, load_table, save_table, table_mismatch
+from gpi_jax.seal import seal as _seal
+from gpi_jax.tables import FORMAT_VERSION, TableError, check_table, load_table, save_table, table_mismatch
 
 
 @pytest.fixture(scope="module")
@@ -138,3 +139,17 @@ def test_a_table_used_with_another_problem_is_refused_naming_the_field(solved, t
         check_table(table, problem.replace(**change))
     with pytest.raises(TableError, match=field):
         TablePolicy(table, "lookup", problem=problem.replace(**change))
+
+
+def test_tables_are_chunked_per_step_and_may_be_compressed(solved, tmp_path):
+    plain = save_table(tmp_path / "plain.h5", *solved)
+    packed = save_table(tmp_path / "packed.h5", *solved, compression="gzip")
+    for path in (plain, packed):
+        with h5py.File(path) as f:
+            assert f["value"].chunks == (1,) + f["value"].shape[1:]
+            assert f["policy_index"].compression == ("gzip" if path == packed else None)
+    a, b = load_table(plain), load_table(packed)
+    np.testing.assert_array_equal(a.value, b.value)
+    np.testing.assert_array_equal(a.policy_index, b.policy_index)
+    with pytest.raises(ValueError, match="compression"):
+        save_table(tmp_path / "bad.h5", *solved, compression="zip")

@@ -1,6 +1,6 @@
 """Command line: compare controllers in closed loop on equal terms.
 
-    python -m gpi_jax.compare --table tables/T.h5 --controllers p,cec,gpi,hybrid --seeds 50
+    python -m cec.compare --table tables/T.h5 --controllers p,cec,gpi,hybrid --seeds 50
 
 Every controller runs the course stream (seed 10, noise on, 240 steps) and
 ``--seeds`` further seeds (``--first-seed`` on); the table shows the course row
@@ -34,7 +34,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="python -m gpi_jax.compare", description=__doc__.split("\n\n")[0],
+    ap = _Parser(prog="python -m cec.compare", description=__doc__.split("\n\n")[0],
                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--table", type=Path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
     ap.add_argument("--controllers", default="p,cec,gpi,hybrid", help=f"comma-separated, from {','.join(CONTROLLERS)}")
@@ -97,22 +97,13 @@ def _interval(values):
     return mean, mean - half, mean + half
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    args = ap.parse_args(argv)
-    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    unknown = [n for n in names if n not in CONTROLLERS]
-    if unknown or not names:
-        ap.error(f"unknown controller(s) {unknown or names}; choose from {','.join(CONTROLLERS)}")
-    if args.seeds < 0 or args.steps < 1 or args.first_seed < 0:
-        ap.error(f"--seeds and --first-seed must be >= 0 and --steps >= 1, "
-                 f"got {args.seeds}, {args.first_seed} and {args.steps}")
-
+def _problem_and_table(ap, args, names):
+    """The course world (PROBLEM.md, ``--sigma``) with the table's cost, and the table (or None)."""
     from gpi_jax.problem import Problem
 
     table = None
     if args.table is not None:
-        from gpi_jax.tables import TableError, load_table, table_mismatch
+        from gpi_jax.tables import TableError, load_table
 
         try:
             table = load_table(args.table)
@@ -121,8 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         if table.problem.cost_name.startswith("user:"):
             ap.exit(2, f"{ap.prog}: error: table {args.table} was solved with the user cost "
                        f"{table.problem.cost_name!r}; compare it from Python with the Problem that holds it\n")
-    # The course world (PROBLEM.md, --sigma) with the table's cost: every controller minimises the
-    # cost the table was solved for; a table of other physics is refused below.
+    # Every controller minimises the cost the table was solved for; a table of other physics is
+    # refused below.
     try:
         problem = Problem() if args.sigma is None else Problem(sigma=[float(s) for s in args.sigma.split(",")])
         if table is not None:
@@ -130,20 +121,23 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         ap.error(f"--sigma: {exc}")
     if table is not None:
+        from gpi_jax.tables import table_mismatch
+
         diff = table_mismatch(table, problem)
         if diff and not args.allow_mismatch:
             ap.exit(2, f"{ap.prog}: error: table {args.table} was solved for another problem ({'; '.join(diff)}); "
                        f"pass --allow-mismatch to use it anyway\n")
     elif any(n in ("gpi", "hybrid") for n in names):
         ap.error("controllers gpi and hybrid need --table (solve one with python -m gpi_jax.solve)")
+    return problem, table
 
+
+def _run_all(args, names, problem, table, seed_list):
+    """Runs every controller on the course stream and the seeds; ``(course, seeds, failures)``."""
     from tqdm.auto import tqdm
 
-    from gpi_jax.plots import animate_runs, plot_paths
     from gpi_jax.simulate import run_course, run_seeds
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    seed_list = list(range(args.first_seed, args.first_seed + args.seeds))
     course, seeds, failures = {}, {}, {}
     bar = tqdm(total=len(names) * 2, disable=args.no_progress, desc="compare", leave=False)
     for name in names:
@@ -169,11 +163,14 @@ def main(argv: list[str] | None = None) -> int:
                 failures[name] = f"{len(errs)} of {args.seeds} seed runs failed, first: {errs[0]}"
         bar.update(1)
     bar.close()
+    return course, seeds, failures
 
+
+def _rows(args, course, seeds) -> list[dict]:
+    """One row per controller: course metrics, the seeds' C with its interval, the paired differences."""
     rows = []
     for name, run in course.items():
-        m = dict(run.metrics)
-        row = dict(controller=name, stream="course", **m)
+        row = dict(controller=name, stream="course", **dict(run.metrics))
         if name in seeds:
             sm = seeds[name].metrics
             mean, lo, hi = _interval(sm["C"])
@@ -188,7 +185,10 @@ def main(argv: list[str] | None = None) -> int:
                 row.update({f"paired_vs_{other}_C_mean": mean, f"paired_vs_{other}_C_lo": lo,
                             f"paired_vs_{other}_C_hi": hi, f"seeds_better_than_{other}": int((diff < 0).sum())})
         rows.append(row)
+    return rows
 
+
+def _print_rows(args, rows, failures) -> None:
     head = f"{'controller':>10} {'C':>7} {'PA':>7} {'coll':>4} {'rms':>6} {'max':>6} {'|eth|':>6} " \
            f"{'effort':>7} {'ms med':>7} {'p95':>6} {'max':>7} {'fallb':>5}"
     if args.seeds:
@@ -213,6 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, msg in failures.items():
         print(f"{name}: FAILED: {msg}")
 
+
+def _write(args, problem, rows, failures, course, seeds, seed_list) -> None:
+    from gpi_jax.plots import animate_runs, plot_paths
+
     if rows:
         keys = sorted({k for r in rows for k in r}, key=lambda k: (k != "controller", k != "stream", k))
         with open(args.out / "compare.csv", "w", newline="") as f:
@@ -230,6 +234,25 @@ def main(argv: list[str] | None = None) -> int:
     written = (["compare.csv"] if rows else []) + ["compare.json"] + (["paths.png"] if course else []) \
         + (["course.gif"] if course and not args.no_gif else [])
     print(f"wrote {', '.join(f'{args.out}/{name}' for name in written)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    unknown = [n for n in names if n not in CONTROLLERS]
+    if unknown or not names:
+        ap.error(f"unknown controller(s) {unknown or names}; choose from {','.join(CONTROLLERS)}")
+    if args.seeds < 0 or args.steps < 1 or args.first_seed < 0:
+        ap.error(f"--seeds and --first-seed must be >= 0 and --steps >= 1, "
+                 f"got {args.seeds}, {args.first_seed} and {args.steps}")
+    problem, table = _problem_and_table(ap, args, names)
+    args.out.mkdir(parents=True, exist_ok=True)
+    seed_list = list(range(args.first_seed, args.first_seed + args.seeds))
+    course, seeds, failures = _run_all(args, names, problem, table, seed_list)
+    rows = _rows(args, course, seeds)
+    _print_rows(args, rows, failures)
+    _write(args, problem, rows, failures, course, seeds, seed_list)
     return 1 if failures else 0
 
 

@@ -1,0 +1,137 @@
+"""The compiled programs of a solve: blocks of step backups swept over ``k``, and the seam check.
+
+A block is ``length`` consecutive steps in one ``lax.scan`` (one compiled call, the unit of
+progress and of checkpoints). Programs are compiled ahead of time for the solve's shapes and kept
+per process (:func:`compiled`), so a second solve of a grid of the same shape compiles nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.sharding import NamedSharding, PartitionSpec
+
+from gpi_jax.bellman import evaluate_step, improve_step
+from gpi_jax.transitions import TransitionModel
+
+__all__ = ["Programs", "chunk_length", "compile_programs"]
+
+
+def _block(value, k_lo, length):
+    return lax.dynamic_slice_in_dim(value, k_lo, length, axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "kernel", "mesh", "batch"),
+                   donate_argnames=("value", "policy"))
+def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, kernel, mesh, batch):
+    """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
+
+    Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
+    Returns the updated ``(value, policy)`` and ``max |new - old|`` over the block.
+    """
+    T = value.shape[0]
+    k_lo = k_hi - length + 1
+    old_tab = value if gauss_seidel else src
+
+    def body(v_next, k):
+        if not gauss_seidel:
+            v_next = src[(k + 1) % T]
+        vk, pk = improve_step(model, v_next, k, kernel=kernel, mesh=mesh, heading_batch=batch)
+        return vk, (vk, pk)
+
+    init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
+    _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
+    vs, ps = vs[::-1], ps[::-1]
+    delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)), axis=(1, 2, 3))  # [length], ascending k
+    value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
+    policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
+    return value, policy, delta
+
+
+@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel"), donate_argnames=("value",))
+def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
+    """Policy-evaluation backups, same order and reading rule as :func:`_improve_chunk`."""
+    T = value.shape[0]
+    k_lo = k_hi - length + 1
+
+    def body(v_next, k):
+        if not gauss_seidel:
+            v_next = src[(k + 1) % T]
+        vk = evaluate_step(model, v_next, k, policy[k])
+        return vk, vk
+
+    init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
+    _, vs = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
+    return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("kernel", "mesh", "batch"), donate_argnames=("policy",))
+def _seam_check(model, value, policy, k, *, kernel, mesh, batch):
+    """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
+    T = value.shape[0]
+    vk, pk = improve_step(model, value[(k + 1) % T], k, kernel=kernel, mesh=mesh, heading_batch=batch)
+    return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
+
+
+_COMPILED: dict = {}
+_COMPILED_MAX = 16
+
+
+def compiled(fn, *args, **static):
+    """``fn`` compiled ahead of time for these argument shapes; reused by later solves in this process.
+
+    Solving the same grid again (other ``Q``, ``R``, ``q``: they are arrays of the model) costs no
+    compilation; ``gamma``, the collision cost, the edge rule and the shapes are part of the key.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    avals = tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves)
+    key = (fn, treedef, avals, tuple(sorted(static.items())))
+    exe = _COMPILED.get(key)
+    if exe is None:
+        exe = fn.lower(*args, **static).compile()
+        if len(_COMPILED) >= _COMPILED_MAX:
+            _COMPILED.pop(next(iter(_COMPILED)))
+        _COMPILED[key] = exe
+    return exe
+
+
+def chunk_length(T: int, chunk: int) -> int:
+    return max(d for d in range(1, min(T, chunk) + 1) if T % d == 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Programs:
+    """The compiled step programs of one solve and the block layout they run over."""
+
+    improve: Any
+    evaluate: Any
+    check: Any
+    length: int
+    his: tuple[int, ...]  # top step of each block, backward order
+
+
+def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch: int = 1) -> Programs:
+    """The improvement, evaluation and seam programs of a solve with ``settings``, compiled."""
+    T = model.occupancy.shape[0]
+    X, Y, H = model.state_cost.shape
+    gs = settings.sweep == "backward"
+    length = chunk_length(T, settings.chunk)
+    # Shapes, dtypes and placement only: nothing is allocated to compile.
+    where = None if mesh is None else NamedSharding(mesh, PartitionSpec())
+    value = jax.ShapeDtypeStruct((T, X, Y, H), model.state_cost.dtype, sharding=where)
+    policy = jax.ShapeDtypeStruct((T, X, Y, H), jnp.int32, sharding=where)
+    src = None if gs else value
+    k0 = jax.ShapeDtypeStruct((), jnp.int32, sharding=where)
+    improve = compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, kernel=kernel,
+                       mesh=mesh, batch=batch)
+    evaluate = None
+    if settings.eval_sweeps:
+        evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
+    check = compiled(_seam_check, model, value, policy, k0, kernel=kernel, mesh=mesh, batch=batch) if gs else None
+    return Programs(improve, evaluate, check, length, tuple(range(T - 1, -1, -length)))

@@ -1,0 +1,40 @@
+"""House rules any reader can check: the core does not know its clients, comments carry no dates."""
+
+from __future__ import annotations
+
+import ast
+import pathlib
+import re
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _imports(path: pathlib.Path) -> set[str]:
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+    return out
+
+
+def test_the_core_never_imports_the_cec():
+    offenders = {p.name: sorted(m for m in _imports(p) if m == "cec" or m.startswith("cec."))
+                 for p in (ROOT / "gpi_jax").glob("*.py")}
+    assert not {k: v for k, v in offenders.items() if v}
+
+
+def test_importing_the_cec_does_not_load_the_solver():
+    code = "import sys, cec; print(sorted(m for m in sys.modules if m.startswith('gpi_jax')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout
+    assert "gpi_jax.solver" not in out and "gpi_jax.bellman" not in out, out
+
+
+def test_no_dates_or_clock_times_in_the_packages():
+    pattern = re.compile(r"20[0-9]{2}-[01][0-9]-|#.*[0-2][0-9]:[0-5][0-9]")
+    hits = [f"{p.relative_to(ROOT)}:{i}" for pkg in ("gpi_jax", "cec") for p in (ROOT / pkg).glob("*.py")
+            for i, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
+    assert not hits
