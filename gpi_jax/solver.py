@@ -314,7 +314,8 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
 
     def save(state: _State, force: bool = False) -> None:
         if checkpoint is not None and (force or time.perf_counter() - last_save[0] >= checkpoint_every):
-            state.save(checkpoint, ident)
+            if jax.process_index() == 0:  # under jax.distributed one writer; all processes resume from it
+                state.save(checkpoint, ident)
             last_save[0] = time.perf_counter()
 
     bar = tqdm(total=None, unit="step", desc="gpi", disable=not progress, dynamic_ncols=True, leave=False)
