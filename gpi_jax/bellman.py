@@ -302,22 +302,35 @@ def q_values_step(model: TransitionModel, v_next: jax.Array, k: jax.Array) -> ja
     return model.state_cost[..., None, None] + jnp.transpose(q, (3, 4, 0, 1, 2))
 
 
-def evaluate_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, policy: jax.Array) -> jax.Array:
-    """Policy backup ``(T_pi V)_k``: ``[X, Y, H]`` for control indices ``policy [X, Y, H]``."""
+def evaluate_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, policy: jax.Array, *,
+                  mesh: Mesh | None = None, heading_batch: int = 1) -> jax.Array:
+    """Policy backup ``(T_pi V)_k``: ``[X, Y, H]`` for control indices ``policy [X, Y, H]``.
+
+    One source heading at a time (over the devices of ``mesh`` when one is given): the heading's
+    ``W`` eth-filtered planes, then each state's own control gathered from them.
+    """
     T = model.occupancy.shape[0]
-    X, Y, H = model.state_cost.shape
+    H = model.state_cost.shape[2]
+    cont = continuation(model, v_next, (k + 1) % T)  # [Xp, Yp, Hp]
+    out = map_headings(_evaluate_one_heading, H, mesh, model, cont, k, policy, batch=heading_batch)  # [H, X, Y]
+    return jnp.transpose(out, (1, 2, 0))
+
+
+def _evaluate_one_heading(l, model: TransitionModel, cont: jax.Array, k, policy: jax.Array) -> jax.Array:
+    """``[X, Y]``: the policy backup of the states with source heading ``l``."""
+    X, Y, _ = model.state_cost.shape
     nw = model.control_cost.shape[1]
-    px, py, _ = model.pad
-    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k)  # [H, W, Xp, Yp]
-    iv, iw = policy // nw, policy % nw
-    ll = jnp.arange(H)[None, None, :]
-    sx, kx = model.sx[k][ll, iv], model.kx[k][ll, iv]  # [X, Y, H], [X, Y, H, Wx]
-    sy, ky = model.sy[k][ll, iv], model.ky[k][ll, iv]
-    xi = jnp.arange(X)[:, None, None] + px + sx  # [X, Y, H]
-    yj = jnp.arange(Y)[None, :, None] + py + sy
-    Wx, Wy = kx.shape[-1], ky.shape[-1]
-    xa = xi[..., None, None] + jnp.arange(Wx)[:, None]  # [X, Y, H, Wx, 1]
-    yb = yj[..., None, None] + jnp.arange(Wy)[None, :]  # [X, Y, H, 1, Wy]
-    vals = z[ll[..., None, None], iw[..., None, None], xa, yb]  # [X, Y, H, Wx, Wy]
-    expect = jnp.einsum("xyhab,xyha,xyhb->xyh", vals, kx, ky)
-    return model.state_cost + model.control_cost[iv, iw] + expect
+    px, py, pt = model.pad
+    Wx, Wy, Wt = model.widths
+    idx = pt + l + model.st[k, l][:, None] + jnp.arange(Wt, dtype=jnp.int32)  # [W, Wt]
+    planes = jnp.take(cont, idx.reshape(-1), axis=2).reshape(cont.shape[:2] + idx.shape)  # [Xp, Yp, W, Wt]
+    z = jnp.einsum("xywc,wc->wxy", planes, model.kt[k, l], precision=_HI)  # [W, Xp, Yp]
+    pol = policy[:, :, l]
+    iv, iw = pol // nw, pol % nw  # [X, Y]
+    sx, kx = model.sx[k, l][iv], model.kx[k, l][iv]  # [X, Y], [X, Y, Wx]
+    sy, ky = model.sy[k, l][iv], model.ky[k, l][iv]
+    xa = (jnp.arange(X)[:, None] + px + sx)[..., None, None] + jnp.arange(Wx)[:, None]  # [X, Y, Wx, 1]
+    yb = (jnp.arange(Y)[None, :] + py + sy)[..., None, None] + jnp.arange(Wy)[None, :]  # [X, Y, 1, Wy]
+    vals = z[iw[..., None, None], xa, yb]  # [X, Y, Wx, Wy]
+    expect = jnp.einsum("xyab,xya,xyb->xy", vals, kx, ky, precision=_HI)
+    return model.state_cost[:, :, l] + model.control_cost[iv, iw] + expect

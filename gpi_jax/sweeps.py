@@ -54,8 +54,8 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, ker
     return value, policy, delta
 
 
-@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel"), donate_argnames=("value",))
-def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
+@functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "mesh", "batch"), donate_argnames=("value",))
+def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, mesh, batch):
     """Policy-evaluation backups, same order and reading rule as :func:`_improve_chunk`."""
     T = value.shape[0]
     k_lo = k_hi - length + 1
@@ -63,7 +63,7 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel):
     def body(v_next, k):
         if not gauss_seidel:
             v_next = src[(k + 1) % T]
-        vk = evaluate_step(model, v_next, k, policy[k])
+        vk = evaluate_step(model, v_next, k, policy[k], mesh=mesh, heading_batch=batch)
         return vk, vk
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
@@ -132,6 +132,7 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
                        mesh=mesh, batch=batch)
     evaluate = None
     if settings.eval_sweeps:
-        evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs)
+        evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, mesh=mesh,
+                            batch=batch)
     check = compiled(_seam_check, model, value, policy, k0, kernel=kernel, mesh=mesh, batch=batch) if gs else None
     return Programs(improve, evaluate, check, length, tuple(range(T - 1, -1, -length)))

@@ -195,3 +195,13 @@ def test_batched_headings_give_the_same_table(small, kernel):
     np.testing.assert_array_equal(four.policy, one.policy)
     with pytest.raises(ValueError, match="heading_batch"):
         SolverSettings(heading_batch=0)
+
+
+def test_evaluation_sweeps_on_two_devices_give_the_same_table(tmp_path):
+    paths = [tmp_path / "one.h5", tmp_path / "two.h5"]
+    for extra, path in zip(([], ["--cpu-devices", "2"]), paths, strict=True):
+        run = _cli("--eval-sweeps", "2", *extra, "--out", str(path))
+        assert run.returncode == 0, run.stderr
+    one, two = (load_table(p) for p in paths)
+    np.testing.assert_array_equal(two.value, one.value)
+    np.testing.assert_array_equal(two.policy_index, one.policy_index)
