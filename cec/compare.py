@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--horizon", type=int, default=None,
                     help="horizon of cec and hybrid (default: the CEC's 10, the hybrid's cec.HYBRID_HORIZON)")
     ap.add_argument("--solver", default=None, help="CEC NLP solver (default: the controller's)")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help="wall-clock limit per cec and hybrid call [s], with their fallback (default: none; "
+                         "the limit's worker thread adds about 0.5 ms per call)")
     ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
     ap.add_argument("--allow-mismatch", action="store_true",
                     help="use a table solved for another sigma, dt, obstacles or reference anyway")
@@ -77,6 +80,8 @@ def make_controller(name: str, problem, table, args):
         kwargs["horizon"] = args.horizon
     if args.solver is not None:
         kwargs["solver"] = args.solver
+    if args.time_limit is not None:
+        kwargs["time_limit"] = args.time_limit
     if name == "cec":
         return cec.CECController(problem, **kwargs)
     # Hybrid: the CEC with the table's value as terminal cost, in the same cost as its stages.
@@ -243,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in CONTROLLERS]
     if unknown or not names:
         ap.error(f"unknown controller(s) {unknown or names}; choose from {','.join(CONTROLLERS)}")
+    if args.time_limit is not None and not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        ap.error(f"--time-limit must be a number > 0, got {args.time_limit}")
     if args.seeds < 0 or args.steps < 1 or args.first_seed < 0:
         ap.error(f"--seeds and --first-seed must be >= 0 and --steps >= 1, "
                  f"got {args.seeds}, {args.first_seed} and {args.steps}")

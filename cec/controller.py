@@ -36,6 +36,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from cec.deadline import Deadline
 from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
 
@@ -167,6 +168,10 @@ class CECController:
         max_iter: solver iteration limit.
         solver_options: extra options merged into the nlpsol options (nested per plugin).
         default_control: control applied when everything else fails.
+        time_limit: wall-clock limit per call [s] (the solve and its retries). A solve still running
+            then is left to finish in the background (:mod:`cec.deadline`) and the call falls back;
+            later calls fall back at once until it has finished. ``None``: no limit (each solver's
+            iteration cap still bounds a solve).
 
     Attributes:
         log: one dict per call: ``k, solve_s, iter, status, success, fallback`` (``None``,
@@ -180,7 +185,7 @@ class CECController:
                  backoff: float = 2.75, terminal: Any = None,
                  fallback: Controller | None = None, warm_start: bool = True, shooting: str | None = None,
                  max_iter: int | None = None, solver_options: dict | None = None,
-                 default_control: tuple[float, float] = (0.0, 0.0)) -> None:
+                 default_control: tuple[float, float] = (0.0, 0.0), time_limit: float | None = None) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if int(horizon) != horizon or horizon < 1:
@@ -210,6 +215,11 @@ class CECController:
         self.max_iter = int(max_iter) if max_iter is not None else {"ipopt": 100, "fatrop": 100,
                                                                    "sqpmethod": 30}[solver]
         self.terminal = terminal
+        if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
+            raise ValueError(f"time_limit must be a finite number > 0 or None, got {time_limit!r}")
+        self.time_limit = None if time_limit is None else float(time_limit)
+        self._deadline = Deadline() if self.time_limit is not None else None
+        self._call_end = math.inf  # wall-clock time by which the current call must return
         self.log: list[dict[str, Any]] = []
         self.n_fallbacks = 0
         self.n_bad_states = 0
@@ -489,6 +499,7 @@ class CECController:
             x0[self._e_index[0]] = p[:3]
         lam0 = (self._warm_lam_x, self._warm_lam_g) if warm and self._dual_start else (None, None)
         t0 = time.perf_counter()
+        self._call_end = t0 + self.time_limit if self.time_limit is not None else math.inf
         status, success, iters, cost, x, lam = self._solve(x0, p, *lam0)
         # A noise kick can leave the shifted plan a poor start, and a start far off the reference can
         # leave the straight-ahead guess in a poor basin: before falling back, retry from the cold
@@ -544,6 +555,19 @@ class CECController:
         return v, w
 
     def _solve(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None):
+        """:meth:`_solve_now`, within the call's time limit when there is one."""
+        if self._deadline is None:
+            return self._solve_now(x0, p, lam_x0, lam_g0)
+        busy = self._deadline.busy
+        done, out = self._deadline.run(lambda: self._solve_now(x0, p, lam_x0, lam_g0),
+                                       self._call_end - time.perf_counter())
+        if done:
+            return out
+        why = "solver busy (an earlier solve ran past the time limit)" if busy else \
+            f"time limit {self.time_limit:g} s"
+        return why, False, -1, math.nan, None, None
+
+    def _solve_now(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None):
         """One NLP solve: ``(status, success, iterations, cost, x, (lam_x, lam_g) or None)``; never raises.
 
         ``None`` duals start from zero. The duals are returned (copied) only where the solver takes a

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 import types
 
 import casadi as ca
@@ -435,3 +436,27 @@ def test_split_box_fit_adds_the_exact_norm_cost_to_a_fitted_smooth_rest(problem)
     for de in ([0.0, 0.0, 0.0], [0.15, 0.0, 0.0], [-0.1, 0.12, 0.0], [0.0, 0.0, 0.25], [-0.1, 0.05, -0.2]):
         e = guess + de
         assert float(f(e, tp)) - base == pytest.approx(exact(e), abs=0.02)  # the kink interpolated at h = 0.05
+
+
+def test_a_time_limit_falls_back_and_never_blocks(problem):
+    # A limit far below one solve: the first call's solve is left running and the call falls back;
+    # later calls fall back at once while it runs; with the worker free again, solves succeed.
+    import pickle
+
+    ctrl = CECController(problem, time_limit=1e-6)
+    x = np.array([1.5, 0.0, np.pi / 2])
+    t0 = time.perf_counter()
+    for k in range(5):
+        v, w = ctrl(k, x)
+        assert problem.v_bounds[0] <= v <= problem.v_bounds[1] and problem.w_bounds[0] <= w <= problem.w_bounds[1]
+    assert time.perf_counter() - t0 < 0.5
+    assert all(r["fallback"] is not None for r in ctrl.log)
+    assert any("time limit" in r["status"] for r in ctrl.log)
+    while ctrl._deadline.busy:
+        time.sleep(0.01)
+    ctrl.time_limit = 5.0
+    ctrl(5, x)
+    assert ctrl.log[-1]["success"]
+    assert pickle.loads(pickle.dumps(ctrl))(6, x) is not None  # a copy gets a worker of its own
+    with pytest.raises(ValueError, match="time_limit"):
+        CECController(problem, time_limit=0.0)
