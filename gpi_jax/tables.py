@@ -11,12 +11,10 @@ Layout of a table file (all readable with plain ``h5py``)::
     attrs: format_version, problem/<field>, cost/<key>, grid/<field>, solver/<field>,
            versions (gpi_jax, jax, numpy, h5py), created (ISO 8601, UTC)
 
-The first 512 bytes are an HDF5 user block (HDF5 skips it) holding the *seal*:
-``gpi_jax table\nsha256 <64 hex digits>\n`` then zeros, the digest of every byte after the
-block. :func:`load_table` checks the seal before HDF5 parses anything, so a damaged or changed
-file is refused with a :class:`TableError` and never reaches the HDF5 library (which may crash
-on some corruptions). Files are written to a temporary file in the target folder, sealed and
-renamed into place, so a reader never sees a half-written table.
+Each file is sealed (:mod:`gpi_jax.seal`: a digest of its bytes in the HDF5 user block), and
+:func:`load_table` checks the seal before HDF5 parses anything. Files are written to a temporary
+file in the target folder, sealed and renamed into place, so a reader never sees a half-written
+table.
 """
 
 from __future__ import annotations
