@@ -178,9 +178,8 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_xlabel("states (T x X x Y x H)")
         ax.grid(True, which="both", alpha=0.3)
     ax = axes[2]
-    for kern, style in (("windows", "o-"), ("box", "s--")):
-        ax.semilogx(s, [r["race"][kern]["backups_per_s"] / 1e9 for r in main], style.replace("-", ":"),
-                    label=f"{kern} kernel")
+    for kern, style in (("windows", "o:"), ("box", "s:")):
+        ax.semilogx(s, [r["race"][kern]["backups_per_s"] / 1e9 for r in main], style, label=f"{kern} kernel")
     for r, xi in zip(main, s, strict=True):
         ax.annotate(r["label"], (xi, r["race"]["windows"]["backups_per_s"] / 1e9), textcoords="offset points",
                     xytext=(4, 4), fontsize=8)
