@@ -93,12 +93,10 @@ def test_unknown_controller_exits_2(capsys):
 
 
 def test_horizons_of_cec_and_hybrid(table_path):
-    import argparse
-
     from gpi_jax.tables import load_table
 
     table = load_table(table_path)
-    args = argparse.Namespace(horizon=None, solver=None, allow_mismatch=False, gpi_mode="lookup")
+    args = compare.build_parser().parse_args([])  # the command line's defaults
     assert compare.make_controller("cec", table.problem, table, args).horizon == 10
     import cec
 
@@ -137,3 +135,12 @@ def test_negative_first_seed_exits_2(capsys):
     with pytest.raises(SystemExit) as exc:
         compare.main(["--controllers", "p", "--first-seed", "-1"])
     assert exc.value.code == 2 and "--first-seed" in capsys.readouterr().err
+
+
+def test_the_time_limit_reaches_cec_and_hybrid(table_path):
+    from gpi_jax.tables import load_table
+
+    table = load_table(table_path)
+    args = compare.build_parser().parse_args(["--time-limit", "0.5"])
+    for name in ("cec", "hybrid"):
+        assert compare.make_controller(name, table.problem, table, args).time_limit == 0.5
