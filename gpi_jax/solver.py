@@ -246,6 +246,19 @@ def _evaluation_sweeps(model, settings: SolverSettings, prog: Programs, st: _Sta
         st.n_eval += 1
 
 
+def _checkpointer(path, every: float, ident: dict):
+    """``save(state, force=False)``: writes ``state`` to ``path`` when forced or ``every`` seconds on."""
+    last = [time.perf_counter()]
+
+    def save(state: _State, force: bool = False) -> None:
+        if path is not None and (force or time.perf_counter() - last[0] >= every):
+            if jax.process_index() == 0:  # under jax.distributed one writer; all processes resume from it
+                state.save(path, ident)
+            last[0] = time.perf_counter()
+
+    return save
+
+
 def _run_passes(model, settings: SolverSettings, prog: Programs, st: _State, bar, save) -> float:
     """Improvement passes (each followed by its evaluation sweeps) until converged or ``max_iter``."""
     residual = st.history[-1] if st.history and st.block == len(prog.his) else math.inf
@@ -310,14 +323,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     batch = settings.heading_batch or default_heading_batch()
     prog = compile_programs(model, settings, kernel, mesh, batch)
     compile_seconds = time.perf_counter() - t0
-    last_save = [time.perf_counter()]
-
-    def save(state: _State, force: bool = False) -> None:
-        if checkpoint is not None and (force or time.perf_counter() - last_save[0] >= checkpoint_every):
-            if jax.process_index() == 0:  # under jax.distributed one writer; all processes resume from it
-                state.save(checkpoint, ident)
-            last_save[0] = time.perf_counter()
-
+    save = _checkpointer(checkpoint, checkpoint_every, ident)
     bar = tqdm(total=None, unit="step", desc="gpi", disable=not progress, dynamic_ncols=True, leave=False)
     try:
         residual = _run_passes(model, settings, prog, st, bar, save)

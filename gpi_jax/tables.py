@@ -130,6 +130,32 @@ def _versions() -> dict[str, str]:
             (("gpi_jax", "gpi-jax"), ("jax", "jax"), ("numpy", "numpy"), ("h5py", "h5py"))}
 
 
+def _write_attrs(f, problem: Problem, grid: Grid, result: SolveResult, extra: dict[str, Any] | None) -> None:
+    """The format version, creation time, versions, problem, cost record, grid and solver attributes."""
+    f.attrs["format_version"] = FORMAT_VERSION
+    f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    for name, val in _versions().items():
+        f.attrs[f"versions/{name}"] = val
+    for name, val in problem.as_attrs().items():
+        f.attrs[f"problem/{name}"] = val
+    for name, val in cost_record(problem, grid.axes()[1:]).items():
+        f.attrs[f"cost/{name}"] = val if isinstance(val, str) else np.asarray(val, dtype=float)
+    for fld in dataclasses.fields(grid):
+        val = getattr(grid, fld.name)
+        if fld.name == "theta_nodes":  # None (a generated axis) is stored as no nodes
+            val = np.asarray(val if val is not None else [], dtype=float)
+        f.attrs[f"grid/{fld.name}"] = val if isinstance(val, str) else np.asarray(val)
+    s = result.settings
+    solver = {"method": s.method, "sweep": s.sweep, "eval_sweeps": s.eval_sweeps, "passes": result.passes,
+              "residual": result.residual, "converged": result.converged, "tol": s.tol,
+              "max_iter": s.max_iter, "error_bound": result.error_bound,
+              "wall_seconds": result.wall_seconds, "compile_seconds": result.compile_seconds,
+              "kernel": result.kernel}
+    solver.update(extra or {})
+    for name, val in solver.items():
+        f.attrs[f"solver/{name}"] = val
+
+
 def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: SolveResult,
                *, extra_solver_attrs: dict[str, Any] | None = None, compression: str | None = None) -> Path:
     """Writes a solve result atomically; returns the final path.
@@ -156,28 +182,7 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     os.close(fd)
     try:
         with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
-            f.attrs["format_version"] = FORMAT_VERSION
-            f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-            for name, val in _versions().items():
-                f.attrs[f"versions/{name}"] = val
-            for name, val in problem.as_attrs().items():
-                f.attrs[f"problem/{name}"] = val
-            for name, val in cost_record(problem, grid.axes()[1:]).items():
-                f.attrs[f"cost/{name}"] = val if isinstance(val, str) else np.asarray(val, dtype=float)
-            for fld in dataclasses.fields(grid):
-                val = getattr(grid, fld.name)
-                if fld.name == "theta_nodes":  # None (a generated axis) is stored as no nodes
-                    val = np.asarray(val if val is not None else [], dtype=float)
-                f.attrs[f"grid/{fld.name}"] = val if isinstance(val, str) else np.asarray(val)
-            s = result.settings
-            solver = {"method": s.method, "sweep": s.sweep, "eval_sweeps": s.eval_sweeps, "passes": result.passes,
-                      "residual": result.residual, "converged": result.converged, "tol": s.tol,
-                      "max_iter": s.max_iter, "error_bound": result.error_bound,
-                      "wall_seconds": result.wall_seconds, "compile_seconds": result.compile_seconds,
-                      "kernel": result.kernel}
-            solver.update(extra_solver_attrs or {})
-            for name, val in solver.items():
-                f.attrs[f"solver/{name}"] = val
+            _write_attrs(f, problem, grid, result, extra_solver_attrs)
             for name, arr, dtype in (("value", value, np.float32),
                                      ("policy_index", policy, policy_index_dtype(len(controls)))):
                 ds = f.create_dataset(name, shape=grid.shape, dtype=dtype, chunks=(1,) + grid.shape[1:],

@@ -38,3 +38,24 @@ def test_no_dates_or_clock_times_in_the_packages():
     hits = [f"{p.relative_to(ROOT)}:{i}" for pkg in ("gpi_jax", "cec") for p in (ROOT / pkg).glob("*.py")
             for i, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert not hits
+
+
+# Known debt (issue 15): the CEC controller still holds its NLP construction and its call.
+_SIZE_EXEMPT = {"cec/controller.py"}
+
+
+def test_modules_and_functions_stay_small():
+    too_long = []
+    for pkg in ("gpi_jax", "cec"):
+        for path in sorted((ROOT / pkg).glob("*.py")):
+            name = str(path.relative_to(ROOT))
+            if name in _SIZE_EXEMPT:
+                continue
+            src = path.read_text()
+            if len(src.splitlines()) > 400:
+                too_long.append(f"{name}: {len(src.splitlines())} lines")
+            for node in ast.walk(ast.parse(src)):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and \
+                        node.end_lineno - node.lineno + 1 > 60:
+                    too_long.append(f"{name}:{node.lineno} {node.name}: {node.end_lineno - node.lineno + 1} lines")
+    assert not too_long
