@@ -27,6 +27,13 @@ def _block(value, k_lo, length):
     return lax.dynamic_slice_in_dim(value, k_lo, length, axis=0)
 
 
+def _replicated_out(tree, mesh):
+    """Outputs kept whole on every device of ``mesh``, as the programs' inputs are: the sharded
+    heading maps would otherwise leave tables split over the heading axis, which the next call
+    (a synchronous pass reads the last one as its source) does not accept."""
+    return tree if mesh is None else lax.with_sharding_constraint(tree, NamedSharding(mesh, PartitionSpec()))
+
+
 @functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "kernel", "mesh", "batch"),
                    donate_argnames=("value", "policy"))
 def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, kernel, mesh, batch):
@@ -51,7 +58,7 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, ker
     delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)), axis=(1, 2, 3))  # [length], ascending k
     value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
     policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
-    return value, policy, delta
+    return _replicated_out((value, policy, delta), mesh)
 
 
 @functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "mesh", "batch"), donate_argnames=("value",))
@@ -68,7 +75,7 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, me
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
     _, vs = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
-    return lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0)
+    return _replicated_out(lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0), mesh)
 
 
 @functools.partial(jax.jit, static_argnames=("kernel", "mesh", "batch"), donate_argnames=("policy",))
@@ -76,7 +83,7 @@ def _seam_check(model, value, policy, k, *, kernel, mesh, batch):
     """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
     T = value.shape[0]
     vk, pk = improve_step(model, value[(k + 1) % T], k, kernel=kernel, mesh=mesh, heading_batch=batch)
-    return jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)
+    return _replicated_out((jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)), mesh)
 
 
 _COMPILED: dict = {}

@@ -197,10 +197,15 @@ def test_batched_headings_give_the_same_table(small, kernel):
         SolverSettings(heading_batch=0)
 
 
-def test_evaluation_sweeps_on_two_devices_give_the_same_table(tmp_path):
+# 6 headings split evenly: the heading maps' outputs then come back split over the devices, which
+# the next pass must accept.
+@pytest.mark.parametrize("mode", [["--eval-sweeps", "2"], ["--nth", "6", "--eval-sweeps", "2"],
+                                  ["--nth", "6", "--sweep", "synchronous", "--max-iter", "200"],
+                                  ["--nth", "6", "--sweep", "synchronous", "--eval-sweeps", "1", "--max-iter", "200"]])
+def test_evaluation_sweeps_and_synchronous_passes_on_two_devices_give_the_same_table(tmp_path, mode):
     paths = [tmp_path / "one.h5", tmp_path / "two.h5"]
     for extra, path in zip(([], ["--cpu-devices", "2"]), paths, strict=True):
-        run = _cli("--eval-sweeps", "2", *extra, "--out", str(path))
+        run = _cli(*mode, *extra, "--out", str(path))
         assert run.returncode == 0, run.stderr
     one, two = (load_table(p) for p in paths)
     np.testing.assert_array_equal(two.value, one.value)
