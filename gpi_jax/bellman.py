@@ -66,18 +66,16 @@ def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -
     return jnp.pad(cont, ((0, 0), (0, 0), (pt, pt)), mode="wrap")
 
 
-def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array) -> jax.Array:
-    """The continuation filtered along eth for every (source heading, w): ``[H, W, Xp, Yp]``.
+def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array, l) -> jax.Array:
+    """The continuation filtered along eth for source heading ``l`` and every ``w``: ``[W, Xp, Yp]``.
 
     ``Xp = X + 2 Px``, ``Yp = Y + 2 Py``; source heading ``l`` reads destination headings
-    ``l + st[k, l, w] + c`` of the periodically padded ``cont``.
+    ``l + st[k, l, w] + c`` of the periodically padded ``cont [Xp, Yp, Hp]``.
     """
-    H = model.state_cost.shape[2]
-    pt = model.pad[2]
-    st, kt = model.st[k], model.kt[k]  # [H, W], [H, W, Wt]
-    idx = pt + jnp.arange(H)[:, None, None] + st[..., None] + jnp.arange(kt.shape[-1])  # [H, W, Wt]
-    planes = jnp.take(cont, idx.reshape(-1), axis=2).reshape(cont.shape[:2] + idx.shape)  # [Xp, Yp, H, W, Wt]
-    return jnp.einsum("xyhwc,hwc->hwxy", planes, kt, precision=lax.Precision.HIGHEST)
+    Wt = model.kt.shape[-1]
+    idx = model.pad[2] + l + model.st[k, l][:, None] + jnp.arange(Wt, dtype=jnp.int32)  # [W, Wt]
+    planes = jnp.take(cont, idx.reshape(-1), axis=2).reshape(cont.shape[:2] + idx.shape)  # [Xp, Yp, W, Wt]
+    return jnp.einsum("xywc,wc->wxy", planes, model.kt[k, l], precision=lax.Precision.HIGHEST)
 
 
 def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) -> jax.Array:
@@ -113,7 +111,7 @@ def _strict_min(best, idx, val, arg):
 def _q_per_heading(model: TransitionModel, z: jax.Array, k: jax.Array) -> jax.Array:
     """All expected continuations plus control costs, ``[H, V, W, X, Y]``, by direct shifted sums.
 
-    ``z`` is the eth-filtered continuation ``[H, W, Xp, Yp]`` of :func:`_theta_filtered`.
+    ``z`` is the eth-filtered continuation ``[H, W, Xp, Yp]`` (:func:`_theta_filtered` per heading).
     """
     H = model.state_cost.shape[2]
     cu = model.control_cost  # [V, W]
@@ -297,7 +295,9 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, ker
 def q_values_step(model: TransitionModel, v_next: jax.Array, k: jax.Array) -> jax.Array:
     """All state-action values at step ``k``: ``[X, Y, H, V, W]`` (small grids)."""
     T = model.occupancy.shape[0]
-    z = _theta_filtered(model, continuation(model, v_next, (k + 1) % T), k)
+    cont = continuation(model, v_next, (k + 1) % T)
+    H = model.state_cost.shape[2]
+    z = jax.vmap(lambda l: _theta_filtered(model, cont, k, l))(jnp.arange(H, dtype=jnp.int32))  # [H, W, Xp, Yp]
     q = _q_per_heading(model, z, k)  # [H, V, W, X, Y]
     return model.state_cost[..., None, None] + jnp.transpose(q, (3, 4, 0, 1, 2))
 
@@ -320,11 +320,9 @@ def _evaluate_one_heading(l, model: TransitionModel, cont: jax.Array, k, policy:
     """``[X, Y]``: the policy backup of the states with source heading ``l``."""
     X, Y, _ = model.state_cost.shape
     nw = model.control_cost.shape[1]
-    px, py, pt = model.pad
-    Wx, Wy, Wt = model.widths
-    idx = pt + l + model.st[k, l][:, None] + jnp.arange(Wt, dtype=jnp.int32)  # [W, Wt]
-    planes = jnp.take(cont, idx.reshape(-1), axis=2).reshape(cont.shape[:2] + idx.shape)  # [Xp, Yp, W, Wt]
-    z = jnp.einsum("xywc,wc->wxy", planes, model.kt[k, l], precision=_HI)  # [W, Xp, Yp]
+    px, py, _ = model.pad
+    Wx, Wy, _ = model.widths
+    z = _theta_filtered(model, cont, k, l)  # [W, Xp, Yp]
     pol = policy[:, :, l]
     iv, iw = pol // nw, pol % nw  # [X, Y]
     sx, kx = model.sx[k, l][iv], model.kx[k, l][iv]  # [X, Y], [X, Y, Wx]
