@@ -109,7 +109,7 @@ def make_problem_grid(cfg: dict):
 
 def export_blocks(problem, grid, model, *, k_block: int = 1):
     """The pairs of :func:`gpi_jax.to_csr`, ``k_block`` reference steps at a time (see ``csr_blocks``)."""
-    from gpi_jax.transitions import csr_blocks
+    from gpi_jax.csr import csr_blocks
 
     return csr_blocks(grid, model, k_block=k_block)
 

@@ -17,8 +17,9 @@ except PackageNotFoundError:  # a source tree that was not installed
 _EXPORTS = {
     "EDGE_RULES": "grid", "Grid": "grid",
     "Problem": "problem",
-    "TransitionModel": "transitions", "MDPMatrices": "transitions", "build_model": "transitions",
-    "csr_blocks": "transitions", "to_csr": "transitions",
+    "TransitionModel": "transitions", "build_model": "transitions",
+    "MDPMatrices": "csr", "csr_blocks": "csr", "to_csr": "csr",
+    "read_track": "problem",
     "SolveResult": "solver", "SolverSettings": "solver", "solve_model": "solver",
     "Table": "tables", "TableError": "tables", "load_table": "tables", "save_table": "tables",
     "TablePolicy": "policy", "load_policy": "policy",

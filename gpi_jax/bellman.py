@@ -38,7 +38,7 @@ from jax import lax
 from jax.sharding import Mesh
 
 from gpi_jax.sharding import map_headings
-from gpi_jax.transitions import TransitionModel
+from gpi_jax.transitions import TransitionModel, edge_padded
 
 __all__ = ["KERNELS", "choose_kernel", "continuation", "evaluate_step", "improve_step", "kernel_costs",
            "q_values_step"]
@@ -52,18 +52,12 @@ def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -
         k_next: scalar int, the step ``k + 1`` (mod T).
 
     Returns:
-        ``[X + 2 Px, Y + 2 Py, H + 2 Pt]``: edge-padded in x, y (the edge rule),
-        periodically padded in eth.
+        ``[X + 2 Px, Y + 2 Py, H + 2 Pt]``: padded in x, y by the edge rule
+        (:func:`gpi_jax.transitions.edge_padded`), periodically in eth.
     """
-    px, py, pt = model.pad
-    occ = model.occupancy[k_next]
-    val = jnp.pad(v_next, ((px, px), (py, py), (0, 0)), mode="edge")
-    if model.edge_rule == "penalty":
-        occ = jnp.pad(occ, ((px, px), (py, py)), constant_values=1.0)
-    else:
-        occ = jnp.pad(occ, ((px, px), (py, py)), mode="edge")
+    occ, val = edge_padded(model.edge_rule, model.occupancy[k_next], v_next, model.pad[:2])
     cont = model.gamma * val + model.collision_cost * occ[:, :, None]
-    return jnp.pad(cont, ((0, 0), (0, 0), (pt, pt)), mode="wrap")
+    return jnp.pad(cont, ((0, 0), (0, 0), (model.pad[2], model.pad[2])), mode="wrap")
 
 
 def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array, l) -> jax.Array:

@@ -40,17 +40,21 @@ class MemoryEstimate:
 
 
 def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",
-                    dtype: str = "float32", devices: int = 1, on_host: bool = True) -> MemoryEstimate:
-    """Upper estimate of the memory of building, solving and saving a table, split by where it lives."""
+                    dtype: str = "float32", devices: int = 1, on_host: bool = True,
+                    quad_nodes: int | None = None) -> MemoryEstimate:
+    """Upper estimate of the memory of building, solving and saving a table, split by where it lives.
+
+    The padded planes' size is the model's own padding (:func:`gpi_jax.transitions.padding` with
+    ``quad_nodes``, default :data:`gpi_jax.transitions.QUAD_NODES`), computed without building the model.
+    """
+    from gpi_jax.transitions import QUAD_NODES, padding
+
     f = 8 if dtype == "float64" else 4  # bytes per working float
     T, X, Y, H = grid.shape
     S = grid.n_states
     A = grid.n_controls
-    hx, hy, _ = grid.spacing
-    # Padding reaches the largest displacement plus the kernel support.
-    step_m = problem.dt * max(abs(b) for b in problem.v_bounds) + 0.8
-    xp, yp = (n + 2 * ((step_m + 6 * sig) / h + 4)
-              for n, sig, h in ((X, problem.sigma[0], hx), (Y, problem.sigma[1], hy)))
+    px, py, _ = padding(problem, grid, quad_nodes=QUAD_NODES if quad_nodes is None else quad_nodes)
+    xp, yp = X + 2 * px, Y + 2 * py
     tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + int32 policy index
     step = f * H * grid.nw * xp * yp * 3  # the continuation, its transposed copy, per-heading planes
     per_heading = f * A * X * Y * 3  # one heading's Q-values and reductions

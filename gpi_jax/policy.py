@@ -26,9 +26,9 @@ import numpy as np
 
 from gpi_jax import problem as pb
 from gpi_jax.grid import multilinear, periodic_index
+from gpi_jax.kernels import gauss_hermite, interp_kernel, kernel_1d, kernel_width
 from gpi_jax.problem import Problem
 from gpi_jax.tables import Table, check_table, load_table
-from gpi_jax.transitions import gauss_hermite, interp_kernel, kernel_1d, kernel_width
 
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
@@ -59,18 +59,19 @@ class TablePolicy:
         self._policy = jnp.asarray(table.policy)  # [T, X, Y, H, 2]
         self._controls = jnp.asarray(table.controls, jnp.float32)  # [A, 2]
         if mode == "lookahead":
-            from gpi_jax.transitions import occupancy
+            from gpi_jax.transitions import edge_padded, occupancy
 
-            occ = occupancy(self.problem, grid)  # [T, X, Y]
-            cont = self.problem.collision_cost * occ[..., None] + self.problem.gamma * table.value
-            self._cont = jnp.asarray(cont, jnp.float32)  # [T, X, Y, H]
-            self._quad_nodes = int(table.solver.get("quad_nodes", 3))
+            # One node of padding past the extent, filled by the edge rule: indices clipped into it
+            # follow the rule at any distance.
+            occ, val = edge_padded(grid.edge_rule, occupancy(self.problem, grid), table.value, xp=np)
+            cont = self.problem.collision_cost * occ[..., None] + self.problem.gamma * val
+            self._cont = jnp.asarray(cont, jnp.float32)  # [T, X + 2, Y + 2, H]
+            self._quad_nodes = int(table.model["quad_nodes"])
             # Noise standard deviations in node units (x, y; the heading's in units of its narrowest
             # gap, which bounds the width there); each axis' kernel has a static width.
             spacing = (*grid.spacing[:2], float(np.min(grid.theta_spacing())))
             self._sig = tuple(float(sg) / float(h) for sg, h in zip(self.problem.sigma, spacing, strict=True))
             self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
-            self._penalty = self.problem.collision_cost if grid.edge_rule == "penalty" else 0.0
         self.n_bad_states = 0  # calls with a non-finite state (answered with problem.safe_control)
         self._single = jax.jit(self.batch)
         # Compile now, not in the loop, with the argument types __call__ passes (jnp ones trace again).
@@ -100,7 +101,7 @@ class TablePolicy:
 
         The noise is diagonal and the interpolation multilinear, so the expectation over the
         quadrature points factors into one 1-D kernel per axis around the noise-free successor
-        (:func:`gpi_jax.transitions.kernel_1d`, as in the transition model): ``W_x x W_y x W_t``
+        (:func:`gpi_jax.kernels.kernel_1d`, as in the transition model): ``W_x x W_y x W_t``
         nodes per control instead of ``8 n^3`` interpolation corners.
         """
         p = self.problem
@@ -110,16 +111,12 @@ class TablePolicy:
         v, w = self._controls[:, 0], self._controls[:, 1]  # [A]
         sx_, sy_, sth_ = pb.error_step(p, t, ex, ey, eth, v, w, jnp)  # [A], noise-free successor
         fx, fy, _ = self._frac(sx_, sy_, sth_)
-        cont = self._cont[(t + 1) % self.table.grid.nt]  # [X, Y, H]
-        X, Y, H = cont.shape
+        cont = self._cont[(t + 1) % self.table.grid.nt]  # [X + 2, Y + 2, H], padded by the edge rule
+        X, Y, H = cont.shape[0] - 2, cont.shape[1] - 2, cont.shape[2]
         (ix, wx), (iy, wy), (it, wt) = (self._kernel(f, axis) for axis, f in enumerate((fx, fy, sth_)))
-        vals = cont[jnp.clip(ix, 0, X - 1)[:, :, None, None], jnp.clip(iy, 0, Y - 1)[:, None, :, None],
-                    (it % H)[:, None, None, :]]  # [A, Wx, Wy, Wt]; x, y clamped onto the edge nodes
+        vals = cont[jnp.clip(ix, -1, X)[:, :, None, None] + 1, jnp.clip(iy, -1, Y)[:, None, :, None] + 1,
+                    (it % H)[:, None, None, :]]  # [A, Wx, Wy, Wt]
         expect = jnp.einsum("axyt,ax,ay,at->a", vals, wx, wy, wt)
-        if self._penalty:
-            inside_x = jnp.sum(jnp.where((ix >= 0) & (ix < X), wx, 0.0), -1)
-            inside_y = jnp.sum(jnp.where((iy >= 0) & (iy < Y), wy, 0.0), -1)
-            expect = expect + self._penalty * (1.0 - inside_x * inside_y)
         return pb.stage_cost(p, ex, ey, eth, v, w, jnp) + expect
 
     def batch(self, k: jax.Array, state: jax.Array) -> jax.Array:

@@ -16,16 +16,31 @@ Conventions (see ``shared/PROBLEM.md``):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
 import numpy as np
 
+from gpi_jax.inputs import (
+    as_matrix,
+    check_user_cost,
+    checked_state,
+    checked_track,
+    finite_number,
+    finite_tuple,
+    parse_obstacles,
+    read_track,
+)
+
 __all__ = [
     "Problem",
     "wrap_angle",
     "reference",
+    "read_track",
+    "parse_obstacles",
     "motion",
+    "error_displacement",
     "error_step",
     "stage_cost",
     "state_cost",
@@ -44,6 +59,8 @@ COST_KINDS = ("norm", "quadratic")
 
 Pair = tuple[float, float]
 
+_LISSAJOUS_PERIOD = 100  # the default ref_period (a track replaces it by its own length)
+
 
 @dataclasses.dataclass(frozen=True)
 class RecordedCost:
@@ -60,24 +77,6 @@ class RecordedCost:
     def __call__(self, *args: Any) -> Any:
         raise ValueError(f"this table was solved with the user cost {self.name!r}; pass the Problem that holds "
                          "that function (e.g. load_policy(path, problem=...))")
-
-
-def _as_matrix(value: Any, name: str) -> tuple[Pair, Pair]:
-    """Normalises a scalar (times identity), a diagonal pair or a 2x2 matrix."""
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 0:
-        arr = float(arr) * np.eye(2)
-    elif arr.shape == (2,):
-        arr = np.diag(arr)
-    if arr.shape != (2, 2):
-        raise ValueError(f"{name} must be a scalar, a pair or a 2x2 matrix, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
-    if not np.allclose(arr, arr.T):
-        raise ValueError(f"{name} must be symmetric, got {arr.tolist()}")
-    if np.linalg.eigvalsh(arr).min() < 0:
-        raise ValueError(f"{name} must be positive semi-definite, got {arr.tolist()}")
-    return ((float(arr[0, 0]), float(arr[0, 1])), (float(arr[1, 0]), float(arr[1, 1])))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,9 +118,13 @@ class Problem:
         map_bounds: ``(x_min, x_max, y_min, y_max)`` [m].
         obstacles: discs ``((cx, cy, radius), ...)`` [m].
         ref_amplitude: Lissajous amplitudes ``(Ax, Ay)`` [m].
-        ref_period: reference period in steps (the time index is periodic).
+        ref_period: reference period in steps (the time index is periodic); with a ``track``, its length.
         ref_ratio: frequency ratio ``b / a`` of the y to the x component.
         ref_phase: phase of the x component [rad].
+        track: the reference as data, ``[T, 3]`` poses ``(x [m], y [m], theta [rad])`` of steps
+            ``0 .. T - 1`` repeated periodically (stored as a tuple of triples, ``theta`` wrapped to
+            ``[-pi, pi)``); ``None`` (default) is the Lissajous curve of the ``ref_*`` fields, which a
+            track makes unused. :func:`read_track` reads one from a CSV file.
         collision_cost: cost paid by each transition whose successor lies
             outside the free space (obstacle or map), weighted by its probability.
         safety_margin: clearance [m] added to obstacle radii and map borders in the
@@ -147,42 +150,50 @@ class Problem:
     ref_period: int = 100
     ref_ratio: float = 3.0
     ref_phase: float = math.pi / 2
+    track: tuple[tuple[float, float, float], ...] | None = None
     collision_cost: float = 100.0
     safety_margin: float = 0.05
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "Q", _as_matrix(self.Q, "Q"))
-        set_(self, "R", _as_matrix(self.R, "R"))
+        set_(self, "Q", as_matrix(self.Q, "Q"))
+        set_(self, "R", as_matrix(self.R, "R"))
         for name, positive in (("dt", True), ("q", False), ("w_pos", False), ("w_head", False),
                                ("smoothing", True), ("safety_margin", False), ("collision_cost", False),
                                ("ref_ratio", False), ("ref_phase", None)):
-            set_(self, name, _finite_number(name, getattr(self, name), positive))
+            set_(self, name, finite_number(name, getattr(self, name), positive))
         if not (0.0 < self.gamma < 1.0):
             raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
         set_(self, "gamma", float(self.gamma))
         if not (callable(self.cost) or self.cost in COST_KINDS):
             raise ValueError(f"cost must be one of {COST_KINDS} or a callable cost(ex, ey, eth, xp), got {self.cost!r}")
         if callable(self.cost) and not isinstance(self.cost, RecordedCost):
-            _check_user_cost(self.cost)
+            check_user_cost(self.cost)
         for name in ("v_bounds", "w_bounds"):
-            lo, hi = _finite_tuple(name, getattr(self, name), 2)
+            lo, hi = finite_tuple(name, getattr(self, name), 2)
             if not lo < hi:
                 raise ValueError(f"{name} must be (low, high) with low < high, got {(lo, hi)}")
             set_(self, name, (lo, hi))
-        xmin, xmax, ymin, ymax = _finite_tuple("map_bounds", self.map_bounds, 4)
+        xmin, xmax, ymin, ymax = finite_tuple("map_bounds", self.map_bounds, 4)
         if not (xmin < xmax and ymin < ymax):
             raise ValueError(f"map_bounds must be (x_min, x_max, y_min, y_max), got {self.map_bounds}")
         set_(self, "map_bounds", (xmin, xmax, ymin, ymax))
-        obstacles = tuple(_finite_tuple("obstacles", ob, 3) for ob in self.obstacles)
+        obstacles = tuple(finite_tuple("obstacles", ob, 3) for ob in self.obstacles)
         if any(ob[2] <= 0 for ob in obstacles):
             raise ValueError(f"obstacles must be (cx, cy, radius > 0) triples, got {self.obstacles}")
         set_(self, "obstacles", obstacles)
         if int(self.ref_period) != self.ref_period or self.ref_period < 2:
             raise ValueError(f"ref_period must be an integer >= 2, got {self.ref_period}")
         set_(self, "ref_period", int(self.ref_period))
-        set_(self, "ref_amplitude", _finite_tuple("ref_amplitude", self.ref_amplitude, 2))
-        sigma = _finite_tuple("sigma", self.sigma, 3)
+        if self.track is not None:
+            track = tuple((x, y, float(wrap_angle(t))) for x, y, t in checked_track(self.track))
+            if self.ref_period not in (len(track), _LISSAJOUS_PERIOD):
+                raise ValueError(f"ref_period {self.ref_period} differs from the track's {len(track)} poses "
+                                 "(a track sets the period; leave ref_period at its default)")
+            set_(self, "track", track)
+            set_(self, "ref_period", len(track))
+        set_(self, "ref_amplitude", finite_tuple("ref_amplitude", self.ref_amplitude, 2))
+        sigma = finite_tuple("sigma", self.sigma, 3)
         if min(sigma) < 0:
             raise ValueError(f"sigma must be three finite standard deviations >= 0, got {self.sigma}")
         set_(self, "sigma", sigma)
@@ -210,6 +221,9 @@ class Problem:
         for f in dataclasses.fields(self):
             if f.name == "cost":
                 continue
+            if f.name == "track":  # no track (the Lissajous curve) is stored as no poses
+                out[f.name] = np.asarray(self.track if self.track is not None else np.zeros((0, 3)), dtype=float)
+                continue
             out[f.name] = np.asarray(getattr(self, f.name), dtype=float if f.name != "ref_period" else int)
         return out
 
@@ -227,23 +241,12 @@ class Problem:
 
     @property
     def omega(self) -> float:
-        """Angular frequency ``a`` of the reference's x component [rad/s]."""
+        """Angular frequency ``a`` of the Lissajous reference's x component [rad/s]."""
         return 2.0 * math.pi / (self.ref_period * self.dt)
 
-
-def checked_state(state: Any) -> tuple[np.ndarray, bool]:
-    """The controllers' contract for their input: ``(state [3] float64, finite)``.
-
-    Raises:
-        ValueError: ``state`` is not three numbers ``(x [m], y [m], theta [rad])``.
-    """
-    try:
-        x = np.asarray(state, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"state must be (x, y, theta) numbers, got {state!r}") from None
-    if x.shape != (3,):
-        raise ValueError(f"state must be (x, y, theta), shape (3,), got shape {x.shape}")
-    return x, bool(np.all(np.isfinite(x)))
+    @functools.cached_property
+    def _track_array(self) -> np.ndarray:
+        return np.asarray(self.track, dtype=float)  # [T, 3]
 
 
 def wrap_angle(a: Any, xp: Any = np) -> Any:
@@ -261,8 +264,17 @@ def wrap_angle(a: Any, xp: Any = np) -> Any:
 def reference(problem: Problem, k: Any, xp: Any = np) -> tuple[Any, Any, Any]:
     """Reference pose ``(rx, ry, alpha)`` at step ``k`` (any integer, periodic).
 
-    ``alpha`` is the heading of the reference velocity, in ``(-pi, pi]``.
+    The problem's ``track`` where it has one (``k`` numeric then: numpy or jax.numpy integers);
+    else the Lissajous curve, whose ``alpha`` is the heading of the reference velocity, in
+    ``(-pi, pi]``.
     """
+    if problem.track is not None:
+        if not hasattr(xp, "mod"):
+            raise TypeError("a track reference is a table of poses: evaluate it at numeric steps k "
+                            "(numpy or jax.numpy), not with casadi symbols")
+        poses = xp.asarray(problem._track_array)  # [T, 3]
+        idx = xp.mod(xp.asarray(k), problem.ref_period)
+        return poses[idx, 0], poses[idx, 1], poses[idx, 2]
     a = problem.omega
     b = problem.ref_ratio * a
     # The reference is periodic in k, so reducing k first keeps tau small (and
@@ -287,54 +299,31 @@ def motion(problem: Problem, px: Any, py: Any, th: Any, v: Any, w: Any, xp: Any 
             th + dt * w + noise[2])
 
 
+def error_displacement(problem: Problem, eth: Any, v: Any, w: Any, r0: tuple[Any, Any, Any],
+                       r1: tuple[Any, Any, Any], xp: Any = np) -> tuple[Any, Any, Any]:
+    """Mean move ``d`` of the error state between reference poses ``r0 = r_k`` and ``r1 = r_{k+1}``.
+
+    ``d = dt [v cos(eth + alpha_k), v sin(eth + alpha_k), w] + (r_k - r_{k+1})``, the heading part
+    ``dt w + wrap(alpha_k - alpha_{k+1})`` (not wrapped further, so it stays smooth in ``w``). It
+    depends on ``(k, eth, u)`` only, not on ``(ex, ey)``: the transition model, the CEC's NLP and
+    :func:`error_step` all compose the error dynamics from this one function. Any broadcastable
+    shapes; the pose components may be symbols (casadi).
+    """
+    rx0, ry0, a0 = r0
+    rx1, ry1, a1 = r1
+    px, py, _ = motion(problem, 0.0, 0.0, eth + a0, v, w, xp)
+    _, _, turn = motion(problem, 0.0, 0.0, 0.0, v, w, xp)  # dt w, exactly
+    return px + (rx0 - rx1), py + (ry0 - ry1), turn + wrap_angle(a0 - a1, xp)
+
+
 def error_step(problem: Problem, k: Any, ex: Any, ey: Any, eth: Any, v: Any, w: Any, xp: Any = np,
                noise: tuple[Any, Any, Any] = (0.0, 0.0, 0.0)) -> tuple[Any, Any, Any]:
-    """Error dynamics from step ``k`` to ``k + 1``.
+    """Error dynamics from step ``k`` to ``k + 1``: ``e' = e + d(k, eth, u) + noise``, angle wrapped.
 
-    ``e' = e + dt [v cos(eth + alpha_k), v sin(eth + alpha_k), w] + (r_k - r_{k+1}) + noise``,
-    with the angle part wrapped. The displacement depends on ``(k, eth, u)`` only.
+    ``d`` is :func:`error_displacement` between the reference poses of steps ``k`` and ``k + 1``.
     """
-    rx0, ry0, a0 = reference(problem, k, xp)
-    rx1, ry1, a1 = reference(problem, k + 1, xp)
-    heading = eth + a0
-    px, py, th = motion(problem, ex, ey, heading, v, w, xp, noise)
-    return px + rx0 - rx1, py + ry0 - ry1, wrap_angle(th - a1, xp)
-
-
-def _finite_number(name: str, value: Any, positive: bool | None) -> float:
-    """``value`` as a float; finite, and ``> 0`` (``positive``), ``>= 0`` (``False``) or any (``None``)."""
-    try:
-        val = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(val) or (positive and val <= 0) or (positive is False and val < 0):
-        need = {True: " > 0", False: " >= 0", None: ""}[positive]
-        raise ValueError(f"{name} must be a finite number{need}, got {value!r}")
-    return val
-
-
-def _finite_tuple(name: str, value: Any, n: int) -> tuple[float, ...]:
-    """``value`` as ``n`` finite floats."""
-    try:
-        vals = tuple(float(v) for v in np.ravel(np.asarray(value, dtype=float)))
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must hold {n} numbers, got {value!r}") from None
-    if len(vals) != n or not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"{name} must hold {n} finite numbers, got {value!r}")
-    return vals
-
-
-def _check_user_cost(fn: Any) -> None:
-    """Raises ValueError unless ``fn(ex, ey, eth, np)`` gives finite values of the broadcast shape."""
-    ex, ey, eth = np.array([0.0, 0.3, -1.0]), np.array([0.0, -0.2, 0.5]), np.array([0.0, 3.0, -2.0])
-    try:
-        with np.errstate(all="ignore"):  # a non-finite result is reported below, not warned about
-            val = np.broadcast_to(np.asarray(fn(ex, ey, eth, np), dtype=float), ex.shape)
-    except Exception as exc:  # noqa: BLE001 - any failure is the user's function's
-        raise ValueError(f"user cost {fn!r} failed on numpy arrays of shape (3,): "
-                         f"{type(exc).__name__}: {exc}") from None
-    if not np.all(np.isfinite(val)):
-        raise ValueError(f"user cost {fn!r} must return finite values, got {val.tolist()}")
+    dx, dy, dth = error_displacement(problem, eth, v, w, reference(problem, k, xp), reference(problem, k + 1, xp), xp)
+    return ex + dx + noise[0], ey + dy + noise[1], wrap_angle(eth + dth + noise[2], xp)
 
 
 def smooth_abs(a: Any, eps: float, xp: Any = np) -> Any:

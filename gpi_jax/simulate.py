@@ -1,6 +1,7 @@
 """The shared simulator: runs any controller in closed loop and scores it the same way.
 
-Course loop (``shared/PROBLEM.md``): start ``x_0 = (1.5, 0, pi/2)``; at step
+Course loop (``shared/PROBLEM.md``): start ``x_0 = (1.5, 0, pi/2)`` (a track's first pose on a
+track, :func:`course_start`); at step
 ``k`` the controller sees ``(k, x_k)``, its control is clipped to ``U``, and
 ``x_{k+1}`` follows the motion model with the step's noise. The noise stream is
 ``numpy.random.seed(seed)`` followed, at every step, by ``normal(0, sx, 2)``
@@ -20,23 +21,28 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax import problem as pb
+from gpi_jax.controller import BatchController, Controller, ReportsFallback, TableController
 from gpi_jax.problem import Problem
 
 __all__ = ["Rollout", "SeedRuns", "run_course", "run_seeds", "course_noise", "score", "p_controller",
-           "COURSE_START", "COURSE_STEPS", "COURSE_SEED"]
+           "course_start", "COURSE_START", "COURSE_STEPS", "COURSE_SEED"]
 
 COURSE_START = (1.5, 0.0, math.pi / 2)
 COURSE_STEPS = 240
 COURSE_SEED = 10
 
-Controller = Callable[[int, np.ndarray], tuple[float, float]]
+
+def course_start(problem: Problem) -> tuple[float, float, float]:
+    """Where the course starts: ``COURSE_START`` (PROBLEM.md) on the Lissajous curve, a track's first pose."""
+    return COURSE_START if problem.track is None else problem.track[0]
+
 
 
 def course_noise(problem: Problem, seed: int = COURSE_SEED, steps: int = COURSE_STEPS) -> np.ndarray:
@@ -87,11 +93,20 @@ class Rollout:
     metrics: dict
     error: str | None = None
 
-    def __getattr__(self, name):  # rollout.C, rollout.PA, rollout.collisions, ...
-        metrics = self.__dict__.get("metrics", {})
-        if name in metrics:
-            return metrics[name]
-        raise AttributeError(name)
+    @property
+    def C(self) -> float:
+        """The scored tracking cost (``metrics["C"]``; NaN for a run with no step)."""
+        return self.metrics.get("C", math.nan)
+
+    @property
+    def PA(self) -> float:
+        """The seed report's tracking cost (``metrics["PA"]``)."""
+        return self.metrics.get("PA", math.nan)
+
+    @property
+    def collisions(self) -> int:
+        """Steps that ended outside the free space (``metrics["collisions"]``)."""
+        return self.metrics["collisions"]
 
 
 def _timing(step_seconds: np.ndarray) -> dict[str, float]:
@@ -104,15 +119,14 @@ def _timing(step_seconds: np.ndarray) -> dict[str, float]:
 
 def _check_controller(problem: Problem, controller: Controller) -> None:
     """A table controller must have been solved for the simulated problem (TableError naming the fields)."""
-    table = getattr(controller, "table", None)
-    if table is not None:
+    if isinstance(controller, TableController) and controller.table is not None:
         from gpi_jax.tables import check_table
 
-        check_table(table, problem)
+        check_table(controller.table, problem)
 
 
 def run_course(problem: Problem, controller: Controller, *, steps: int = COURSE_STEPS, seed: int = COURSE_SEED,
-               noise: bool = True, start=COURSE_START, check: bool = True) -> Rollout:
+               noise: bool = True, start=None, check: bool = True) -> Rollout:
     """Runs ``controller`` on the course loop and scores it.
 
     A controller that raises or returns a non-finite control ends the run; the
@@ -125,6 +139,7 @@ def run_course(problem: Problem, controller: Controller, *, steps: int = COURSE_
         raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
     if check:
         _check_controller(problem, controller)
+    start = course_start(problem) if start is None else start
     w = course_noise(problem, seed, steps)
     if not noise:
         w = np.zeros_like(w)
@@ -144,7 +159,7 @@ def run_course(problem: Problem, controller: Controller, *, steps: int = COURSE_
             error = f"controller returned a non-finite control ({v}, {om}) at step {k}"
             times.pop()
             break
-        falls.append(bool(getattr(controller, "last_fallback", False)))
+        falls.append(isinstance(controller, ReportsFallback) and bool(controller.last_fallback))
         v = float(np.clip(v, *problem.v_bounds))
         om = float(np.clip(om, *problem.w_bounds))
         x = np.array(pb.motion(problem, x[0], x[1], x[2], v, om, np, tuple(w[k])), dtype=float)
@@ -205,19 +220,20 @@ def _batched_table_states(problem: Problem, policy, noise: np.ndarray, start) ->
 
 
 def run_seeds(problem: Problem, controller: Controller, seeds: Sequence[int], *, steps: int = COURSE_STEPS,
-              start=COURSE_START, check: bool = True) -> SeedRuns:
+              start=None, check: bool = True) -> SeedRuns:
     """Runs ``controller`` once per seed (noise on) and scores every run.
 
-    Controllers with a pure-JAX ``batch(k, state)`` method (table policies) run all
-    seeds at once under ``vmap``; others run seed by seed through :func:`run_course`.
+    Controllers with a pure-JAX ``batch(k, state)`` method (:class:`gpi_jax.controller.BatchController`,
+    e.g. table policies) run all seeds at once under ``vmap``; others run seed by seed through :func:`run_course`.
     """
     seeds = np.asarray(list(seeds), dtype=int)
     if seeds.size == 0:
         raise ValueError("seeds must not be empty")
     if check:
         _check_controller(problem, controller)
+    start = course_start(problem) if start is None else start
     noise = np.stack([course_noise(problem, int(s), steps) for s in seeds])
-    if hasattr(controller, "batch"):
+    if isinstance(controller, BatchController):
         states, controls = _batched_table_states(problem, controller, noise, start)
         errors = tuple(None for _ in seeds)
     else:

@@ -126,6 +126,10 @@ def _problem_arguments(ap, p0) -> None:
                    help="noise standard deviations 'SX,SY,STH' (one value applies to all three)")
     c.add_argument("--collision-cost", type=_float(lambda v: v >= 0, ">= 0"), default=p0.collision_cost,
                    help="cost per unit probability of a successor outside the free space")
+    c.add_argument("--track", type=Path, default=None,
+                   help="reference as a CSV file of 'x,y,theta' per step (default: the Lissajous curve)")
+    c.add_argument("--obstacles", default=None,
+                   help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: PROBLEM.md's two)")
     c.add_argument("--safety-margin", type=_float(lambda v: v >= 0, ">= 0"), default=p0.safety_margin,
                    help="clearance [m] added to obstacles and map border in the planner's collision test")
 
@@ -232,12 +236,15 @@ def _start_jax(ap, args) -> None:
 
 def _problem_and_grid(ap, args):
     from gpi_jax.grid import Grid
-    from gpi_jax.problem import Problem
+    from gpi_jax.problem import Problem, parse_obstacles, read_track
 
     try:
+        world = {} if args.track is None else {"track": read_track(args.track)}
+        if args.obstacles is not None:
+            world["obstacles"] = parse_obstacles(args.obstacles)
         problem = Problem(gamma=args.gamma, cost=args.cost, w_pos=args.w_pos, w_head=args.w_head,
                           smoothing=args.smoothing, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
-                          collision_cost=args.collision_cost, safety_margin=args.safety_margin)
+                          collision_cost=args.collision_cost, safety_margin=args.safety_margin, **world)
         nth = len(args.theta_nodes) if args.theta_nodes else args.nth
         grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny or args.nx, nth=nth, nv=args.nv, nw=args.nw,
                                 extent=args.extent, edge_rule=args.edge_rule,
@@ -255,7 +262,8 @@ def _check_memory(ap, args, problem, grid, n_devices: int):
 
     dev = jax.local_devices()[0]
     est = estimate_memory(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep, dtype=args.dtype,
-                          devices=min(n_devices, jax.local_device_count()), on_host=dev.platform == "cpu")
+                          devices=min(n_devices, jax.local_device_count()), on_host=dev.platform == "cpu",
+                          quad_nodes=args.quad_nodes)
     limit = args.max_memory_gb * 2**30 if args.max_memory_gb else available_bytes()
     what = f"grid {grid.shape} x {grid.n_controls} controls"
     if est.total_host > limit:
@@ -363,8 +371,7 @@ def main(argv: list[str] | None = None) -> int:
         from gpi_jax.tables import save_table
 
         path = save_table(out, problem, grid, result,
-                          extra_solver_attrs={"quad_nodes": args.quad_nodes, "dtype": args.dtype,
-                                              "truncated_mass": model.truncated_mass, "devices": n_devices,
+                          extra_solver_attrs={"devices": n_devices,
                                               "processes": jax.process_count(),
                                               "improvement_steps": result.improvement_steps,
                                               "model_build_seconds": build_s},

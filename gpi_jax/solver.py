@@ -136,6 +136,8 @@ class SolveResult:
         wall_seconds: total solver wall time, compile included.
         settings: the settings used.
         kernel: the improvement formulation used (``settings.kernel`` resolved).
+        model: the transition model's parameters (:meth:`gpi_jax.transitions.TransitionModel.attrs`),
+            which :func:`gpi_jax.tables.save_table` records.
     """
 
     value: np.ndarray  # [T, X, Y, H]
@@ -153,6 +155,7 @@ class SolveResult:
     wall_seconds: float
     settings: SolverSettings
     kernel: str
+    model: dict[str, Any]
 
 
 def _host(x) -> np.ndarray:
@@ -340,4 +343,5 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
         improvement_steps=st.n_steps, eval_sweeps=st.n_eval, compile_seconds=compile_seconds,
         pass_seconds=tuple(st.pass_seconds), pass_cpu_seconds=st.pass_cpu,
         wall_seconds=time.perf_counter() - t_start, settings=settings, kernel=kernel,
+        model=model.attrs(),
     )

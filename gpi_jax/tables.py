@@ -8,7 +8,7 @@ Layout of a table file (all readable with plain ``h5py``)::
     controls       float64 [A, 2]           (v, w) per control index
     residual_history float64 [passes]       Bellman residual per improvement pass
     axes/t, axes/x, axes/y, axes/theta      node coordinates
-    attrs: format_version, problem/<field>, cost/<key>, grid/<field>, solver/<field>,
+    attrs: format_version, problem/<field>, cost/<key>, grid/<field>, model/<field>, solver/<field>,
            versions (gpi_jax, jax, numpy, h5py), created (ISO 8601, UTC)
 
 Each file is sealed (:mod:`gpi_jax.seal`: a digest of its bytes in the HDF5 user block), and
@@ -37,12 +37,17 @@ if TYPE_CHECKING:
     from gpi_jax.solver import SolveResult
 
 __all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_table",
-           "cost_record", "policy_index_dtype"]
+           "cost_record", "policy_index_dtype", "MODEL_ATTRS"]
 
 #: 2: the cost is recorded (``cost/<key>``) and the heading axis may be non-uniform.
 #: 3: the file is sealed by a digest in its user block; ``policy_index`` is the smallest unsigned type;
 #: the greedy ``(v, w)`` is not stored twice (``Table.policy`` is ``controls[policy_index]``).
-FORMAT_VERSION = 3
+#: 4: the transition model's parameters (``model/<field>``: quadrature nodes, kernel widths, padding,
+#: dtype, truncated mass) are written by :func:`save_table` itself; ``problem/track`` holds the reference
+#: poses of a track (none for the Lissajous curve).
+FORMAT_VERSION = 4
+#: ``model/<field>`` attributes every table has (:meth:`gpi_jax.transitions.TransitionModel.attrs`).
+MODEL_ATTRS = ("quad_nodes", "dtype", "truncated_mass", "widths", "pad")
 _DATASETS = ("value", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
 _REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol")
@@ -98,6 +103,7 @@ class Table:
         problem: the problem it was solved for (a user cost is a :class:`gpi_jax.problem.RecordedCost`).
         grid: the grid it was solved on.
         cost: the cost record (:func:`cost_record` on the table's grid).
+        model: the transition model's parameters (:data:`MODEL_ATTRS`).
         solver: solver figures (method, passes, residual, converged, ...).
         versions: package versions that wrote it.
         created: creation time (ISO 8601).
@@ -112,6 +118,7 @@ class Table:
     problem: Problem
     grid: Grid
     cost: dict[str, Any]
+    model: dict[str, Any]
     solver: dict[str, Any]
     versions: dict[str, str]
     created: str
@@ -145,6 +152,8 @@ def _write_attrs(f, problem: Problem, grid: Grid, result: SolveResult, extra: di
         if fld.name == "theta_nodes":  # None (a generated axis) is stored as no nodes
             val = np.asarray(val if val is not None else [], dtype=float)
         f.attrs[f"grid/{fld.name}"] = val if isinstance(val, str) else np.asarray(val)
+    for name, val in result.model.items():
+        f.attrs[f"model/{name}"] = val
     s = result.settings
     solver = {"method": s.method, "sweep": s.sweep, "eval_sweeps": s.eval_sweeps, "passes": result.passes,
               "residual": result.residual, "converged": result.converged, "tol": s.tol,
@@ -273,6 +282,7 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
     problem_attrs = _attrs_with_prefix(f.attrs, "problem/")
     grid_attrs = _attrs_with_prefix(f.attrs, "grid/")
     solver = _attrs_with_prefix(f.attrs, "solver/")
+    model = _attrs_with_prefix(f.attrs, "model/")
     cost = _attrs_with_prefix(f.attrs, "cost/")
     if "kind" not in cost or "R" not in cost:
         raise TableError(f"table file {str(path)!r} lacks the cost attributes cost/kind and cost/R")
@@ -281,9 +291,10 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
         lacking = [fl.name for fl in fields if fl.name not in have and fl.name != "cost"]
         if lacking:
             raise TableError(f"table file {str(path)!r} lacks {label} attribute(s) {', '.join(lacking)}")
-    lacking = [name for name in _REQUIRED_SOLVER_ATTRS if name not in solver]
-    if lacking:
-        raise TableError(f"table file {str(path)!r} lacks solver attribute(s) {', '.join(lacking)}")
+    for label, names, have in (("solver", _REQUIRED_SOLVER_ATTRS, solver), ("model", MODEL_ATTRS, model)):
+        lacking = [name for name in names if name not in have]
+        if lacking:
+            raise TableError(f"table file {str(path)!r} lacks {label} attribute(s) {', '.join(lacking)}")
     try:
         data = {name: f[name][()] for name in _DATASETS}
     except OSError as exc:
@@ -291,6 +302,7 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
     versions = _attrs_with_prefix(f.attrs, "versions/")
     created = str(f.attrs.get("created", ""))
     problem_attrs["obstacles"] = tuple(tuple(o) for o in np.reshape(problem_attrs["obstacles"], (-1, 3)).tolist())
+    problem_attrs["track"] = tuple(tuple(p) for p in np.reshape(problem_attrs["track"], (-1, 3)).tolist()) or None
     kind = str(cost["kind"])
     problem_attrs["cost"] = RecordedCost(kind, str(cost.get("digest", ""))) if kind.startswith("user:") else kind
     grid_attrs["theta_nodes"] = tuple(np.ravel(grid_attrs.get("theta_nodes", []))) or None
@@ -304,7 +316,8 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
         value=data["value"], policy_index=data["policy_index"], controls=data["controls"],
         residual_history=data["residual_history"],
         axes=(data["axes/t"], data["axes/x"], data["axes/y"], data["axes/theta"]),
-        problem=problem, grid=grid, cost=cost, solver=solver, versions=versions, created=created, path=str(path),
+        problem=problem, grid=grid, cost=cost, model=model, solver=solver, versions=versions, created=created,
+        path=str(path),
     )
 
 
@@ -352,7 +365,9 @@ def table_mismatch(table: Table, problem: Problem) -> list[str]:
         if fld.name == "cost":
             continue
         a, b = getattr(table.problem, fld.name), getattr(problem, fld.name)
-        if not np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)):
+        if a is None and b is None:
+            continue
+        if (a is None) != (b is None) or not np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)):
             out.append(f"{fld.name}: table {a} vs {b}")
     mine = cost_record(problem, table.axes[1:] if problem.cost_name.startswith("user:") else None)
     for key in sorted(set(mine) | set(table.cost)):

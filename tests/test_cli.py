@@ -34,7 +34,7 @@ def test_float64_solve_agrees_with_float32(tmp_path):
     assert r64.returncode == 0, r64.stderr
     assert main([*common, "--tol", "1e-4", "--out", str(tmp_path / "t32.h5")]) == 0
     t64, t32 = load_table(tmp_path / "t64.h5"), load_table(tmp_path / "t32.h5")
-    assert t64.solver["dtype"] == "float64" and t32.solver["dtype"] == "float32"
+    assert t64.model["dtype"] == "float64" and t32.model["dtype"] == "float32"
     assert abs(t64.value - t32.value).max() <= 1e-4 * (1 + abs(t64.value).max()) + 2e-4
 
 

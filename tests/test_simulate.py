@@ -136,6 +136,29 @@ def test_lookahead_agrees_with_the_solver_on_nodes(tmp_path):
         assert q_solver[a] <= q_solver.min() + 1e-3
 
 
+def test_lookahead_applies_the_edge_rule_as_the_solver_does(tmp_path):
+    """Under "penalty", a successor beyond the extent next to an occupied edge node pays the collision once.
+
+    A still reference at the origin and a disc over the box's right edge: the edge nodes there are
+    occupied, and controls from them push mass beyond the extent.
+    """
+    import jax.numpy as jnp
+
+    from gpi_jax.bellman import q_values_step
+
+    problem = Problem(gamma=0.6, track=[(0.0, 0.0, 0.0)] * 4, obstacles=((0.9, 0.0, 0.35),))
+    grid = Grid.for_problem(problem, nx=7, ny=7, nth=8, nv=3, nw=5, extent=(0.9, 0.9), edge_rule="penalty")
+    model = build_model(problem, grid)
+    assert float(np.asarray(model.occupancy)[0, -1].max()) == 1.0  # occupied edge nodes
+    res = solve_model(model, SolverSettings(tol=1e-5), progress=False)
+    pol = TablePolicy(load_table(save_table(tmp_path / "t.h5", problem, grid, res)), "lookahead")
+    _, xs, ys, ths = grid.axes()
+    for j, l in ((3, 0), (2, 1), (4, 7), (3, 4)):
+        q_solver = np.asarray(q_values_step(model, jnp.asarray(res.value[1]), 0))[-1, j, l].reshape(-1)
+        state = jnp.asarray([xs[-1], ys[j], ths[l]], jnp.float32)
+        np.testing.assert_allclose(np.asarray(pol.q_values(jnp.int32(0), state)), q_solver, rtol=2e-4, atol=2e-3)
+
+
 def _heading_index(angle, nodes):
     """Fractional index of ``angle`` between the bracketing periodic heading nodes (any spacing), by search."""
     a = nodes[0] + (angle - nodes[0]) % (2 * np.pi)
@@ -161,10 +184,10 @@ def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule, 
     pol = TablePolicy(table, "lookahead")
     _, xs, ys, ths = grid.axes()
     hx, hy, _ = grid.spacing
-    cont = problem.collision_cost * occupancy(problem, grid)[..., None] + problem.gamma * table.value
+    occ = occupancy(problem, grid)  # [T, X, Y]
     z, wq = np.polynomial.hermite_e.hermegauss(3)
     wq = wq / wq.sum()
-    penalty = problem.collision_cost if edge_rule == "penalty" else 0.0
+    penalty = edge_rule == "penalty"
     rng = np.random.default_rng(4)
     for _ in range(6):
         k = int(rng.integers(100))
@@ -184,10 +207,13 @@ def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule, 
                             for j in (int(np.floor(fy)), int(np.floor(fy)) + 1):
                                 for m in (int(np.floor(ft)), int(np.floor(ft)) + 1):
                                     wgt = (1 - abs(fx - i)) * (1 - abs(fy - j)) * (1 - abs(ft - m))
+                                    # Beyond the extent: the edge node's value; under "penalty" a
+                                    # collision (once), else the edge node's occupancy.
                                     out = not (0 <= i < grid.nx and 0 <= j < grid.ny)
-                                    node = cont[(k + 1) % 100, min(max(i, 0), grid.nx - 1),
-                                                min(max(j, 0), grid.ny - 1), m % grid.nth]
-                                    val += wgt * (node + (penalty if out else 0.0))
+                                    ic, jc = min(max(i, 0), grid.nx - 1), min(max(j, 0), grid.ny - 1)
+                                    hit = 1.0 if (out and penalty) else occ[(k + 1) % 100, ic, jc]
+                                    node = problem.gamma * table.value[(k + 1) % 100, ic, jc, m % grid.nth]
+                                    val += wgt * (node + problem.collision_cost * hit)
                         total += wq[a] * wq[b] * wq[c] * val
             q_ref.append(pb.stage_cost(problem, e[0], e[1], e[2], v, w) + total)
         state = jnp.asarray([e[0] + rx, e[1] + ry, e[2] + al], jnp.float32)

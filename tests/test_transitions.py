@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 from gpi_jax import Grid, Problem, build_model, to_csr
 from gpi_jax import problem as pb
 from gpi_jax.bellman import q_values_step
-from gpi_jax.transitions import heading_kernel, kernel_1d, kernel_width
+from gpi_jax.kernels import kernel_1d, kernel_width
+from gpi_jax.transitions import heading_kernel
 
 # --------------------------------------------------------------------------- #
 # kernel_1d
