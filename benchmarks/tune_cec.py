@@ -4,10 +4,10 @@ The CEC is certainty-equivalent: it plans as if there were no noise. Next to a
 disc, a plan that stops the robot (``v = 0``) to turn in place leaves it there for
 several steps while the noise random-walks it (``sigma = 0.04`` m per step and
 axis), which is how the CEC collided. The soft margin at stage ``t`` of the plan is
-``safety_margin + backoff * sigma_xy * sqrt(t)`` (``sigma_xy * sqrt(t)``: the
+``obstacle_margin + backoff * sigma_xy * sqrt(t)`` (``sigma_xy * sqrt(t)``: the
 open-loop spread of the position after ``t`` noisy steps), so plans that linger
 near a disc must keep a clearance that grows with the time spent there. This
-script runs each ``(safety_margin, backoff)`` on the course stream and on seeds
+script runs each ``(obstacle_margin, backoff)`` on the course stream and on seeds
 ``0 .. seeds - 1``; the defaults of :class:`cec.CECController` come from it (README).
 
     python benchmarks/tune_cec.py                              # the sweep behind the defaults
@@ -58,11 +58,12 @@ def save_rows(out: Path, rows: list[dict], script: str, argv: list[str] | None) 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--margin", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.2], help="safety_margin [m]")
+    ap.add_argument("--margin", type=float, nargs="*", default=[0.0, 0.05, 0.1, 0.2],
+                    help="CECSettings.obstacle_margin [m]")
     ap.add_argument("--backoff", type=float, nargs="*", default=[0.0, 1.5, 2.0, 2.5, 3.0],
                     help="back-off in noise standard deviations times sqrt(stage)")
     ap.add_argument("--horizon", type=int, default=10)
-    ap.add_argument("--hard-margin", type=float, default=0.0, help="CECController's hard_margin [m]")
+    ap.add_argument("--hard-margin", type=float, default=0.0, help="CECSettings.hard_margin [m]")
     ap.add_argument("--R", type=float, nargs="*", default=[Problem().R[0][0]], help="Problem R = value * I")
     ap.add_argument("--smoothing", type=float, nargs="*", default=[Problem().smoothing], help="Problem.smoothing")
     ap.add_argument("--gamma", type=float, nargs="*", default=[Problem().gamma], help="Problem.gamma")
@@ -78,9 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     for R, eps, gamma, margin, backoff in itertools.product(args.R, args.smoothing, args.gamma, args.margin,
                                                            args.backoff):
         problem = Problem(R=R, smoothing=eps, gamma=gamma)
-        ctrl = CECController(problem, horizon=args.horizon, safety_margin=margin, backoff=backoff,
+        ctrl = CECController(problem, horizon=args.horizon, obstacle_margin=margin, backoff=backoff,
                              hard_margin=args.hard_margin)
-        row = dict(R=R, smoothing=eps, gamma=gamma, safety_margin=margin, backoff=backoff, horizon=args.horizon,
+        row = dict(R=R, smoothing=eps, gamma=gamma, obstacle_margin=margin, backoff=backoff, horizon=args.horizon,
                    hard_margin=args.hard_margin,
                    **closed_loop_row(problem, ctrl, args.seeds, args.first_seed))
         seeds, ms = row["seeds"], row["step_ms_median"]

@@ -16,19 +16,18 @@ obstacle margins and table come from a measurement (README).
 from __future__ import annotations
 
 import argparse
-import inspect
 import itertools
 import sys
 from pathlib import Path
 
 from tune_cec import closed_loop_row, save_rows  # same directory: this file runs as a script
 
-from cec import HYBRID_HORIZON, CECController, hybrid_controller
+from cec import HYBRID_HORIZON, CECController, CECSettings, hybrid_controller
 from cec.hybrid import HYBRID_BOX, HYBRID_CLEARANCE
 from gpi_jax.tables import TableError, load_table
 
 HERE = Path(__file__).resolve().parent
-CEC_DEFAULTS = {name: par.default for name, par in inspect.signature(CECController).parameters.items()}
+CEC_DEFAULTS = CECSettings()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,12 +38,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--box", type=float, nargs="*", default=None,
                     help="fit neighbourhoods: triples bx by bth (m, m, rad), e.g. 0.1 0.1 0.2 0.2 0.2 0.4; "
                          "0 0 0 fits the (2 radius + 1)^3 nodes instead")
-    ap.add_argument("--backoff", type=float, nargs="*", default=[CEC_DEFAULTS["backoff"]],
+    ap.add_argument("--backoff", type=float, nargs="*", default=[CEC_DEFAULTS.backoff],
                     help="obstacle-margin growth (CECController's backoff)")
-    ap.add_argument("--margin", type=float, nargs="*", default=[CEC_DEFAULTS["safety_margin"]],
-                    help="obstacle margin at stage 0 [m] (CECController's safety_margin)")
+    ap.add_argument("--margin", type=float, nargs="*", default=[CEC_DEFAULTS.obstacle_margin],
+                    help="obstacle margin at stage 0 [m] (CECSettings.obstacle_margin)")
     ap.add_argument("--no-split", action="store_true", help="fit V itself, not V - state cost")
-    ap.add_argument("--hard-margin", type=float, default=0.0, help="CECController's hard_margin [m] (both)")
+    ap.add_argument("--hard-margin", type=float, default=0.0, help="CECSettings.hard_margin [m] (both)")
     ap.add_argument("--clearance", type=float, nargs="*", default=[HYBRID_CLEARANCE],
                     help="leave fit samples this close to a disc out [m]; -1: keep all")
     ap.add_argument("--horizon", type=int, default=HYBRID_HORIZON, help="of the hybrid and of the plain CEC beside it")
@@ -69,12 +68,13 @@ def main(argv: list[str] | None = None) -> int:
 
     # The plain CEC on the first table's problem: the bar the hybrid has to clear.
     problem = tables[0][1].problem
-    plain = CECController(problem, horizon=args.horizon, backoff=args.backoff[0], safety_margin=args.margin[0],
+    plain = CECController(problem, horizon=args.horizon, backoff=args.backoff[0], obstacle_margin=args.margin[0],
                           hard_margin=args.hard_margin)
-    row = dict(table=None, radius=None, scale=None, backoff=plain.backoff, safety_margin=plain.safety_margin,
+    row = dict(table=None, radius=None, scale=None, backoff=plain.settings.backoff,
+               obstacle_margin=plain.settings.obstacle_margin,
                **closed_loop_row(problem, plain, args.seeds, args.first_seed))
     rows.append(row)
-    show("plain CEC", "-", "-", plain.backoff, plain.safety_margin, row)
+    show("plain CEC", "-", "-", plain.settings.backoff, plain.settings.obstacle_margin, row)
     vals = args.box if args.box is not None else list(HYBRID_BOX)
     if len(vals) % 3:
         ap.error(f"--box takes triples, got {len(vals)} numbers")
@@ -85,14 +85,14 @@ def main(argv: list[str] | None = None) -> int:
     for (path, table), (radius, box), scale, backoff, margin, clear in grid:
         try:
             ctrl = hybrid_controller(table, horizon=args.horizon, radius=radius or 1, box=box, scale=scale,
-                                     backoff=backoff, safety_margin=margin, split_state_cost=not args.no_split,
+                                     backoff=backoff, obstacle_margin=margin, split_state_cost=not args.no_split,
                                      clearance=None if clear < 0 else clear, hard_margin=args.hard_margin)
         except ValueError as exc:
             print(f"{path.name:>28} {radius!s:>14} {scale:>5} {backoff:>7} {margin:>6} skipped: {exc}")
             continue
         radius = (str(radius) if box is None else "box " + ",".join(f"{b:g}" for b in box)) + f" c{clear:g}"
         row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale, backoff=backoff,
-                   safety_margin=margin, **closed_loop_row(table.problem, ctrl, args.seeds, args.first_seed))
+                   obstacle_margin=margin, **closed_loop_row(table.problem, ctrl, args.seeds, args.first_seed))
         rows.append(row)
         show(path.name, radius, scale, backoff, margin, row)
     save_rows(args.out, rows, "tune_hybrid.py", argv)

@@ -12,13 +12,14 @@ from __future__ import annotations
 from typing import Any
 
 from cec.controller import CECController
+from cec.settings import CECSettings
 from cec.terminal import QuadraticTableTerminal
 
 __all__ = ["HYBRID_BACKOFF", "HYBRID_BOX", "HYBRID_CLEARANCE", "HYBRID_HORIZON", "hybrid_controller"]
 
 #: The hybrid's horizon (``benchmarks/tune_hybrid.py --horizon ...``, README).
 HYBRID_HORIZON = 10
-#: The hybrid's obstacle back-off (CECController's ``backoff``), one step safer than the plain CEC's.
+#: The hybrid's obstacle back-off (:attr:`cec.settings.CECSettings.backoff`), one step safer than the plain CEC's.
 HYBRID_BACKOFF = 2.8
 #: Half-widths (m, m, rad) of the neighbourhood the terminal quadratic is fitted over.
 HYBRID_BOX = (0.3, 0.3, 0.6)
@@ -26,7 +27,7 @@ HYBRID_BOX = (0.3, 0.3, 0.6)
 HYBRID_CLEARANCE = 0.3
 
 
-def hybrid_controller(table: Any, problem: Any = None, *, horizon: int = HYBRID_HORIZON, radius: int = 1,
+def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | None = None, *, radius: int = 1,
                       scale: float = 1.0, box: tuple[float, float, float] | None = HYBRID_BOX,
                       split_state_cost: bool = True, clearance: float | None = HYBRID_CLEARANCE,
                       **cec_options: Any) -> CECController:
@@ -36,18 +37,21 @@ def hybrid_controller(table: Any, problem: Any = None, *, horizon: int = HYBRID_
         table: a loaded :class:`gpi_jax.tables.Table`.
         problem: the problem to control; the table must have been solved for it (checked, naming the
             fields that differ). ``None`` takes the table's own (not possible for a user cost).
-        horizon: ``N``.
+        settings: the CEC's settings (default: ``CECSettings(horizon=HYBRID_HORIZON,
+            backoff=HYBRID_BACKOFF)``).
         radius, scale, box, split_state_cost, clearance: of the terminal fit
             (:class:`cec.terminal.QuadraticTableTerminal`; ``box`` ``None`` fits the
             ``(2 radius + 1)^3`` nodes around the terminal guess instead).
-        cec_options: further :class:`cec.CECController` arguments (solver, margins, ...).
+        cec_options: further :class:`cec.CECController` arguments: ``solver_options`` and
+            :class:`cec.settings.CECSettings` fields (``horizon``, ``solver``, margins, ...).
     """
     from gpi_jax.policy import TablePolicy
 
     if problem is None:
         problem = table.problem
-    cec_options.setdefault("backoff", HYBRID_BACKOFF)
+    if settings is None:
+        settings = CECSettings(horizon=HYBRID_HORIZON, backoff=HYBRID_BACKOFF)
     terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem, box=box,
                                       split_state_cost=split_state_cost, clearance=clearance)
-    return CECController(problem, horizon=horizon, terminal=terminal,
+    return CECController(problem, settings, terminal=terminal,
                          fallback=TablePolicy(table, "lookup", problem=problem), **cec_options)

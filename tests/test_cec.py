@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import types
@@ -66,7 +67,7 @@ def test_course_default_controller_tracks_without_collisions(problem, fatrop_ctr
 def test_plan_satisfies_constraints(problem, soft):
     kw = {} if soft else dict(soft_penalty=None)
     ctrl = CECController(problem, solver="fatrop", **kw)
-    m_hard = ctrl.hard_margin if soft else ctrl.safety_margin
+    m_hard = ctrl.settings.hard_margin if soft else ctrl.settings.obstacle_margin
     x = np.array([1.5, 0.0, np.pi / 2])
     rng = np.random.default_rng(3)
     xmin, xmax, ymin, ymax = problem.map_bounds
@@ -86,7 +87,7 @@ def test_plan_satisfies_constraints(problem, soft):
             for cx, cy, rad in problem.obstacles:
                 d = np.hypot(P[:, 0] - cx, P[:, 1] - cy)
                 assert np.all(d >= rad + m_hard - 1e-5), (k, d.min())
-                near += int(np.any(d < rad + ctrl.safety_margin + 0.3))
+                near += int(np.any(d < rad + ctrl.settings.obstacle_margin + 0.3))
             assert np.all(P[:, 0] >= xmin + m_hard - 1e-6) and np.all(P[:, 0] <= xmax - m_hard + 1e-6)
             assert np.all(P[:, 1] >= ymin + m_hard - 1e-6) and np.all(P[:, 1] <= ymax - m_hard + 1e-6)
             # World states are errors plus the reference window; the first is the measured state.
@@ -129,17 +130,17 @@ def test_nlp_prediction_equals_error_step_rollout(problem, shooting):
         for t in range(N):
             E.append(np.array(pb.error_step(problem, k + t, *E[-1], *U[t], np)))
         E = np.array(E)
-        x = ctrl._x_guess.copy()
-        x[ctrl._u_index] = U
+        x = ctrl.nlp.x_guess.copy()
+        x[ctrl.nlp.u_index] = U
         if shooting == "multiple":
-            x[ctrl._e_index] = E
-            g = np.array(ctrl._nlp_funcs(x, p)[1]).ravel()
-            gaps = np.array([g[i] for i, (_, kind, _) in enumerate(ctrl._glab) if kind in ("gap", "init")])
+            x[ctrl.nlp.e_index] = E
+            g = np.array(ctrl.nlp.cost_and_constraints(x, p)[1]).ravel()
+            gaps = np.array([g[i] for i, (_, kind, _) in enumerate(ctrl.nlp.g_labels) if kind in ("gap", "init")])
             gaps = gaps.reshape(-1, 3)
             gaps[:, 2] = _wrap(gaps[:, 2])
             np.testing.assert_allclose(gaps, 0.0, atol=1e-12)
         else:
-            P = np.array(ctrl._predict(x, p))
+            P = np.array(ctrl.nlp.predict(x, p))
             np.testing.assert_allclose(P[:, :2], E[:, :2], atol=1e-12)
             np.testing.assert_allclose(_wrap(P[:, 2] - E[:, 2]), 0.0, atol=1e-12)
 
@@ -153,15 +154,15 @@ def test_nlp_cost_is_discounted_stage_cost(problem):
     k, state = 20, np.array(pb.reference(problem, 20)) + (0.2, -0.1, 0.4)
     p = ctrl.parameters(k, state)
     U = rng.uniform((0, -1), (1, 1), size=(N, 2))
-    x = ctrl._x_guess.copy()
-    x[ctrl._u_index] = U
-    x[ctrl._s_index] = 0.0
+    x = ctrl.nlp.x_guess.copy()
+    x[ctrl.nlp.u_index] = U
+    x[ctrl.nlp.s_index] = 0.0
     e, J = p[:3], 0.0
     for t in range(N):
         J += 0.8 ** t * pb.stage_cost(cp, *e, *U[t], np)
         e = np.array(pb.error_step(problem, k + t, *e, *U[t], np))
     J += 0.8 ** N * pb.state_cost(cp, *e, np)
-    assert float(ctrl._nlp_funcs(x, p)[0]) == pytest.approx(J, rel=1e-12)
+    assert float(ctrl.nlp.cost_and_constraints(x, p)[0]) == pytest.approx(J, rel=1e-12)
 
 
 # --------------------------------------------------------------------------- warm start
@@ -182,20 +183,20 @@ def test_fatrop_ignores_the_dual_start_so_the_controller_skips_it(problem):
     # no dual start; this fails if that changes.
     ctrl = CECController(problem, solver="fatrop")
     run_course(problem, ctrl, steps=20)
-    assert not ctrl._dual_start and ctrl._warm_lam_x is None
+    assert not ctrl.settings.dual_start and ctrl._warm_lam_x is None
     x0, p = ctrl._warm_x, ctrl.parameters(20, np.array([0.1, 1.2, 2.0]))
     rng = np.random.default_rng(0)
     out = []
-    for lam_x, lam_g in ((np.zeros(ctrl._nx), np.zeros(ctrl._ng)),
-                         (rng.normal(size=ctrl._nx), rng.normal(size=ctrl._ng))):
-        res = ctrl._call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
-        out.append((res["x"].copy(), ctrl._call.stats()["iter_count"]))
+    for lam_x, lam_g in ((np.zeros(ctrl.nlp.nx), np.zeros(ctrl.nlp.ng)),
+                         (rng.normal(size=ctrl.nlp.nx), rng.normal(size=ctrl.nlp.ng))):
+        res = ctrl.nlp.call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
+        out.append((res["x"].copy(), ctrl.nlp.call.stats()["iter_count"]))
     np.testing.assert_array_equal(out[0][0], out[1][0])
     assert out[0][1] == out[1][1]
     # ipopt does take duals: its controller keeps the shifted multipliers.
     ip = CECController(problem, solver="ipopt")
     ip(0, np.array([1.5, 0.0, math.pi / 2]))
-    assert ip._dual_start and ip._warm_lam_g is not None and np.any(ip._warm_lam_g != 0)
+    assert ip.settings.dual_start and ip._warm_lam_g is not None and np.any(ip._warm_lam_g != 0)
 
 
 # --------------------------------------------------------------------------- fallbacks
@@ -218,7 +219,7 @@ def test_forced_failure_uses_user_fallback_and_never_crashes(problem):
 
 def test_infeasible_margin_falls_back_to_default(problem):
     # A hard 4 m margin around each disc leaves no free space: every solve is infeasible.
-    ctrl = CECController(problem, solver="fatrop", safety_margin=4.0, soft_penalty=None, max_iter=30)
+    ctrl = CECController(problem, solver="fatrop", obstacle_margin=4.0, soft_penalty=None, max_iter=30)
     roll = run_course(problem, ctrl, steps=5)
     assert ctrl.n_fallbacks == 5
     assert all(r["fallback"] == "default" for r in ctrl.log)
@@ -235,7 +236,7 @@ def test_solver_exception_falls_back_to_shifted_plan(problem):
     def broken(*args, **kwargs):
         raise RuntimeError("solver exploded")
 
-    ctrl._call = broken
+    ctrl.nlp = dataclasses.replace(ctrl.nlp, call=broken)
     for j in range(1, ctrl.horizon):
         v, w = ctrl(j, x)
         np.testing.assert_allclose((v, w), plan.controls[j], atol=1e-7)  # the fallback clips to U
@@ -346,13 +347,13 @@ def test_quadratic_terminal_rejects_a_radius_that_does_not_fit():
 
 
 def test_backoff_grows_the_soft_margin_with_the_stage(problem):
-    ctrl = CECController(problem, solver="fatrop", safety_margin=0.05, backoff=2.5)
+    ctrl = CECController(problem, solver="fatrop", obstacle_margin=0.05, backoff=2.5)
     sxy = problem.sigma[0]
     for t in range(1, ctrl.horizon + 1):
         assert ctrl.margin(t) == pytest.approx(0.05 + 2.5 * sxy * np.sqrt(t))
     # The NLP's obstacle bounds are the grown discs, stage by stage.
     rad = problem.obstacles[0][2]
-    lbs = {s: ctrl._lbg[j] for j, (s, kind, i) in enumerate(ctrl._glab) if kind == "path" and i == 0}
+    lbs = {s: ctrl.nlp.lbg[j] for j, (s, kind, i) in enumerate(ctrl.nlp.g_labels) if kind == "path" and i == 0}
     assert sorted(lbs) == list(range(1, ctrl.horizon + 1))
     for t, lb in lbs.items():
         assert lb == pytest.approx((rad + ctrl.margin(t)) ** 2)
@@ -381,11 +382,11 @@ def test_buffered_solve_equals_a_plain_casadi_call(problem, solver):
     run_course(problem, ctrl, steps=8)
     assert ctrl.log[-1]["success"]  # (sqpmethod's first cold solves hit its iteration limit)
     x0, p = ctrl._warm_x, ctrl.parameters(8, np.array([0.3, 1.4, 2.2]))
-    lam_x, lam_g = ((ctrl._warm_lam_x, ctrl._warm_lam_g) if ctrl._dual_start
-                    else (np.zeros(ctrl._nx), np.zeros(ctrl._ng)))
-    plain = ctrl._solver(x0=x0, p=p, lbx=ctrl._lbx, ubx=ctrl._ubx, lbg=ctrl._lbg, ubg=ctrl._ubg,
+    lam_x, lam_g = ((ctrl._warm_lam_x, ctrl._warm_lam_g) if ctrl.settings.dual_start
+                    else (np.zeros(ctrl.nlp.nx), np.zeros(ctrl.nlp.ng)))
+    plain = ctrl.nlp.solver(x0=x0, p=p, lbx=ctrl.nlp.lbx, ubx=ctrl.nlp.ubx, lbg=ctrl.nlp.lbg, ubg=ctrl.nlp.ubg,
                          lam_x0=lam_x, lam_g0=lam_g)
-    buffered = ctrl._call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
+    buffered = ctrl.nlp.call(x0=x0, p=p, lam_x0=lam_x, lam_g0=lam_g)
     for name in ("x", "f", "g", "lam_x", "lam_g"):
         np.testing.assert_allclose(buffered[name], np.asarray(plain[name]).ravel(), rtol=1e-9, atol=1e-12)
 
@@ -454,7 +455,7 @@ def test_a_time_limit_falls_back_and_never_blocks(problem):
     assert any("time limit" in r["status"] for r in ctrl.log)
     while ctrl._deadline.busy:
         time.sleep(0.01)
-    ctrl.time_limit = 5.0
+    ctrl.settings = ctrl.settings.replace(time_limit=5.0)
     ctrl(5, x)
     assert ctrl.log[-1]["success"]
     assert pickle.loads(pickle.dumps(ctrl))(6, x) is not None  # a copy gets a worker of its own

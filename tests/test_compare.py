@@ -143,4 +143,4 @@ def test_the_time_limit_reaches_cec_and_hybrid(table_path):
     table = load_table(table_path)
     args = compare.build_parser().parse_args(["--time-limit", "0.5"])
     for name in ("cec", "hybrid"):
-        assert compare.make_controller(name, table.problem, table, args).time_limit == 0.5
+        assert compare.make_controller(name, table.problem, table, args).settings.time_limit == 0.5

@@ -40,17 +40,11 @@ def test_no_dates_or_clock_times_in_the_packages():
     assert not hits
 
 
-# Known debt (issue 15): the CEC controller still holds its NLP construction and its call.
-_SIZE_EXEMPT = {"cec/controller.py"}
-
-
 def test_modules_and_functions_stay_small():
     too_long = []
     for pkg in ("gpi_jax", "cec"):
         for path in sorted((ROOT / pkg).glob("*.py")):
             name = str(path.relative_to(ROOT))
-            if name in _SIZE_EXEMPT:
-                continue
             src = path.read_text()
             if len(src.splitlines()) > 400:
                 too_long.append(f"{name}: {len(src.splitlines())} lines")
