@@ -50,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--time-limit", type=float, default=None,
                     help="wall-clock limit per cec and hybrid call [s], with their fallback (default: none; "
                          "the limit's worker thread adds about 0.5 ms per call)")
+    ap.add_argument("--track", type=Path, default=None,
+                    help="reference as a CSV file of 'x,y,theta' per step (default: PROBLEM.md's Lissajous curve)")
+    ap.add_argument("--obstacles", default=None,
+                    help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: PROBLEM.md's two)")
     ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
     ap.add_argument("--allow-mismatch", action="store_true",
                     help="use a table solved for another sigma, dt, obstacles or reference anyway")
@@ -103,8 +107,8 @@ def _interval(values):
 
 
 def _problem_and_table(ap, args, names):
-    """The course world (PROBLEM.md, ``--sigma``) with the table's cost, and the table (or None)."""
-    from gpi_jax.problem import Problem
+    """The course world (PROBLEM.md, or ``--track``, ``--obstacles``, ``--sigma``) with the table cost; the table."""
+    from gpi_jax.problem import Problem, parse_obstacles, read_track
 
     table = None
     if args.table is not None:
@@ -119,12 +123,22 @@ def _problem_and_table(ap, args, names):
                        f"{table.problem.cost_name!r}; compare it from Python with the Problem that holds it\n")
     # Every controller minimises the cost the table was solved for; a table of other physics is
     # refused below.
+    world = {}
     try:
-        problem = Problem() if args.sigma is None else Problem(sigma=[float(s) for s in args.sigma.split(",")])
+        if args.track is not None:
+            world["track"] = read_track(args.track)
+        if args.obstacles is not None:
+            world["obstacles"] = parse_obstacles(args.obstacles)
+        if args.sigma is not None:
+            try:
+                world["sigma"] = [float(s) for s in args.sigma.split(",")]
+            except ValueError:
+                raise ValueError(f"--sigma must be 'SX,SY,STH' numbers, got {args.sigma!r}") from None
+        problem = Problem(**world)
         if table is not None:
             problem = problem.replace(**{name: getattr(table.problem, name) for name in COST_FIELDS})
     except ValueError as exc:
-        ap.error(f"--sigma: {exc}")
+        ap.error(str(exc))
     if table is not None:
         from gpi_jax.tables import table_mismatch
 
