@@ -146,7 +146,7 @@ def build_worker(cfg: dict, folder: str, queue) -> None:
         (folder / "meta.json").write_text(json.dumps(meta))
         verified = None
         if S * A <= cfg.get("verify_pairs", 0):
-            ref = to_csr(problem, grid, model, max_states=S * A)
+            ref = to_csr(grid, model, max_states=S * A)
             mine = load_pairs(folder)
             verified = bool(ref.P.shape == mine["P"].shape and abs(ref.P - mine["P"]).max() == 0
                             and np.array_equal(ref.cost, mine["cost"])

@@ -11,7 +11,6 @@ import dataclasses
 import numpy as np
 
 from gpi_jax.grid import Grid
-from gpi_jax.problem import Problem
 from gpi_jax.transitions import TransitionModel, edge_padded
 
 __all__ = ["MDPMatrices", "csr_blocks", "to_csr"]
@@ -71,7 +70,7 @@ def csr_blocks(grid: Grid, model: TransitionModel, *, k_block: int = 1):
         yield P, (cs[i, j, l] + cu[iv, iw] + model.collision_cost * p_hit).astype(np.float64)
 
 
-def to_csr(problem: Problem, grid: Grid, model: TransitionModel, *, max_states: int = 2_000_000) -> MDPMatrices:
+def to_csr(grid: Grid, model: TransitionModel, *, max_states: int = 2_000_000) -> MDPMatrices:
     """Exports the model as an explicit sparse matrix (small grids only; :func:`csr_blocks` for larger).
 
     Edge-rule semantics are kept: clamped successors merge into edge nodes and,

@@ -74,7 +74,7 @@ class RecordedCost:
     name: str  # "user:<function name>"
     digest: str  # SHA-256 of the state cost on the table's grid
 
-    def __call__(self, *args: Any) -> Any:
+    def __call__(self, *_args: Any) -> Any:
         raise ValueError(f"this table was solved with the user cost {self.name!r}; pass the Problem that holds "
                          "that function (e.g. load_policy(path, problem=...))")
 

@@ -218,7 +218,7 @@ def test_model_shapes_and_normalisation(mc_model):
 def tiny_pair(request, tiny_problem):
     g = Grid.for_problem(tiny_problem, **TINY_GRID_KW, edge_rule=request.param)
     m = build_model(tiny_problem, g)
-    return g, m, to_csr(tiny_problem, g, m), brute_force_mdp(tiny_problem, g, m)
+    return g, m, to_csr(g, m), brute_force_mdp(tiny_problem, g, m)
 
 
 def test_to_csr_is_stochastic(tiny_pair):
@@ -255,7 +255,7 @@ def test_penalty_rule_charges_mass_beyond_extent():
     for rule in ("clamp", "penalty"):
         g = Grid.for_problem(p, **TINY_GRID_KW, edge_rule=rule)
         m = build_model(p, g)
-        out[rule] = (g, m, to_csr(p, g, m))
+        out[rule] = (g, m, to_csr(g, m))
     g, m, clamp = out["clamp"]
     _, _, pen = out["penalty"]
     np.testing.assert_allclose(pen.P.toarray(), clamp.P.toarray(), atol=0)  # same transitions
