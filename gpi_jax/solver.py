@@ -25,7 +25,12 @@ Stopping rule. The residual is the sup-norm Bellman residual
   pass after the first stops early once the change it makes at some step
   ``j + 1`` is at most ``tol / gamma``: redoing ``k = T-1 .. j+1`` moved the seam
   to ``j``, where the residual is then at most ``tol``; the steps below ``j``
-  would change by less still, so the pass ends there;
+  would change by less still, so the pass ends there. It also ends once that
+  change is nearly the same at every state (spread at most ``2 tol / gamma``):
+  :math:`T_k(V + c) = T_k V + \gamma c` for a constant ``c``, so adding to every
+  step ``k`` the constant ``s \gamma^{(j - k) \bmod T}`` keeps every step but ``j``
+  consistent, and the right ``s`` leaves at most ``tol`` at ``j`` (``_end_pass_early``).
+  The change becomes uniform once the chain has mixed, long before it becomes small;
 * synchronous sweeps: :math:`r = \|T V - V\|_\infty` for the value ``V``
   the pass started from, which is the one returned, and
   :math:`\|V - V^*\|_\infty \le r / (1 - \gamma)`.
@@ -221,12 +226,9 @@ def _improvement_pass(model, settings: SolverSettings, prog: Programs, st: _Stat
         st.n_steps += prog.length
         st.block += 1
         if not gs:
-            st.delta = max(st.delta, float(_host(d).max()))
+            st.delta = max(st.delta, float(np.abs(_host(d)).max()))
         elif st.it > 0 and settings.eval_sweeps == 0 and k_hi - prog.length >= 0 \
-                and model.gamma * float(_host(d)[0]) <= settings.tol:
-            # The table entered this pass consistent except at one step (the seam); the steps
-            # redone so far moved the seam down to k_hi - length, where the residual is at most
-            # gamma * (change at k_hi - length + 1) <= tol: the rest of the pass cannot matter.
+                and _end_pass_early(model, prog, st, k_hi - prog.length, _host(d)[0], settings.tol):
             seam = k_hi - prog.length
             break
         if st.block < len(prog.his):
@@ -236,6 +238,32 @@ def _improvement_pass(model, settings: SolverSettings, prog: Programs, st: _Stat
         r, st.policy = prog.check(model, st.value, st.policy, jnp.int32(seam))
         return float(_host(r))
     return st.delta
+
+
+def _end_pass_early(model, prog: Programs, st: _State, seam: int, change: np.ndarray, tol: float) -> bool:
+    """Whether a backward improvement pass ends with the seam at ``seam`` (shifting the table if that needs it).
+
+    The table entered the pass consistent except at one step; the steps redone so far moved that
+    seam down to ``seam``, where the residual lies between ``gamma * lo`` and ``gamma * hi``
+    (``change = (lo, hi)``, the smallest and largest change at ``seam + 1``). If ``gamma * max(|lo|,
+    |hi|) <= tol`` the rest of the pass cannot matter. Else, since ``T_k (V + c) = T_k V + gamma c``
+    for a constant ``c``, adding ``s_k = s gamma^((seam - k) mod T)`` to every step ``k`` keeps every
+    other step consistent, and ``s = gamma kappa / (1 - gamma^T)`` with ``kappa = (lo + hi) / 2``
+    leaves at the seam a residual of at most ``gamma (hi - lo) / 2``: once the change has become
+    nearly the same everywhere (the chain has mixed), that is ``<= tol`` long before the change
+    itself is. The seam's residual is then computed exactly, as after any pass.
+    """
+    lo, hi = (float(c) for c in change)
+    g = model.gamma
+    if g * max(abs(lo), abs(hi)) <= tol:
+        return True
+    if g * (hi - lo) / 2 > tol:
+        return False
+    T = model.occupancy.shape[0]
+    s = g * (lo + hi) / 2 / (1 - g**T)
+    shifts = s * g ** ((seam - np.arange(T)) % T)
+    st.value = prog.shift(st.value, np.asarray(shifts, np.dtype(model.state_cost.dtype)))
+    return True
 
 
 def _evaluation_sweeps(model, settings: SolverSettings, prog: Programs, st: _State, bar) -> None:

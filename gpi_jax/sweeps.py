@@ -40,7 +40,8 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, ker
     """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
 
     Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
-    Returns the updated ``(value, policy)`` and ``max |new - old|`` over the block.
+    Returns the updated ``(value, policy)`` and ``change [length, 2]``: the smallest and largest
+    ``new - old`` of each step of the block (ascending ``k``).
     """
     T = value.shape[0]
     k_lo = k_hi - length + 1
@@ -55,10 +56,17 @@ def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, ker
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
     _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
     vs, ps = vs[::-1], ps[::-1]
-    delta = jnp.max(jnp.abs(vs - _block(old_tab, k_lo, length)), axis=(1, 2, 3))  # [length], ascending k
+    d = vs - _block(old_tab, k_lo, length)
+    change = jnp.stack([d.min(axis=(1, 2, 3)), d.max(axis=(1, 2, 3))], axis=-1)  # [length, 2], ascending k
     value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
     policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
-    return _replicated_out((value, policy, delta), mesh)
+    return _replicated_out((value, policy, change), mesh)
+
+
+@functools.partial(jax.jit, static_argnames=("mesh",), donate_argnames=("value",))
+def _shift(value, shifts, *, mesh):
+    """``value [T, X, Y, H]`` plus one constant per step, ``shifts [T]``."""
+    return _replicated_out(value + shifts[:, None, None, None].astype(value.dtype), mesh)
 
 
 @functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "mesh", "batch"), donate_argnames=("value",))
@@ -119,6 +127,7 @@ class Programs:
     improve: Any
     evaluate: Any
     check: Any
+    shift: Any
     length: int
     his: tuple[int, ...]  # top step of each block, backward order
 
@@ -142,4 +151,6 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
         evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, mesh=mesh,
                             batch=batch)
     check = compiled(_seam_check, model, value, policy, k0, kernel=kernel, mesh=mesh, batch=batch) if gs else None
-    return Programs(improve, evaluate, check, length, tuple(range(T - 1, -1, -length)))
+    shifts = jax.ShapeDtypeStruct((T,), model.state_cost.dtype, sharding=where)
+    shift = compiled(_shift, value, shifts, mesh=mesh) if gs else None
+    return Programs(improve, evaluate, check, shift, length, tuple(range(T - 1, -1, -length)))

@@ -329,6 +329,46 @@ def test_early_stopped_last_pass_keeps_the_exact_residual(tiny_problem, tiny_bru
     assert _greedy_gap(Q, res.policy).max() <= 1e-5 * np.abs(V).max()  # greedy for the returned V
 
 
+def test_a_pass_ended_by_a_constant_shift_keeps_the_exact_residual_and_bound(tiny_problem, tiny_brute, tiny_model,
+                                                                             monkeypatch):
+    """Once a pass's change is nearly the same everywhere, the solver shifts the table and stops.
+
+    The shift path must be taken here (counted), and the table it leaves must be what the stopping
+    rule says: the reported residual is the exact sup-norm residual over every state (brute force),
+    and the value is within the error bound of the brute-force fixed point.
+    """
+    import dataclasses as dc
+
+    from gpi_jax import solver as sv
+
+    calls = []
+    compile_programs = sv.compile_programs
+
+    def counted(*args, **kwargs):
+        prog = compile_programs(*args, **kwargs)
+        shift = prog.shift
+
+        def spy(value, shifts):
+            calls.append(np.asarray(shifts))
+            return shift(value, shifts)
+
+        return dc.replace(prog, shift=spy)
+
+    monkeypatch.setattr(sv, "compile_programs", counted)
+    res = sv.solve_model(tiny_model, SolverSettings(tol=1e-3, chunk=1), progress=False)
+    assert res.converged and calls, "the shift path was not taken"
+    g = tiny_problem.gamma
+    T = tiny_model.occupancy.shape[0]
+    s = calls[-1]
+    # s_k = gamma s_{k+1} (k + 1 mod T) at every step but the seam, so that those stay consistent.
+    assert np.isclose(s, g * np.roll(s, -1), rtol=1e-5).sum() == T - 1
+    V = res.value.reshape(-1).astype(np.float64)
+    Q = (tiny_brute["cost"] + g * tiny_brute["P"] @ V).reshape(V.size, -1)
+    assert res.residual == pytest.approx(np.abs(Q.min(1) - V).max(), rel=1e-3, abs=2e-4)
+    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound + 1e-5 * np.abs(tiny_brute["V"]).max()
+    assert res.improvement_steps < res.passes * T
+
+
 def test_float64_solve_matches_brute_force_to_1e5_absolute(tiny_problem, tiny_grid):
     with jax.enable_x64(True):
         model = build_model(tiny_problem, tiny_grid, dtype="float64")
