@@ -24,6 +24,7 @@ _EXPORTS = {
     "Table": "tables", "TableError": "tables", "load_table": "tables", "save_table": "tables",
     "TablePolicy": "policy", "load_policy": "policy",
     "p_controller": "simulate", "run_course": "simulate", "run_seeds": "simulate",
+    "Controller": "controller",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

@@ -221,22 +221,25 @@ def _improvement_pass(model, settings: SolverSettings, prog: Programs, st: _Stat
     seam = T - 1
     while st.block < len(prog.his):
         k_hi = prog.his[st.block]
-        st.value, st.policy, d = prog.improve(model, st.value, st.policy, st.src, jnp.int32(k_hi))
+        st.value, st.policy, d = prog.improve(model, st.value, st.policy, st.src, jnp.int32(k_hi),
+                                              jnp.int32(prog.length), np.bool_(True))
         bar.update(prog.length)
         st.n_steps += prog.length
         st.block += 1
         if not gs:
             st.delta = max(st.delta, float(np.abs(_host(d)).max()))
         elif st.it > 0 and settings.eval_sweeps == 0 and k_hi - prog.length >= 0 \
-                and _end_pass_early(model, prog, st, k_hi - prog.length, _host(d)[0], settings.tol):
+                and _end_pass_early(model, prog, st, k_hi - prog.length, _host(d)[-1], settings.tol):
             seam = k_hi - prog.length
             break
         if st.block < len(prog.his):
             save(st)
     st.block = len(prog.his)
     if gs:
-        r, st.policy = prog.check(model, st.value, st.policy, jnp.int32(seam))
-        return float(_host(r))
+        # The seam check: step `seam` computed, its greedy policy kept, its value not.
+        st.value, st.policy, d = prog.improve(model, st.value, st.policy, st.src, jnp.int32(seam), jnp.int32(1),
+                                              np.bool_(False))
+        return float(np.abs(_host(d)[0]).max())
     return st.delta
 
 

@@ -1,4 +1,4 @@
-"""The compiled programs of a solve: blocks of step backups swept over ``k``, and the seam check.
+"""The compiled programs of a solve: blocks of step backups swept over ``k`` (the seam check is one).
 
 A block is ``length`` consecutive steps in one ``lax.scan`` (one compiled call, the unit of
 progress and of checkpoints). Programs are compiled ahead of time for the solve's shapes and kept
@@ -36,30 +36,35 @@ def _replicated_out(tree, mesh):
 
 @functools.partial(jax.jit, static_argnames=("length", "gauss_seidel", "kernel", "mesh", "batch"),
                    donate_argnames=("value", "policy"))
-def _improve_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, kernel, mesh, batch):
-    """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - length + 1``.
+def _improve_chunk(model, value, policy, src, k_hi, n, write, *, length, gauss_seidel, kernel, mesh, batch):
+    """Improvement backups for ``k = k_hi, k_hi - 1, ..., k_hi - n + 1`` (mod ``T``), ``n <= length``.
 
-    Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``.
+    Gauss-Seidel reads ``V_{k+1}`` from what it just wrote; Jacobi reads it from ``src``. The
+    greedy policy of every computed step is written, its value only if ``write``: with ``n = 1``
+    and ``write = False`` this is the seam check (the Bellman residual at one step, and the greedy
+    policy there for the table as it is), so one compiled program serves both.
     Returns the updated ``(value, policy)`` and ``change [length, 2]``: the smallest and largest
-    ``new - old`` of each step of the block (ascending ``k``).
+    ``new - old`` of each computed step (0 for the others), in the order computed.
     """
     T = value.shape[0]
-    k_lo = k_hi - length + 1
+    ks = (k_hi - jnp.arange(length, dtype=jnp.int32)) % T
     old_tab = value if gauss_seidel else src
 
-    def body(v_next, k):
+    def body(v_next, i):
+        k = ks[i]
         if not gauss_seidel:
             v_next = src[(k + 1) % T]
-        vk, pk = improve_step(model, v_next, k, kernel=kernel, mesh=mesh, heading_batch=batch)
+        vk, pk = lax.cond(i < n, lambda: improve_step(model, v_next, k, kernel=kernel, mesh=mesh, heading_batch=batch),
+                          lambda: (value[k], policy[k]))
         return vk, (vk, pk)
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
-    _, (vs, ps) = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
-    vs, ps = vs[::-1], ps[::-1]
-    d = vs - _block(old_tab, k_lo, length)
-    change = jnp.stack([d.min(axis=(1, 2, 3)), d.max(axis=(1, 2, 3))], axis=-1)  # [length, 2], ascending k
-    value = lax.dynamic_update_slice_in_dim(value, vs, k_lo, axis=0)
-    policy = lax.dynamic_update_slice_in_dim(policy, ps, k_lo, axis=0)
+    _, (vs, ps) = lax.scan(body, init, jnp.arange(length, dtype=jnp.int32))
+    d = vs - old_tab[ks]
+    done = (jnp.arange(length) < n)[:, None]
+    change = jnp.where(done, jnp.stack([d.min(axis=(1, 2, 3)), d.max(axis=(1, 2, 3))], axis=-1), 0.0)
+    value = value.at[ks].set(jnp.where(write, vs, value[ks]))
+    policy = policy.at[ks].set(ps)
     return _replicated_out((value, policy, change), mesh)
 
 
@@ -84,14 +89,6 @@ def _evaluate_chunk(model, value, policy, src, k_hi, *, length, gauss_seidel, me
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
     _, vs = lax.scan(body, init, k_hi - jnp.arange(length, dtype=jnp.int32))
     return _replicated_out(lax.dynamic_update_slice_in_dim(value, vs[::-1], k_lo, axis=0), mesh)
-
-
-@functools.partial(jax.jit, static_argnames=("kernel", "mesh", "batch"), donate_argnames=("policy",))
-def _seam_check(model, value, policy, k, *, kernel, mesh, batch):
-    """Bellman residual at step ``k`` (the only inconsistent step), and the greedy policy there for V."""
-    T = value.shape[0]
-    vk, pk = improve_step(model, value[(k + 1) % T], k, kernel=kernel, mesh=mesh, heading_batch=batch)
-    return _replicated_out((jnp.max(jnp.abs(vk - value[k])), policy.at[k].set(pk)), mesh)
 
 
 _COMPILED: dict = {}
@@ -126,7 +123,6 @@ class Programs:
 
     improve: Any
     evaluate: Any
-    check: Any
     shift: Any
     length: int
     his: tuple[int, ...]  # top step of each block, backward order
@@ -144,13 +140,13 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
     policy = jax.ShapeDtypeStruct((T, X, Y, H), jnp.int32, sharding=where)
     src = None if gs else value
     k0 = jax.ShapeDtypeStruct((), jnp.int32, sharding=where)
-    improve = compiled(_improve_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, kernel=kernel,
-                       mesh=mesh, batch=batch)
+    flag = jax.ShapeDtypeStruct((), jnp.bool_, sharding=where)
+    improve = compiled(_improve_chunk, model, value, policy, src, k0, k0, flag, length=length, gauss_seidel=gs,
+                       kernel=kernel, mesh=mesh, batch=batch)
     evaluate = None
     if settings.eval_sweeps:
         evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, mesh=mesh,
                             batch=batch)
-    check = compiled(_seam_check, model, value, policy, k0, kernel=kernel, mesh=mesh, batch=batch) if gs else None
     shifts = jax.ShapeDtypeStruct((T,), model.state_cost.dtype, sharding=where)
     shift = compiled(_shift, value, shifts, mesh=mesh) if gs else None
-    return Programs(improve, evaluate, check, shift, length, tuple(range(T - 1, -1, -length)))
+    return Programs(improve, evaluate, shift, length, tuple(range(T - 1, -1, -length)))
