@@ -6,6 +6,8 @@ import dataclasses
 import math
 from typing import Any
 
+from gpi_jax.inputs import finite_number
+
 __all__ = ["CECSettings", "SOLVERS", "nlpsol_options"]
 
 SOLVERS = ("ipopt", "fatrop", "sqpmethod")
@@ -78,15 +80,15 @@ class CECSettings:
         if self.solver == "fatrop" and self.shooting != "multiple":
             raise ValueError("fatrop needs shooting='multiple'")
         for name in ("obstacle_margin", "hard_margin", "backoff"):
-            set_(self, name, _finite(name, getattr(self, name), minimum=0.0))
+            set_(self, name, finite_number(name, getattr(self, name), False))
         if self.hard_margin > self.obstacle_margin:
             raise ValueError(f"need 0 <= hard_margin <= obstacle_margin, got {self.hard_margin}, "
                              f"{self.obstacle_margin}")
         if self.soft_penalty is not None:
-            set_(self, "soft_penalty", _finite("soft_penalty", self.soft_penalty, minimum=0.0))
+            set_(self, "soft_penalty", finite_number("soft_penalty", self.soft_penalty, False))
         if self.time_limit is not None:
-            set_(self, "time_limit", _finite("time_limit", self.time_limit, minimum=0.0, strict=True))
-        u = tuple(_finite("default_control", c) for c in self.default_control)
+            set_(self, "time_limit", finite_number("time_limit", self.time_limit, True))
+        u = tuple(finite_number("default_control", c, None) for c in self.default_control)
         if len(u) != 2:
             raise ValueError(f"default_control must be (v, w), got {self.default_control!r}")
         set_(self, "default_control", u)
@@ -114,18 +116,6 @@ class CECSettings:
     def margin(self, sigma_xy: float, stage: int) -> float:
         """Obstacle clearance at ``stage`` [m]: ``obstacle_margin + backoff * sigma_xy * sqrt(stage)``."""
         return self.obstacle_margin + self.backoff * sigma_xy * math.sqrt(stage)
-
-
-def _finite(name: str, value: Any, *, minimum: float | None = None, strict: bool = False) -> float:
-    try:
-        val = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number, got {value!r}") from None
-    low = minimum is not None and (val <= minimum if strict else val < minimum)
-    if not math.isfinite(val) or low:
-        need = "" if minimum is None else f" {'>' if strict else '>='} {minimum:g}"
-        raise ValueError(f"{name} must be a finite number{need}, got {value!r}")
-    return val
 
 
 def nlpsol_options(settings: CECSettings, equality: list[bool], extra: dict) -> dict:

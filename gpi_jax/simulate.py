@@ -44,7 +44,6 @@ def course_start(problem: Problem) -> tuple[float, float, float]:
     return COURSE_START if problem.track is None else problem.track[0]
 
 
-
 def course_noise(problem: Problem, seed: int = COURSE_SEED, steps: int = COURSE_STEPS) -> np.ndarray:
     """``[steps, 3]`` noise of the course stream for ``seed`` (numpy's legacy generator, course order)."""
     rs = np.random.RandomState(seed)

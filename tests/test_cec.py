@@ -461,3 +461,28 @@ def test_a_time_limit_falls_back_and_never_blocks(problem):
     assert pickle.loads(pickle.dumps(ctrl))(6, x) is not None  # a copy gets a worker of its own
     with pytest.raises(ValueError, match="time_limit"):
         CECController(problem, time_limit=0.0)
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    (dict(backoff=-1.0), "backoff"), (dict(time_limit=0.0), "time_limit"), (dict(horizon=0), "horizon"),
+    (dict(horizon=2.5), "horizon"), (dict(hard_margin=0.1), "hard_margin"), (dict(solver="snopt"), "solver"),
+    (dict(shooting="double"), "shooting"), (dict(solver="fatrop", shooting="single"), "fatrop"),
+    (dict(default_control=(1.0,)), "default_control"), (dict(obstacle_margin=float("nan")), "obstacle_margin"),
+])
+def test_cec_settings_refuse_bad_values_by_name(kw, match):
+    from cec import CECSettings
+
+    with pytest.raises(ValueError, match=match):
+        CECSettings(**kw)
+
+
+def test_cec_controller_takes_settings_or_their_fields(problem):
+    from cec import CECSettings
+
+    with pytest.raises(TypeError, match="safety_margin"):  # the CEC's margin is obstacle_margin now
+        CECController(problem, safety_margin=0.1)
+    with pytest.raises(TypeError, match="CECSettings"):
+        CECController(problem, {"horizon": 5})
+    ctrl = CECController(problem, CECSettings(horizon=4, solver="ipopt"), max_iter=7)
+    assert ctrl.settings == CECSettings(horizon=4, solver="ipopt", max_iter=7) and ctrl.horizon == 4
+    assert hash(ctrl.settings) == hash(CECSettings(horizon=4, solver="ipopt", max_iter=7))
