@@ -188,9 +188,12 @@ class _State:
     pass_cpu: float = 0.0
     n_steps: int = 0
     n_eval: int = 0
+    # The last pass ended early with its seam below T - 1: the next one must run in full (it starts
+    # at T - 1, above that seam, so its first changes say nothing about the residual there).
+    ended_early: bool = False
 
     _ARRAYS = ("value", "policy", "src")
-    _COUNTERS = ("it", "block", "delta", "history", "pass_seconds", "pass_cpu", "n_steps", "n_eval")
+    _COUNTERS = ("it", "block", "delta", "history", "pass_seconds", "pass_cpu", "n_steps", "n_eval", "ended_early")
 
     def save(self, path, identity) -> None:
         arrays = {n: _host(getattr(self, n)) for n in self._ARRAYS if getattr(self, n) is not None}
@@ -219,6 +222,7 @@ def _improvement_pass(model, settings: SolverSettings, prog: Programs, st: _Stat
         if not gs:
             st.src, st.value = st.value, jnp.empty_like(st.value)
     seam = T - 1
+    may_end_early = gs and st.it > 0 and settings.eval_sweeps == 0 and not st.ended_early
     while st.block < len(prog.his):
         k_hi = prog.his[st.block]
         st.value, st.policy, d = prog.improve(model, st.value, st.policy, st.src, jnp.int32(k_hi),
@@ -228,13 +232,14 @@ def _improvement_pass(model, settings: SolverSettings, prog: Programs, st: _Stat
         st.block += 1
         if not gs:
             st.delta = max(st.delta, float(np.abs(_host(d)).max()))
-        elif st.it > 0 and settings.eval_sweeps == 0 and k_hi - prog.length >= 0 \
+        elif may_end_early and k_hi - prog.length >= 0 \
                 and _end_pass_early(model, prog, st, k_hi - prog.length, _host(d)[-1], settings.tol):
             seam = k_hi - prog.length
             break
         if st.block < len(prog.his):
             save(st)
     st.block = len(prog.his)
+    st.ended_early = seam != T - 1
     if gs:
         # The seam check: step `seam` computed, its greedy policy kept, its value not.
         st.value, st.policy, d = prog.improve(model, st.value, st.policy, st.src, jnp.int32(seam), jnp.int32(1),

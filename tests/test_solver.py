@@ -369,6 +369,34 @@ def test_a_pass_ended_by_a_constant_shift_keeps_the_exact_residual_and_bound(tin
     assert res.improvement_steps < res.passes * T
 
 
+def test_a_pass_that_ended_early_above_tol_is_followed_by_a_full_pass(tiny_problem, tiny_brute, tiny_model,
+                                                                      monkeypatch):
+    """If an early end leaves a seam residual above tol (rounding can), the next pass must not end early too.
+
+    Here the first chance to end pass 2 is taken regardless (residual far above tol): pass 3 starts
+    at T - 1, above that seam, where its changes are 0; ending it there would report a residual
+    that misses the seam. The solver runs it in full instead, and the result keeps its bound.
+    """
+    from gpi_jax import solver as sv
+
+    taken = []
+    original = sv._end_pass_early
+
+    def end_once(model, prog, st, seam, change, tol):
+        if not taken:
+            taken.append(st.it)
+            return True
+        return original(model, prog, st, seam, change, tol)
+
+    monkeypatch.setattr(sv, "_end_pass_early", end_once)
+    res = sv.solve_model(tiny_model, SolverSettings(tol=1e-3, chunk=1), progress=False)
+    assert taken == [1] and res.converged
+    V = res.value.reshape(-1).astype(np.float64)
+    Q = (tiny_brute["cost"] + tiny_problem.gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
+    assert res.residual == pytest.approx(np.abs(Q.min(1) - V).max(), rel=1e-3, abs=2e-4)
+    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound + 1e-5 * np.abs(tiny_brute["V"]).max()
+
+
 def test_float64_solve_matches_brute_force_to_1e5_absolute(tiny_problem, tiny_grid):
     with jax.enable_x64(True):
         model = build_model(tiny_problem, tiny_grid, dtype="float64")
