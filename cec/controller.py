@@ -116,7 +116,7 @@ class CECController:
 
     def margin(self, stage: int) -> float:
         """Obstacle clearance at ``stage`` [m] (:meth:`cec.settings.CECSettings.margin`)."""
-        return self.settings.margin(math.hypot(*self.problem.sigma[:2]) / math.sqrt(2.0), stage)
+        return self.settings.margin(self.problem.sigma, stage)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:

@@ -110,7 +110,6 @@ class _Builder:
         self.problem, self.settings = problem, settings
         self.xs, self.x_labels, self.lbx, self.ubx, self.x_guess = [], [], [], [], []
         self.gs, self.g_labels, self.lbg, self.ubg, self.equality = [], [], [], [], []
-        self.sigma_xy = math.hypot(*problem.sigma[:2]) / math.sqrt(2.0)
         (vlo, vhi), (wlo, whi) = problem.v_bounds, problem.w_bounds
         self.u_bounds, self.u_guess = ([vlo, wlo], [vhi, whi]), [0.5 * (vlo + vhi), 0.0]
 
@@ -138,7 +137,7 @@ class _Builder:
         if not st.soft:
             return None, 0
         n = len(self.problem.obstacles)
-        m = st.margin(self.sigma_xy, stage)
+        m = st.margin(self.problem.sigma, stage)
         hi = [(rad + m) ** 2 - (rad + st.hard_margin) ** 2 for _, _, rad in self.problem.obstacles]
         s = self.add_x(ca.SX.sym(f"s{stage}", n), stage, "s", [0.0] * n, hi, [0.0] * n)
         return s, st.soft_penalty * (ca.sum1(s) + 10.0 * ca.sumsqr(s))
@@ -152,7 +151,7 @@ class _Builder:
         shrunk by ``hard_margin`` (by ``m`` without the soft margin).
         """
         st = self.settings
-        m = st.margin(self.sigma_xy, stage)
+        m = st.margin(self.problem.sigma, stage)
         px, py = e[0] + r[0], e[1] + r[1]
         g, lb, ub = [], [], []
         for i, (cx, cy, rad) in enumerate(self.problem.obstacles):

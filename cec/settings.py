@@ -113,8 +113,12 @@ class CECSettings:
         """Whether solves start from the shifted duals (casadi's fatrop interface takes no dual start)."""
         return self.warm_start and self.solver != "fatrop"
 
-    def margin(self, sigma_xy: float, stage: int) -> float:
-        """Obstacle clearance at ``stage`` [m]: ``obstacle_margin + backoff * sigma_xy * sqrt(stage)``."""
+    def margin(self, sigma: tuple[float, float, float], stage: int) -> float:
+        """Obstacle clearance at ``stage`` [m]: ``obstacle_margin + backoff * sigma_xy * sqrt(stage)``.
+
+        ``sigma`` is the problem's noise; ``sigma_xy`` the RMS of its two position deviations [m].
+        """
+        sigma_xy = math.hypot(sigma[0], sigma[1]) / math.sqrt(2.0)
         return self.obstacle_margin + self.backoff * sigma_xy * math.sqrt(stage)
 
 
