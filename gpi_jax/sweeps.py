@@ -23,10 +23,6 @@ from gpi_jax.transitions import TransitionModel
 __all__ = ["Programs", "chunk_length", "compile_programs"]
 
 
-def _block(value, k_lo, length):
-    return lax.dynamic_slice_in_dim(value, k_lo, length, axis=0)
-
-
 def _replicated_out(tree, mesh):
     """Outputs kept whole on every device of ``mesh``, as the programs' inputs are: the sharded
     heading maps would otherwise leave tables split over the heading axis, which the next call
@@ -129,7 +125,7 @@ class Programs:
 
 
 def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch: int = 1) -> Programs:
-    """The improvement, evaluation and seam programs of a solve with ``settings``, compiled."""
+    """The improvement (which also runs the seam check), evaluation and shift programs of a solve, compiled."""
     T = model.occupancy.shape[0]
     X, Y, H = model.state_cost.shape
     gs = settings.sweep == "backward"
