@@ -23,6 +23,7 @@ explicit sparse-matrix form is in :mod:`gpi_jax.csr`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -159,14 +160,33 @@ def occupancy(problem: Problem, grid: Grid) -> np.ndarray:
 
 
 def _kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: int | None):
-    """The three 1-D kernels ``(sx, kx, tx), (sy, ky, ty), (st, kt, tt)`` of the model (numpy)."""
+    """The three 1-D kernels ``(sx, kx, tx), (sy, ky, ty), (st, kt, tt)`` of the model (numpy; read only).
+
+    The solve CLI asks for the padding (its memory estimate) and then builds the model, so the last
+    kernels are kept and computed once; a problem that cannot be hashed (a user cost object without
+    ``__hash__``) is computed afresh.
+    """
+    try:
+        hash((problem, grid, quad_nodes, max_width))
+    except TypeError:
+        return _compute_kernels(problem, grid, quad_nodes, max_width)
+    return _last_kernels(problem, grid, quad_nodes, max_width)
+
+
+def _compute_kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: int | None):
     if int(quad_nodes) != quad_nodes or quad_nodes < 1:
         raise ValueError(f"quad_nodes must be an integer >= 1, got {quad_nodes}")
     hx, hy, _ = grid.spacing
     dx, dy, dth = displacements(problem, grid)
-    return (kernel_1d(dx / hx, problem.sigma[0] / hx, quad_nodes, max_width),
-            kernel_1d(dy / hy, problem.sigma[1] / hy, quad_nodes, max_width),
-            heading_kernel(problem, grid, dth, quad_nodes, max_width))
+    kernels = (kernel_1d(dx / hx, problem.sigma[0] / hx, quad_nodes, max_width),
+               kernel_1d(dy / hy, problem.sigma[1] / hy, quad_nodes, max_width),
+               heading_kernel(problem, grid, dth, quad_nodes, max_width))
+    for arr in (a for kernel in kernels for a in kernel):
+        arr.setflags(write=False)  # kept for the next caller (_last_kernels)
+    return kernels
+
+
+_last_kernels = functools.lru_cache(maxsize=1)(_compute_kernels)
 
 
 def _padding(kernels) -> tuple[int, int, int]:
