@@ -8,9 +8,9 @@ control, with its whole noise expectation).
 
 Kernel race (same process, same model, same value table): one improvement step
 of every kernel in ``gpi_jax.bellman.KERNELS`` timed (median of several steps),
-given as backups/s and as the ratio to the windows kernel, and the step outputs
-compared (largest difference in float32 ulp, controls that differ and whether
-each is a tie). With ``--equal-up-to N`` the whole solve is also repeated with
+given as backups/s and as the ratio to the windows kernel, and each step output
+compared with the windows kernel's (largest difference in float32 ulp, controls that
+differ and whether each is a tie). With ``--equal-up-to N`` the whole solve is also repeated with
 the box kernel on grids of at most N nodes per axis and the tables compared.
 
     python benchmarks/grid_sizes.py                         # the default sizes
@@ -62,8 +62,13 @@ def _ties(model, v_next, k, pa, pb, rel=3e-6) -> tuple[int, int]:
     return len(diff), int(tie.sum())
 
 
-def race(model, value, *, steps: int = 5) -> dict:
-    """Times one improvement step of each kernel on ``value [X, Y, H]`` and compares their outputs."""
+def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
+    """Times one improvement step of each kernel on ``value [X, Y, H]`` and compares each with the windows kernel.
+
+    The kernels take turns, ``steps`` rounds of ``burst`` steps each (the host's speed drifts), and
+    each's median step time is kept. The fused kernel is timed as the solver runs it
+    (:class:`gpi_jax.fused.FusedStep`, outside XLA).
+    """
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -73,25 +78,38 @@ def race(model, value, *, steps: int = 5) -> dict:
     T = model.occupancy.shape[0]
     X, Y, H = model.state_cost.shape
     n = X * Y * H * model.control_cost.size
-    out, res = {}, {}
-    for kern in [k for k in KERNELS if k != "auto"]:
-        f = jax.jit(lambda m, v, k, kern=kern: improve_step(m, v, k, kernel=kern))
+    from gpi_jax.fused import FusedStep
+
+    kernels = [k for k in KERNELS if k != "auto"]
+    fns = {kern: jax.jit(lambda m, v, k, kern=kern: improve_step(m, v, k, kernel=kern)) for kern in kernels}
+    # The fused kernel as the solver runs it: on the host, outside XLA.
+    host = FusedStep(model)
+    host_value = np.asarray(value)
+    fns["fused"] = lambda m, v, k: host(host_value, int(k))
+    for f in fns.values():
         jax.block_until_ready(f(model, value, jnp.int32(0)))
-        times = []
-        for r in range(steps):
-            k = jnp.int32((r * 37) % T)
+    times = {kern: [] for kern in kernels}
+    for r in range(steps):
+        ks = [jnp.int32((r * 37 + i) % T) for i in range(burst + 1)]
+        for kern, f in fns.items():
+            # A burst of steps back to back, as a solve runs them; the untimed first step lets the
+            # other kernel's threads go idle (XLA's spin a while after a call) and wakes this one's.
+            jax.block_until_ready(f(model, value, ks[0]))
             t = time.perf_counter()
-            jax.block_until_ready(f(model, value, k))
-            times.append(time.perf_counter() - t)
-        res[kern] = [np.asarray(a) for a in f(model, value, jnp.int32(1))]
-        step = sorted(times)[len(times) // 2]
+            for k in ks[1:]:
+                jax.block_until_ready(f(model, value, k))
+            times[kern].append((time.perf_counter() - t) / burst)
+    res = {kern: [np.asarray(a) for a in f(model, value, jnp.int32(1))] for kern, f in fns.items()}
+    small = n <= 40_000_000
+    out = {}
+    for kern in kernels:
+        step = sorted(times[kern])[len(times[kern]) // 2]
         out[kern] = dict(step_s=step, backups_per_s=n / step)
-    for kern in out:
+    for kern in kernels:
         out[kern]["ratio_to_windows"] = out[kern]["step_s"] / out["windows"]["step_s"]
-    (va, pa), (vb, pb) = res["box"], res["windows"]
-    nd, nt = _ties(model, value, 1, pa, pb) if X * Y * H * model.control_cost.size <= 40_000_000 else (-1, -1)
-    out["step_max_ulp"] = _ulp_diff(va, vb)
-    out["step_policy_differs"], out["step_policy_ties"] = nd, nt
+        (va, pa), (vb, pb) = res[kern], res["windows"]
+        nd, nt = _ties(model, value, 1, pa, pb) if small else (-1, -1)
+        out[kern].update(max_ulp=_ulp_diff(va, vb), policy_differs=nd, policy_ties=nt)
     return out
 
 
@@ -137,15 +155,15 @@ def run_one(cfg: dict, queue) -> None:
     if cfg.get("do_race"):
         row["race"] = race(model, jnp.asarray(res.value[1 % grid.nt]))
     if cfg.get("do_equal"):
-        box = solve_model(model, SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], kernel="box"),
+        ref = solve_model(model, SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], kernel="windows"),
                           progress=False)
-        ks = np.unique(np.argwhere(box.policy != res.policy)[:, 0])
-        counts = [_ties(model, jnp.asarray(res.value[(k + 1) % grid.nt]), k, box.policy[k], res.policy[k])
+        ks = np.unique(np.argwhere(ref.policy != res.policy)[:, 0])
+        counts = [_ties(model, jnp.asarray(res.value[(k + 1) % grid.nt]), k, ref.policy[k], res.policy[k])
                   for k in ks]
-        row["equal"] = dict(max_ulp=_ulp_diff(box.value, res.value), passes_box=box.passes,
+        row["equal"] = dict(ref_kernel="windows", max_ulp=_ulp_diff(ref.value, res.value), passes_ref=ref.passes,
                             policy_differs=sum(c[0] for c in counts), policy_ties=sum(c[1] for c in counts),
-                            max_abs=float(np.abs(box.value - res.value).max()),
-                            max_rel=float(np.abs(box.value - res.value).max() / np.abs(res.value).max()))
+                            max_abs=float(np.abs(ref.value - res.value).max()),
+                            max_rel=float(np.abs(ref.value - res.value).max() / np.abs(res.value).max()))
     queue.put(row)
 
 
@@ -178,10 +196,10 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_xlabel("states (T x X x Y x H)")
         ax.grid(True, which="both", alpha=0.3)
     ax = axes[2]
-    for kern, style in (("windows", "o:"), ("box", "s:")):
+    for kern, style in (("fused", "^-"), ("windows", "o:"), ("box", "s:")):
         ax.semilogx(s, [r["race"][kern]["backups_per_s"] / 1e9 for r in main], style, label=f"{kern} kernel")
     for r, xi in zip(main, s, strict=True):
-        ax.annotate(r["label"], (xi, r["race"]["windows"]["backups_per_s"] / 1e9), textcoords="offset points",
+        ax.annotate(r["label"], (xi, r["race"]["fused"]["backups_per_s"] / 1e9), textcoords="offset points",
                     xytext=(4, 4), fontsize=8)
     ax.axhline(1.0, color="grey", lw=0.8, ls=":")
     ax.set_title("improvement step throughput [G state-action backups / s]")
@@ -244,17 +262,15 @@ def main() -> int:
                 f"  total {r['total_s']:6.1f}s  peak {r['peak_gib']:5.2f} GiB  cpu/wall {r['cpu_over_wall']:.2f}"
                 f"  {r['backups_per_s'] / 1e9:5.3f} G backups/s ({r['kernel']})")
         if "race" in r:
-            rc = r["race"]
-            line += (f"\n{'':>20}race: windows {rc['windows']['backups_per_s'] / 1e9:.3f} G/s, box "
-                     f"{rc['box']['backups_per_s'] / 1e9:.3f} G/s "
-                     f"(box / windows time {rc['box']['ratio_to_windows']:.2f});"
-                     f" max {rc['step_max_ulp']} ulp apart, {rc['step_policy_differs']} controls differ "
-                     f"({rc['step_policy_ties']} ties)")
+            for kern, rc in r["race"].items():
+                line += (f"\n{'':>20}race: {kern:>7} {rc['backups_per_s'] / 1e9:6.3f} G/s, windows / {kern} time "
+                         f"{1 / rc['ratio_to_windows']:5.2f}; {rc['max_ulp']} ulp from windows, "
+                         f"{rc['policy_differs']} controls differ ({rc['policy_ties']} ties)")
         if "equal" in r:
             e = r["equal"]
-            line += (f"\n{'':>20}full solve with the box kernel: {e['passes_box']} passes, tables {e['max_ulp']} ulp "
-                     f"apart (max |dV| {e['max_abs']:.2g}, {e['max_rel']:.1e} of max |V|), {e['policy_differs']} "
-                     f"controls differ ({e['policy_ties']} ties under the windows table's V)")
+            line += (f"\n{'':>20}full solve with the windows kernel: {e['passes_ref']} passes, tables {e['max_ulp']} "
+                     f"ulp apart (max |dV| {e['max_abs']:.2g}, {e['max_rel']:.1e} of max |V|), {e['policy_differs']} "
+                     f"controls differ ({e['policy_ties']} ties under the {r['kernel']} table's V)")
         one = next((o for o in rows if o.get("do_race") and o["nx"] == r["nx"] and o["nth"] == r["nth"]), None)
         if r.get("devices", 1) != 1 and one is not None:
             line += (f"\n{'':>20}{r['devices']} devices / 1 device: pass time "

@@ -22,7 +22,8 @@ kernels depend on ``(eth, v)``, the ``eth`` kernel on ``w``. :func:`improve_step
 works one source heading at a time on the box of destinations any control can
 reach, with three convolutions (x per ``v``, y per ``v``, and the destination
 headings mixed per ``w``, in the order :func:`choose_kernel` finds cheaper for
-the shapes), then the minimum over controls.
+the shapes), then the minimum over controls. On one CPU device the same arithmetic
+runs as one fused numba kernel instead (:mod:`gpi_jax.fused`).
 :func:`q_values_step` and :func:`evaluate_step` filter ``eth`` first and then
 sum shifted planes directly; they are the independent reference for the tests.
 The order of the filters does not change the operator, only the rounding.
@@ -40,8 +41,8 @@ from jax.sharding import Mesh
 from gpi_jax.sharding import map_headings
 from gpi_jax.transitions import TransitionModel, edge_padded
 
-__all__ = ["KERNELS", "choose_kernel", "continuation", "evaluate_step", "improve_step", "kernel_costs",
-           "q_values_step"]
+__all__ = ["FUSED_MIN_BACKUPS", "KERNELS", "choose_kernel", "continuation", "evaluate_step", "improve_step",
+           "kernel_costs", "q_values_step"]
 
 
 def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
@@ -119,7 +120,7 @@ def _q_per_heading(model: TransitionModel, z: jax.Array, k: jax.Array) -> jax.Ar
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 
 
-KERNELS = ("auto", "box", "windows")
+KERNELS = ("auto", "box", "windows", "fused")
 
 
 def kernel_costs(model: TransitionModel) -> dict[str, int]:
@@ -149,13 +150,36 @@ def kernel_costs(model: TransitionModel) -> dict[str, int]:
 _WINDOWS_WORK_FACTOR = 2.0
 
 
-def choose_kernel(model: TransitionModel, kernel: str = "auto") -> str:
-    """The formulation :func:`improve_step` uses: ``kernel`` itself, or for ``"auto"`` the faster by
-    :func:`kernel_costs` (the windows kernel where it counts less than half the box's work)."""
+# Below this many backups per step a solve is dominated by compiling its kernel, and numba takes
+# several times XLA's to compile the fused one: coarse grids keep an XLA kernel.
+FUSED_MIN_BACKUPS = 2_000_000
+
+
+def choose_kernel(model: TransitionModel, kernel: str = "auto", *, mesh: Mesh | None = None,
+                  backend: str | None = None) -> str:
+    """The formulation :func:`improve_step` uses: ``kernel`` itself, or for ``"auto"``: the fused CPU
+    kernel (:mod:`gpi_jax.fused`) on a CPU backend without a mesh for steps of at least
+    :data:`FUSED_MIN_BACKUPS` state-action backups, else the faster XLA kernel by :func:`kernel_costs`
+    (the windows kernel where it counts less than half the box's work).
+
+    Args:
+        backend: the platform the step runs on (default: JAX's default backend).
+
+    Raises:
+        ValueError: an unknown kernel, or ``"fused"`` with a mesh or off the CPU.
+    """
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    backend = backend or jax.default_backend()
+    on_cpu = backend == "cpu"
+    if kernel == "fused" and (mesh is not None or not on_cpu):
+        raise ValueError(f"the fused kernel runs on one CPU device only, got backend {backend!r}"
+                         + ("" if mesh is None else f" with a mesh of {mesh.size} devices"))
     if kernel != "auto":
         return kernel
+    X, Y, H = model.state_cost.shape
+    if on_cpu and mesh is None and X * Y * H * model.control_cost.size >= FUSED_MIN_BACKUPS:
+        return "fused"
     costs = kernel_costs(model)
     return "windows" if _WINDOWS_WORK_FACTOR * costs["windows"] < costs["box"] else "box"
 
@@ -236,6 +260,10 @@ def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, ke
     H = model.state_cost.shape[2]
     cont = continuation(model, v_next, (k + 1) % T)  # [Xp, Yp, Hp]
     cont = jnp.transpose(cont, (0, 2, 1) if kernel == "box" else (2, 0, 1))
+    if kernel == "fused":
+        from gpi_jax.fused import improve_step_fused  # loads numba only when used
+
+        return improve_step_fused(model, cont, k)
     return map_headings(functools.partial(_min_one_heading, kernel=kernel), H, mesh, model, cont, k, batch=batch)
 
 
@@ -281,7 +309,7 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, ker
         ``(value [X, Y, H] float32, policy [X, Y, H] int32)``: ``(T V)_k`` and its
         greedy control index (first minimiser).
     """
-    best, arg = _min_per_heading(model, v_next, k, choose_kernel(model, kernel), mesh, heading_batch)
+    best, arg = _min_per_heading(model, v_next, k, choose_kernel(model, kernel, mesh=mesh), mesh, heading_batch)
     value = model.state_cost + jnp.transpose(best, (1, 2, 0))
     return value, jnp.transpose(arg, (1, 2, 0))
 

@@ -3,7 +3,9 @@
 A second process that solves a grid of the same shapes loads the compiled solver from disk
 instead of compiling it again. JAX runs what it finds in the cache directory as trusted code, so
 the directory must be private: :func:`enable_compile_cache` creates it with mode 0700 and refuses
-one that another user owns or that others may write to.
+one that another user owns or that others may write to. Its ``fused`` subdirectory holds the fused
+CPU kernel's generated source and numba's compiled code (:mod:`gpi_jax.fused`), which numba loads
+as trusted code too.
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ import os
 import stat
 from pathlib import Path
 
-__all__ = ["default_cache_dir", "enable_compile_cache"]
+__all__ = ["default_cache_dir", "enable_compile_cache", "kernel_cache_dir"]
+
+_KERNEL_DIR: Path | None = None
 
 
 def default_cache_dir() -> Path:
@@ -56,4 +60,14 @@ def enable_compile_cache(path: str | os.PathLike | None = None) -> Path:
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    global _KERNEL_DIR
+    fused = cache / "fused"
+    fused.mkdir(mode=0o700, exist_ok=True)
+    _check_private(fused)
+    _KERNEL_DIR = fused
     return cache
+
+
+def kernel_cache_dir() -> Path | None:
+    """The directory for the fused kernel's compiled code, or ``None`` while no cache is enabled."""
+    return _KERNEL_DIR

@@ -12,7 +12,7 @@ from gpi_jax.problem import Problem
 __all__ = ["MemoryEstimate", "available_bytes", "device_memory_bytes", "estimate_memory", "estimate_solve_bytes",
            "peak_rss_bytes"]
 
-_RUNTIME_BYTES = 400 * 2**20  # JAX/XLA runtime, compiled code, Python
+_RUNTIME_BYTES = 480 * 2**20  # JAX/XLA and numba runtimes, compiled code, Python
 
 
 @dataclasses.dataclass(frozen=True)

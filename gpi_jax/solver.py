@@ -165,6 +165,8 @@ class SolveResult:
 
 def _host(x) -> np.ndarray:
     """A device array on the host; under ``jax.distributed`` a replicated array's local copy."""
+    if isinstance(x, np.ndarray):  # the fused kernel's host programs return numpy arrays
+        return x
     return np.asarray(x if x.is_fully_addressable else x.addressable_data(0))
 
 
@@ -321,7 +323,7 @@ def _run_passes(model, settings: SolverSettings, prog: Programs, st: _State, bar
         _evaluation_sweeps(model, settings, prog, st, bar)
         st.it, st.block = st.it + 1, 0
         save(st, force=True)
-    st.value.block_until_ready()
+    jax.block_until_ready(st.value)
     return residual
 
 
@@ -351,8 +353,8 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
         raise ValueError("resume=True needs the checkpoint path")
     t_start = time.perf_counter()
     T = model.occupancy.shape[0]
-    kernel = choose_kernel(model, settings.kernel)
     mesh = heading_mesh(settings.devices)
+    kernel = choose_kernel(model, settings.kernel, mesh=mesh)
     ident = dict(identity or {}, model=model_fingerprint(model), sweep=settings.sweep,
                  eval_sweeps=settings.eval_sweeps, chunk=chunk_length(T, settings.chunk), kernel=kernel)
     st = _State.load(checkpoint, ident) if resume else _State.start(model, settings)

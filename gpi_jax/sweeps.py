@@ -125,7 +125,12 @@ class Programs:
 
 
 def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch: int = 1) -> Programs:
-    """The improvement (which also runs the seam check), evaluation and shift programs of a solve, compiled."""
+    """The improvement (which also runs the seam check), evaluation and shift programs of a solve, compiled.
+
+    With the fused kernel the three programs are host functions of the same signatures
+    (:class:`gpi_jax.fused.FusedProgram`, :class:`gpi_jax.fused.FusedEvaluateProgram`), and the
+    tables they return numpy arrays.
+    """
     T = model.occupancy.shape[0]
     X, Y, H = model.state_cost.shape
     gs = settings.sweep == "backward"
@@ -137,12 +142,26 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
     src = None if gs else value
     k0 = jax.ShapeDtypeStruct((), jnp.int32, sharding=where)
     flag = jax.ShapeDtypeStruct((), jnp.bool_, sharding=where)
-    improve = compiled(_improve_chunk, model, value, policy, src, k0, k0, flag, length=length, gauss_seidel=gs,
-                       kernel=kernel, mesh=mesh, batch=batch)
+    if kernel == "fused":  # on the host, outside XLA (see gpi_jax.fused)
+        from gpi_jax.fused import FusedProgram
+
+        improve = FusedProgram(model, length=length, gauss_seidel=gs)
+    else:
+        improve = compiled(_improve_chunk, model, value, policy, src, k0, k0, flag, length=length,
+                           gauss_seidel=gs, kernel=kernel, mesh=mesh, batch=batch)
     evaluate = None
-    if settings.eval_sweeps:
+    if settings.eval_sweeps and kernel == "fused":
+        from gpi_jax.fused import FusedEvaluateProgram
+
+        evaluate = FusedEvaluateProgram(improve.step, length=length, gauss_seidel=gs)
+    elif settings.eval_sweeps:
         evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, mesh=mesh,
                             batch=batch)
     shifts = jax.ShapeDtypeStruct((T,), model.state_cost.dtype, sharding=where)
-    shift = compiled(_shift, value, shifts, mesh=mesh) if gs else None
+    shift = None
+    if gs:
+        if kernel == "fused":
+            from gpi_jax.fused import shift_host as shift
+        else:
+            shift = compiled(_shift, value, shifts, mesh=mesh)
     return Programs(improve, evaluate, shift, length, tuple(range(T - 1, -1, -length)))

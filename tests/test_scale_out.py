@@ -31,8 +31,9 @@ def _cli(*args, timeout=300):
 
 @pytest.fixture(scope="module")
 def one_device(tmp_path_factory):
+    # An XLA kernel, as sharded solves use (the fused CPU kernel runs on one device only).
     path = tmp_path_factory.mktemp("one") / "t.h5"
-    run = _cli("--out", str(path))
+    run = _cli("--kernel", "windows", "--out", str(path))
     assert run.returncode == 0, run.stderr
     return load_table(path)
 
@@ -167,8 +168,9 @@ def _free_port() -> int:
 
 def test_two_processes_under_jax_distributed_write_the_one_process_table(one_device, tmp_path):
     port, out = _free_port(), tmp_path / "two.h5"
-    procs = [subprocess.Popen([sys.executable, "-m", "gpi_jax.solve", *GRID, "--coordinator", f"127.0.0.1:{port}",
-                               "--num-processes", "2", "--process-id", str(i), "--out", str(out)],
+    procs = [subprocess.Popen([sys.executable, "-m", "gpi_jax.solve", *GRID, "--kernel", "windows",
+                               "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
+                               "--out", str(out)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
     runs = [p.communicate(timeout=600) for p in procs]
     for p, (_, err) in zip(procs, runs, strict=True):
@@ -205,7 +207,7 @@ def test_batched_headings_give_the_same_table(small, kernel):
 def test_evaluation_sweeps_and_synchronous_passes_on_two_devices_give_the_same_table(tmp_path, mode):
     paths = [tmp_path / "one.h5", tmp_path / "two.h5"]
     for extra, path in zip(([], ["--cpu-devices", "2"]), paths, strict=True):
-        run = _cli(*mode, *extra, "--out", str(path))
+        run = _cli(*mode, *extra, "--kernel", "windows", "--out", str(path))
         assert run.returncode == 0, run.stderr
     one, two = (load_table(p) for p in paths)
     np.testing.assert_array_equal(two.value, one.value)

@@ -14,7 +14,7 @@ from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
-from gpi_jax.bellman import choose_kernel, evaluate_step, improve_step, kernel_costs, q_values_step
+from gpi_jax.bellman import FUSED_MIN_BACKUPS, choose_kernel, evaluate_step, improve_step, kernel_costs, q_values_step
 
 _improve = jax.jit(improve_step, static_argnames="kernel")
 _evaluate = jax.jit(evaluate_step)
@@ -419,17 +419,19 @@ def test_float64_needs_x64(tiny_problem, tiny_grid):
 
 def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, tiny_grid):
     # Other cost weights are other model arrays of the same shapes: no new compilation.
+    # (The XLA kernels' programs; the fused kernel compiles once per width pair, see the test below.)
     grid = Grid.for_problem(tiny_problem, **{**TINY_GRID_KW, "nth": 7})
-    first = solve_model(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
+    xla = SolverSettings(tol=1e-4, kernel="windows")
+    first = solve_model(build_model(tiny_problem, grid), xla, progress=False)
     other = tiny_problem.replace(Q=20.0)
-    second = solve_model(build_model(other, grid), SolverSettings(tol=1e-4), progress=False)
+    second = solve_model(build_model(other, grid), xla, progress=False)
     assert second.compile_seconds < 0.2 * first.compile_seconds
     assert not np.allclose(first.value, second.value)
-    again = solve_model(build_model(tiny_problem, grid), SolverSettings(tol=1e-4), progress=False)
+    again = solve_model(build_model(tiny_problem, grid), xla, progress=False)
     np.testing.assert_array_equal(again.value, first.value)
 
 
-@pytest.mark.parametrize("kernel", ["box", "windows"])
+@pytest.mark.parametrize("kernel", ["box", "windows", "fused"])
 @pytest.mark.parametrize("controls", [None, (2, 45)])
 def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls, kernel):
     # improve_step's convolutions against q_values_step's eth-first direct sums, ties included;
@@ -448,7 +450,7 @@ def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls,
         np.testing.assert_array_equal(got_p, want.argmin(-1))
 
 
-@pytest.mark.parametrize("kernel", ["box", "windows"])
+@pytest.mark.parametrize("kernel", ["box", "windows", "fused"])
 def test_improve_step_ties_take_the_first_control(tiny_problem, kernel):
     # Two copies of one control, in different v and in different chunks of w, tie exactly; the
     # policy is the first of them (argmin's rule), across the w chunks and the v fold.
@@ -473,7 +475,7 @@ def test_improve_step_ties_take_the_first_control(tiny_problem, kernel):
         np.testing.assert_array_equal(pol, 3)
 
 
-@pytest.mark.parametrize("kernel", ["box", "windows"])
+@pytest.mark.parametrize("kernel", ["box", "windows", "fused"])
 def test_improve_step_window_at_the_pad_edge(tiny_model, kernel):
     # A heading whose x and y offsets all sit at the largest one needs a window clamped to the
     # padded plane's far edge; the placed kernels must follow the clamped start. A step whose eth
@@ -498,25 +500,35 @@ def test_improve_step_window_at_the_pad_edge(tiny_model, kernel):
 
 
 def test_kernel_choice_follows_the_spans():
-    # The box order pays for the spread of offsets over controls (spans), the windows order does
-    # not: a coarse uniform grid has small spans (box), a concentrated heading axis a wide one.
+    # Off the CPU, the box order pays for the spread of offsets over controls (spans), the windows
+    # order does not: a coarse uniform grid has small spans (box), a concentrated heading axis a
+    # wide one.
     problem = Problem()
     coarse = build_model(problem, Grid.for_problem(problem, nx=9, ny=9, nth=9, theta_concentration=0.0))
     dense = build_model(problem, Grid.for_problem(problem, nx=15, ny=15, nth=41, theta_concentration=0.9))
     assert coarse.span[2] < dense.span[2]
     for model in (coarse, dense):
         costs = kernel_costs(model)
-        assert choose_kernel(model) == ("windows" if 2 * costs["windows"] < costs["box"] else "box")
-    assert choose_kernel(coarse) == "box"
-    assert choose_kernel(dense) == "windows"
+        want = "windows" if 2 * costs["windows"] < costs["box"] else "box"
+        assert choose_kernel(model, backend="gpu") == want
+    assert choose_kernel(coarse, backend="gpu") == "box"
+    assert choose_kernel(dense, backend="gpu") == "windows"
     assert choose_kernel(dense, "box") == "box"
+    # On one CPU device the fused kernel where a step has enough backups to pay for compiling it;
+    # it runs nowhere else.
+    assert coarse.state_cost.size * coarse.control_cost.size < FUSED_MIN_BACKUPS
+    assert dense.state_cost.size * dense.control_cost.size >= FUSED_MIN_BACKUPS
+    assert choose_kernel(coarse, backend="cpu") == "box"
+    assert choose_kernel(dense, backend="cpu") == "fused"
+    with pytest.raises(ValueError, match="fused kernel runs on one CPU device only, got backend 'gpu'"):
+        choose_kernel(dense, "fused", backend="gpu")
     with pytest.raises(ValueError, match="kernel must be one of"):
         choose_kernel(dense, "fast")
     with pytest.raises(ValueError, match="kernel must be one of"):
         SolverSettings(kernel="fast")
 
 
-@pytest.mark.parametrize("kernel", ["box", "windows"])
+@pytest.mark.parametrize("kernel", ["box", "windows", "fused"])
 def test_both_kernels_solve_to_the_same_table(tiny_model, kernel):
     ref = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100), progress=False)
     got = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100, kernel=kernel), progress=False)

@@ -1,0 +1,105 @@
+"""The fused CPU kernel: the host step against the jitted one, the host block against the XLA block, caching."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_GRID_KW
+
+from gpi_jax import Grid, SolverSettings, build_model, solve_model
+from gpi_jax.bellman import evaluate_step, improve_step, q_values_step
+from gpi_jax.fused import FusedProgram, FusedStep
+from gpi_jax.fused_kernels import kernels
+from gpi_jax.sweeps import _improve_chunk
+
+
+def test_host_step_is_the_jitted_step(tiny_model):
+    # The solver's host loop and improve_step's callback run the same kernel; only the continuation
+    # is computed apart (numpy there, XLA here, which may fuse its multiply-add): 1 ulp at most.
+    X, Y, H = tiny_model.state_cost.shape
+    v_next = np.random.default_rng(3).uniform(0, 50, (X, Y, H)).astype(np.float32)
+    step = FusedStep(tiny_model)
+    for k in range(3):
+        want_v, want_p = jax.jit(improve_step, static_argnames="kernel")(tiny_model, jnp.asarray(v_next),
+                                                                         jnp.int32(k), kernel="fused")
+        got_v, got_p = step(v_next, k)
+        np.testing.assert_array_max_ulp(got_v, np.asarray(want_v), maxulp=1)
+        np.testing.assert_array_equal(got_p, want_p)
+
+
+@pytest.mark.parametrize("gauss_seidel", [True, False])
+@pytest.mark.parametrize("n, write", [(4, True), (1, False)])
+def test_host_block_follows_the_compiled_block(tiny_model, gauss_seidel, n, write):
+    # Same steps, same reading rule (Gauss-Seidel reads what it just wrote), same writes and change.
+    T = tiny_model.occupancy.shape[0]
+    shape = (T, *tiny_model.state_cost.shape)
+    rng = np.random.default_rng(5)
+    value = rng.uniform(0, 50, shape).astype(np.float32)
+    policy = rng.integers(0, tiny_model.control_cost.size, shape).astype(np.int32)
+    src = None if gauss_seidel else rng.uniform(0, 50, shape).astype(np.float32)
+    args = (jnp.int32(T - 1), jnp.int32(n), jnp.bool_(write))
+    src_j = None if src is None else jnp.asarray(src)
+    want = _improve_chunk(tiny_model, jnp.asarray(value), jnp.asarray(policy), src_j, *args, length=4,
+                          gauss_seidel=gauss_seidel, kernel="windows", mesh=None, batch=1)
+    got = FusedProgram(tiny_model, length=4, gauss_seidel=gauss_seidel)(tiny_model, value.copy(), policy.copy(),
+                                                                         src, *args)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-6, atol=1e-4)
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-5, atol=1e-4)
+    if not write:
+        np.testing.assert_array_equal(got[0], value)  # the seam check writes no value
+
+
+def test_wide_kernels_and_float64(tiny_problem):
+    # Wide noise (kernels 6 or more nodes wide: another generated kernel) in float64, against the direct sums.
+    jax.config.update("jax_enable_x64", True)
+    try:
+        problem = tiny_problem.replace(sigma=(0.3, 0.25, 0.2))
+        model = build_model(problem, Grid.for_problem(problem, **TINY_GRID_KW), dtype="float64")
+        assert model.widths[0] >= 6 and model.widths[0] != model.widths[1]
+        X, Y, H = model.state_cost.shape
+        v_next = np.random.default_rng(7).uniform(0, 50, (X, Y, H))
+        step = FusedStep(model)
+        for k in range(2):
+            want = np.asarray(q_values_step(model, jnp.asarray(v_next), jnp.int32(k))).reshape(X, Y, H, -1)
+            got_v, got_p = step(v_next, k)
+            assert got_v.dtype == np.float64
+            np.testing.assert_allclose(got_v, want.min(-1), rtol=1e-12, atol=1e-10)
+            np.testing.assert_array_equal(got_p, want.argmin(-1))
+    finally:
+        jax.config.update("jax_enable_x64", False)
+
+
+def test_a_kernel_is_compiled_once_per_width_pair(tiny_problem, tiny_model):
+    FusedStep(tiny_model)(np.zeros(tiny_model.state_cost.shape, np.float32), 0)
+    before = kernels.cache_info()
+    other = build_model(tiny_problem.replace(Q=7.0), Grid.for_problem(tiny_problem, **TINY_GRID_KW))
+    assert other.widths == tiny_model.widths
+    FusedStep(other)(np.zeros(other.state_cost.shape, np.float32), 0)
+    after = kernels.cache_info()
+    assert after.misses == before.misses and after.hits > before.hits
+
+
+def test_host_evaluation_is_the_policy_backup(tiny_model):
+    # The fused evaluation step against the XLA one, for a random policy.
+    X, Y, H = tiny_model.state_cost.shape
+    rng = np.random.default_rng(11)
+    v_next = rng.uniform(0, 50, (X, Y, H)).astype(np.float32)
+    policy = rng.integers(0, tiny_model.control_cost.size, (X, Y, H)).astype(np.int32)
+    step = FusedStep(tiny_model)
+    for k in range(3):
+        want = evaluate_step(tiny_model, jnp.asarray(v_next), jnp.int32(k), jnp.asarray(policy))
+        np.testing.assert_allclose(step.evaluate(v_next, k, policy), want, rtol=1e-6, atol=1e-4)
+
+
+@pytest.mark.parametrize("sweep", ["backward", "synchronous"])
+def test_fused_policy_iteration_solves_to_the_windows_table(tiny_model, sweep):
+    # (tol above the float32 rounding floor of values near 300, about 1e-4.)
+    settings = dict(tol=1e-3, max_iter=100, eval_sweeps=2, sweep=sweep)
+    got = solve_model(tiny_model, SolverSettings(**settings, kernel="fused"), progress=False)
+    ref = solve_model(tiny_model, SolverSettings(**settings, kernel="windows"), progress=False)
+    assert got.kernel == "fused" and got.converged and ref.converged and got.eval_sweeps > 0
+    np.testing.assert_allclose(got.value, ref.value, rtol=0, atol=got.error_bound + ref.error_bound)
+    np.testing.assert_array_equal(got.policy, ref.policy)
