@@ -170,6 +170,11 @@ def _host(x) -> np.ndarray:
     return np.asarray(x if x.is_fully_addressable else x.addressable_data(0))
 
 
+def _empty_like(x):
+    """An uninitialised table like ``x``, on the host if ``x`` is a numpy array (the fused kernel's)."""
+    return np.empty_like(x) if isinstance(x, np.ndarray) else jnp.empty_like(x)
+
+
 def _replicated(tree, mesh):
     """``tree`` placed whole on every device of ``mesh`` (as every process must for a global mesh)."""
     return tree if mesh is None else jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
@@ -202,11 +207,13 @@ class _State:
         save_checkpoint(path, arrays, {n: getattr(self, n) for n in self._COUNTERS}, identity)
 
     @classmethod
-    def start(cls, model: TransitionModel, settings: SolverSettings) -> _State:
-        """The state before the first pass: ``V = 0``."""
-        value = jnp.zeros(model.occupancy.shape[:1] + model.state_cost.shape, model.state_cost.dtype)
-        return cls(value=value, policy=jnp.zeros(value.shape, jnp.int32),
-                   src=None if settings.sweep == "backward" else jnp.zeros_like(value))
+    def start(cls, model: TransitionModel, settings: SolverSettings, *, host: bool = False) -> _State:
+        """The state before the first pass: ``V = 0``; numpy arrays if ``host`` (the fused kernel's
+        host programs then update them in place, with no device copy beside them)."""
+        xp = np if host else jnp
+        value = xp.zeros(model.occupancy.shape[:1] + model.state_cost.shape, model.state_cost.dtype)
+        return cls(value=value, policy=xp.zeros(value.shape, np.int32),
+                   src=None if settings.sweep == "backward" else xp.zeros_like(value))
 
     @classmethod
     def load(cls, path, identity) -> _State:
@@ -222,7 +229,7 @@ def _improvement_pass(model, settings: SolverSettings, prog: Programs, st: _Stat
     if st.block == 0:
         st.delta = 0.0
         if not gs:
-            st.src, st.value = st.value, jnp.empty_like(st.value)
+            st.src, st.value = st.value, _empty_like(st.value)
     seam = T - 1
     may_end_early = gs and st.it > 0 and settings.eval_sweeps == 0 and not st.ended_early
     while st.block < len(prog.his):
@@ -280,7 +287,7 @@ def _evaluation_sweeps(model, settings: SolverSettings, prog: Programs, st: _Sta
     for m in range(settings.eval_sweeps):
         bar.set_description(f"pass {st.it + 1}/{settings.max_iter} evaluate {m + 1}/{settings.eval_sweeps}")
         if settings.sweep != "backward":
-            st.src, st.value = st.value, jnp.empty_like(st.value)
+            st.src, st.value = st.value, _empty_like(st.value)
         for k_hi in prog.his:
             st.value = prog.evaluate(model, st.value, st.policy, st.src, jnp.int32(k_hi))
             bar.update(prog.length)
@@ -357,7 +364,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     kernel = choose_kernel(model, settings.kernel, mesh=mesh)
     ident = dict(identity or {}, model=model_fingerprint(model), sweep=settings.sweep,
                  eval_sweeps=settings.eval_sweeps, chunk=chunk_length(T, settings.chunk), kernel=kernel)
-    st = _State.load(checkpoint, ident) if resume else _State.start(model, settings)
+    st = _State.load(checkpoint, ident) if resume else _State.start(model, settings, host=kernel == "fused")
     model = _replicated(model, mesh)
     st.value, st.policy, st.src = _replicated((st.value, st.policy, st.src), mesh)
     t0 = time.perf_counter()
