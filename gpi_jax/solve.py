@@ -184,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="python -m gpi_jax.solve",
                  description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
                  epilog="Compiled code is cached on disk (--compile-cache) so that the next run of the same "
-                        "shapes starts at once; JAX trusts that directory's contents, so it must stay private.",
+                        "shapes starts at once; JAX and numba trust that directory's contents, so it must stay "
+                        "private.",
                  formatter_class=_Formatter)
     _grid_arguments(ap, Grid())
     _problem_arguments(ap, Problem())
