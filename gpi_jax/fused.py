@@ -187,13 +187,14 @@ class FusedEvaluateProgram:
 
     def __call__(self, model, value, policy, src, k_hi):  # noqa: ARG002 - the compiled program's signature
         value, policy = _writable(value), np.asarray(policy)
+        src = None if self.gauss_seidel else np.asarray(src)
         T = value.shape[0]
         k_hi = int(k_hi)
         v_next = value[(k_hi + 1) % T]
         for i in range(self.length):
             k = (k_hi - i) % T
-            if not self.gauss_seidel:
-                v_next = np.asarray(src)[(k + 1) % T]
+            if src is not None:
+                v_next = src[(k + 1) % T]
             value[k] = v_next = self.step.evaluate(v_next, k, policy[k])
         return value
 

@@ -66,3 +66,15 @@ def test_cli_refuses_a_shared_cache_in_one_line(tmp_path):
     assert run.returncode == 2
     assert run.stderr.count("\n") == 1 and "writable by others" in run.stderr
     assert not (tmp_path / "a.h5").exists()
+
+
+def test_the_fused_kernel_is_kept_in_the_cache_and_loaded_by_the_next_process(tmp_path):
+    fused = tmp_path / "xdg" / "gpi_jax" / "xla" / "fused"
+    first = _cli(tmp_path, "--kernel", "fused", "--out", str(tmp_path / "a.h5"))
+    assert first.returncode == 0, first.stderr
+    assert stat.S_IMODE(fused.stat().st_mode) == 0o700
+    files = sorted(str(p.relative_to(fused)) for p in fused.rglob("*") if p.is_file())
+    assert any(f.endswith(".py") for f in files) and any(f.endswith(".nbi") for f in files)  # source, numba index
+    second = _cli(tmp_path, "--kernel", "fused", "--out", str(tmp_path / "b.h5"))
+    assert second.returncode == 0, second.stderr
+    assert sorted(str(p.relative_to(fused)) for p in fused.rglob("*") if p.is_file()) == files  # loaded, not rebuilt
