@@ -81,7 +81,8 @@ def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
     from gpi_jax.fused import FusedStep
 
     kernels = [k for k in KERNELS if k != "auto"]
-    fns = {kern: jax.jit(lambda m, v, k, kern=kern: improve_step(m, v, k, kernel=kern)) for kern in kernels}
+    fns = {kern: jax.jit(lambda m, v, k, kern=kern: improve_step(m, v, k, kernel=kern))
+           for kern in kernels if kern != "fused"}
     # The fused kernel as the solver runs it: on the host, outside XLA.
     host = FusedStep(model)
     host_value = np.asarray(value)

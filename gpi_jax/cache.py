@@ -54,17 +54,15 @@ def enable_compile_cache(path: str | os.PathLike | None = None) -> Path:
     """
     import jax
 
+    global _KERNEL_DIR
     cache = Path(path).expanduser() if path is not None else default_cache_dir()
-    cache.mkdir(mode=0o700, parents=True, exist_ok=True)
-    _check_private(cache)
+    for folder in (cache, cache / "fused"):  # JAX's programs, then the fused kernel's
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        _check_private(folder)
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    global _KERNEL_DIR
-    fused = cache / "fused"
-    fused.mkdir(mode=0o700, exist_ok=True)
-    _check_private(fused)
-    _KERNEL_DIR = fused
+    _KERNEL_DIR = cache / "fused"
     return cache
 
 

@@ -135,6 +135,13 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
     X, Y, H = model.state_cost.shape
     gs = settings.sweep == "backward"
     length = chunk_length(T, settings.chunk)
+    his = tuple(range(T - 1, -1, -length))
+    if kernel == "fused":  # on the host, outside XLA (see gpi_jax.fused)
+        from gpi_jax.fused import FusedEvaluateProgram, FusedProgram, shift_host
+
+        improve = FusedProgram(model, length=length, gauss_seidel=gs)
+        evaluate = FusedEvaluateProgram(improve.step, length=length, gauss_seidel=gs) if settings.eval_sweeps else None
+        return Programs(improve, evaluate, shift_host if gs else None, length, his)
     # Shapes, dtypes and placement only: nothing is allocated to compile.
     where = None if mesh is None else NamedSharding(mesh, PartitionSpec())
     value = jax.ShapeDtypeStruct((T, X, Y, H), model.state_cost.dtype, sharding=where)
@@ -142,26 +149,12 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
     src = None if gs else value
     k0 = jax.ShapeDtypeStruct((), jnp.int32, sharding=where)
     flag = jax.ShapeDtypeStruct((), jnp.bool_, sharding=where)
-    if kernel == "fused":  # on the host, outside XLA (see gpi_jax.fused)
-        from gpi_jax.fused import FusedProgram
-
-        improve = FusedProgram(model, length=length, gauss_seidel=gs)
-    else:
-        improve = compiled(_improve_chunk, model, value, policy, src, k0, k0, flag, length=length,
-                           gauss_seidel=gs, kernel=kernel, mesh=mesh, batch=batch)
+    improve = compiled(_improve_chunk, model, value, policy, src, k0, k0, flag, length=length, gauss_seidel=gs,
+                       kernel=kernel, mesh=mesh, batch=batch)
     evaluate = None
-    if settings.eval_sweeps and kernel == "fused":
-        from gpi_jax.fused import FusedEvaluateProgram
-
-        evaluate = FusedEvaluateProgram(improve.step, length=length, gauss_seidel=gs)
-    elif settings.eval_sweeps:
+    if settings.eval_sweeps:
         evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, mesh=mesh,
                             batch=batch)
     shifts = jax.ShapeDtypeStruct((T,), model.state_cost.dtype, sharding=where)
-    shift = None
-    if gs:
-        if kernel == "fused":
-            from gpi_jax.fused import shift_host as shift
-        else:
-            shift = compiled(_shift, value, shifts, mesh=mesh)
-    return Programs(improve, evaluate, shift, length, tuple(range(T - 1, -1, -length)))
+    shift = compiled(_shift, value, shifts, mesh=mesh) if gs else None
+    return Programs(improve, evaluate, shift, length, his)
