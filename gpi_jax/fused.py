@@ -48,11 +48,17 @@ def _check_reach(cont_shape, sx, sy, st, widths, pad, X, Y) -> None:
 
 
 class _Scratch:
-    """Per-thread work arrays for a model's largest box, kept between steps."""
+    """Per-thread work arrays for a model's largest box, and one shared plane array, kept between steps."""
 
     def __init__(self):
         self._key = None
         self.arrays = ()
+        self._plane = np.empty(0)
+
+    def plane(self, shape: tuple, dtype) -> np.ndarray:
+        if self._plane.shape != shape or self._plane.dtype != dtype:
+            self._plane = np.empty(shape, dtype)
+        return self._plane
 
     def get(self, threads: int, shapes: tuple, dtype) -> tuple:
         key = (threads, shapes, np.dtype(dtype).str)
@@ -109,24 +115,36 @@ class FusedStep:
         self._consts = tuple(m.state_cost.dtype.type(c) for c in (m.gamma, m.collision_cost))
 
     def _continuation(self, v_next: np.ndarray, k_next: int) -> np.ndarray:
-        """``[Hp, Xp, Yp]``: :func:`gpi_jax.bellman.continuation`, heading first, in one parallel pass."""
+        """``[Hp, Xp, Yp]``: :func:`gpi_jax.bellman.continuation`, heading first, in parallel passes."""
         m = self.model
-        H = m.state_cost.shape[2]
+        X, Y, H = m.state_cost.shape
         out = np.empty((H + 2 * m.pad[2], *self._ix.shape), m.state_cost.dtype)
+        vt = self._scratch.plane((H, X, Y), out.dtype)
         kernels(*m.widths[:2]).continuation(np.ascontiguousarray(v_next, out.dtype), self._ix, self._iy,
-                                            self._occ[k_next], *self._consts, m.pad[2], out)
+                                            self._occ[k_next], *self._consts, m.pad[2], vt, out)
         return out
 
-    def __call__(self, v_next: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` and its first greedy control."""
+    def into(self, v_next: np.ndarray, k: int, old: np.ndarray, value: np.ndarray,
+             policy: np.ndarray) -> tuple[float, float]:
+        """Writes ``(T V)_k`` into ``value [X, Y, H]`` and its first greedy control into ``policy``
+        (C-contiguous, value's dtype and int32); returns the least and largest ``value - old``
+        (``old [X, Y, H]``, which may be ``value`` itself: each element is read before it is written)."""
         m = self.model
         T = m.occupancy.shape[0]
         X, Y, _ = m.state_cost.shape
         cont = self._continuation(v_next, (k + 1) % T)  # [Hp, Xp, Yp]
         best, idx = _run(cont, m.sx[k], m.kx[k], m.sy[k], m.ky[k], m.st[k], m.kt[k], m.control_cost, m.pad, X, Y,
                          self._scratch)
-        value, policy = np.empty(m.state_cost.shape, best.dtype), np.empty(m.state_cost.shape, np.int32)
-        kernels(*m.widths[:2]).assemble(best, idx, m.state_cost, value, policy)
+        change = np.empty((X, 2), value.dtype)
+        kernels(*m.widths[:2]).finish(best, idx, m.state_cost, np.ascontiguousarray(old, value.dtype), value, policy,
+                                      change)
+        return change[:, 0].min(), change[:, 1].max()
+
+    def __call__(self, v_next: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` and its first greedy control."""
+        m = self.model
+        value, policy = np.empty(m.state_cost.shape, m.state_cost.dtype), np.empty(m.state_cost.shape, np.int32)
+        self.into(v_next, k, m.state_cost, value, policy)
         return value, policy
 
     def evaluate(self, v_next: np.ndarray, k: int, policy: np.ndarray) -> np.ndarray:
@@ -157,23 +175,20 @@ class FusedProgram:
         self.step(np.zeros(self.step.model.state_cost.shape, self.step.model.state_cost.dtype), 0)
 
     def __call__(self, model, value, policy, src, k_hi, n, write):  # noqa: ARG002 - the compiled program's signature
-        value, policy = _writable(value), _writable(policy)
+        value, policy = _writable(value, contiguous=True), _writable(policy, contiguous=True)
         T = value.shape[0]
         k_hi, n, write = int(k_hi), int(n), bool(write)
         old = value if self.gauss_seidel else np.asarray(src)
         change = np.zeros((self.length, 2), value.dtype)
+        spare = None if write else np.empty(value.shape[1:], value.dtype)
         v_next = value[(k_hi + 1) % T]
         for i in range(n):
             k = (k_hi - i) % T
             if not self.gauss_seidel:
                 v_next = old[(k + 1) % T]
-            vk, pk = self.step(v_next, k)
-            d = vk - old[k]
-            change[i] = d.min(), d.max()
-            if write:
-                value[k] = vk
-            policy[k] = pk
-            v_next = vk
+            out = value[k] if write else spare  # the continuation has read v_next before out is written
+            change[i] = self.step.into(v_next, k, old[k], out, policy[k])
+            v_next = out
         return value, policy, change
 
 
@@ -199,9 +214,10 @@ class FusedEvaluateProgram:
         return value
 
 
-def _writable(a) -> np.ndarray:
+def _writable(a, *, contiguous: bool = False) -> np.ndarray:
     a = np.asarray(a)
-    return a if a.flags.writeable else a.copy()
+    ok = a.flags.writeable and (a.flags.c_contiguous or not contiguous)
+    return a if ok else np.array(a, order="C")
 
 
 def shift_host(value, shifts):

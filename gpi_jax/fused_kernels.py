@@ -2,7 +2,7 @@
 
 :mod:`gpi_jax.fused` runs them. One module per ``(Wx, Wy)``: the improvement kernel (the x and y
 filters' taps unrolled, so each output is one fused sum in registers), the evaluation kernel, the
-continuation and the table assembly, each compiled by numba on first call (about 5 s for the
+continuation and the step's table (with its change), each compiled by numba on first call (about 5 s for the
 improvement kernel, per dtype). With the compile cache on (:func:`gpi_jax.cache.enable_compile_cache`)
 the source is written to its ``fused`` subdirectory and numba keeps the compiled code beside it, so
 a later process loads them instead.
@@ -103,26 +103,42 @@ def one(l, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, best, idx, 
 
 
 @numba.njit(parallel=True, cache=@CACHE@)
-def assemble(best, idx, state_cost, value, policy):
-    """value [X, Y, H] = state_cost + best [H, X, Y] and policy [X, Y, H] = idx [H, X, Y]."""
+def finish(best, idx, state_cost, old, value, policy, change):
+    """value [X, Y, H] = state_cost + best [H, X, Y], policy [X, Y, H] = idx [H, X, Y], and per x
+    change [X, 2] the least and largest value - old (NaN if any is); old may be value itself."""
     X, Y, H = value.shape
     for x in numba.prange(X):
-        for y in range(Y):
-            for h in range(H):
-                value[x, y, h] = state_cost[x, y, h] + best[h, x, y]
+        lo, hi, bad = np.inf, -np.inf, False
+        for h in range(H):  # x, h, y: the [Y, H] slabs of x stay in cache while rows of best stream
+            for y in range(Y):
+                val = state_cost[x, y, h] + best[h, x, y]
+                d = val - old[x, y, h]
+                bad |= d != d
+                lo = d if d < lo else lo
+                hi = d if d > hi else hi
+                value[x, y, h] = val
                 policy[x, y, h] = idx[h, x, y]
+        change[x, 0] = np.nan if bad else lo
+        change[x, 1] = np.nan if bad else hi
 
 
 @numba.njit(parallel=True, cache=@CACHE@)
-def continuation(v, ix, iy, occ, gamma, cost, pt, out):
-    """out [Hp, Xp, Yp] = gamma * v[ix, iy] + cost * occ, headings wrapped; rounded as numpy does (no contraction)."""
+def continuation(v, ix, iy, occ, gamma, cost, pt, vt, out):
+    """out [Hp, Xp, Yp] = gamma * v[ix, iy] + cost * occ, headings wrapped; rounded as numpy does (no contraction).
+
+    vt [H, X, Y]: scratch for v heading first, so that the second pass gathers from one small plane.
+    """
+    X, Y, H = v.shape
+    for x in numba.prange(X):
+        for h in range(H):
+            for y in range(Y):
+                vt[h, x, y] = v[x, y, h]
     Hp, Xp, Yp = out.shape
-    H = v.shape[2]
     for hp in numba.prange(Hp):
-        h = (hp - pt) % H
+        plane = vt[(hp - pt) % H]
         for x in range(Xp):
             for y in range(Yp):
-                out[hp, x, y] = gamma * v[ix[x, y], iy[x, y], h] + cost * occ[x, y]
+                out[hp, x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
 
 
 @numba.njit(parallel=True, cache=@CACHE@, fastmath={"contract"})
@@ -164,7 +180,7 @@ def _source(wx: int, wy: int, cache: bool) -> str:
 
 @functools.cache
 def kernels(wx: int, wy: int):
-    """The kernels for these widths (``.kernel``, ``.evaluate``, ``.continuation``, ``.assemble``; each
+    """The kernels for these widths (``.kernel``, ``.evaluate``, ``.continuation``, ``.finish``; each
     compiled on first call), from the compile cache's ``fused`` directory where one is enabled."""
     from gpi_jax.cache import kernel_cache_dir
 
@@ -176,7 +192,7 @@ def kernels(wx: int, wy: int):
             pass
     namespace: dict = {}
     exec(compile(_source(wx, wy, False), f"<gpi_jax.fused {wx}x{wy}>", "exec"), namespace)  # noqa: S102
-    return types.SimpleNamespace(**{f: namespace[f] for f in ("kernel", "evaluate", "continuation", "assemble")})
+    return types.SimpleNamespace(**{f: namespace[f] for f in ("kernel", "evaluate", "continuation", "finish")})
 
 
 def _cached_kernel(where, wx: int, wy: int):

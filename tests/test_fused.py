@@ -30,7 +30,7 @@ def test_host_step_is_the_jitted_step(tiny_model):
 
 
 @pytest.mark.parametrize("gauss_seidel", [True, False])
-@pytest.mark.parametrize("n, write", [(4, True), (1, False)])
+@pytest.mark.parametrize("n, write", [(4, True), (1, False), (3, False)])
 def test_host_block_follows_the_compiled_block(tiny_model, gauss_seidel, n, write):
     # Same steps, same reading rule (Gauss-Seidel reads what it just wrote), same writes and change.
     T = tiny_model.occupancy.shape[0]
@@ -50,6 +50,23 @@ def test_host_block_follows_the_compiled_block(tiny_model, gauss_seidel, n, writ
     np.testing.assert_allclose(got[2], want[2], rtol=1e-5, atol=1e-4)
     if not write:
         np.testing.assert_array_equal(got[0], value)  # the seam check writes no value
+
+
+def test_host_change_is_the_table_difference_and_keeps_nan(tiny_model):
+    # The step's change comes from the parallel pass that writes the table: the least and largest
+    # new - old, and NaN as soon as one difference is NaN (the solver stops on a non-finite residual).
+    X, Y, H = tiny_model.state_cost.shape
+    rng = np.random.default_rng(11)
+    v_next, old = (rng.uniform(0, 50, (X, Y, H)).astype(np.float32) for _ in range(2))
+    step = FusedStep(tiny_model)
+    value, policy = np.empty_like(old), np.empty(old.shape, np.int32)
+    lo, hi = step.into(v_next, 1, old, value, policy)
+    want_v, want_p = step(v_next, 1)
+    np.testing.assert_array_equal(value, want_v)
+    np.testing.assert_array_equal(policy, want_p)
+    assert (lo, hi) == ((want_v - old).min(), (want_v - old).max())
+    old[2, 3, 1] = np.nan
+    assert all(np.isnan(step.into(v_next, 1, old, value, policy)))
 
 
 def test_wide_kernels_and_float64(tiny_problem):
