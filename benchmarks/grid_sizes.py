@@ -10,8 +10,10 @@ Kernel race (same process, same model, same value table): one improvement step
 of every kernel in ``gpi_jax.bellman.KERNELS`` timed (median of several steps),
 given as backups/s and as the ratio to the windows kernel, and each step output
 compared with the windows kernel's (largest difference in float32 ulp, controls that
-differ and whether each is a tie). With ``--equal-up-to N`` the whole solve is also repeated with
-the box kernel on grids of at most N nodes per axis and the tables compared.
+differ and whether each is a tie) and, on grids of at most 40 M backups per step, with
+the same step summed in float64 (how far each kernel's rounding takes it). With
+``--equal-up-to N`` the whole solve is also repeated with the windows kernel on grids of
+at most N nodes per axis and the tables compared.
 
     python benchmarks/grid_sizes.py                         # the default sizes
     python benchmarks/grid_sizes.py --sizes 21 41 41x161    # NX or NXxNTH
@@ -62,6 +64,40 @@ def _ties(model, v_next, k, pa, pb, rel=3e-6) -> tuple[int, int]:
     return len(diff), int(tie.sum())
 
 
+def _float64_step(model, cont, k: int):
+    """``[X, Y, H]``: the step's value (state cost plus the least Q over controls) at step ``k``.
+
+    Summed in float64 from ``cont [Hp, Xp, Yp]`` (the float32 continuation the kernels read) and
+    the model's float32 weights, written here apart from the package's kernels: how far each
+    float32 kernel is from the sums it rounds.
+    """
+    import numpy as np
+
+    m = {f: np.asarray(getattr(model, f), np.float64) for f in ("kx", "ky", "kt", "control_cost")}
+    sx, sy, st = (np.asarray(getattr(model, f))[k] for f in ("sx", "sy", "st"))
+    kx, ky, kt = (m[f][k] for f in ("kx", "ky", "kt"))
+    cont = np.asarray(cont, np.float64)
+    X, Y, H = model.state_cost.shape
+    (px, py, pt), (wx, wy, wt) = model.pad, model.widths
+    best = np.full((X, Y, H), np.inf)
+    for l in range(H):
+        t = pt + l + st[l][:, None] + np.arange(wt)  # [W, Wt] destination headings of each w
+        z = np.einsum("wcxy,wc->wxy", cont[t], kt[l])  # [W, Xp, Yp]
+        for v in range(sx.shape[1]):
+            x0, y0 = px + sx[l, v], py + sy[l, v]
+            e = sum(kx[l, v, a] * z[:, x0 + a:x0 + a + X, :] for a in range(wx))
+            e = sum(ky[l, v, b] * e[:, :, y0 + b:y0 + b + Y] for b in range(wy))  # [W, X, Y]
+            best[:, :, l] = np.minimum(best[:, :, l], (m["control_cost"][v][:, None, None] + e).min(0))
+    return np.asarray(model.state_cost, np.float64) + best
+
+
+def _ulp_from(a, ref) -> float:
+    """Largest distance of float32 ``a`` from float64 ``ref``, in float32 ulp at ``ref``."""
+    import numpy as np
+
+    return float((np.abs(np.asarray(a, np.float64) - ref) / np.spacing(np.abs(ref).astype(np.float32))).max())
+
+
 def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
     """Times one improvement step of each kernel on ``value [X, Y, H]`` and compares each with the windows kernel.
 
@@ -102,6 +138,8 @@ def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
             times[kern].append((time.perf_counter() - t) / burst)
     res = {kern: [np.asarray(a) for a in f(model, value, jnp.int32(1))] for kern, f in fns.items()}
     small = n <= 40_000_000
+    # The float64 sums at small grids (a Python loop over headings and v): how far each kernel is from them.
+    ref = _float64_step(model, host._continuation(host_value, 2 % T), 1) if small else None
     out = {}
     for kern in kernels:
         step = sorted(times[kern])[len(times[kern]) // 2]
@@ -110,7 +148,8 @@ def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
         out[kern]["ratio_to_windows"] = out[kern]["step_s"] / out["windows"]["step_s"]
         (va, pa), (vb, pb) = res[kern], res["windows"]
         nd, nt = _ties(model, value, 1, pa, pb) if small else (-1, -1)
-        out[kern].update(max_ulp=_ulp_diff(va, vb), policy_differs=nd, policy_ties=nt)
+        out[kern].update(max_ulp=_ulp_diff(va, vb), policy_differs=nd, policy_ties=nt,
+                         ulp_from_float64=_ulp_from(va, ref) if small else float("nan"))
     return out
 
 
@@ -266,6 +305,7 @@ def main() -> int:
             for kern, rc in r["race"].items():
                 line += (f"\n{'':>20}race: {kern:>7} {rc['backups_per_s'] / 1e9:6.3f} G/s, windows / {kern} time "
                          f"{1 / rc['ratio_to_windows']:5.2f}; {rc['max_ulp']} ulp from windows, "
+                         f"{rc.get('ulp_from_float64', float('nan')):.2f} from the float64 sums, "
                          f"{rc['policy_differs']} controls differ ({rc['policy_ties']} ties)")
         if "equal" in r:
             e = r["equal"]

@@ -143,8 +143,10 @@ class FusedStep:
     def __call__(self, v_next: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` and its first greedy control."""
         m = self.model
-        value, policy = np.empty(m.state_cost.shape, m.state_cost.dtype), np.empty(m.state_cost.shape, np.int32)
-        self.into(v_next, k, m.state_cost, value, policy)
+        value, policy = np.zeros(m.state_cost.shape, m.state_cost.dtype), np.empty(m.state_cost.shape, np.int32)
+        # old = value: writable like a solve's table, so the pass reuses this call's compiled finish
+        # (numba compiles once per argument type, and a read-only array is another type).
+        self.into(v_next, k, value, value, policy)
         return value, policy
 
     def evaluate(self, v_next: np.ndarray, k: int, policy: np.ndarray) -> np.ndarray:
@@ -178,7 +180,9 @@ class FusedProgram:
         value, policy = _writable(value, contiguous=True), _writable(policy, contiguous=True)
         T = value.shape[0]
         k_hi, n, write = int(k_hi), int(n), bool(write)
-        old = value if self.gauss_seidel else np.asarray(src)
+        # Writable inputs throughout (a copy only if src is not one): numba compiles per argument
+        # type, and a read-only array is another type, so it would compile again mid-pass.
+        old = value if self.gauss_seidel else _writable(src, contiguous=True)
         change = np.zeros((self.length, 2), value.dtype)
         spare = None if write else np.empty(value.shape[1:], value.dtype)
         v_next = value[(k_hi + 1) % T]
@@ -199,10 +203,12 @@ class FusedEvaluateProgram:
         self.step = step
         self.length = length
         self.gauss_seidel = gauss_seidel
+        shape = step.model.state_cost.shape  # one backup now: compiling counts as compile time
+        step.evaluate(np.zeros(shape, step.model.state_cost.dtype), 0, np.zeros(shape, np.int32))
 
     def __call__(self, model, value, policy, src, k_hi):  # noqa: ARG002 - the compiled program's signature
-        value, policy = _writable(value), np.asarray(policy)
-        src = None if self.gauss_seidel else np.asarray(src)
+        value, policy = _writable(value, contiguous=True), _writable(policy, contiguous=True)
+        src = None if self.gauss_seidel else _writable(src, contiguous=True)  # as in FusedProgram
         T = value.shape[0]
         k_hi = int(k_hi)
         v_next = value[(k_hi + 1) % T]

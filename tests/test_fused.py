@@ -10,7 +10,7 @@ from conftest import TINY_GRID_KW
 
 from gpi_jax import Grid, SolverSettings, build_model, solve_model
 from gpi_jax.bellman import evaluate_step, improve_step, q_values_step
-from gpi_jax.fused import FusedProgram, FusedStep
+from gpi_jax.fused import FusedEvaluateProgram, FusedProgram, FusedStep
 from gpi_jax.fused_kernels import kernels
 from gpi_jax.sweeps import _improve_chunk
 
@@ -50,6 +50,25 @@ def test_host_block_follows_the_compiled_block(tiny_model, gauss_seidel, n, writ
     np.testing.assert_allclose(got[2], want[2], rtol=1e-5, atol=1e-4)
     if not write:
         np.testing.assert_array_equal(got[0], value)  # the seam check writes no value
+
+
+@pytest.mark.parametrize("gauss_seidel", [True, False])
+def test_programs_compile_everything_before_the_passes(tiny_model, gauss_seidel):
+    # Compiling counts as the solve's compile time only if a pass finds every kernel compiled for
+    # its argument types (a read-only array is another numba type: a second compile mid-pass).
+    T = tiny_model.occupancy.shape[0]
+    shape = (T, *tiny_model.state_cost.shape)
+    improve = FusedProgram(tiny_model, length=4, gauss_seidel=gauss_seidel)
+    evaluate = FusedEvaluateProgram(improve.step, length=4, gauss_seidel=gauss_seidel)
+    ns = kernels(*tiny_model.widths[:2])
+    dispatchers = [ns.kernel, ns.evaluate, ns.continuation, ns.finish]
+    before = [len(d.signatures) for d in dispatchers]
+    value, policy = np.zeros(shape, np.float32), np.zeros(shape, np.int32)
+    src = None if gauss_seidel else jnp.zeros(shape)  # the solver's synchronous source may be a JAX array
+    for n, write in ((4, True), (1, False)):
+        value, policy, _ = improve(tiny_model, value, policy, src, jnp.int32(T - 1), jnp.int32(n), np.bool_(write))
+    evaluate(tiny_model, value, policy, src, jnp.int32(T - 1))
+    assert [len(d.signatures) for d in dispatchers] == before
 
 
 def test_host_change_is_the_table_difference_and_keeps_nan(tiny_model):
