@@ -2,8 +2,7 @@
 
 XLA's CPU backend runs the step's small per-heading convolutions far below the CPU's peak
 (:mod:`gpi_jax.bellman`). The fused kernel (:mod:`gpi_jax.fused_kernels`) does the same arithmetic
-in one pass per source heading, with the source headings dealt out to numba's threads (one per
-core by default):
+in one pass per source heading, on one thread per core:
 
 1. the ``Wt`` destination headings of every ``w`` mixed by the heading kernel over the box of
    ``(x, y)`` that any ``v`` reaches, each row laid out as ``W`` segments;
@@ -14,9 +13,12 @@ core by default):
    flattened controls).
 
 Multiply-adds per backup are ``Wx + Wy`` plus the heading mix shared by all ``v``, whatever the
-spread of the offsets. The continuation (:func:`gpi_jax.bellman.continuation`, with the edge rule
-taken from :func:`gpi_jax.transitions.edge_padded`) and the step's table are built by parallel
-passes too.
+spread of the offsets. Each heading's new values also give its planes of the next step's
+continuation (:func:`gpi_jax.bellman.continuation`, with the edge rule taken from
+:func:`gpi_jax.transitions.edge_padded`), and the step's table is written in the next step's
+call, so a step is one call on the threads. Headings are taken in chunks by whichever thread is
+free (the host's cores do not always run at one speed); the numba functions release the GIL and
+run on a kept thread pool, which costs far less compile time than numba's parallel loops.
 
 A solve on one CPU device runs its improvement and evaluation blocks here, outside XLA
 (:class:`FusedProgram`, :class:`FusedEvaluateProgram`): XLA's worker threads would otherwise
@@ -28,6 +30,8 @@ inside a jitted function (the :func:`gpi_jax.bellman.improve_step` API) through
 from __future__ import annotations
 
 import functools
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +40,57 @@ import numpy as np
 from gpi_jax.fused_kernels import kernels
 
 __all__ = ["FusedEvaluateProgram", "FusedProgram", "FusedStep", "improve_step_fused"]
+
+
+def _threads() -> int:
+    """Threads a fused step runs on: numba's thread count (``NUMBA_NUM_THREADS``, all cores by default)."""
+    import numba
+
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))
+
+
+@functools.cache
+def _pool(workers: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(workers, thread_name_prefix="gpi_jax-fused")
+
+
+def _parallel(fn, P: int, *args) -> None:
+    """``fn(p, P, *args)`` for ``p < P``: ``p = 0`` on this thread, the others on a kept pool.
+
+    The kernels release the GIL, so the threads run at once; an exception in any is raised here.
+    """
+    futures = [_pool(P - 1).submit(fn, p, P, *args) for p in range(1, P)]
+    try:
+        fn(0, P, *args)
+    finally:
+        for f in futures:
+            f.result()
+
+
+def _dynamic(fn, P: int, n: int, chunk: int, first, *args) -> None:
+    """``fn(p, i0, i1, *args)`` over ``[0, n)`` in chunks taken by whichever of ``P`` threads is free
+    (the host's cores do not always run at one speed); each thread ``p`` first runs ``first(p, P)``
+    if given. ``p = 0`` is this thread."""
+    chunks = iter(range(0, n, chunk))
+    lock = threading.Lock()
+
+    def work(p):
+        if first is not None:
+            first(p, P)
+        while True:
+            with lock:
+                i0 = next(chunks, None)
+            if i0 is None:
+                return
+            fn(p, i0, min(n, i0 + chunk), *args)
+
+    futures = [_pool(P - 1).submit(work, p) for p in range(1, P)]
+    try:
+        work(0)
+    finally:
+        for f in futures:
+            f.result()
+
 
 def _check_reach(cont_shape, sx, sy, st, widths, pad, X, Y) -> None:
     """The kernel reads no index outside the padded continuation (the model's padding covers it)."""
@@ -76,28 +131,63 @@ def _scratch_shapes(sx, sy, widths, X, Y, W) -> tuple:
     return ((rx, W * ry), (wx, n), (X, n), (X, n), (n,))  # z, ring, best over v, its v, control costs
 
 
-def _run(cont, sx, kx, sy, ky, st, kt, cu, pad, X, Y, scratch: _Scratch):
-    """``(best [H, X, Y], first minimiser [H, X, Y] int32)`` of one step; ``cont [Hp, Xp, Yp]``."""
-    import numba
+_NONE = np.zeros((0, 0, 0), np.float32)  # "no next continuation" (nxt with no planes)
 
+
+def _run(cont, sx, kx, sy, ky, st, kt, cu, pad, X, Y, scratch: _Scratch, *, sc=None, best=None, idx=None,
+         nxt=None, spill=(), finish=None):
+    """``(best [H, X, Y], first minimiser [H, X, Y] int32)`` of one step; ``cont [Hp, Xp, Yp]``.
+
+    With ``sc [H, X, Y]`` best is the step's value (``sc`` plus the least Q); with ``nxt [Hp, Xp,
+    Yp]`` the kernel also writes the next step's continuation from it (``spill = (ix, iy, occ, gamma,
+    cost)``). ``best``, ``idx``: where to write (new arrays if None). ``finish``: the arguments of
+    the kernels' ``finish`` after ``p, P`` (the previous step's table, written first), if any.
+    """
     widths = (kx.shape[-1], ky.shape[-1], kt.shape[-1])
     cont = np.ascontiguousarray(cont)
     _check_reach(cont.shape, sx, sy, st, widths, pad, X, Y)
     H, W = sx.shape[0], cu.shape[1]
-    best = np.empty((H, X, Y), cont.dtype)
-    idx = np.empty((H, X, Y), np.int32)
+    best = np.empty((H, X, Y), cont.dtype) if best is None else best
+    idx = np.empty((H, X, Y), np.int32) if idx is None else idx
+    sc = np.zeros((H, X, Y), cont.dtype) if sc is None else sc
+    if nxt is None:
+        zero = cont.dtype.type(0)
+        nxt, spill = _NONE.astype(cont.dtype), (_NO_INDEX, _NO_INDEX, np.zeros((1, 1), cont.dtype), zero, zero)
     shapes = _scratch_shapes(sx, sy, widths, X, Y, W)
-    work = scratch.get(min(numba.get_num_threads(), H), shapes, cont.dtype)
+    P = min(_threads(), H)
+    work = scratch.get(P, shapes, cont.dtype)
     arrays = (np.ascontiguousarray(a) for a in (sx, kx, sy, ky, st, kt, cu))
-    kernels(widths[0], widths[1]).kernel(cont, *arrays, np.arange(cu.shape[0]).astype(cont.dtype), *pad, X, Y,
-                                         best, idx, *work)
+    ns = kernels(widths[0], widths[1])
+    first = None if finish is None else functools.partial(_first, ns.finish, finish)
+    _dynamic(ns.kernel, P, H, _chunk(H, P, X * Y * cu.size), first, cont, *arrays,
+             np.arange(cu.shape[0]).astype(cont.dtype), *pad, X, Y, sc, best, idx, nxt, *spill, *work)
     return best, idx
+
+
+CHUNK_BACKUPS = 1_000_000  # least work of one call (about half a millisecond): each costs tens of microseconds
+
+
+def _chunk(H: int, P: int, per_heading: int) -> int:
+    """Source headings per call: about 8 calls per thread, each at least ``CHUNK_BACKUPS`` backups."""
+    return max(1, min(-(-H // P), max(H // (8 * P), -(-CHUNK_BACKUPS // per_heading))))
+
+
+def _first(fn, args, p, P):
+    """``fn(p, P, *args)``: a static share run by each thread before it takes chunks."""
+    fn(p, P, *args)
+
+
+_NO_INDEX = np.zeros((1, 1), np.int64)
 
 
 class FusedStep:
     """The improvement backup of a model at any step, on the host: ``step(v_next, k) -> (value, policy)``.
 
-    Holds the model as numpy arrays and the kernel's work arrays.
+    Holds the model as numpy arrays, the kernel's work arrays and two steps' outputs. A block of
+    steps (:meth:`block`, as a solve runs them) takes one call on the threads per step plus two
+    (the first continuation, the last table): each step's call first writes the previous step's
+    table rows while they are still in cache, and its kernel writes the next step's continuation
+    planes from each heading's new values, so no pass of its own is needed for either.
     """
 
     def __init__(self, model):
@@ -105,49 +195,78 @@ class FusedStep:
 
         self.model = m = jax.tree.map(np.asarray, model)
         self._scratch = _Scratch()
-        X, Y, _ = m.state_cost.shape
+        X, Y, H = m.state_cost.shape
         # The edge rule, from its one owner: the padded occupancy of every step, and which node's
         # value each padded node takes (the rule applied to the nodes' own indices).
-        self._occ, _ = edge_padded(m.edge_rule, m.occupancy, None, m.pad[:2], np)  # [T, Xp, Yp]
+        occ, _ = edge_padded(m.edge_rule, m.occupancy, None, m.pad[:2], np)  # [T, Xp, Yp]
+        self._occ = np.ascontiguousarray(occ, m.state_cost.dtype)
         nodes = np.stack(np.meshgrid(np.arange(X), np.arange(Y), indexing="ij"), axis=-1)  # [X, Y, 2]
         _, src = edge_padded(m.edge_rule, np.zeros((X, Y)), nodes, m.pad[:2], np)
         self._ix, self._iy = (np.ascontiguousarray(src[..., a], np.int64) for a in (0, 1))  # [Xp, Yp] node read
         self._consts = tuple(m.state_cost.dtype.type(c) for c in (m.gamma, m.collision_cost))
+        self._sc = np.ascontiguousarray(np.transpose(m.state_cost, (2, 0, 1)))  # [H, X, Y] heading first
+        self._cont = [np.empty((H + 2 * m.pad[2], *self._ix.shape), m.state_cost.dtype) for _ in range(2)]
+        self._out = (np.empty((0, H, X, Y), m.state_cost.dtype), np.empty((0, H, X, Y), np.int32))
 
-    def _continuation(self, v_next: np.ndarray, k_next: int) -> np.ndarray:
-        """``[Hp, Xp, Yp]``: :func:`gpi_jax.bellman.continuation`, heading first, in parallel passes."""
+    def _continuation(self, v_next: np.ndarray, k_next: int, out: np.ndarray | None = None) -> np.ndarray:
+        """``[Hp, Xp, Yp]``: :func:`gpi_jax.bellman.continuation`, heading first, on the threads."""
         m = self.model
         X, Y, H = m.state_cost.shape
-        out = np.empty((H + 2 * m.pad[2], *self._ix.shape), m.state_cost.dtype)
+        out = np.empty_like(self._cont[0]) if out is None else out
         vt = self._scratch.plane((H, X, Y), out.dtype)
-        kernels(*m.widths[:2]).continuation(np.ascontiguousarray(v_next, out.dtype), self._ix, self._iy,
-                                            self._occ[k_next], *self._consts, m.pad[2], vt, out)
+        _parallel(kernels(*m.widths[:2]).continuation, min(_threads(), H), np.ascontiguousarray(v_next, out.dtype),
+                  self._ix, self._iy, self._occ[k_next], *self._consts, m.pad[2], vt, out)
         return out
 
-    def into(self, v_next: np.ndarray, k: int, old: np.ndarray, value: np.ndarray,
-             policy: np.ndarray) -> tuple[float, float]:
-        """Writes ``(T V)_k`` into ``value [X, Y, H]`` and its first greedy control into ``policy``
-        (C-contiguous, value's dtype and int32); returns the least and largest ``value - old``
-        (``old [X, Y, H]``, which may be ``value`` itself: each element is read before it is written)."""
+    def _outputs(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Step values and policies, heading first, ``[n, H, X, Y]`` each (kept between blocks)."""
+        if self._out[0].shape[0] < n:
+            shape = (n, *self._sc.shape)
+            self._out = (np.empty(shape, self._sc.dtype), np.empty(shape, np.int32))
+        return self._out[0][:n], self._out[1][:n]
+
+    def block(self, value: np.ndarray, policy: np.ndarray, old: np.ndarray, k_hi: int, n: int, *, chain: bool,
+              write: bool) -> np.ndarray:
+        """Steps ``k_hi, k_hi - 1, ...`` (``n``, mod ``T``) into the tables ``value``, ``policy [T, X, Y, H]``.
+
+        Step ``k`` reads ``V_{k+1}`` from ``old [T, X, Y, H]`` or, with ``chain``, from the step just
+        computed (the first from ``value``). Values are written only if ``write``, policies always.
+        All arrays C-contiguous and writable. Returns ``change [n, 2]``: the least and largest
+        ``new - old[k]`` of each step.
+        """
         m = self.model
-        T = m.occupancy.shape[0]
+        T = value.shape[0]
         X, Y, _ = m.state_cost.shape
-        cont = self._continuation(v_next, (k + 1) % T)  # [Hp, Xp, Yp]
-        best, idx = _run(cont, m.sx[k], m.kx[k], m.sy[k], m.ky[k], m.st[k], m.kt[k], m.control_cost, m.pad, X, Y,
-                         self._scratch)
-        change = np.empty((X, 2), value.dtype)
-        kernels(*m.widths[:2]).finish(best, idx, m.state_cost, np.ascontiguousarray(old, value.dtype), value, policy,
-                                      change)
-        return change[:, 0].min(), change[:, 1].max()
+        planes, pols = self._outputs(min(n, 2))  # two steps' planes in turn: one written, one computed
+        ks = (k_hi - np.arange(n)) % T
+        change = np.empty((n, X, 2), value.dtype)
+        table = (old, value, policy, bool(write))
+        cont = self._continuation((value if chain else old)[(k_hi + 1) % T], (k_hi + 1) % T, self._cont[0])
+        for i, k in enumerate(ks):
+            if not chain and i > 0:
+                cont = self._continuation(old[(k + 1) % T], (k + 1) % T, self._cont[i % 2])
+            nxt = self._cont[(i + 1) % 2] if chain and i + 1 < n else None
+            # Each step's round first writes the previous step's table (its planes still in cache).
+            done = None if i == 0 else (planes[(i - 1) % 2], pols[(i - 1) % 2], int(ks[i - 1]), *table, change[i - 1])
+            _run(cont, m.sx[k], m.kx[k], m.sy[k], m.ky[k], m.st[k], m.kt[k], m.control_cost, m.pad, X, Y,
+                 self._scratch, sc=self._sc, best=planes[i % 2], idx=pols[i % 2], nxt=nxt,
+                 spill=(self._ix, self._iy, self._occ[k], *self._consts), finish=done)
+            cont = nxt
+        _parallel(kernels(*m.widths[:2]).finish, min(_threads(), X), planes[(n - 1) % 2], pols[(n - 1) % 2],
+                  int(ks[-1]), *table, change[-1])
+        return np.stack([change[:, :, 0].min(axis=1), change[:, :, 1].max(axis=1)], axis=-1)
 
     def __call__(self, v_next: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` and its first greedy control."""
         m = self.model
-        value, policy = np.zeros(m.state_cost.shape, m.state_cost.dtype), np.empty(m.state_cost.shape, np.int32)
-        # old = value: writable like a solve's table, so the pass reuses this call's compiled finish
-        # (numba compiles once per argument type, and a read-only array is another type).
-        self.into(v_next, k, value, value, policy)
-        return value, policy
+        T = m.occupancy.shape[0]
+        # A table whose step k + 1 is v_next (writable, as a solve's is: numba compiles once per
+        # argument type, and a read-only array is another type).
+        table = np.zeros((T, *m.state_cost.shape), m.state_cost.dtype)
+        table[(k + 1) % T] = v_next
+        policy = np.zeros(table.shape, np.int32)
+        self.block(table, policy, table, k, 1, chain=True, write=True)
+        return table[k], policy[k]
 
     def evaluate(self, v_next: np.ndarray, k: int, policy: np.ndarray) -> np.ndarray:
         """``[X, Y, H]``: the policy backup ``(T_pi V)_k`` for control indices ``policy [X, Y, H]``."""
@@ -156,8 +275,8 @@ class FusedStep:
         cont = self._continuation(v_next, (k + 1) % T)
         out = np.empty((m.state_cost.shape[2], *m.state_cost.shape[:2]), cont.dtype)
         _check_reach(cont.shape, m.sx[k], m.sy[k], m.st[k], m.widths, m.pad, *m.state_cost.shape[:2])
-        kernels(*m.widths[:2]).evaluate(cont, m.sx[k], m.kx[k], m.sy[k], m.ky[k], m.st[k], m.kt[k], m.control_cost,
-                                        np.ascontiguousarray(policy, np.int32), *m.pad, out)
+        _parallel(kernels(*m.widths[:2]).evaluate, min(_threads(), out.shape[0]), cont, m.sx[k], m.kx[k], m.sy[k],
+                  m.ky[k], m.st[k], m.kt[k], m.control_cost, np.ascontiguousarray(policy, np.int32), *m.pad, out)
         return m.state_cost + np.transpose(out, (1, 2, 0))
 
 
@@ -173,26 +292,22 @@ class FusedProgram:
         self.step = FusedStep(model)
         self.length = length
         self.gauss_seidel = gauss_seidel
-        # One step now, so that compiling (or loading) the kernel counts as the solve's compile time.
-        self.step(np.zeros(self.step.model.state_cost.shape, self.step.model.state_cost.dtype), 0)
+        # Two steps now, as a pass runs them, so that compiling (or loading) the kernels counts as
+        # the solve's compile time and a pass compiles nothing.
+        m = self.step.model
+        T = m.occupancy.shape[0]
+        table = np.zeros((T, *m.state_cost.shape), m.state_cost.dtype)
+        self.step.block(table, np.zeros(table.shape, np.int32), table, T - 1, min(2, T), chain=gauss_seidel,
+                        write=False)
 
     def __call__(self, model, value, policy, src, k_hi, n, write):  # noqa: ARG002 - the compiled program's signature
         value, policy = _writable(value, contiguous=True), _writable(policy, contiguous=True)
-        T = value.shape[0]
-        k_hi, n, write = int(k_hi), int(n), bool(write)
         # Writable inputs throughout (a copy only if src is not one): numba compiles per argument
         # type, and a read-only array is another type, so it would compile again mid-pass.
         old = value if self.gauss_seidel else _writable(src, contiguous=True)
         change = np.zeros((self.length, 2), value.dtype)
-        spare = None if write else np.empty(value.shape[1:], value.dtype)
-        v_next = value[(k_hi + 1) % T]
-        for i in range(n):
-            k = (k_hi - i) % T
-            if not self.gauss_seidel:
-                v_next = old[(k + 1) % T]
-            out = value[k] if write else spare  # the continuation has read v_next before out is written
-            change[i] = self.step.into(v_next, k, old[k], out, policy[k])
-            v_next = out
+        n = int(n)
+        change[:n] = self.step.block(value, policy, old, int(k_hi), n, chain=self.gauss_seidel, write=bool(write))
         return value, policy, change
 
 

@@ -2,8 +2,9 @@
 
 :mod:`gpi_jax.fused` runs them. One module per ``(Wx, Wy)``: the improvement kernel (the x and y
 filters' taps unrolled, so each output is one fused sum in registers), the evaluation kernel, the
-continuation and the step's table (with its change), each compiled by numba on first call (about 5 s for the
-improvement kernel, per dtype). With the compile cache on (:func:`gpi_jax.cache.enable_compile_cache`)
+continuation and the step's table (with its change), each one thread's share of the work (numba
+functions that release the GIL), compiled by numba on first call (seconds for the improvement
+kernel, per dtype). With the compile cache on (:func:`gpi_jax.cache.enable_compile_cache`)
 the source is written to its ``fused`` subdirectory and numba keeps the compiled code beside it, so
 a later process loads them instead.
 """
@@ -24,13 +25,43 @@ import numba
 import numpy as np
 
 
-@numba.njit(parallel=True, cache=@CACHE@, fastmath={"contract"})
-def kernel(cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, best, idx, Z, RING, BST, ARG, CUV):
-    P = Z.shape[0]
-    for p in numba.prange(P):
-        for l in range(p, sx.shape[0], P):
-            one(l, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, best, idx,
-                Z[p], RING[p], BST[p], ARG[p], CUV[p])
+# Each function is one thread's share of the work (rows or headings p, p + P, ... of P threads;
+# the kernel a chunk of headings), called by gpi_jax.fused on its own threads with the GIL
+# released: numba's parallel loops would cost more compile time than the kernels themselves.
+
+
+@numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
+def kernel(p, l0, l1, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, sc, best, idx, nxt, ix, iy, occ,
+           gamma, cost, Z, RING, BST, ARG, CUV):
+    """Source headings l0 <= l < l1 with thread p's work arrays: best [H, X, Y] = sc [H, X, Y] plus
+    the least Q (the step's value, heading first), idx its first minimiser; where nxt [Hp, Xp, Yp]
+    has planes, also each heading's planes of the next step's continuation, read from that value."""
+    H = sx.shape[0]
+    for l in range(l0, l1):
+        one(l, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, best, idx,
+            Z[p], RING[p], BST[p], ARG[p], CUV[p])
+        add(best[l], sc[l])
+        if nxt.shape[0] > 0:
+            spill(l, best[l], ix, iy, occ, gamma, cost, pt, H, nxt)
+
+
+@numba.njit(cache=@CACHE@)
+def add(b, s):
+    """b += s, rounded once (no contraction: this is the table's one addition)."""
+    for i in range(b.shape[0]):
+        for j in range(b.shape[1]):
+            b[i, j] = s[i, j] + b[i, j]
+
+
+@numba.njit(cache=@CACHE@)
+def spill(l, plane, ix, iy, occ, gamma, cost, pt, H, out):
+    """The padded continuation planes of heading l (every hp = l + pt mod H) from its value plane [X, Y],
+    rounded as `continuation` rounds them."""
+    Hp, Xp, Yp = out.shape
+    for hp in range((l + pt) % H, Hp, H):
+        for x in range(Xp):
+            for y in range(Yp):
+                out[hp, x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
 
 
 @numba.njit(cache=@CACHE@, fastmath={"contract"})
@@ -102,50 +133,58 @@ def one(l, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, best, idx, 
                 i0[j] = ii if m else i0[j]
 
 
-@numba.njit(parallel=True, cache=@CACHE@)
-def finish(best, idx, state_cost, old, value, policy, change):
-    """value [X, Y, H] = state_cost + best [H, X, Y], policy [X, Y, H] = idx [H, X, Y], and per x
-    change [X, 2] the least and largest value - old (NaN if any is); old may be value itself."""
-    X, Y, H = value.shape
-    for x in numba.prange(X):
+@numba.njit(nogil=True, cache=@CACHE@)
+def finish(p, P, plane, pol, k, old, value, policy, write, change):
+    """Step k's table from its value plane [H, X, Y] and policy pol: value[k] [X, Y, H] = plane (if
+    write), policy[k] = pol, and change [X, 2] the least and largest plane - old[k] per x (NaN if
+    any is). old [T, X, Y, H] may be value itself: each element is read before it is written.
+    Rows x = p, p + P, ..."""
+    H, X, Y = plane.shape
+    for x in range(p, X, P):
         lo, hi, bad = np.inf, -np.inf, False
-        for h in range(H):  # x, h, y: the [Y, H] slabs of x stay in cache while rows of best stream
+        for h in range(H):  # x, h, y: the [Y, H] slabs of x stay in cache while rows of plane stream
             for y in range(Y):
-                val = state_cost[x, y, h] + best[h, x, y]
-                d = val - old[x, y, h]
+                val = plane[h, x, y]
+                d = val - old[k, x, y, h]
                 bad |= d != d
                 lo = d if d < lo else lo
                 hi = d if d > hi else hi
-                value[x, y, h] = val
-                policy[x, y, h] = idx[h, x, y]
+                if write:
+                    value[k, x, y, h] = val
+                policy[k, x, y, h] = pol[h, x, y]
         change[x, 0] = np.nan if bad else lo
         change[x, 1] = np.nan if bad else hi
 
 
-@numba.njit(parallel=True, cache=@CACHE@)
-def continuation(v, ix, iy, occ, gamma, cost, pt, vt, out):
+@numba.njit(nogil=True, cache=@CACHE@)
+def continuation(p, P, v, ix, iy, occ, gamma, cost, pt, vt, out):
     """out [Hp, Xp, Yp] = gamma * v[ix, iy] + cost * occ, headings wrapped; rounded as numpy does (no contraction).
 
-    vt [H, X, Y]: scratch for v heading first, so that the second pass gathers from one small plane.
+    Thread p takes the headings h of one contiguous share, and every padded plane of them: first
+    v heading first into vt [H, X, Y] (so each plane gathers from one small plane), then the planes.
     """
     X, Y, H = v.shape
-    for x in numba.prange(X):
-        for h in range(H):
+    h0, h1 = p * H // P, (p + 1) * H // P
+    for x in range(X):
+        for h in range(h0, h1):
             for y in range(Y):
                 vt[h, x, y] = v[x, y, h]
     Hp, Xp, Yp = out.shape
-    for hp in numba.prange(Hp):
-        plane = vt[(hp - pt) % H]
-        for x in range(Xp):
-            for y in range(Yp):
-                out[hp, x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
+    for hp in range(Hp):
+        h = (hp - pt) % H
+        if h0 <= h < h1:
+            plane = vt[h]
+            for x in range(Xp):
+                for y in range(Yp):
+                    out[hp, x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
 
 
-@numba.njit(parallel=True, cache=@CACHE@, fastmath={"contract"})
-def evaluate(cont, sx, kx, sy, ky, st, kt, cu, policy, px, py, pt, out):
+@numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
+def evaluate(p, P, cont, sx, kx, sy, ky, st, kt, cu, policy, px, py, pt, out):
+    """out [H, X, Y]: each state's expected continuation plus cost under its own control; headings p, p + P, ..."""
     H, X, Y = out.shape
     W = cu.shape[1]
-    for l in numba.prange(H):
+    for l in range(p, H, P):
         for i in range(X):
             for j in range(Y):
                 u = policy[i, j, l]
@@ -180,8 +219,9 @@ def _source(wx: int, wy: int, cache: bool) -> str:
 
 @functools.cache
 def kernels(wx: int, wy: int):
-    """The kernels for these widths (``.kernel``, ``.evaluate``, ``.continuation``, ``.finish``; each
-    compiled on first call), from the compile cache's ``fused`` directory where one is enabled."""
+    """The kernels for these widths (``.kernel``, ``.evaluate``, ``.continuation``, ``.finish``: each
+    one thread's share, ``fn(p, P, ...)`` or ``kernel(p, l0, l1, ...)``, compiled on first call),
+    from the compile cache's ``fused`` directory where one is enabled."""
     from gpi_jax.cache import kernel_cache_dir
 
     where = kernel_cache_dir()

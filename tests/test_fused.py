@@ -10,7 +10,7 @@ from conftest import TINY_GRID_KW
 
 from gpi_jax import Grid, SolverSettings, build_model, solve_model
 from gpi_jax.bellman import evaluate_step, improve_step, q_values_step
-from gpi_jax.fused import FusedEvaluateProgram, FusedProgram, FusedStep
+from gpi_jax.fused import FusedEvaluateProgram, FusedProgram, FusedStep, _dynamic
 from gpi_jax.fused_kernels import kernels
 from gpi_jax.sweeps import _improve_chunk
 
@@ -71,21 +71,38 @@ def test_programs_compile_everything_before_the_passes(tiny_model, gauss_seidel)
     assert [len(d.signatures) for d in dispatchers] == before
 
 
+@pytest.mark.parametrize("P, n, chunk", [(1, 7, 3), (2, 41, 3), (3, 5, 1), (2, 1, 4)])
+def test_dynamic_chunks_cover_every_heading_once(P, n, chunk):
+    seen, firsts = [], []
+    _dynamic(lambda p, i0, i1: seen.extend(range(i0, i1)), P, n, chunk, lambda p, P_: firsts.append((p, P_)))
+    assert sorted(seen) == list(range(n))
+    assert sorted(firsts) == [(p, P) for p in range(P)]
+
+    def fails(p, i0, i1):
+        if i0 == 0:
+            raise RuntimeError("chunk 0")
+
+    with pytest.raises(RuntimeError, match="chunk 0"):
+        _dynamic(fails, P, n, chunk, None)
+
+
 def test_host_change_is_the_table_difference_and_keeps_nan(tiny_model):
-    # The step's change comes from the parallel pass that writes the table: the least and largest
-    # new - old, and NaN as soon as one difference is NaN (the solver stops on a non-finite residual).
-    X, Y, H = tiny_model.state_cost.shape
-    rng = np.random.default_rng(11)
-    v_next, old = (rng.uniform(0, 50, (X, Y, H)).astype(np.float32) for _ in range(2))
+    # The block's change comes from the threads' pass that writes the table: per step the least and
+    # largest new - old, and NaN as soon as one difference is NaN (the solver stops on a non-finite residual).
+    T = tiny_model.occupancy.shape[0]
+    shape = (T, *tiny_model.state_cost.shape)
+    old = np.random.default_rng(11).uniform(0, 50, shape).astype(np.float32)
     step = FusedStep(tiny_model)
-    value, policy = np.empty_like(old), np.empty(old.shape, np.int32)
-    lo, hi = step.into(v_next, 1, old, value, policy)
-    want_v, want_p = step(v_next, 1)
-    np.testing.assert_array_equal(value, want_v)
-    np.testing.assert_array_equal(policy, want_p)
-    assert (lo, hi) == ((want_v - old).min(), (want_v - old).max())
-    old[2, 3, 1] = np.nan
-    assert all(np.isnan(step.into(v_next, 1, old, value, policy)))
+    value, policy = old.copy(), np.zeros(shape, np.int32)
+    change = step.block(value, policy, old, T - 1, 3, chain=False, write=True)
+    for i, k in enumerate((T - 1, T - 2, T - 3)):
+        want_v, want_p = step(old[(k + 1) % T], k)
+        np.testing.assert_array_equal(value[k], want_v)
+        np.testing.assert_array_equal(policy[k], want_p)
+        assert tuple(change[i]) == ((want_v - old[k]).min(), (want_v - old[k]).max())
+    old[T - 3, 2, 3, 1] = np.nan  # step T - 3's old value, which no computed step reads
+    change = step.block(old.copy(), policy, old, T - 1, 3, chain=False, write=False)
+    assert np.isnan(change[2]).all() and not np.isnan(change[:2]).any()
 
 
 def test_wide_kernels_and_float64(tiny_problem):
