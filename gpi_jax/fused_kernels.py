@@ -30,7 +30,7 @@ import numpy as np
 # released: numba's parallel loops would cost more compile time than the kernels themselves.
 
 
-@numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
+@numba.njit(nogil=True, cache=@CACHE@)  # no contraction here: `spill` must round as `continuation` does
 def kernel(p, l0, l1, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, sc, best, idx, nxt, ix, iy, occ,
            gamma, cost, Z, RING, BST, ARG, CUV):
     """Source headings l0 <= l < l1 with thread p's work arrays: best [H, X, Y] = sc [H, X, Y] plus

@@ -71,6 +71,21 @@ def test_programs_compile_everything_before_the_passes(tiny_model, gauss_seidel)
     assert [len(d.signatures) for d in dispatchers] == before
 
 
+def test_chained_block_is_its_steps_one_by_one(tiny_model):
+    # In a chained block each step's kernel writes the next step's continuation from its new values;
+    # it must round as the continuation pass does, so block boundaries do not change the table.
+    T = tiny_model.occupancy.shape[0]
+    table = np.random.default_rng(2).uniform(0, 50, (T, *tiny_model.state_cost.shape)).astype(np.float32)
+    step = FusedStep(tiny_model)
+    a, b = table.copy(), table.copy()
+    pa, pb = np.zeros(table.shape, np.int32), np.zeros(table.shape, np.int32)
+    change = step.block(a, pa, a, T - 1, T, chain=True, write=True)
+    singles = [step.block(b, pb, b, k, 1, chain=True, write=True)[0] for k in range(T - 1, -1, -1)]
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(pa, pb)
+    np.testing.assert_array_equal(change, np.stack(singles))
+
+
 @pytest.mark.parametrize("P, n, chunk", [(1, 7, 3), (2, 41, 3), (3, 5, 1), (2, 1, 4)])
 def test_dynamic_chunks_cover_every_heading_once(P, n, chunk):
     seen, firsts = [], []
