@@ -257,16 +257,23 @@ class FusedStep:
         return np.stack([change[:, :, 0].min(axis=1), change[:, :, 1].max(axis=1)], axis=-1)
 
     def __call__(self, v_next: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` and its first greedy control."""
+        """``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` and its first greedy control.
+
+        Three calls on the threads (the continuation, the kernel, the table), as one step alone takes.
+        """
         m = self.model
         T = m.occupancy.shape[0]
-        # A table whose step k + 1 is v_next (writable, as a solve's is: numba compiles once per
-        # argument type, and a read-only array is another type).
-        table = np.zeros((T, *m.state_cost.shape), m.state_cost.dtype)
-        table[(k + 1) % T] = v_next
-        policy = np.zeros(table.shape, np.int32)
-        self.block(table, policy, table, k, 1, chain=True, write=True)
-        return table[k], policy[k]
+        X, Y, _ = m.state_cost.shape
+        cont = self._continuation(v_next, (k + 1) % T, self._cont[0])
+        planes, pols = self._outputs(1)
+        _run(cont, m.sx[k], m.kx[k], m.sy[k], m.ky[k], m.st[k], m.kt[k], m.control_cost, m.pad, X, Y, self._scratch,
+             sc=self._sc, best=planes[0], idx=pols[0])
+        # A one-step table, writable as a solve's is (numba compiles once per argument type).
+        value = np.zeros((1, *m.state_cost.shape), m.state_cost.dtype)
+        policy = np.zeros(value.shape, np.int32)
+        _parallel(kernels(*m.widths[:2]).finish, min(_threads(), X), planes[0], pols[0], 0, value, value, policy,
+                  True, np.empty((X, 2), value.dtype))
+        return value[0], policy[0]
 
     def evaluate(self, v_next: np.ndarray, k: int, policy: np.ndarray) -> np.ndarray:
         """``[X, Y, H]``: the policy backup ``(T_pi V)_k`` for control indices ``policy [X, Y, H]``."""
