@@ -98,12 +98,13 @@ def _ulp_from(a, ref) -> float:
     return float((np.abs(np.asarray(a, np.float64) - ref) / np.spacing(np.abs(ref).astype(np.float32))).max())
 
 
-def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
+def race(model, value, table, *, steps: int = 5, burst: int = 3) -> dict:
     """Times one improvement step of each kernel on ``value [X, Y, H]`` and compares each with the windows kernel.
 
     The kernels take turns, ``steps`` rounds of ``burst`` steps each (the host's speed drifts), and
-    each's median step time is kept. The fused kernel is timed as the solver runs it
-    (:class:`gpi_jax.fused.FusedStep`, outside XLA).
+    each's median step time is kept. The fused kernel is timed as the solver runs it: on the host,
+    outside XLA, a burst as one chained block (:meth:`gpi_jax.fused.FusedStep.block`) on ``table
+    [T, X, Y, H]`` (a writable copy of the solved table, overwritten).
     """
     import jax
     import jax.numpy as jnp
@@ -123,8 +124,11 @@ def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
     host = FusedStep(model)
     host_value = np.asarray(value)
     fns["fused"] = lambda m, v, k: host(host_value, int(k))
+    policy = np.zeros(table.shape, np.int32)
+    blocks = {"fused": lambda k_hi, n: host.block(table, policy, table, k_hi, n, chain=True, write=True)}
     for f in fns.values():
         jax.block_until_ready(f(model, value, jnp.int32(0)))
+    blocks["fused"](T - 1, burst)
     times = {kern: [] for kern in kernels}
     for r in range(steps):
         ks = [jnp.int32((r * 37 + i) % T) for i in range(burst + 1)]
@@ -133,8 +137,11 @@ def race(model, value, *, steps: int = 5, burst: int = 3) -> dict:
             # other kernel's threads go idle (XLA's spin a while after a call) and wakes this one's.
             jax.block_until_ready(f(model, value, ks[0]))
             t = time.perf_counter()
-            for k in ks[1:]:
-                jax.block_until_ready(f(model, value, k))
+            if kern in blocks:
+                blocks[kern](int(ks[-1]), burst)
+            else:
+                for k in ks[1:]:
+                    jax.block_until_ready(f(model, value, k))
             times[kern].append((time.perf_counter() - t) / burst)
     res = {kern: [np.asarray(a) for a in f(model, value, jnp.int32(1))] for kern, f in fns.items()}
     small = n <= 40_000_000
@@ -193,7 +200,7 @@ def run_one(cfg: dict, queue) -> None:
         backups_per_s=grid.n_states * grid.n_controls * res.improvement_steps / grid.nt / passes_s,
     )
     if cfg.get("do_race"):
-        row["race"] = race(model, jnp.asarray(res.value[1 % grid.nt]))
+        row["race"] = race(model, jnp.asarray(res.value[1 % grid.nt]), np.array(res.value))
     if cfg.get("do_equal"):
         ref = solve_model(model, SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], kernel="windows"),
                           progress=False)
