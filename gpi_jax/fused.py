@@ -132,6 +132,7 @@ def _scratch_shapes(sx, sy, widths, X, Y, W) -> tuple:
 
 
 _NONE = np.zeros((0, 0, 0), np.float32)  # "no next continuation" (nxt with no planes)
+_NO_INDEX = np.zeros((1, 1), np.int64)  # its index maps
 
 
 def _run(cont, sx, kx, sy, ky, st, kt, cu, pad, X, Y, scratch: _Scratch, *, sc=None, best=None, idx=None,
@@ -175,9 +176,6 @@ def _chunk(H: int, P: int, per_heading: int) -> int:
 def _first(fn, args, p, P):
     """``fn(p, P, *args)``: a static share run by each thread before it takes chunks."""
     fn(p, P, *args)
-
-
-_NO_INDEX = np.zeros((1, 1), np.int64)
 
 
 class FusedStep:
