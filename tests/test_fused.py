@@ -86,6 +86,21 @@ def test_chained_block_is_its_steps_one_by_one(tiny_model):
     np.testing.assert_array_equal(change, np.stack(singles))
 
 
+@pytest.mark.parametrize("threads", [1, 3])
+def test_the_table_does_not_depend_on_the_thread_count(tiny_model, monkeypatch, threads):
+    import numba
+
+    T = tiny_model.occupancy.shape[0]
+    table = np.random.default_rng(4).uniform(0, 50, (T, *tiny_model.state_cost.shape)).astype(np.float32)
+    a, b = table.copy(), table.copy()
+    pa, pb = np.zeros(table.shape, np.int32), np.zeros(table.shape, np.int32)
+    FusedStep(tiny_model).block(a, pa, a, T - 1, T, chain=True, write=True)
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", threads)
+    FusedStep(tiny_model).block(b, pb, b, T - 1, T, chain=True, write=True)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(pa, pb)
+
+
 @pytest.mark.parametrize("P, n, chunk", [(1, 7, 3), (2, 41, 3), (3, 5, 1), (2, 1, 4)])
 def test_dynamic_chunks_cover_every_heading_once(P, n, chunk):
     seen, firsts = [], []
