@@ -55,13 +55,18 @@ def add(b, s):
 
 @numba.njit(cache=@CACHE@)
 def spill(l, plane, ix, iy, occ, gamma, cost, pt, H, out):
-    """The padded continuation planes of heading l (every hp = l + pt mod H) from its value plane [X, Y],
-    rounded as `continuation` rounds them."""
-    Hp, Xp, Yp = out.shape
-    for hp in range((l + pt) % H, Hp, H):
-        for x in range(Xp):
-            for y in range(Yp):
-                out[hp, x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
+    """The padded continuation planes of heading l (every hp = l + pt mod H) from its value plane [X, Y]."""
+    for hp in range((l + pt) % H, out.shape[0], H):
+        padded(out[hp], plane, ix, iy, occ, gamma, cost)
+
+
+@numba.njit(cache=@CACHE@)
+def padded(out, plane, ix, iy, occ, gamma, cost):
+    """One padded continuation plane out [Xp, Yp] = gamma * plane[ix, iy] + cost * occ from a value
+    plane [X, Y]: the one place both `continuation` and `spill` round it (no contraction)."""
+    for x in range(out.shape[0]):
+        for y in range(out.shape[1]):
+            out[x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
 
 
 @numba.njit(cache=@CACHE@, fastmath={"contract"})
@@ -169,14 +174,10 @@ def continuation(p, P, v, ix, iy, occ, gamma, cost, pt, vt, out):
         for h in range(h0, h1):
             for y in range(Y):
                 vt[h, x, y] = v[x, y, h]
-    Hp, Xp, Yp = out.shape
-    for hp in range(Hp):
+    for hp in range(out.shape[0]):
         h = (hp - pt) % H
         if h0 <= h < h1:
-            plane = vt[h]
-            for x in range(Xp):
-                for y in range(Yp):
-                    out[hp, x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
+            padded(out[hp], vt[h], ix, iy, occ, gamma, cost)
 
 
 @numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
