@@ -30,22 +30,94 @@ import numpy as np
 # released: numba's parallel loops would cost more compile time than the kernels themselves.
 
 
-@numba.njit(nogil=True, cache=@CACHE@)  # no contraction here: `spill` must round as `continuation` does
+@numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
 def kernel(p, l0, l1, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, sc, best, idx, nxt, ix, iy, occ,
            gamma, cost, Z, RING, BST, ARG, CUV):
     """Source headings l0 <= l < l1 with thread p's work arrays: best [H, X, Y] = sc [H, X, Y] plus
     the least Q (the step's value, heading first), idx its first minimiser; where nxt [Hp, Xp, Yp]
-    has planes, also each heading's planes of the next step's continuation, read from that value."""
+    has planes, also each heading's planes of the next step's continuation, read from that value.
+
+    One function, not a call per heading: numba compiles (and LLVM optimises) a callee again inside
+    its caller. Its helpers set fastmath=False explicitly, since a callee that sets nothing inherits
+    the caller's contraction, and `spill` must round as `continuation` does."""
     H = sx.shape[0]
+    z, ring, bst, arg, cuv = Z[p], RING[p], BST[p], ARG[p], CUV[p]
+    V, W = cu.shape
+    Wx, Wy, Wt = @WX@, @WY@, kt.shape[2]
+    n = W * Y  # the filtered planes, compact: W segments of Y columns
     for l in range(l0, l1):
-        one(l, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, best, idx,
-            Z[p], RING[p], BST[p], ARG[p], CUV[p])
+        # Loops, not .min() / .max(): numba's generic reductions cost about a second of compile time.
+        xmin, xmax, ymin, ymax = sx[l, 0], sx[l, 0], sy[l, 0], sy[l, 0]
+        for v in range(1, V):
+            xmin, xmax = min(xmin, sx[l, v]), max(xmax, sx[l, v])
+            ymin, ymax = min(ymin, sy[l, v]), max(ymax, sy[l, v])
+        rx = X + Wx - 1 + xmax - xmin
+        ry = Y + Wy - 1 + ymax - ymin
+        x0, y0 = px + xmin, py + ymin
+        for w in range(W):
+            t = pt + l + st[l, w]
+            for i in range(rx):
+                zi = z[i, w * ry:(w + 1) * ry]
+                src = cont[t, x0 + i, y0:y0 + ry]
+                kc = kt[l, w, 0]
+                for j in range(ry):
+                    zi[j] = kc * src[j]
+                for c in range(1, Wt):
+                    src = cont[t + c, x0 + i, y0:y0 + ry]
+                    kc = kt[l, w, c]
+                    for j in range(ry):
+                        zi[j] += kc * src[j]
+        for v in range(V):
+            ox, oy = sx[l, v] - xmin, sy[l, v] - ymin
+            for w in range(W):
+                cw = cu[v, w]
+                for j in range(Y):
+                    cuv[w * Y + j] = cw
+            fv = vnum[v]
+@KY@
+@KX@
+            for r in range(X + Wx - 1):
+                zr = z[ox + r]
+                for w in range(W):
+                    e = ring[r % Wx, w * Y:(w + 1) * Y]
+                    zw = zr[w * ry + oy:]
+                    for j in range(Y):
+                        e[j] = @YSUM@
+                i = r - (Wx - 1)
+                if i < 0:
+                    continue
+@ROWS@
+                br, ar = bst[i], arg[i]
+                if v == 0:
+                    for j in range(n):
+                        br[j] = cuv[j] + @XSUM@
+                        ar[j] = fv
+                else:
+                    for j in range(n):
+                        q = cuv[j] + @XSUM@
+                        m = q < br[j]
+                        br[j] = q if m else br[j]
+                        ar[j] = fv if m else ar[j]
+        for i in range(X):
+            br, ar = bst[i], arg[i]
+            b0, i0 = best[l, i], idx[l, i]
+            for j in range(Y):
+                b0[j] = br[j]
+                i0[j] = np.int32(ar[j]) * W
+            for w in range(1, W):
+                bw, aw = br[w * Y:(w + 1) * Y], ar[w * Y:(w + 1) * Y]
+                for j in range(Y):
+                    val = bw[j]
+                    ii = np.int32(aw[j]) * W + w
+                    m = (val < b0[j]) | ((val == b0[j]) & (ii < i0[j]))
+                    b0[j] = val if m else b0[j]
+                    i0[j] = ii if m else i0[j]
         add(best[l], sc[l])
         if nxt.shape[0] > 0:
             spill(l, best[l], ix, iy, occ, gamma, cost, pt, H, nxt)
 
 
-@numba.njit(cache=@CACHE@)
+@numba.njit(cache=@CACHE@, fastmath=False)
 def add(b, s):
     """b += s, rounded once (no contraction: this is the table's one addition)."""
     for i in range(b.shape[0]):
@@ -53,89 +125,20 @@ def add(b, s):
             b[i, j] = s[i, j] + b[i, j]
 
 
-@numba.njit(cache=@CACHE@)
+@numba.njit(cache=@CACHE@, fastmath=False)
 def spill(l, plane, ix, iy, occ, gamma, cost, pt, H, out):
     """The padded continuation planes of heading l (every hp = l + pt mod H) from its value plane [X, Y]."""
     for hp in range((l + pt) % H, out.shape[0], H):
         padded(out[hp], plane, ix, iy, occ, gamma, cost)
 
 
-@numba.njit(cache=@CACHE@)
+@numba.njit(cache=@CACHE@, fastmath=False)
 def padded(out, plane, ix, iy, occ, gamma, cost):
     """One padded continuation plane out [Xp, Yp] = gamma * plane[ix, iy] + cost * occ from a value
     plane [X, Y]: the one place both `continuation` and `spill` round it (no contraction)."""
     for x in range(out.shape[0]):
         for y in range(out.shape[1]):
             out[x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
-
-
-@numba.njit(cache=@CACHE@, fastmath={"contract"})
-def one(l, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, best, idx, z, ring, bst, arg, cuv):
-    V, W = cu.shape
-    Wx, Wy, Wt = @WX@, @WY@, kt.shape[2]
-    xmin, ymin = sx[l].min(), sy[l].min()
-    rx = X + Wx - 1 + sx[l].max() - xmin
-    ry = Y + Wy - 1 + sy[l].max() - ymin
-    x0, y0 = px + xmin, py + ymin
-    n = W * Y  # the filtered planes, compact: W segments of Y columns
-    for w in range(W):
-        t = pt + l + st[l, w]
-        for i in range(rx):
-            zi = z[i, w * ry:(w + 1) * ry]
-            src = cont[t, x0 + i, y0:y0 + ry]
-            kc = kt[l, w, 0]
-            for j in range(ry):
-                zi[j] = kc * src[j]
-            for c in range(1, Wt):
-                src = cont[t + c, x0 + i, y0:y0 + ry]
-                kc = kt[l, w, c]
-                for j in range(ry):
-                    zi[j] += kc * src[j]
-    for v in range(V):
-        ox, oy = sx[l, v] - xmin, sy[l, v] - ymin
-        for w in range(W):
-            cw = cu[v, w]
-            for j in range(Y):
-                cuv[w * Y + j] = cw
-        fv = vnum[v]
-@KY@
-@KX@
-        for r in range(X + Wx - 1):
-            zr = z[ox + r]
-            for w in range(W):
-                e = ring[r % Wx, w * Y:(w + 1) * Y]
-                zw = zr[w * ry + oy:]
-                for j in range(Y):
-                    e[j] = @YSUM@
-            i = r - (Wx - 1)
-            if i < 0:
-                continue
-@ROWS@
-            br, ar = bst[i], arg[i]
-            if v == 0:
-                for j in range(n):
-                    br[j] = cuv[j] + @XSUM@
-                    ar[j] = fv
-            else:
-                for j in range(n):
-                    q = cuv[j] + @XSUM@
-                    m = q < br[j]
-                    br[j] = q if m else br[j]
-                    ar[j] = fv if m else ar[j]
-    for i in range(X):
-        br, ar = bst[i], arg[i]
-        b0, i0 = best[l, i], idx[l, i]
-        for j in range(Y):
-            b0[j] = br[j]
-            i0[j] = np.int32(ar[j]) * W
-        for w in range(1, W):
-            bw, aw = br[w * Y:(w + 1) * Y], ar[w * Y:(w + 1) * Y]
-            for j in range(Y):
-                val = bw[j]
-                ii = np.int32(aw[j]) * W + w
-                m = (val < b0[j]) | ((val == b0[j]) & (ii < i0[j]))
-                b0[j] = val if m else b0[j]
-                i0[j] = ii if m else i0[j]
 
 
 @numba.njit(nogil=True, cache=@CACHE@)
@@ -166,7 +169,8 @@ def continuation(p, P, v, ix, iy, occ, gamma, cost, pt, vt, out):
     """out [Hp, Xp, Yp] = gamma * v[ix, iy] + cost * occ, headings wrapped; rounded as numpy does (no contraction).
 
     Thread p takes the headings h of one contiguous share, and every padded plane of them: first
-    v heading first into vt [H, X, Y] (so each plane gathers from one small plane), then the planes.
+    v heading first into vt [H, X, Y] (so each plane gathers from one small plane), then the planes
+    as the kernel's `spill` writes them.
     """
     X, Y, H = v.shape
     h0, h1 = p * H // P, (p + 1) * H // P
@@ -174,10 +178,8 @@ def continuation(p, P, v, ix, iy, occ, gamma, cost, pt, vt, out):
         for h in range(h0, h1):
             for y in range(Y):
                 vt[h, x, y] = v[x, y, h]
-    for hp in range(out.shape[0]):
-        h = (hp - pt) % H
-        if h0 <= h < h1:
-            padded(out[hp], vt[h], ix, iy, occ, gamma, cost)
+    for h in range(h0, h1):  # the kernel's own `spill`, so nothing is compiled twice
+        spill(h, vt[h], ix, iy, occ, gamma, cost, pt, H, out)
 
 
 @numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
@@ -206,9 +208,9 @@ def evaluate(p, P, cont, sx, kx, sy, ky, st, kt, cu, policy, px, py, pt, out):
 
 
 def _source(wx: int, wy: int, cache: bool) -> str:
-    ky = "\n".join(f"        ky{b} = ky[l, v, {b}]" for b in range(wy))
-    kx = "\n".join(f"        kx{a} = kx[l, v, {a}]" for a in range(wx))
-    rows = "\n".join(f"            r{a} = ring[(i + {a}) % Wx]" for a in range(wx))
+    ky = "\n".join(f"            ky{b} = ky[l, v, {b}]" for b in range(wy))
+    kx = "\n".join(f"            kx{a} = kx[l, v, {a}]" for a in range(wx))
+    rows = "\n".join(f"                r{a} = ring[(i + {a}) % Wx]" for a in range(wx))
     subs = {"@WX@": str(wx), "@WY@": str(wy), "@CACHE@": str(cache), "@KY@": ky, "@KX@": kx, "@ROWS@": rows,
             "@YSUM@": " + ".join(f"ky{b} * zw[j + {b}]" for b in range(wy)),
             "@XSUM@": "(" + " + ".join(f"kx{a} * r{a}[j]" for a in range(wx)) + ")"}
