@@ -46,11 +46,12 @@ def kernel(p, l0, l1, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, 
     Wx, Wy, Wt = @WX@, @WY@, kt.shape[2]
     n = W * Y  # the filtered planes, compact: W segments of Y columns
     for l in range(l0, l1):
-        # Loops, not .min() / .max(): numba's generic reductions cost about a second of compile time.
+        # Not .min() / .max(): numba's generic reductions cost most of a second of compile time.
         xmin, xmax, ymin, ymax = sx[l, 0], sx[l, 0], sy[l, 0], sy[l, 0]
         for v in range(1, V):
-            xmin, xmax = min(xmin, sx[l, v]), max(xmax, sx[l, v])
-            ymin, ymax = min(ymin, sy[l, v]), max(ymax, sy[l, v])
+            a, b = sx[l, v], sy[l, v]
+            xmin, xmax = (a if a < xmin else xmin), (a if a > xmax else xmax)
+            ymin, ymax = (b if b < ymin else ymin), (b if b > ymax else ymax)
         rx = X + Wx - 1 + xmax - xmin
         ry = Y + Wy - 1 + ymax - ymin
         x0, y0 = px + xmin, py + ymin
@@ -112,33 +113,22 @@ def kernel(p, l0, l1, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, 
                     m = (val < b0[j]) | ((val == b0[j]) & (ii < i0[j]))
                     b0[j] = val if m else b0[j]
                     i0[j] = ii if m else i0[j]
-        add(best[l], sc[l])
+            for j in range(Y):  # the table's one addition, rounded once (no product to contract with)
+                b0[j] = sc[l, i, j] + b0[j]
         if nxt.shape[0] > 0:
             spill(l, best[l], ix, iy, occ, gamma, cost, pt, H, nxt)
 
 
 @numba.njit(cache=@CACHE@, fastmath=False)
-def add(b, s):
-    """b += s, rounded once (no contraction: this is the table's one addition)."""
-    for i in range(b.shape[0]):
-        for j in range(b.shape[1]):
-            b[i, j] = s[i, j] + b[i, j]
-
-
-@numba.njit(cache=@CACHE@, fastmath=False)
 def spill(l, plane, ix, iy, occ, gamma, cost, pt, H, out):
-    """The padded continuation planes of heading l (every hp = l + pt mod H) from its value plane [X, Y]."""
+    """The padded continuation planes of heading l (every hp = l + pt mod H) from its value plane
+    [X, Y]: out[hp] [Xp, Yp] = gamma * plane[ix, iy] + cost * occ, the one place both the kernel
+    and `continuation` round them (no contraction)."""
     for hp in range((l + pt) % H, out.shape[0], H):
-        padded(out[hp], plane, ix, iy, occ, gamma, cost)
-
-
-@numba.njit(cache=@CACHE@, fastmath=False)
-def padded(out, plane, ix, iy, occ, gamma, cost):
-    """One padded continuation plane out [Xp, Yp] = gamma * plane[ix, iy] + cost * occ from a value
-    plane [X, Y]: the one place both `continuation` and `spill` round it (no contraction)."""
-    for x in range(out.shape[0]):
-        for y in range(out.shape[1]):
-            out[x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
+        o = out[hp]
+        for x in range(o.shape[0]):
+            for y in range(o.shape[1]):
+                o[x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
 
 
 @numba.njit(nogil=True, cache=@CACHE@)
