@@ -210,10 +210,16 @@ class _State:
     def start(cls, model: TransitionModel, settings: SolverSettings, *, host: bool = False) -> _State:
         """The state before the first pass: ``V = 0``; numpy arrays if ``host`` (the fused kernel's
         host programs then update them in place, with no device copy beside them)."""
-        xp = np if host else jnp
-        value = xp.zeros(model.occupancy.shape[:1] + model.state_cost.shape, model.state_cost.dtype)
-        return cls(value=value, policy=xp.zeros(value.shape, np.int32),
-                   src=None if settings.sweep == "backward" else xp.zeros_like(value))
+        shape = model.occupancy.shape[:1] + model.state_cost.shape
+        if host:
+            # Written here, not zero pages mapped at first touch: the first pass's page faults
+            # would land in the kernel's threads and slow them.
+            zeros = lambda dtype: np.full(shape, 0, dtype)  # noqa: E731
+        else:
+            zeros = lambda dtype: jnp.zeros(shape, dtype)  # noqa: E731
+        dtype = model.state_cost.dtype
+        return cls(value=zeros(dtype), policy=zeros(np.int32),
+                   src=None if settings.sweep == "backward" else zeros(dtype))
 
     @classmethod
     def load(cls, path, identity) -> _State:
