@@ -15,10 +15,12 @@ in one pass per source heading, on one thread per core:
 Multiply-adds per backup are ``Wx + Wy`` plus the heading mix shared by all ``v``, whatever the
 spread of the offsets. Each heading's new values also give its planes of the next step's
 continuation (:func:`gpi_jax.bellman.continuation`, with the edge rule taken from
-:func:`gpi_jax.transitions.edge_padded`), and the step's table is written in the next step's
-call, so a step is one call on the threads. Headings are taken in chunks by whichever thread is
-free (the host's cores do not always run at one speed); the numba functions release the GIL and
-run on a kept thread pool, which costs far less compile time than numba's parallel loops.
+:func:`gpi_jax.transitions.edge_padded`), and each step's table is written during the next step.
+A block of steps is one call on each thread: the threads take chunks of headings from a shared
+atomic counter (the host's cores do not always run at one speed) and meet at a spinning barrier
+between steps (:mod:`gpi_jax.fused_sync`), so a step costs no thread wake-up and no Python. The
+numba functions release the GIL and run on a kept thread pool, which costs far less compile time
+than numba's parallel loops.
 
 A solve on one CPU device runs its improvement and evaluation blocks here, outside XLA
 (:class:`FusedProgram`, :class:`FusedEvaluateProgram`): XLA's worker threads would otherwise
@@ -67,22 +69,39 @@ def _parallel(fn, P: int, *args) -> None:
             f.result()
 
 
-def _dynamic(fn, P: int, n: int, chunk: int, first, *args) -> None:
+def _dynamic(fn, P: int, n: int, chunk: int, *args) -> None:
     """``fn(p, i0, i1, *args)`` over ``[0, n)`` in chunks taken by whichever of ``P`` threads is free
-    (the host's cores do not always run at one speed); each thread ``p`` first runs ``first(p, P)``
-    if given. ``p = 0`` is this thread."""
+    (the host's cores do not always run at one speed). ``p = 0`` is this thread."""
     chunks = iter(range(0, n, chunk))
     lock = threading.Lock()
 
     def work(p):
-        if first is not None:
-            first(p, P)
         while True:
             with lock:
                 i0 = next(chunks, None)
             if i0 is None:
                 return
             fn(p, i0, min(n, i0 + chunk), *args)
+
+    futures = [_pool(P - 1).submit(work, p) for p in range(1, P)]
+    try:
+        work(0)
+    finally:
+        for f in futures:
+            f.result()
+
+
+def _together(fn, P: int, sync: np.ndarray, *args) -> None:
+    """``fn(p, P, sync, *args)`` on ``P`` threads at once (``p = 0`` on this one), threads that meet
+    at barriers on ``sync`` (:mod:`gpi_jax.fused_sync`): a thread that fails sets ``sync[8]``, so
+    the others stop waiting for it, and its exception is raised here."""
+
+    def work(p):
+        try:
+            fn(p, P, sync, *args)
+        except BaseException:
+            sync[8] = 1
+            raise
 
     futures = [_pool(P - 1).submit(work, p) for p in range(1, P)]
     try:
@@ -135,33 +154,23 @@ _NONE = np.zeros((0, 0, 0), np.float32)  # "no next continuation" (nxt with no p
 _NO_INDEX = np.zeros((1, 1), np.int64)  # its index maps
 
 
-def _run(cont, sx, kx, sy, ky, st, kt, cu, pad, X, Y, scratch: _Scratch, *, sc=None, best=None, idx=None,
-         nxt=None, spill=(), finish=None):
-    """``(best [H, X, Y], first minimiser [H, X, Y] int32)`` of one step; ``cont [Hp, Xp, Yp]``.
-
-    With ``sc [H, X, Y]`` best is the step's value (``sc`` plus the least Q); with ``nxt [Hp, Xp,
-    Yp]`` the kernel also writes the next step's continuation from it (``spill = (ix, iy, occ, gamma,
-    cost)``). ``best``, ``idx``: where to write (new arrays if None). ``finish``: the arguments of
-    the kernels' ``finish`` after ``p, P`` (the previous step's table, written first), if any.
-    """
+def _run(cont, sx, kx, sy, ky, st, kt, cu, pad, X, Y, scratch: _Scratch):
+    """``(least Q [H, X, Y], first minimiser [H, X, Y] int32)`` of one step from its padded
+    continuation ``cont [Hp, Xp, Yp]`` (the jitted API's step: no state cost, no table)."""
     widths = (kx.shape[-1], ky.shape[-1], kt.shape[-1])
     cont = np.ascontiguousarray(cont)
     _check_reach(cont.shape, sx, sy, st, widths, pad, X, Y)
     H, W = sx.shape[0], cu.shape[1]
-    best = np.empty((H, X, Y), cont.dtype) if best is None else best
-    idx = np.empty((H, X, Y), np.int32) if idx is None else idx
-    sc = np.zeros((H, X, Y), cont.dtype) if sc is None else sc
-    if nxt is None:
-        zero = cont.dtype.type(0)
-        nxt, spill = _NONE.astype(cont.dtype), (_NO_INDEX, _NO_INDEX, np.zeros((1, 1), cont.dtype), zero, zero)
-    shapes = _scratch_shapes(sx, sy, widths, X, Y, W)
+    best = np.empty((H, X, Y), cont.dtype)
+    idx = np.empty((H, X, Y), np.int32)
+    zero = cont.dtype.type(0)
+    rest = (np.zeros((H, X, Y), cont.dtype), best, idx, _NONE.astype(cont.dtype), _NO_INDEX, _NO_INDEX,
+            np.zeros((1, 1), cont.dtype), zero, zero)  # sc, outputs, no next continuation and its maps
     P = min(_threads(), H)
-    work = scratch.get(P, shapes, cont.dtype)
+    work = scratch.get(P, _scratch_shapes(sx, sy, widths, X, Y, W), cont.dtype)
     arrays = (np.ascontiguousarray(a) for a in (sx, kx, sy, ky, st, kt, cu))
-    ns = kernels(widths[0], widths[1])
-    first = None if finish is None else functools.partial(_first, ns.finish, finish)
-    _dynamic(ns.kernel, P, H, _chunk(H, P, X * Y * cu.size), first, cont, *arrays,
-             np.arange(cu.shape[0]).astype(cont.dtype), *pad, X, Y, sc, best, idx, nxt, *spill, *work)
+    _dynamic(kernels(widths[0], widths[1]).kernel, P, H, _chunk(H, P, X * Y * cu.size), cont, *arrays,
+             np.arange(cu.shape[0]).astype(cont.dtype), *pad, X, Y, *rest, *work)
     return best, idx
 
 
@@ -173,19 +182,14 @@ def _chunk(H: int, P: int, per_heading: int) -> int:
     return max(1, min(-(-H // P), max(H // (8 * P), -(-CHUNK_BACKUPS // per_heading))))
 
 
-def _first(fn, args, p, P):
-    """``fn(p, P, *args)``: a static share run by each thread before it takes chunks."""
-    fn(p, P, *args)
-
-
 class FusedStep:
     """The improvement backup of a model at any step, on the host: ``step(v_next, k) -> (value, policy)``.
 
     Holds the model as numpy arrays, the kernel's work arrays and two steps' outputs. A block of
-    steps (:meth:`block`, as a solve runs them) takes one call on the threads per step plus two
-    (the first continuation, the last table): each step's call first writes the previous step's
-    table rows while they are still in cache, and its kernel writes the next step's continuation
-    planes from each heading's new values, so no pass of its own is needed for either.
+    steps (:meth:`block`, as a solve runs them) is one call on each thread for all its steps: the
+    threads take chunks of headings from a shared counter and meet at a barrier between steps;
+    each step's kernel writes the next step's continuation planes from each heading's new values,
+    and each step's table is written at the start of the next while its planes are in cache.
     """
 
     def __init__(self, model):
@@ -194,23 +198,28 @@ class FusedStep:
         self.model = m = jax.tree.map(np.asarray, model)
         self._scratch = _Scratch()
         X, Y, H = m.state_cost.shape
+        dtype = m.state_cost.dtype
         # The edge rule, from its one owner: the padded occupancy of every step, and which node's
         # value each padded node takes (the rule applied to the nodes' own indices).
         occ, _ = edge_padded(m.edge_rule, m.occupancy, None, m.pad[:2], np)  # [T, Xp, Yp]
-        self._occ = np.ascontiguousarray(occ, m.state_cost.dtype)
+        self._occ = np.ascontiguousarray(occ, dtype)
         nodes = np.stack(np.meshgrid(np.arange(X), np.arange(Y), indexing="ij"), axis=-1)  # [X, Y, 2]
         _, src = edge_padded(m.edge_rule, np.zeros((X, Y)), nodes, m.pad[:2], np)
         self._ix, self._iy = (np.ascontiguousarray(src[..., a], np.int64) for a in (0, 1))  # [Xp, Yp] node read
-        self._consts = tuple(m.state_cost.dtype.type(c) for c in (m.gamma, m.collision_cost))
+        self._consts = tuple(dtype.type(c) for c in (m.gamma, m.collision_cost))
         self._sc = np.ascontiguousarray(np.transpose(m.state_cost, (2, 0, 1)))  # [H, X, Y] heading first
-        self._cont = [np.empty((H + 2 * m.pad[2], *self._ix.shape), m.state_cost.dtype) for _ in range(2)]
-        self._out = (np.empty((0, H, X, Y), m.state_cost.dtype), np.empty((0, H, X, Y), np.int32))
+        self._cont = np.empty((2, H + 2 * m.pad[2], *self._ix.shape), dtype)  # two steps' [Hp, Xp, Yp] in turn
+        self._out = (np.empty((0, H, X, Y), dtype), np.empty((0, H, X, Y), np.int32))
+        self._vnum = np.arange(m.control_cost.shape[0]).astype(dtype)
+        self._arrays = tuple(np.ascontiguousarray(a) for a in (m.sx, m.kx, m.sy, m.ky, m.st, m.kt, m.control_cost))
+        _check_reach(self._cont.shape[1:], m.sx, m.sy, m.st, m.widths, m.pad, X, Y)  # every step at once
+        self._shapes = _scratch_shapes(m.sx, m.sy, m.widths, X, Y, m.control_cost.shape[1])  # every step's box
 
-    def _continuation(self, v_next: np.ndarray, k_next: int, out: np.ndarray | None = None) -> np.ndarray:
+    def _continuation(self, v_next: np.ndarray, k_next: int) -> np.ndarray:
         """``[Hp, Xp, Yp]``: :func:`gpi_jax.bellman.continuation`, heading first, on the threads."""
         m = self.model
         X, Y, H = m.state_cost.shape
-        out = np.empty_like(self._cont[0]) if out is None else out
+        out = np.empty_like(self._cont[0])
         vt = self._scratch.plane((H, X, Y), out.dtype)
         _parallel(kernels(*m.widths[:2]).continuation, min(_threads(), H), np.ascontiguousarray(v_next, out.dtype),
                   self._ix, self._iy, self._occ[k_next], *self._consts, m.pad[2], vt, out)
@@ -229,48 +238,37 @@ class FusedStep:
 
         Step ``k`` reads ``V_{k+1}`` from ``old [T, X, Y, H]`` or, with ``chain``, from the step just
         computed (the first from ``value``). Values are written only if ``write``, policies always.
-        All arrays C-contiguous and writable. Returns ``change [n, 2]``: the least and largest
-        ``new - old[k]`` of each step.
+        All arrays C-contiguous and writable; tables of ``T' != T`` steps take step ``k`` at ``k mod
+        T'``. Returns ``change [n, 2]``: the least and largest ``new - old[k]`` of each step.
         """
         m = self.model
-        T = value.shape[0]
-        X, Y, _ = m.state_cost.shape
+        T = m.occupancy.shape[0]
+        X, Y, H = m.state_cost.shape
+        dtype = m.state_cost.dtype
         planes, pols = self._outputs(min(n, 2))  # two steps' planes in turn: one written, one computed
-        ks = (k_hi - np.arange(n)) % T
+        ks = (int(k_hi) - np.arange(n, dtype=np.int64)) % T
         change = np.empty((n, X, 2), value.dtype)
-        table = (old, value, policy, bool(write))
-        cont = self._continuation((value if chain else old)[(k_hi + 1) % T], (k_hi + 1) % T, self._cont[0])
-        for i, k in enumerate(ks):
-            if not chain and i > 0:
-                cont = self._continuation(old[(k + 1) % T], (k + 1) % T, self._cont[i % 2])
-            nxt = self._cont[(i + 1) % 2] if chain and i + 1 < n else None
-            # Each step's round first writes the previous step's table (its planes still in cache).
-            done = None if i == 0 else (planes[(i - 1) % 2], pols[(i - 1) % 2], int(ks[i - 1]), *table, change[i - 1])
-            _run(cont, m.sx[k], m.kx[k], m.sy[k], m.ky[k], m.st[k], m.kt[k], m.control_cost, m.pad, X, Y,
-                 self._scratch, sc=self._sc, best=planes[i % 2], idx=pols[i % 2], nxt=nxt,
-                 spill=(self._ix, self._iy, self._occ[k], *self._consts), finish=done)
-            cont = nxt
-        _parallel(kernels(*m.widths[:2]).finish, min(_threads(), X), planes[(n - 1) % 2], pols[(n - 1) % 2],
-                  int(ks[-1]), *table, change[-1])
+        P = min(_threads(), H)
+        sync = np.zeros(16 + 8 * n, np.int64)  # barrier, failure flag, each step's chunk counter
+        work = self._scratch.get(P, self._shapes, dtype)
+        vt = self._scratch.plane((H, X, Y), dtype)
+        _together(kernels(*m.widths[:2]).block, P, sync, ks, bool(chain), bool(write),
+                  _chunk(H, P, X * Y * m.control_cost.size), *self._arrays, self._vnum, *m.pad, X, Y, self._sc,
+                  planes, pols, self._cont, value, policy, old, change, self._ix, self._iy, self._occ, *self._consts,
+                  vt, *work)
         return np.stack([change[:, :, 0].min(axis=1), change[:, :, 1].max(axis=1)], axis=-1)
 
     def __call__(self, v_next: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` and its first greedy control.
 
-        Three calls on the threads (the continuation, the kernel, the table), as one step alone takes.
+        A block of one step on one-step tables (numba compiles per argument type, so these are
+        writable arrays of the solve's types).
         """
         m = self.model
-        T = m.occupancy.shape[0]
-        X, Y, _ = m.state_cost.shape
-        cont = self._continuation(v_next, (k + 1) % T, self._cont[0])
-        planes, pols = self._outputs(1)
-        _run(cont, m.sx[k], m.kx[k], m.sy[k], m.ky[k], m.st[k], m.kt[k], m.control_cost, m.pad, X, Y, self._scratch,
-             sc=self._sc, best=planes[0], idx=pols[0])
-        # A one-step table, writable as a solve's is (numba compiles once per argument type).
         value = np.zeros((1, *m.state_cost.shape), m.state_cost.dtype)
         policy = np.zeros(value.shape, np.int32)
-        _parallel(kernels(*m.widths[:2]).finish, min(_threads(), X), planes[0], pols[0], 0, value, value, policy,
-                  True, np.empty((X, 2), value.dtype))
+        src = np.array(v_next, m.state_cost.dtype, order="C")[None]
+        self.block(value, policy, src, int(k), 1, chain=False, write=True)
         return value[0], policy[0]
 
     def evaluate(self, v_next: np.ndarray, k: int, policy: np.ndarray) -> np.ndarray:

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numba
 import numpy as np
 import pytest
 from conftest import TINY_GRID_KW
 
 from gpi_jax import Grid, SolverSettings, build_model, solve_model
 from gpi_jax.bellman import evaluate_step, improve_step, q_values_step
-from gpi_jax.fused import FusedEvaluateProgram, FusedProgram, FusedStep, _dynamic
+from gpi_jax.fused import FusedEvaluateProgram, FusedProgram, FusedStep, _dynamic, _together
 from gpi_jax.fused_kernels import kernels
+from gpi_jax.fused_sync import atomic_add, atomic_load, relax
 from gpi_jax.sweeps import _improve_chunk
 
 
@@ -61,7 +63,7 @@ def test_programs_compile_everything_before_the_passes(tiny_model, gauss_seidel)
     improve = FusedProgram(tiny_model, length=4, gauss_seidel=gauss_seidel)
     evaluate = FusedEvaluateProgram(improve.step, length=4, gauss_seidel=gauss_seidel)
     ns = kernels(*tiny_model.widths[:2])
-    dispatchers = [ns.kernel, ns.evaluate, ns.continuation, ns.finish]
+    dispatchers = [ns.block, ns.kernel, ns.evaluate, ns.continuation]
     before = [len(d.signatures) for d in dispatchers]
     value, policy = np.zeros(shape, np.float32), np.zeros(shape, np.int32)
     src = None if gauss_seidel else jnp.zeros(shape)  # the solver's synchronous source may be a JAX array
@@ -103,17 +105,52 @@ def test_the_table_does_not_depend_on_the_thread_count(tiny_model, monkeypatch, 
 
 @pytest.mark.parametrize("P, n, chunk", [(1, 7, 3), (2, 41, 3), (3, 5, 1), (2, 1, 4)])
 def test_dynamic_chunks_cover_every_heading_once(P, n, chunk):
-    seen, firsts = [], []
-    _dynamic(lambda p, i0, i1: seen.extend(range(i0, i1)), P, n, chunk, lambda p, P_: firsts.append((p, P_)))
+    seen = []
+    _dynamic(lambda p, i0, i1: seen.extend(range(i0, i1)), P, n, chunk)
     assert sorted(seen) == list(range(n))
-    assert sorted(firsts) == [(p, P) for p in range(P)]
 
     def fails(p, i0, i1):
         if i0 == 0:
             raise RuntimeError("chunk 0")
 
     with pytest.raises(RuntimeError, match="chunk 0"):
-        _dynamic(fails, P, n, chunk, None)
+        _dynamic(fails, P, n, chunk)
+
+
+@numba.njit(nogil=True)
+def _count_and_meet(p, P, sync, out, rounds):
+    """Each thread adds its claims to out[p] and meets the others after every round (the block's pattern)."""
+    for r in range(rounds):
+        while True:
+            got = atomic_add(sync, 16 + 8 * r, 1)
+            if got >= 1000:
+                break
+            out[p] += 1
+        atomic_add(sync, 0, 1)
+        while atomic_load(sync, 0) < (r + 1) * P:
+            if atomic_load(sync, 8) != 0:
+                return
+            relax()
+
+
+@pytest.mark.parametrize("P", [1, 2, 3])
+def test_threads_claim_every_chunk_once_and_meet_between_rounds(P):
+    # More threads than cores (3 here on CI's 2) must still finish: the barrier yields the core.
+    sync, out = np.zeros(16 + 8 * 5, np.int64), np.zeros(P, np.int64)
+    _together(_count_and_meet, P, sync, out, 5)
+    assert out.sum() == 5 * 1000
+    assert sync[0] == 5 * P
+    np.testing.assert_array_equal(sync[16::8], np.full(5, 1000 + P))  # each thread's last claim found none
+
+
+def test_a_failing_thread_releases_the_others_waiting_for_it():
+    def work(p, P, sync):
+        if p == 1:
+            raise RuntimeError("thread 1")
+        _count_and_meet(p, P, sync, np.zeros(P, np.int64), 3)  # would wait for thread 1 forever
+
+    with pytest.raises(RuntimeError, match="thread 1"):
+        _together(work, 2, np.zeros(16 + 8 * 3, np.int64))
 
 
 def test_host_change_is_the_table_difference_and_keeps_nan(tiny_model):
