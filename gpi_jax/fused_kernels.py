@@ -43,8 +43,9 @@ def block(p, P, sync, ks, chain, write, chunk, SX, KX, SY, KY, ST, KT, cu, vnum,
     Step s reads its continuation conts[s % 2] [Hp, Xp, Yp]: the first step's (and with chain
     False every step's) built from V_{k+1} of value (chain) or old [T', X, Y, H], later ones
     spilled by the previous step. Its value and first minimiser go to planes[s % 2] [H, X, Y] and
-    pols[s % 2]; its table rows (value[k] if write, policy[k], change[s] [X, 2]) are written by
-    `rows` at the start of the next step, while the planes are still in cache. Headings come in
+    pols[s % 2]; its table rows (value[k] if write, policy[k], change[s] [X, 2]: the least and
+    largest new - old[k] per x, NaN if any is) are written at the start of the next step, while
+    the planes are still in cache. Headings come in
     chunks from sync's counter for step s (whichever thread is free takes the next), and the
     threads meet at a barrier between steps. Tables of T' != T steps take step k at k mod T'.
     The kernel's arithmetic is the same text as `kernel`'s (its x and y sums contracted)."""
@@ -56,17 +57,36 @@ def block(p, P, sync, ks, chain, write, chunk, SX, KX, SY, KY, ST, KT, cu, vnum,
     steps = ks.shape[0]
     chunks = (H + chunk - 1) // chunk
     met = 0  # barriers passed
-    for s in range(steps):
+    # Written out, not called: each numba callee is compiled on its own and again inside its caller.
+    for s in range(steps + 1):
+        if s > 0:  # the previous step's table rows x = p, p + P, ..., while its planes are in cache
+            plane, pol, chg = planes[(s - 1) % 2], pols[(s - 1) % 2], change[s - 1]
+            ko, kv = ks[s - 1] % old.shape[0], ks[s - 1] % value.shape[0]
+            for x in range(p, X, P):
+                lo, hi, bad = np.inf, -np.inf, False
+                for h in range(H):  # x, h, y: the [Y, H] slabs of x stay in cache while rows of plane stream
+                    for y in range(Y):
+                        val = plane[h, x, y]
+                        d = val - old[ko, x, y, h]  # (old may be value itself: read before written)
+                        bad |= d != d
+                        lo = d if d < lo else lo
+                        hi = d if d > hi else hi
+                        if write:
+                            value[kv, x, y, h] = val
+                        policy[kv, x, y, h] = pol[h, x, y]
+                chg[x, 0] = np.nan if bad else lo
+                chg[x, 1] = np.nan if bad else hi
+        if s == steps:
+            break
         k = ks[s]
         cont, nxt = conts[s % 2], conts[(s + 1) % 2]
         if s == 0 or not chain:
             table = value if chain else old
-            share(p, P, table[(k + 1) % table.shape[0]], ix, iy, OCC[(k + 1) % T], gamma, cost, pt, vt, cont)
+            vin, occn = table[(k + 1) % table.shape[0]], OCC[(k + 1) % T]
+@SHARE12@
             met += 1
             if not barrier(sync, met * P):
                 return
-        if s > 0:
-            rows(p, P, planes[(s - 1) % 2], pols[(s - 1) % 2], ks[s - 1], old, value, policy, write, change[s - 1])
         sx, kx, sy, ky, st, kt, occ = SX[k], KX[k], SY[k], KY[k], ST[k], KT[k], OCC[k]
         best, idx = planes[s % 2], pols[s % 2]
         spilling = chain and s + 1 < steps
@@ -79,8 +99,6 @@ def block(p, P, sync, ks, chain, write, chunk, SX, KX, SY, KY, ST, KT, cu, vnum,
         met += 1
         if not barrier(sync, met * P):
             return
-    rows(p, P, planes[(steps - 1) % 2], pols[(steps - 1) % 2], ks[steps - 1], old, value, policy, write,
-         change[steps - 1])
 
 
 @numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
@@ -92,7 +110,7 @@ def kernel(p, l0, l1, cont, sx, kx, sy, ky, st, kt, cu, vnum, px, py, pt, X, Y, 
 
     The heading's work is written out here, not called: numba compiles (and LLVM optimises) a
     callee again inside its caller. The helpers set fastmath=False explicitly, since a callee that
-    sets nothing inherits the caller's contraction, and `spill` must round as `share` does."""
+    sets nothing inherits the caller's contraction, and `spill` must round as `continuation` does."""
     H = sx.shape[0]
     z, ring, bst, arg, cuv = Z[p], RING[p], BST[p], ARG[p], CUV[p]
     V, W = cu.shape
@@ -132,49 +150,14 @@ def spill(l, plane, ix, iy, occ, gamma, cost, pt, H, out):
                 o[x, y] = gamma * plane[ix[x, y], iy[x, y]] + cost * occ[x, y]
 
 
-@numba.njit(cache=@CACHE@, fastmath=False)
-def rows(p, P, plane, pol, k, old, value, policy, write, change):
-    """Step k's table from its value plane [H, X, Y] and policy pol: value[k] [X, Y, H] = plane (if
-    write), policy[k] = pol, and change [X, 2] the least and largest plane - old[k] per x (NaN if
-    any is); tables of T' steps at k mod T'. old may be value itself: each element is read before
-    it is written. Rows x = p, p + P, ..."""
-    H, X, Y = plane.shape
-    ko, kv = k % old.shape[0], k % value.shape[0]
-    for x in range(p, X, P):
-        lo, hi, bad = np.inf, -np.inf, False
-        for h in range(H):  # x, h, y: the [Y, H] slabs of x stay in cache while rows of plane stream
-            for y in range(Y):
-                val = plane[h, x, y]
-                d = val - old[ko, x, y, h]
-                bad |= d != d
-                lo = d if d < lo else lo
-                hi = d if d > hi else hi
-                if write:
-                    value[kv, x, y, h] = val
-                policy[kv, x, y, h] = pol[h, x, y]
-        change[x, 0] = np.nan if bad else lo
-        change[x, 1] = np.nan if bad else hi
-
-
-@numba.njit(cache=@CACHE@, fastmath=False)
-def share(p, P, v, ix, iy, occ, gamma, cost, pt, vt, out):
-    """out [Hp, Xp, Yp] = gamma * v[ix, iy] + cost * occ, headings wrapped, for thread p's share of
-    the headings (one contiguous range, every padded plane of them): first v heading first into vt
-    [H, X, Y] (so each plane gathers from one small plane), then the planes as `spill` writes them."""
-    X, Y, H = v.shape
-    h0, h1 = p * H // P, (p + 1) * H // P
-    for x in range(X):
-        for h in range(h0, h1):
-            for y in range(Y):
-                vt[h, x, y] = v[x, y, h]
-    for h in range(h0, h1):
-        spill(h, vt[h], ix, iy, occ, gamma, cost, pt, H, out)
-
-
 @numba.njit(nogil=True, cache=@CACHE@)
-def continuation(p, P, v, ix, iy, occ, gamma, cost, pt, vt, out):
-    """`share` as an entry point (the evaluation steps' continuation): v [X, Y, H], out [Hp, Xp, Yp]."""
-    share(p, P, v, ix, iy, occ, gamma, cost, pt, vt, out)
+def continuation(p, P, vin, ix, iy, occn, gamma, cost, pt, vt, cont):
+    """cont [Hp, Xp, Yp] = gamma * vin[ix, iy] + cost * occn for vin [X, Y, H], headings wrapped, thread
+    p's share of the headings (one contiguous range, every padded plane of them): first vin heading
+    first into vt [H, X, Y] (so each plane gathers from one small plane), then the planes as `spill`
+    writes them (the same text as the block's first step)."""
+    X, Y, H = vin.shape
+@SHARE4@
 
 
 @numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
@@ -199,6 +182,15 @@ def evaluate(p, P, cont, sx, kx, sy, ky, st, kt, cu, policy, px, py, pt, out):
                         part += ky[l, v, b] * zt
                     acc += kx[l, v, a] * part
                 out[l, i, j] = cu[v, w] + acc
+'''
+
+_SHARE = '''h0, h1 = p * H // P, (p + 1) * H // P
+for x in range(X):
+    for h in range(h0, h1):
+        for y in range(Y):
+            vt[h, x, y] = vin[x, y, h]
+for h in range(h0, h1):
+    spill(h, vt[h], ix, iy, occn, gamma, cost, pt, H, cont)
 '''
 
 _BODY = '''# Not .min() / .max(): numba's generic reductions cost most of a second of compile time.
@@ -244,16 +236,12 @@ for v in range(V):
             continue
 @ROWS@
         br, ar = bst[i], arg[i]
-        if v == 0:
-            for j in range(n):
-                br[j] = cuv[j] + @XSUM@
-                ar[j] = fv
-        else:
-            for j in range(n):
-                q = cuv[j] + @XSUM@
-                m = q < br[j]
-                br[j] = q if m else br[j]
-                ar[j] = fv if m else ar[j]
+        first = v == 0  # the first v's Q as it is (a NaN there stays: it is not lost to a later v)
+        for j in range(n):
+            q = cuv[j] + @XSUM@
+            m = first | (q < br[j])
+            br[j] = q if m else br[j]
+            ar[j] = fv if m else ar[j]
 for i in range(X):
     br, ar = bst[i], arg[i]
     b0, i0 = best[l, i], idx[l, i]
@@ -294,7 +282,9 @@ def _source(wx: int, wy: int, cache: bool) -> str:
     # The synchronisation helpers' source is part of this text, so a change there is a new module
     # (numba's cache does not follow a callee into another file).
     sync = hashlib.sha256(inspect.getsource(fused_sync).encode()).hexdigest()[:12]
+    share = _SHARE.rstrip("\n")
     out = _SOURCE.replace("@BODY16@", _indent(body, 16)).replace("@BODY8@", _indent(body, 8))
+    out = out.replace("@SHARE12@", _indent(share, 12)).replace("@SHARE4@", _indent(share, 4))
     for key, val in {"@WX@": str(wx), "@WY@": str(wy), "@CACHE@": str(cache), "@SPINS@": str(SPINS),
                      "@SYNC@": f"helpers {sync}"}.items():
         out = out.replace(key, val)
