@@ -16,7 +16,7 @@ Multiply-adds per backup are ``Wx + Wy`` plus the heading mix shared by all ``v`
 spread of the offsets. Each heading's new values also give its planes of the next step's
 continuation (:func:`gpi_jax.bellman.continuation`, with the edge rule taken from
 :func:`gpi_jax.transitions.edge_padded`), and each step's table is written during the next step.
-A block of steps is one call on each thread: the threads take chunks of headings from a shared
+A block of steps is one call on each thread: the threads take headings one at a time from a shared
 atomic counter (the host's cores do not always run at one speed) and meet at a spinning barrier
 between steps (:mod:`gpi_jax.fused_sync`), so a step costs no thread wake-up and no Python. The
 numba functions release the GIL and run on a kept thread pool, which costs far less compile time
@@ -187,7 +187,7 @@ class FusedStep:
 
     Holds the model as numpy arrays, the kernel's work arrays and two steps' outputs. A block of
     steps (:meth:`block`, as a solve runs them) is one call on each thread for all its steps: the
-    threads take chunks of headings from a shared counter and meet at a barrier between steps;
+    threads take headings one at a time from a shared counter and meet at a barrier between steps;
     each step's kernel writes the next step's continuation planes from each heading's new values,
     and each step's table is written at the start of the next while its planes are in cache.
     """
@@ -249,11 +249,11 @@ class FusedStep:
         ks = (int(k_hi) - np.arange(n, dtype=np.int64)) % T
         change = np.empty((n, X, 2), value.dtype)
         P = min(_threads(), H)
-        sync = np.zeros(16 + 8 * n, np.int64)  # barrier, failure flag, each step's chunk counter
+        sync = np.zeros(16 + 8 * n, np.int64)  # barrier, failure flag, each step's heading counter
         work = self._scratch.get(P, self._shapes, dtype)
         vt = self._scratch.plane((H, X, Y), dtype)
-        _together(kernels(*m.widths[:2]).block, P, sync, ks, bool(chain), bool(write),
-                  _chunk(H, P, X * Y * m.control_cost.size), *self._arrays, self._vnum, *m.pad, X, Y, self._sc,
+        _together(kernels(*m.widths[:2]).block, P, sync, ks, bool(chain), bool(write), *self._arrays, self._vnum,
+                  *m.pad, X, Y, self._sc,
                   planes, pols, self._cont, value, policy, old, change, self._ix, self._iy, self._occ, *self._consts,
                   vt, *work)
         return np.stack([change[:, :, 0].min(axis=1), change[:, :, 1].max(axis=1)], axis=-1)

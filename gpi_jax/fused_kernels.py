@@ -35,7 +35,7 @@ from gpi_jax.fused_sync import atomic_add, atomic_load, relax, yield_core  # @SY
 
 
 @numba.njit(nogil=True, cache=@CACHE@, fastmath={"contract"})
-def block(p, P, sync, ks, chain, write, chunk, SX, KX, SY, KY, ST, KT, cu, vnum, px, py, pt, X, Y, sc, planes, pols,
+def block(p, P, sync, ks, chain, write, SX, KX, SY, KY, ST, KT, cu, vnum, px, py, pt, X, Y, sc, planes, pols,
           conts, value, policy, old, change, ix, iy, OCC, gamma, cost, vt, Z, RING, BST, ARG, CUV):
     """Thread p's part of the improvement steps ks[0], ks[1], ... (model arrays SX [T, H, V] and so
     on), the whole block in one call on each of P threads.
@@ -45,9 +45,9 @@ def block(p, P, sync, ks, chain, write, chunk, SX, KX, SY, KY, ST, KT, cu, vnum,
     spilled by the previous step. Its value and first minimiser go to planes[s % 2] [H, X, Y] and
     pols[s % 2]; its table rows (value[k] if write, policy[k], change[s] [X, 2]: the least and
     largest new - old[k] per x, NaN if any is) are written at the start of the next step, while
-    the planes are still in cache. Headings come in
-    chunks from sync's counter for step s (whichever thread is free takes the next), and the
-    threads meet at a barrier between steps. Tables of T' != T steps take step k at k mod T'.
+    the planes are still in cache. Headings come one at a time from sync's counter for step s
+    (whichever thread is free takes the next), and the threads meet at a barrier between steps.
+    Tables of T' != T steps take step k at k mod T'.
     The kernel's arithmetic is the same text as `kernel`'s (its x and y sums contracted)."""
     T, H = SX.shape[0], SX.shape[1]
     z, ring, bst, arg, cuv = Z[p], RING[p], BST[p], ARG[p], CUV[p]
@@ -55,7 +55,6 @@ def block(p, P, sync, ks, chain, write, chunk, SX, KX, SY, KY, ST, KT, cu, vnum,
     Wx, Wy, Wt = @WX@, @WY@, KT.shape[3]
     n = W * Y  # the filtered planes, compact: W segments of Y columns
     steps = ks.shape[0]
-    chunks = (H + chunk - 1) // chunk
     met = 0  # barriers passed
     # Written out, not called: each numba callee is compiled on its own and again inside its caller.
     for s in range(steps + 1):
@@ -90,12 +89,11 @@ def block(p, P, sync, ks, chain, write, chunk, SX, KX, SY, KY, ST, KT, cu, vnum,
         sx, kx, sy, ky, st, kt, occ = SX[k], KX[k], SY[k], KY[k], ST[k], KT[k], OCC[k]
         best, idx = planes[s % 2], pols[s % 2]
         spilling = chain and s + 1 < steps
-        while True:
-            got = atomic_add(sync, 16 + 8 * s, 1)
-            if got >= chunks:
+        while True:  # one heading at a time, to whichever thread is free
+            l = atomic_add(sync, 16 + 8 * s, 1)
+            if l >= H:
                 break
-            for l in range(got * chunk, min(H, (got + 1) * chunk)):
-@BODY16@
+@BODY12@
         met += 1
         if not barrier(sync, met * P):
             return
@@ -283,7 +281,7 @@ def _source(wx: int, wy: int, cache: bool) -> str:
     # (numba's cache does not follow a callee into another file).
     sync = hashlib.sha256(inspect.getsource(fused_sync).encode()).hexdigest()[:12]
     share = _SHARE.rstrip("\n")
-    out = _SOURCE.replace("@BODY16@", _indent(body, 16)).replace("@BODY8@", _indent(body, 8))
+    out = _SOURCE.replace("@BODY12@", _indent(body, 12)).replace("@BODY8@", _indent(body, 8))
     out = out.replace("@SHARE12@", _indent(share, 12)).replace("@SHARE4@", _indent(share, 4))
     for key, val in {"@WX@": str(wx), "@WY@": str(wy), "@CACHE@": str(cache), "@SPINS@": str(SPINS),
                      "@SYNC@": f"helpers {sync}"}.items():
