@@ -124,7 +124,7 @@ def race(model, value, table, *, steps: int = 5, burst: int = 3) -> dict:
     host = FusedStep(model)
     host_value = np.asarray(value)
     fns["fused"] = lambda m, v, k: host(host_value, int(k))
-    policy = np.zeros(table.shape, np.int32)
+    policy = np.full(table.shape, 0, np.int32)  # pages written now, not faulted in inside the timed bursts
     blocks = {"fused": lambda k_hi, n: host.block(table, policy, table, k_hi, n, chain=True, write=True)}
     for f in fns.values():
         jax.block_until_ready(f(model, value, jnp.int32(0)))
