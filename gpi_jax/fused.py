@@ -75,7 +75,7 @@ def _dynamic(fn, P: int, n: int, chunk: int, *args) -> None:
     chunks = iter(range(0, n, chunk))
     lock = threading.Lock()
 
-    def work(p):
+    def work(p, _):
         while True:
             with lock:
                 i0 = next(chunks, None)
@@ -83,12 +83,7 @@ def _dynamic(fn, P: int, n: int, chunk: int, *args) -> None:
                 return
             fn(p, i0, min(n, i0 + chunk), *args)
 
-    futures = [_pool(P - 1).submit(work, p) for p in range(1, P)]
-    try:
-        work(0)
-    finally:
-        for f in futures:
-            f.result()
+    _parallel(work, P)
 
 
 def _together(fn, P: int, sync: np.ndarray, *args) -> None:
@@ -96,19 +91,14 @@ def _together(fn, P: int, sync: np.ndarray, *args) -> None:
     at barriers on ``sync`` (:mod:`gpi_jax.fused_sync`): a thread that fails sets ``sync[8]``, so
     the others stop waiting for it, and its exception is raised here."""
 
-    def work(p):
+    def work(p, _):
         try:
             fn(p, P, sync, *args)
         except BaseException:
             sync[8] = 1
             raise
 
-    futures = [_pool(P - 1).submit(work, p) for p in range(1, P)]
-    try:
-        work(0)
-    finally:
-        for f in futures:
-            f.result()
+    _parallel(work, P)
 
 
 def _check_reach(cont_shape, sx, sy, st, widths, pad, X, Y) -> None:
@@ -253,9 +243,8 @@ class FusedStep:
         work = self._scratch.get(P, self._shapes, dtype)
         vt = self._scratch.plane((H, X, Y), dtype)
         _together(kernels(*m.widths[:2]).block, P, sync, ks, bool(chain), bool(write), *self._arrays, self._vnum,
-                  *m.pad, X, Y, self._sc,
-                  planes, pols, self._cont, value, policy, old, change, self._ix, self._iy, self._occ, *self._consts,
-                  vt, *work)
+                  *m.pad, X, Y, self._sc, planes, pols, self._cont, value, policy, old, change, self._ix, self._iy,
+                  self._occ, *self._consts, vt, *work)
         return np.stack([change[:, :, 0].min(axis=1), change[:, :, 1].max(axis=1)], axis=-1)
 
     def __call__(self, v_next: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -277,7 +266,6 @@ class FusedStep:
         T = m.occupancy.shape[0]
         cont = self._continuation(v_next, (k + 1) % T)
         out = np.empty((m.state_cost.shape[2], *m.state_cost.shape[:2]), cont.dtype)
-        _check_reach(cont.shape, m.sx[k], m.sy[k], m.st[k], m.widths, m.pad, *m.state_cost.shape[:2])
         _parallel(kernels(*m.widths[:2]).evaluate, min(_threads(), out.shape[0]), cont, m.sx[k], m.kx[k], m.sy[k],
                   m.ky[k], m.st[k], m.kt[k], m.control_cost, np.ascontiguousarray(policy, np.int32), *m.pad, out)
         return m.state_cost + np.transpose(out, (1, 2, 0))
