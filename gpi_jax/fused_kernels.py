@@ -261,7 +261,7 @@ if spilling:
 '''
 
 
-SPINS = 20_000  # pause hints before a waiting thread starts yielding its core (about a millisecond)
+SPINS = 20_000  # pause hints before a waiting thread starts yielding its core (about a millisecond on recent x86)
 
 
 def _indent(text: str, by: int) -> str:
