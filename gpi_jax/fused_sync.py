@@ -1,8 +1,8 @@
 """Atomic counters for the fused kernel's threads, as numba intrinsics (numba has no atomics of its own).
 
 A block of steps runs as one call per thread (:mod:`gpi_jax.fused_kernels`): the threads take a
-step's chunks of headings from a shared counter and meet at a barrier between steps, both on an
-``int64`` array. The barrier spins (a step is milliseconds, so waking a sleeping thread would cost
+step's headings one at a time from a shared counter and meet at a barrier between steps, both on
+an ``int64`` array. The barrier spins (a step is milliseconds, so waking a sleeping thread would cost
 a measurable part of it) and yields the core to the OS scheduler when a wait grows long, so that
 more threads than cores still make progress.
 """
