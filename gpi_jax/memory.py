@@ -21,9 +21,10 @@ class MemoryEstimate:
 
     Attributes:
         host: bytes in host memory outside the devices (model build, result copies, HDF5 write,
-            the runtime).
+            the runtime; with the fused kernel also the tables, which it updates in place there).
         per_device: bytes on each device: the value and policy tables (replicated: sharding splits
-            the work over headings, not the tables), the model, one step's workspace.
+            the work over headings, not the tables), the model, one step's workspace (the model
+            only with the fused kernel).
         devices: device count the solve is split over.
         on_host: whether the devices live in host memory (CPU devices), so that the total host
             memory is ``host + devices * per_device``.
@@ -41,26 +42,41 @@ class MemoryEstimate:
 
 def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",
                     dtype: str = "float32", devices: int = 1, on_host: bool = True,
-                    quad_nodes: int | None = None) -> MemoryEstimate:
+                    quad_nodes: int | None = None, kernel: str = "auto") -> MemoryEstimate:
     """Upper estimate of the memory of building, solving and saving a table, split by where it lives.
 
     The padded planes' size is the model's own padding (:func:`gpi_jax.transitions.padding` with
     ``quad_nodes``, default :data:`gpi_jax.transitions.QUAD_NODES`), computed without building the model.
+    ``kernel`` is the solve's (:func:`gpi_jax.bellman.choose_kernel`'s rule for ``"auto"``): the fused
+    kernel updates host tables in place, where XLA's programs keep copies beside them.
     """
+    from gpi_jax.bellman import FUSED_MIN_BACKUPS
     from gpi_jax.transitions import QUAD_NODES, padding
 
     f = 8 if dtype == "float64" else 4  # bytes per working float
     T, X, Y, H = grid.shape
     S = grid.n_states
     A = grid.n_controls
-    px, py, _ = padding(problem, grid, quad_nodes=QUAD_NODES if quad_nodes is None else quad_nodes)
+    px, py, pt = padding(problem, grid, quad_nodes=QUAD_NODES if quad_nodes is None else quad_nodes)
     xp, yp = X + 2 * px, Y + 2 * py
+    model = f * T * H * grid.nv * 16 + f * T * H * grid.nw * 8 + f * T * X * Y
+    fused = kernel == "fused" or (kernel == "auto" and on_host and devices == 1
+                                  and X * Y * H * A >= FUSED_MIN_BACKUPS)
+    if fused:
+        tables = S * (2 * f + 4 if sweep == "synchronous" else f + 4)  # value (and its source), int32 policy
+        hp, threads = H + 2 * pt, os.cpu_count() or 1
+        workspace = (f * (2 * hp * xp * yp + T * xp * yp + H * X * Y) + 2 * (f + 4) * H * X * Y  # planes, occupancy
+                     + threads * f * grid.nw * (xp * yp + (2 * px + 1 + 2 * X + 1) * Y))  # each thread's rows
+        evaluate = f * (hp * xp * yp + 3 * H * X * Y) if eval_sweeps else 0
+        # Whole-table checks and casts while the table is written: about 1 byte per state measured.
+        temporaries = 4 * S
+        return MemoryEstimate(host=int(tables + workspace + evaluate + temporaries + model + _RUNTIME_BYTES),
+                              per_device=int(model), devices=1, on_host=True)
     tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + int32 policy index
     step = f * H * grid.nw * xp * yp * 3  # the continuation, its transposed copy, per-heading planes
     per_heading = f * A * X * Y * 3  # one heading's Q-values and reductions
     # gathered neighbours, indices, weights; the heading-filtered planes of every (source heading, w)
     evaluate = f * X * Y * H * 25 * 3 + f * xp * yp * H * grid.nw * 4 if eval_sweeps else 0
-    model = f * T * H * grid.nv * 16 + f * T * H * grid.nw * 8 + f * T * X * Y
     host_copies = S * (f + 4) * 2  # the result as numpy arrays, and the stored dtypes written to HDF5
     per_device = tables + step + per_heading + evaluate + model
     return MemoryEstimate(host=int(host_copies + model + _RUNTIME_BYTES), per_device=int(per_device),
@@ -68,10 +84,10 @@ def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep
 
 
 def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",
-                         dtype: str = "float32", devices: int = 1) -> int:
+                         dtype: str = "float32", devices: int = 1, kernel: str = "auto") -> int:
     """Upper estimate of the host memory of a solve on ``devices`` CPU devices [bytes]."""
     return estimate_memory(problem, grid, eval_sweeps=eval_sweeps, sweep=sweep, dtype=dtype,
-                           devices=devices).total_host
+                           devices=devices, kernel=kernel).total_host
 
 
 def device_memory_bytes(device) -> int | None:

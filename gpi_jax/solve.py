@@ -264,7 +264,7 @@ def _check_memory(ap, args, problem, grid, n_devices: int):
     dev = jax.local_devices()[0]
     est = estimate_memory(problem, grid, eval_sweeps=args.eval_sweeps, sweep=args.sweep, dtype=args.dtype,
                           devices=min(n_devices, jax.local_device_count()), on_host=dev.platform == "cpu",
-                          quad_nodes=args.quad_nodes)
+                          quad_nodes=args.quad_nodes, kernel=args.kernel)
     limit = args.max_memory_gb * 2**30 if args.max_memory_gb else available_bytes()
     what = f"grid {grid.shape} x {grid.n_controls} controls"
     if est.total_host > limit:

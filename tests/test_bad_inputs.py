@@ -152,7 +152,7 @@ def test_the_simulator_refuses_a_table_controller_of_another_problem(small):
     assert run_course(problem.replace(gamma=0.5), pol, steps=3, check=False).error is None
 
 
-@pytest.mark.parametrize("nx, nth", [(5, 6), (15, 21), (25, 41)])
+@pytest.mark.parametrize("nx, nth", [(5, 6), (15, 21), (25, 41), (41, 81)])
 def test_the_memory_estimate_is_an_upper_bound_of_the_measured_peak(tmp_path, nx, nth):
     out = subprocess.run([sys.executable, "-m", "gpi_jax.solve", "--nx", str(nx), "--nth", str(nth), "--no-progress",
                           "--out", str(tmp_path / "t.h5")], capture_output=True, text=True, timeout=600)
@@ -160,6 +160,23 @@ def test_the_memory_estimate_is_an_upper_bound_of_the_measured_peak(tmp_path, nx
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("peak memory"))
     peak, estimate = (float(tok) for tok in re.findall(r"([0-9.]+) GiB", line))
     assert peak <= estimate, line
+
+
+def test_the_fused_kernels_estimate_counts_no_table_copies():
+    # The fused kernel updates the host tables in place: its estimate is the tables plus little,
+    # where an XLA solve of the same grid keeps the result and the written table beside them.
+    from gpi_jax.memory import _RUNTIME_BYTES, estimate_memory
+
+    problem = Problem()
+    grid = Grid.for_problem(problem, nx=41, ny=41, nth=161)
+    fused = estimate_memory(problem, grid)  # "auto" on one CPU device: the fused kernel here
+    xla = estimate_memory(problem, grid, kernel="windows")
+    tables = grid.n_states * (4 + 4)
+    assert fused.total_host == estimate_memory(problem, grid, kernel="fused").total_host
+    assert tables + _RUNTIME_BYTES < fused.total_host < xla.total_host - tables  # XLA: at least one more copy
+    assert estimate_memory(problem, grid, devices=2).total_host > xla.total_host  # two devices: XLA kernels
+    coarse = Grid.for_problem(problem, nx=11, ny=11, nth=11)  # below FUSED_MIN_BACKUPS: an XLA kernel
+    assert estimate_memory(problem, coarse) == estimate_memory(problem, coarse, kernel="box")
 
 
 def test_the_cec_never_raises_on_finite_states_far_off_the_reference():
