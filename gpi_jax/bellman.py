@@ -41,8 +41,8 @@ from jax.sharding import Mesh
 from gpi_jax.sharding import map_headings
 from gpi_jax.transitions import TransitionModel, edge_padded
 
-__all__ = ["FUSED_MIN_BACKUPS", "KERNELS", "choose_kernel", "continuation", "evaluate_step", "improve_step",
-           "kernel_costs", "q_values_step"]
+__all__ = ["FUSED_MIN_BACKUPS", "KERNELS", "auto_takes_fused", "choose_kernel", "continuation", "evaluate_step",
+           "improve_step", "kernel_costs", "q_values_step"]
 
 
 def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
@@ -155,6 +155,12 @@ _WINDOWS_WORK_FACTOR = 2.0
 FUSED_MIN_BACKUPS = 2_000_000
 
 
+def auto_takes_fused(backups_per_step: int, *, on_cpu: bool, one_device: bool) -> bool:
+    """Whether ``kernel="auto"`` takes the fused CPU kernel: on one CPU device, for steps of at
+    least :data:`FUSED_MIN_BACKUPS` state-action backups (also what the memory estimate assumes)."""
+    return on_cpu and one_device and backups_per_step >= FUSED_MIN_BACKUPS
+
+
 def choose_kernel(model: TransitionModel, kernel: str = "auto", *, mesh: Mesh | None = None,
                   backend: str | None = None) -> str:
     """The formulation :func:`improve_step` uses: ``kernel`` itself, or for ``"auto"``: the fused CPU
@@ -178,7 +184,7 @@ def choose_kernel(model: TransitionModel, kernel: str = "auto", *, mesh: Mesh | 
     if kernel != "auto":
         return kernel
     X, Y, H = model.state_cost.shape
-    if on_cpu and mesh is None and X * Y * H * model.control_cost.size >= FUSED_MIN_BACKUPS:
+    if auto_takes_fused(X * Y * H * model.control_cost.size, on_cpu=on_cpu, one_device=mesh is None):
         return "fused"
     costs = kernel_costs(model)
     return "windows" if _WINDOWS_WORK_FACTOR * costs["windows"] < costs["box"] else "box"

@@ -50,7 +50,7 @@ def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep
     ``kernel`` is the solve's (:func:`gpi_jax.bellman.choose_kernel`'s rule for ``"auto"``): the fused
     kernel updates host tables in place, where XLA's programs keep copies beside them.
     """
-    from gpi_jax.bellman import FUSED_MIN_BACKUPS
+    from gpi_jax.bellman import auto_takes_fused
     from gpi_jax.transitions import QUAD_NODES, padding
 
     f = 8 if dtype == "float64" else 4  # bytes per working float
@@ -60,8 +60,8 @@ def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep
     px, py, pt = padding(problem, grid, quad_nodes=QUAD_NODES if quad_nodes is None else quad_nodes)
     xp, yp = X + 2 * px, Y + 2 * py
     model = f * T * H * grid.nv * 16 + f * T * H * grid.nw * 8 + f * T * X * Y
-    fused = kernel == "fused" or (kernel == "auto" and on_host and devices == 1
-                                  and X * Y * H * A >= FUSED_MIN_BACKUPS)
+    fused = kernel == "fused" or (kernel == "auto" and auto_takes_fused(X * Y * H * A, on_cpu=on_host,
+                                                                         one_device=devices == 1))
     if fused:
         tables = S * (2 * f + 4 if sweep == "synchronous" else f + 4)  # value (and its source), int32 policy
         hp, threads = H + 2 * pt, os.cpu_count() or 1
