@@ -193,23 +193,42 @@ def choose_kernel(model: TransitionModel, kernel: str = "auto", *, mesh: Mesh | 
 _HI = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
 
 
-def _box_start(model: TransitionModel, shape, k, l):
+def _heading_kernels(model: TransitionModel, k, l) -> tuple:
+    """Step ``k``'s kernels from source heading ``l``: ``(sx [V], kx [V, Wx], sy [V], ky [V, Wy], st [W],
+    kt [W, Wt])``.
+
+    ``k`` and ``l`` are in range, so the reads skip ``table[k, l]``'s handling of negative indices:
+    a few operations per read that every program would trace, lower and compile.
+    """
+    k, l = jnp.asarray(k, jnp.int32), jnp.asarray(l, jnp.int32)
+
+    def at(table):
+        start = (k, l) + (jnp.int32(0),) * (table.ndim - 2)
+        return lax.dynamic_slice(table, start, (1, 1) + table.shape[2:],
+                                 allow_negative_indices=False).reshape(table.shape[2:])
+
+    return tuple(at(t) for t in (model.sx, model.kx, model.sy, model.ky, model.st, model.kt))
+
+
+def _box_start(model: TransitionModel, shape, l, kern):
     """Start ``(x0, t0, y0)`` of the box of destinations source heading ``l`` reaches.
 
-    ``shape`` is the padded continuation's ``(Xp, Hp, Yp)``. The box is clamped to it; kernel
-    offsets are taken from the clamped start.
+    ``shape`` is the padded continuation's ``(Xp, Hp, Yp)``, ``kern`` the heading's kernels
+    (:func:`_heading_kernels`). The box is clamped to it; kernel offsets are taken from the clamped
+    start.
     """
     X, Y, _ = model.state_cost.shape
     px, py, pt = model.pad
     Wx, Wy, Wt = model.widths
     xp, hp, yp = shape
-    x0 = jnp.minimum(px + model.sx[k, l].min(), xp - (X + Wx - 1 + model.span[0]))
-    y0 = jnp.minimum(py + model.sy[k, l].min(), yp - (Y + Wy - 1 + model.span[1]))
-    t0 = jnp.minimum(pt + l + model.st[k, l].min(), hp - (Wt + model.span[2]))
+    sx, _, sy, _, st, _ = kern
+    x0 = jnp.minimum(px + sx.min(), xp - (X + Wx - 1 + model.span[0]))
+    y0 = jnp.minimum(py + sy.min(), yp - (Y + Wy - 1 + model.span[1]))
+    t0 = jnp.minimum(pt + l + st.min(), hp - (Wt + model.span[2]))
     return x0, t0, y0
 
 
-def _q_box(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
+def _q_box(model: TransitionModel, cont: jax.Array, l, kern) -> jax.Array:
     """``[V, X, W, Y]`` expected continuations from heading ``l``; ``cont`` is ``[Xp, Hp, Yp]``."""
     X, Y, _ = model.state_cost.shape
     nv, nw = model.control_cost.shape
@@ -217,11 +236,12 @@ def _q_box(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
     Wx, Wy, Wt = model.widths
     fx_w, fy_w, nt = Wx + model.span[0], Wy + model.span[1], Wt + model.span[2]
     rx, ry = X + fx_w - 1, Y + fy_w - 1
-    x0, t0, y0 = _box_start(model, cont.shape, k, l)
+    sx, kx, sy, ky, st, kt = kern
+    x0, t0, y0 = _box_start(model, cont.shape, l, kern)
     win = lax.dynamic_slice(cont, (x0, t0, y0), (rx, nt, ry))
-    fx = _placed(model.kx[k, l], px + model.sx[k, l] - x0, fx_w)  # [V, fx_w]
-    fy = _placed(model.ky[k, l], py + model.sy[k, l] - y0, fy_w)  # [V, fy_w]
-    ft = _placed(model.kt[k, l], pt + l + model.st[k, l] - t0, nt)  # [W, nt]
+    fx = _placed(kx, px + sx - x0, fx_w)  # [V, fx_w]
+    fy = _placed(ky, py + sy - y0, fy_w)  # [V, fy_w]
+    ft = _placed(kt, pt + l + st - t0, nt)  # [W, nt]
     e1 = lax.conv_general_dilated(win.reshape(1, 1, rx, nt * ry), fx[:, None, :, None], (1, 1), "VALID",
                                   precision=_HI)  # [1, V, X, nt * ry]
     e2 = lax.conv_general_dilated(e1.reshape(1, nv, X * nt, ry), fy[:, None, None, :], (1, 1), "VALID",
@@ -231,25 +251,25 @@ def _q_box(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
     return q.reshape(nv, X, nw, Y)
 
 
-def _q_windows(model: TransitionModel, cont: jax.Array, k, l) -> jax.Array:
+def _q_windows(model: TransitionModel, cont: jax.Array, l, kern) -> jax.Array:
     """``[W, V, X, Y]`` expected continuations from heading ``l``; ``cont`` is ``[Hp, Xp, Yp]``."""
     X, Y, _ = model.state_cost.shape
     nv, nw = model.control_cost.shape
     px, py, pt = model.pad
     Wx, Wy, Wt = model.widths
     rx, ry = X + Wx - 1 + model.span[0], Y + Wy - 1 + model.span[1]
-    x0, _, y0 = _box_start(model, (cont.shape[1], cont.shape[0], cont.shape[2]), k, l)
+    sx, kx, sy, ky, st, kt = kern
+    x0, _, y0 = _box_start(model, (cont.shape[1], cont.shape[0], cont.shape[2]), l, kern)
     # Each w's Wt consecutive destination planes, cut to the box in x and y (one block per w is
     # faster than one slice per plane), mixed by its heading kernel.
-    planes = jax.vmap(lambda t: lax.dynamic_slice(cont, (t, x0, y0), (Wt, rx, ry)))(pt + l + model.st[k, l])
-    kt = model.kt[k, l]  # [W, Wt]
+    planes = jax.vmap(lambda t: lax.dynamic_slice(cont, (t, x0, y0), (Wt, rx, ry)))(pt + l + st)  # [W, Wt, rx, ry]
     z = sum(planes[:, c] * kt[:, c, None, None] for c in range(Wt))  # [W, rx, ry]
     # Each v's own window of the mixed planes, filtered at the kernels' true widths.
     cut = lambda a, b: lax.dynamic_slice(z, (jnp.int32(0), a, b), (nw, X + Wx - 1, Y + Wy - 1))  # noqa: E731
-    win = jax.vmap(cut, out_axes=1)(px + model.sx[k, l] - x0, py + model.sy[k, l] - y0)  # [W, V, X+Wx-1, Y+Wy-1]
-    e1 = lax.conv_general_dilated(win, model.kx[k, l][:, None, :, None], (1, 1), "VALID",
+    win = jax.vmap(cut, out_axes=1)(px + sx - x0, py + sy - y0)  # [W, V, X+Wx-1, Y+Wy-1]
+    e1 = lax.conv_general_dilated(win, kx[:, None, :, None], (1, 1), "VALID",
                                   feature_group_count=nv, precision=_HI)  # [W, V, X, Y + Wy - 1]
-    return lax.conv_general_dilated(e1, model.ky[k, l][:, None, None, :], (1, 1), "VALID",
+    return lax.conv_general_dilated(e1, ky[:, None, None, :], (1, 1), "VALID",
                                     feature_group_count=nv, precision=_HI)  # [W, V, X, Y]
 
 
@@ -277,12 +297,13 @@ def _min_one_heading(l, model: TransitionModel, cont: jax.Array, k, *, kernel: s
     """``(best [X, Y], first minimiser [X, Y] int32)`` over all controls from source heading ``l``."""
     cu = model.control_cost  # [V, W]
     nv, nw = cu.shape
+    kern = _heading_kernels(model, k, l)
     # The control cost is laid out here, inside the loop body: a transposed copy made outside and
     # captured by the loop makes XLA's CPU backend run the windows kernel far slower.
     if kernel == "box":
-        q, w_axis = _q_box(model, cont, k, l) + cu[:, None, :, None], 2  # [V, X, W, Y]
+        q, w_axis = _q_box(model, cont, l, kern) + cu[:, None, :, None], 2  # [V, X, W, Y]
     else:
-        q, w_axis = _q_windows(model, cont, k, l) + cu.T[:, :, None, None], 0  # [W, V, X, Y]
+        q, w_axis = _q_windows(model, cont, l, kern) + cu.T[:, :, None, None], 0  # [W, V, X, Y]
     # XLA's CPU argmin over more than about 21 values is several times slower per element, so w
     # is reduced in balanced chunks of at most 21.
     n_chunks = -(-nw // 21)
