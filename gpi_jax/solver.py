@@ -211,10 +211,10 @@ class _State:
         """The state before the first pass: ``V = 0``; numpy arrays if ``host`` (the fused kernel's
         host programs then update them in place, with no device copy beside them)."""
         shape = model.occupancy.shape[:1] + model.state_cost.shape
-        if host:
-            # Written here, not zero pages mapped at first touch: the first pass's page faults
-            # would land in the kernel's threads and slow them.
-            zeros = lambda dtype: np.full(shape, 0, dtype)  # noqa: E731
+        # Written, not zero pages mapped at first touch (whose faults would land in the fused kernel's
+        # threads); XLA's on a CPU copied from such, as jnp.zeros compiles two small programs.
+        if host or jax.default_backend() == "cpu":
+            zeros = lambda dtype: (np.asarray if host else jnp.asarray)(np.full(shape, 0, dtype))  # noqa: E731
         else:
             zeros = lambda dtype: jnp.zeros(shape, dtype)  # noqa: E731
         dtype = model.state_cost.dtype

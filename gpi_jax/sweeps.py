@@ -17,10 +17,10 @@ import numpy as np
 from jax import lax
 from jax.sharding import NamedSharding, PartitionSpec
 
-from gpi_jax.bellman import evaluate_step, improve_step
+from gpi_jax.bellman import FUSED_MIN_BACKUPS, evaluate_step, improve_step
 from gpi_jax.transitions import TransitionModel
 
-__all__ = ["Programs", "chunk_length", "compile_programs"]
+__all__ = ["Programs", "chunk_length", "compile_programs", "quick_compile"]
 
 
 def _replicated_out(tree, mesh):
@@ -44,23 +44,30 @@ def _improve_chunk(model, value, policy, src, k_hi, n, write, *, length, gauss_s
     """
     T = value.shape[0]
     ks = (k_hi - jnp.arange(length, dtype=jnp.int32)) % T
-    old_tab = value if gauss_seidel else src
+    # The rows as called, gathered before the loop: what Gauss-Seidel's change is against and what
+    # `write = False` keeps. Reading them from the tables inside the loop, which updates the
+    # tables in place, would make XLA copy whole tables.
+    kept = value[ks]  # [length, X, Y, H]
+    old = kept if gauss_seidel else src[ks]
 
-    def body(v_next, i):
+    # A loop of n trips writing each step into the tables, rather than a scan of `length` steps
+    # with a branch for the skipped ones and the tables scattered after it: the same backups in
+    # a program XLA compiles in less time (most of a small grid's solve).
+    def body(i, carry):
+        v_next, value, policy, change = carry
         k = ks[i]
         if not gauss_seidel:
             v_next = src[(k + 1) % T]
-        vk, pk = lax.cond(i < n, lambda: improve_step(model, v_next, k, kernel=kernel, mesh=mesh, heading_batch=batch),
-                          lambda: (value[k], policy[k]))
-        return vk, (vk, pk)
+        vk, pk = improve_step(model, v_next, k, kernel=kernel, mesh=mesh, heading_batch=batch)
+        d = vk - old[i]
+        change = change.at[i].set(jnp.stack([d.min(), d.max()]))
+        value = lax.dynamic_update_index_in_dim(value, jnp.where(write, vk, kept[i]), k, 0)
+        policy = lax.dynamic_update_index_in_dim(policy, pk, k, 0)
+        return vk, value, policy, change
 
     init = value[(k_hi + 1) % T] if gauss_seidel else value[0]
-    _, (vs, ps) = lax.scan(body, init, jnp.arange(length, dtype=jnp.int32))
-    d = vs - old_tab[ks]
-    done = (jnp.arange(length) < n)[:, None]
-    change = jnp.where(done, jnp.stack([d.min(axis=(1, 2, 3)), d.max(axis=(1, 2, 3))], axis=-1), 0.0)
-    value = value.at[ks].set(jnp.where(write, vs, value[ks]))
-    policy = policy.at[ks].set(ps)
+    change = jnp.zeros((length, 2), value.dtype)
+    _, value, policy, change = lax.fori_loop(0, n, body, (init, value, policy, change))
     return _replicated_out((value, policy, change), mesh)
 
 
@@ -91,22 +98,49 @@ _COMPILED: dict = {}
 _COMPILED_MAX = 16
 
 
-def compiled(fn, *args, **static):
+# XLA's CPU compiler options for the programs of small steps: fewer than FUSED_MIN_BACKUPS
+# state-action backups, the grids on which `auto` keeps an XLA kernel on a CPU and a solve is
+# mostly compilation. XLA's older elemental emitter compiles them in well under the time of its
+# MLIR fusion emitters, and with 512-bit vectors preferred (a hint, ignored where the CPU has none)
+# their steps run about as fast; on larger steps it slows them down, so those keep XLA's defaults
+# (`benchmarks/compile_options.py` measures both).
+_QUICK_COMPILE = (("xla_cpu_use_fusion_emitters", False), ("xla_cpu_prefer_vector_width", 512))
+
+
+def quick_compile(model: TransitionModel, mesh=None) -> bool:
+    """Whether the programs of a solve of ``model`` on ``mesh`` (the default device when ``None``)
+    are compiled with :data:`_QUICK_COMPILE`: on a CPU, for steps of fewer than
+    :data:`gpi_jax.bellman.FUSED_MIN_BACKUPS` backups."""
+    platform = mesh.devices.flat[0].platform if mesh is not None else jax.default_backend()
+    X, Y, H = model.state_cost.shape
+    return platform == "cpu" and X * Y * H * model.control_cost.size < FUSED_MIN_BACKUPS
+
+
+def compiled(fn, *args, options: tuple = (), **static):
     """``fn`` compiled ahead of time for these argument shapes; reused by later solves in this process.
 
     Solving the same grid again (other ``Q``, ``R``, ``q``: they are arrays of the model) costs no
     compilation; ``gamma``, the collision cost, the edge rule and the shapes are part of the key.
+
+    Args:
+        options: XLA compiler options, ``(name, value)`` pairs.
     """
     leaves, treedef = jax.tree_util.tree_flatten(args)
     avals = tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__))) for x in leaves)
-    key = (fn, treedef, avals, tuple(sorted(static.items())))
+    key = (fn, treedef, avals, tuple(sorted(static.items())), options)
     exe = _COMPILED.get(key)
     if exe is None:
-        exe = fn.lower(*args, **static).compile()
+        exe = fn.lower(*args, **static).compile(compiler_options=dict(options) or None)
         if len(_COMPILED) >= _COMPILED_MAX:
             _COMPILED.pop(next(iter(_COMPILED)))
         _COMPILED[key] = exe
     return exe
+
+
+def _shift_host(value, shifts):
+    """:func:`_shift` in numpy, for small CPU solves: no program to compile for a step rarely taken."""
+    host = np.asarray(value)
+    return jnp.asarray(host + np.asarray(shifts, host.dtype)[:, None, None, None])
 
 
 def chunk_length(T: int, chunk: int) -> int:
@@ -149,12 +183,18 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
     src = None if gs else value
     k0 = jax.ShapeDtypeStruct((), jnp.int32, sharding=where)
     flag = jax.ShapeDtypeStruct((), jnp.bool_, sharding=where)
+    quick = quick_compile(model, mesh)
+    options = _QUICK_COMPILE if quick else ()
     improve = compiled(_improve_chunk, model, value, policy, src, k0, k0, flag, length=length, gauss_seidel=gs,
-                       kernel=kernel, mesh=mesh, batch=batch)
+                       kernel=kernel, mesh=mesh, batch=batch, options=options)
     evaluate = None
     if settings.eval_sweeps:
         evaluate = compiled(_evaluate_chunk, model, value, policy, src, k0, length=length, gauss_seidel=gs, mesh=mesh,
-                            batch=batch)
-    shifts = jax.ShapeDtypeStruct((T,), model.state_cost.dtype, sharding=where)
-    shift = compiled(_shift, value, shifts, mesh=mesh) if gs else None
+                            batch=batch, options=options)
+    shift = None
+    if gs and quick and mesh is None:
+        shift = _shift_host
+    elif gs:
+        shifts = jax.ShapeDtypeStruct((T,), model.state_cost.dtype, sharding=where)
+        shift = compiled(_shift, value, shifts, mesh=mesh)
     return Programs(improve, evaluate, shift, length, his)

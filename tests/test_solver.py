@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,7 @@ from hypothesis import strategies as st
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.bellman import FUSED_MIN_BACKUPS, choose_kernel, evaluate_step, improve_step, kernel_costs, q_values_step
+from gpi_jax.sweeps import _shift, _shift_host, compile_programs, quick_compile
 
 _improve = jax.jit(improve_step, static_argnames="kernel")
 _evaluate = jax.jit(evaluate_step)
@@ -535,3 +537,63 @@ def test_both_kernels_solve_to_the_same_table(tiny_model, kernel):
     assert got.kernel == kernel
     np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-5)
     np.testing.assert_array_equal(got.policy, ref.policy)
+
+
+# --------------------------------------------------------------------------- #
+# The compiled block of steps
+# --------------------------------------------------------------------------- #
+
+@pytest.mark.parametrize("gauss_seidel", [True, False])
+@pytest.mark.parametrize("n, write", [(4, True), (3, True), (1, False), (2, False)])
+def test_compiled_block_is_its_steps_one_at_a_time(tiny_model, gauss_seidel, n, write):
+    # The solver's block program against its steps taken one at a time: the reading rule (Gauss-Seidel
+    # reads what it just computed), the rows written and left, the change per step, wrapping past k = 0.
+    T = tiny_model.occupancy.shape[0]
+    shape = (T, *tiny_model.state_cost.shape)
+    rng = np.random.default_rng(3)
+    value = rng.uniform(0, 50, shape).astype(np.float32)
+    policy = rng.integers(0, tiny_model.control_cost.size, shape).astype(np.int32)
+    src = None if gauss_seidel else rng.uniform(0, 50, shape).astype(np.float32)
+    settings = SolverSettings(chunk=T, sweep="backward" if gauss_seidel else "synchronous")
+    prog = compile_programs(tiny_model, settings, "windows", None)
+    assert prog.length == T >= 4 and quick_compile(tiny_model)
+    k_hi = 1
+    got = prog.improve(tiny_model, jnp.asarray(value), jnp.asarray(policy), None if src is None else jnp.asarray(src),
+                       jnp.int32(k_hi), jnp.int32(n), np.bool_(write))
+    want_v, want_p, want_d = value.copy(), policy.copy(), np.zeros((T, 2), np.float32)
+    v_next = value[(k_hi + 1) % T]
+    for i in range(n):
+        k = (k_hi - i) % T
+        if not gauss_seidel:
+            v_next = src[(k + 1) % T]
+        vk, pk = (np.asarray(a) for a in _improve(tiny_model, jnp.asarray(v_next), jnp.int32(k), kernel="windows"))
+        d = vk - (value if gauss_seidel else src)[k]
+        want_d[i] = d.min(), d.max()
+        want_v[k] = vk if write else value[k]
+        want_p[k] = pk
+        v_next = vk
+    np.testing.assert_allclose(np.asarray(got[0]), want_v, rtol=1e-6, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(got[1]), want_p)
+    np.testing.assert_allclose(np.asarray(got[2]), want_d, rtol=1e-5, atol=1e-4)
+    if not write:
+        np.testing.assert_array_equal(np.asarray(got[0]), value)
+
+
+def test_quick_compile_options_below_the_fused_kernel_threshold(tiny_model):
+    # Steps the auto rule keeps on XLA (fewer backups than the fused kernel's threshold) compile quickly.
+    def shaped(n_controls):
+        return SimpleNamespace(state_cost=np.zeros((100, 100, 1)), control_cost=np.zeros((n_controls, 1)))
+
+    assert quick_compile(tiny_model)
+    assert quick_compile(shaped(FUSED_MIN_BACKUPS // 10_000 - 1))
+    assert not quick_compile(shaped(FUSED_MIN_BACKUPS // 10_000))
+
+
+def test_host_shift_equals_the_compiled_shift():
+    rng = np.random.default_rng(4)
+    value = rng.uniform(-50, 50, (6, 3, 4, 5)).astype(np.float32)
+    shifts = rng.uniform(-1, 1, 6).astype(np.float32)
+    want = _shift(jnp.asarray(value), jnp.asarray(shifts), mesh=None)
+    got = _shift_host(jnp.asarray(value), shifts)
+    assert isinstance(got, jax.Array) and got.dtype == want.dtype
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
