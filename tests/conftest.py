@@ -72,6 +72,17 @@ def tiny_model(tiny_problem, tiny_grid):
 # Independent reference implementations
 # --------------------------------------------------------------------------- #
 
+def random_tables(model, seed: int, *, with_src: bool):
+    """``(value, policy, src)`` drawn for a block test: ``value``, ``src`` ``[T, X, Y, H]`` float32 in
+    [0, 50), ``policy`` valid control indices; ``src`` is ``None`` unless ``with_src``."""
+    shape = (model.occupancy.shape[0], *model.state_cost.shape)
+    rng = np.random.default_rng(seed)
+    value = rng.uniform(0, 50, shape).astype(np.float32)
+    policy = rng.integers(0, model.control_cost.size, shape).astype(np.int32)
+    src = rng.uniform(0, 50, shape).astype(np.float32) if with_src else None
+    return value, policy, src
+
+
 def outside_free_space(problem: Problem, px: float, py: float, margin: float = 0.0) -> bool:
     """Written out from PROBLEM.md: outside the map or strictly inside a disc (both grown by ``margin``)."""
     xmin, xmax, ymin, ymax = problem.map_bounds

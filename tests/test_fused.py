@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numba
 import numpy as np
 import pytest
-from conftest import TINY_GRID_KW
+from conftest import TINY_GRID_KW, random_tables
 
 from gpi_jax import Grid, SolverSettings, build_model, solve_model
 from gpi_jax.bellman import evaluate_step, improve_step, q_values_step
@@ -36,11 +36,7 @@ def test_host_step_is_the_jitted_step(tiny_model):
 def test_host_block_follows_the_compiled_block(tiny_model, gauss_seidel, n, write):
     # Same steps, same reading rule (Gauss-Seidel reads what it just wrote), same writes and change.
     T = tiny_model.occupancy.shape[0]
-    shape = (T, *tiny_model.state_cost.shape)
-    rng = np.random.default_rng(5)
-    value = rng.uniform(0, 50, shape).astype(np.float32)
-    policy = rng.integers(0, tiny_model.control_cost.size, shape).astype(np.int32)
-    src = None if gauss_seidel else rng.uniform(0, 50, shape).astype(np.float32)
+    value, policy, src = random_tables(tiny_model, 5, with_src=not gauss_seidel)
     args = (jnp.int32(T - 1), jnp.int32(n), jnp.bool_(write))
     src_j = None if src is None else jnp.asarray(src)
     want = _improve_chunk(tiny_model, jnp.asarray(value), jnp.asarray(policy), src_j, *args, length=4,

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_GRID_KW, brute_force_mdp, dense_value_iteration
+from conftest import TINY_GRID_KW, brute_force_mdp, dense_value_iteration, random_tables
 from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
@@ -549,11 +549,7 @@ def test_compiled_block_is_its_steps_one_at_a_time(tiny_model, gauss_seidel, n, 
     # The solver's block program against its steps taken one at a time: the reading rule (Gauss-Seidel
     # reads what it just computed), the rows written and left, the change per step, wrapping past k = 0.
     T = tiny_model.occupancy.shape[0]
-    shape = (T, *tiny_model.state_cost.shape)
-    rng = np.random.default_rng(3)
-    value = rng.uniform(0, 50, shape).astype(np.float32)
-    policy = rng.integers(0, tiny_model.control_cost.size, shape).astype(np.int32)
-    src = None if gauss_seidel else rng.uniform(0, 50, shape).astype(np.float32)
+    value, policy, src = random_tables(tiny_model, 3, with_src=not gauss_seidel)
     settings = SolverSettings(chunk=T, sweep="backward" if gauss_seidel else "synchronous")
     prog = compile_programs(tiny_model, settings, "windows", None)
     assert prog.length == T >= 4 and quick_compile(tiny_model)
