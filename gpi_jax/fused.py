@@ -292,10 +292,10 @@ class FusedProgram:
                         write=False)
 
     def __call__(self, model, value, policy, src, k_hi, n, write):  # noqa: ARG002 - the compiled program's signature
-        value, policy = _writable(value, contiguous=True), _writable(policy, contiguous=True)
+        value, policy = _writable(value), _writable(policy)
         # Writable inputs throughout (a copy only if src is not one): numba compiles per argument
         # type, and a read-only array is another type, so it would compile again mid-pass.
-        old = value if self.gauss_seidel else _writable(src, contiguous=True)
+        old = value if self.gauss_seidel else _writable(src)
         change = np.zeros((self.length, 2), value.dtype)
         n = int(n)
         change[:n] = self.step.block(value, policy, old, int(k_hi), n, chain=self.gauss_seidel, write=bool(write))
@@ -313,8 +313,8 @@ class FusedEvaluateProgram:
         step.evaluate(np.zeros(shape, step.model.state_cost.dtype), 0, np.zeros(shape, np.int32))
 
     def __call__(self, model, value, policy, src, k_hi):  # noqa: ARG002 - the compiled program's signature
-        value, policy = _writable(value, contiguous=True), _writable(policy, contiguous=True)
-        src = None if self.gauss_seidel else _writable(src, contiguous=True)  # as in FusedProgram
+        value, policy = _writable(value), _writable(policy)
+        src = None if self.gauss_seidel else _writable(src)  # as in FusedProgram
         T = value.shape[0]
         k_hi = int(k_hi)
         v_next = value[(k_hi + 1) % T]
@@ -326,17 +326,10 @@ class FusedEvaluateProgram:
         return value
 
 
-def _writable(a, *, contiguous: bool = False) -> np.ndarray:
+def _writable(a) -> np.ndarray:
+    """``a`` as a writable C-contiguous numpy array: itself if it is one, else a copy."""
     a = np.asarray(a)
-    ok = a.flags.writeable and (a.flags.c_contiguous or not contiguous)
-    return a if ok else np.array(a, order="C")
-
-
-def shift_host(value, shifts):
-    """``value [T, X, Y, H]`` plus one constant per step (the host twin of :func:`gpi_jax.sweeps._shift`)."""
-    value = _writable(value)
-    value += np.asarray(shifts, value.dtype)[:, None, None, None]
-    return value
+    return a if a.flags.writeable and a.flags.c_contiguous else np.array(a, order="C")
 
 
 def improve_step_fused(model, cont: jax.Array, k: jax.Array):

@@ -20,7 +20,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from gpi_jax.bellman import FUSED_MIN_BACKUPS, evaluate_step, improve_step
 from gpi_jax.transitions import TransitionModel
 
-__all__ = ["Programs", "chunk_length", "compile_programs", "quick_compile"]
+__all__ = ["Programs", "chunk_length", "compile_programs", "quick_compile", "shift_host"]
 
 
 def _replicated_out(tree, mesh):
@@ -137,10 +137,18 @@ def compiled(fn, *args, options: tuple = (), **static):
     return exe
 
 
-def _shift_host(value, shifts):
-    """:func:`_shift` in numpy, for small CPU solves: no program to compile for a step rarely taken."""
-    host = np.asarray(value)
-    return jnp.asarray(host + np.asarray(shifts, host.dtype)[:, None, None, None])
+def shift_host(value, shifts) -> np.ndarray:
+    """:func:`_shift` in numpy: the fused kernel's tables (updated in place), and small CPU solves'
+    (copied: no program to compile for a step rarely taken)."""
+    value = np.asarray(value)
+    if not value.flags.writeable:
+        value = value.copy()
+    value += np.asarray(shifts, value.dtype)[:, None, None, None]
+    return value
+
+
+def _shift_copy(value, shifts) -> jax.Array:
+    return jnp.asarray(shift_host(value, shifts))
 
 
 def chunk_length(T: int, chunk: int) -> int:
@@ -171,7 +179,7 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
     length = chunk_length(T, settings.chunk)
     his = tuple(range(T - 1, -1, -length))
     if kernel == "fused":  # on the host, outside XLA (see gpi_jax.fused)
-        from gpi_jax.fused import FusedEvaluateProgram, FusedProgram, shift_host
+        from gpi_jax.fused import FusedEvaluateProgram, FusedProgram
 
         improve = FusedProgram(model, length=length, gauss_seidel=gs)
         evaluate = FusedEvaluateProgram(improve.step, length=length, gauss_seidel=gs) if settings.eval_sweeps else None
@@ -193,7 +201,7 @@ def compile_programs(model: TransitionModel, settings, kernel: str, mesh, batch:
                             batch=batch, options=options)
     shift = None
     if gs and quick and mesh is None:
-        shift = _shift_host
+        shift = _shift_copy
     elif gs:
         shifts = jax.ShapeDtypeStruct((T,), model.state_cost.dtype, sharding=where)
         shift = compiled(_shift, value, shifts, mesh=mesh)

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.bellman import FUSED_MIN_BACKUPS, choose_kernel, evaluate_step, improve_step, kernel_costs, q_values_step
-from gpi_jax.sweeps import _shift, _shift_host, compile_programs, quick_compile
+from gpi_jax.sweeps import _shift, _shift_copy, compile_programs, quick_compile, shift_host
 
 _improve = jax.jit(improve_step, static_argnames="kernel")
 _evaluate = jax.jit(evaluate_step)
@@ -589,7 +589,10 @@ def test_host_shift_equals_the_compiled_shift():
     rng = np.random.default_rng(4)
     value = rng.uniform(-50, 50, (6, 3, 4, 5)).astype(np.float32)
     shifts = rng.uniform(-1, 1, 6).astype(np.float32)
-    want = _shift(jnp.asarray(value), jnp.asarray(shifts), mesh=None)
-    got = _shift_host(jnp.asarray(value), shifts)
+    want = np.asarray(_shift(jnp.asarray(value), jnp.asarray(shifts), mesh=None))
+    got = _shift_copy(jnp.asarray(value), shifts)
     assert isinstance(got, jax.Array) and got.dtype == want.dtype
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    np.testing.assert_array_equal(np.asarray(got), want)
+    in_place = value.copy()
+    assert shift_host(in_place, shifts) is in_place  # the fused kernel's tables stay where they are
+    np.testing.assert_array_equal(in_place, want)
