@@ -540,7 +540,11 @@ def plot(result: dict, path: Path, title: str = "") -> None:
     if warm:
         axes[0].loglog(*zip(*warm, strict=True), "o--", color="k", lw=1.5,
                        label=LABELS["gpi_jax"] + " warm (compiled code reused)")
-        axes[0].legend(fontsize=8)
+    for key, marker, text in (("cache_empty_wall_s", "s", "fresh process, compile cache empty"),
+                              ("cache_warm_wall_s", "^", "fresh process, compile cache warm")):
+        pts = [(r["states"], r["gpi_jax"][key]) for r in rows if key in r["gpi_jax"]]
+        if pts:
+            axes[0].loglog(*zip(*pts, strict=True), marker + ":", color="0.4", label=f"{LABELS['gpi_jax']} {text}")
     axes[0].set_ylabel("wall time [s] (model given; gpi_jax cold = incl. compile)")
     axes[1].set_ylabel("peak resident memory [GiB]")
     for ax in axes:
