@@ -87,8 +87,12 @@ def _plane_expectation(model: TransitionModel, z: jax.Array, l, sx, kx, sy, ky) 
 def _placed(kern: jax.Array, offset: jax.Array, width: int) -> jax.Array:
     """``[V, width]`` rows with ``kern[v]`` (``[V, K]``) starting at column ``offset[v]``, zero elsewhere."""
     d = jnp.arange(width)[None, :] - offset[:, None]  # [V, width]
-    vals = jnp.take_along_axis(kern, jnp.clip(d, 0, kern.shape[-1] - 1), axis=1)
-    return jnp.where((d >= 0) & (d < kern.shape[-1]), vals, 0)
+    # One select per kernel column rather than a gather: the same values, and far fewer operations
+    # to trace and compile.
+    out = jnp.zeros(d.shape, kern.dtype)
+    for c in range(kern.shape[-1]):
+        out = jnp.where(d == c, kern[:, c:c + 1], out)
+    return out
 
 
 def _strict_min(best, idx, val, arg):
