@@ -42,7 +42,7 @@ from gpi_jax.sharding import map_headings
 from gpi_jax.transitions import TransitionModel, edge_padded
 
 __all__ = ["FUSED_MIN_BACKUPS", "KERNELS", "auto_takes_fused", "choose_kernel", "continuation", "evaluate_step",
-           "improve_step", "kernel_costs", "q_values_step"]
+           "improve_step", "kernel_costs", "q_values_step", "step_backups"]
 
 
 def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
@@ -159,6 +159,12 @@ _WINDOWS_WORK_FACTOR = 2.0
 FUSED_MIN_BACKUPS = 2_000_000
 
 
+def step_backups(model: TransitionModel) -> int:
+    """State-action backups of one step: ``X * Y * H`` states times the controls."""
+    X, Y, H = model.state_cost.shape
+    return X * Y * H * model.control_cost.size
+
+
 def auto_takes_fused(backups_per_step: int, *, on_cpu: bool, one_device: bool) -> bool:
     """Whether ``kernel="auto"`` takes the fused CPU kernel: on one CPU device, for steps of at
     least :data:`FUSED_MIN_BACKUPS` state-action backups (also what the memory estimate assumes)."""
@@ -187,8 +193,7 @@ def choose_kernel(model: TransitionModel, kernel: str = "auto", *, mesh: Mesh | 
                          + ("" if mesh is None else f" with a mesh of {mesh.size} devices"))
     if kernel != "auto":
         return kernel
-    X, Y, H = model.state_cost.shape
-    if auto_takes_fused(X * Y * H * model.control_cost.size, on_cpu=on_cpu, one_device=mesh is None):
+    if auto_takes_fused(step_backups(model), on_cpu=on_cpu, one_device=mesh is None):
         return "fused"
     costs = kernel_costs(model)
     return "windows" if _WINDOWS_WORK_FACTOR * costs["windows"] < costs["box"] else "box"

@@ -17,7 +17,7 @@ import numpy as np
 from jax import lax
 from jax.sharding import NamedSharding, PartitionSpec
 
-from gpi_jax.bellman import FUSED_MIN_BACKUPS, evaluate_step, improve_step
+from gpi_jax.bellman import FUSED_MIN_BACKUPS, evaluate_step, improve_step, step_backups
 from gpi_jax.transitions import TransitionModel
 
 __all__ = ["Programs", "chunk_length", "compile_programs", "quick_compile", "shift_host"]
@@ -112,8 +112,7 @@ def quick_compile(model: TransitionModel, mesh=None) -> bool:
     are compiled with :data:`_QUICK_COMPILE`: on a CPU, for steps of fewer than
     :data:`gpi_jax.bellman.FUSED_MIN_BACKUPS` backups."""
     platform = mesh.devices.flat[0].platform if mesh is not None else jax.default_backend()
-    X, Y, H = model.state_cost.shape
-    return platform == "cpu" and X * Y * H * model.control_cost.size < FUSED_MIN_BACKUPS
+    return platform == "cpu" and step_backups(model) < FUSED_MIN_BACKUPS
 
 
 def compiled(fn, *args, options: tuple = (), **static):
