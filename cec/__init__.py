@@ -6,13 +6,34 @@ Public API:
     :class:`CECSettings`: the frozen settings of the transcription and the solver.
     :class:`QuadraticTableTerminal`: smooth terminal cost refitted from a table at every solve.
     :func:`hybrid_controller`: the CEC with a table's value as terminal cost (the hybrid).
+
+The names load their modules on first use, so that ``python -m cec.compare --help`` does not load
+CasADi.
 """
 
-from cec.controller import CECController, Plan
-from cec.hybrid import HYBRID_HORIZON, hybrid_controller
-from cec.nlp import error_step_function
-from cec.settings import SOLVERS, CECSettings
-from cec.terminal import QuadraticTableTerminal
+from __future__ import annotations
 
-__all__ = ["CECController", "CECSettings", "HYBRID_HORIZON", "Plan", "QuadraticTableTerminal", "SOLVERS",
-           "error_step_function", "hybrid_controller"]
+import importlib
+
+_EXPORTS = {
+    "CECController": "controller", "Plan": "controller",
+    "HYBRID_HORIZON": "hybrid", "hybrid_controller": "hybrid",
+    "error_step_function": "nlp",
+    "SOLVERS": "settings", "CECSettings": "settings",
+    "QuadraticTableTerminal": "terminal",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'cec' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"cec.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

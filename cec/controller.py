@@ -24,7 +24,7 @@ from cec.deadline import Deadline
 from cec.nlp import NLP, build_nlp, terminal_param_count
 from cec.settings import CECSettings
 from gpi_jax import problem as pb
-from gpi_jax.controller import Controller
+from gpi_jax.control.controller import Controller
 from gpi_jax.problem import Problem
 
 __all__ = ["CECController", "Plan"]

@@ -34,7 +34,7 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
     """The CEC of ``problem`` with ``table``'s value as terminal cost and its lookup policy as fallback.
 
     Args:
-        table: a loaded :class:`gpi_jax.tables.Table`.
+        table: a loaded :class:`gpi_jax.io.tables.Table`.
         problem: the problem to control; the table must have been solved for it (checked, naming the
             fields that differ). ``None`` takes the table's own (not possible for a user cost).
         settings: the CEC's settings (default: ``CECSettings(horizon=HYBRID_HORIZON,
@@ -45,7 +45,7 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
         cec_options: further :class:`cec.CECController` arguments: ``solver_options`` and
             :class:`cec.settings.CECSettings` fields (``horizon``, ``solver``, margins, ...).
     """
-    from gpi_jax.policy import TablePolicy
+    from gpi_jax.control.policy import TablePolicy
 
     if problem is None:
         problem = table.problem

@@ -6,7 +6,7 @@ import dataclasses
 import math
 from typing import Any
 
-from gpi_jax.inputs import finite_number
+from gpi_jax.problem.inputs import finite_number
 
 __all__ = ["CECSettings", "SOLVERS", "nlpsol_options"]
 

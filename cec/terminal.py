@@ -20,7 +20,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from gpi_jax.grid import multilinear, periodic_index
+from gpi_jax.dp.grid import multilinear, periodic_index
 
 __all__ = ["QuadraticTableTerminal"]
 
@@ -43,7 +43,7 @@ class QuadraticTableTerminal:
     ``l`` at ``e = 0``, which no quadratic follows, while the expectation is smooth.
     With ``clearance`` [m], samples whose world position is within that distance of a disc are left
     out of the fit (and the fit is zero when most are): V's collision wall is the NLP constraints' job.
-    With ``problem`` given, the table must have been solved for it (``gpi_jax.tables.check_table``).
+    With ``problem`` given, the table must have been solved for it (``gpi_jax.io.tables.check_table``).
     ``benchmarks/tune_hybrid.py`` chooses the neighbourhood (README).
 
     Attributes:
@@ -56,7 +56,7 @@ class QuadraticTableTerminal:
                  box: tuple[float, float, float] | None = None, points: int = 5,
                  split_state_cost: bool = False, clearance: float | None = None) -> None:
         if problem is not None:
-            from gpi_jax.tables import check_table
+            from gpi_jax.io.tables import check_table
 
             check_table(table, problem)  # the terminal must be the value of the problem the NLP solves
         if split_state_cost and problem is None:

@@ -1,7 +1,9 @@
 """gpi-jax: JAX dynamic programming for stochastic tracking on dense grids.
 
-The public names load their modules on first use, so that importing one part (``gpi_jax.problem``
-from the CEC, say) does not load the solver.
+Subpackages by role: :mod:`gpi_jax.problem` (definition), :mod:`gpi_jax.dp` (grid, model, operators,
+solver), :mod:`gpi_jax.io` (tables), :mod:`gpi_jax.control` (policies, simulator, plots) and
+:mod:`gpi_jax.cli` (command lines). The public names below load their modules on first use, so that
+importing one part (``gpi_jax.problem`` from the CEC, say) does not load the solver.
 """
 
 from __future__ import annotations
@@ -15,16 +17,15 @@ except PackageNotFoundError:  # a source tree that was not installed
     __version__ = "0+unknown"
 
 _EXPORTS = {
-    "EDGE_RULES": "grid", "Grid": "grid",
-    "Problem": "problem",
-    "TransitionModel": "transitions", "build_model": "transitions",
-    "MDPMatrices": "csr", "csr_blocks": "csr", "to_csr": "csr",
-    "read_track": "problem",
-    "SolveResult": "solver", "SolverSettings": "solver", "solve_model": "solver",
-    "Table": "tables", "TableError": "tables", "load_table": "tables", "save_table": "tables",
-    "TablePolicy": "policy", "load_policy": "policy",
-    "p_controller": "simulate", "run_course": "simulate", "run_seeds": "simulate",
-    "Controller": "controller",
+    "EDGE_RULES": "dp.grid", "Grid": "dp.grid",
+    "Problem": "problem", "read_track": "problem",
+    "TransitionModel": "dp.transitions", "build_model": "dp.transitions",
+    "SolveResult": "dp.solver", "SolverSettings": "dp.settings", "solve_model": "dp.solver",
+    "MDPMatrices": "io.csr", "csr_blocks": "io.csr", "to_csr": "io.csr",
+    "Table": "io.tables", "TableError": "io.tables", "load_table": "io.tables", "save_table": "io.tables",
+    "TablePolicy": "control.policy", "load_policy": "control.policy",
+    "p_controller": "control.simulate", "run_course": "control.simulate", "run_seeds": "control.simulate",
+    "Controller": "control.controller",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

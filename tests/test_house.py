@@ -21,21 +21,51 @@ def _imports(path: pathlib.Path) -> set[str]:
     return out
 
 
+def _modules(pkg: str):
+    return sorted((ROOT / pkg).rglob("*.py"))
+
+
 def test_the_core_never_imports_the_cec():
-    offenders = {p.name: sorted(m for m in _imports(p) if m == "cec" or m.startswith("cec."))
-                 for p in (ROOT / "gpi_jax").glob("*.py")}
+    # Only the command lines (a client of both) may; the core does not know its clients.
+    offenders = {str(p.relative_to(ROOT)): sorted(m for m in _imports(p) if m == "cec" or m.startswith("cec."))
+                 for p in _modules("gpi_jax") if "cli" not in p.parts}
     assert not {k: v for k, v in offenders.items() if v}
+
+
+def test_the_packages_have_subpackages_and_the_tests_mirror_them():
+    subpackages = {p.parent.name for p in (ROOT / "gpi_jax").glob("*/__init__.py")}
+    assert {"problem", "dp", "io", "control", "cli"} <= subpackages
+    assert subpackages | {"cec"} <= {p.name for p in (ROOT / "tests").iterdir() if p.is_dir()}
+
+
+def test_no_exec_and_no_hand_written_runtimes_in_the_packages():
+    banned = {"exec", "eval"}
+    hits = [f"{p.relative_to(ROOT)}:{node.lineno}" for pkg in ("gpi_jax", "cec") for p in _modules(pkg)
+            for node in ast.walk(ast.parse(p.read_text()))
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in banned]
+    assert not hits
+    imported = {m.split(".")[0] for pkg in ("gpi_jax", "cec") for p in _modules(pkg) for m in _imports(p)}
+    assert not imported & {"numba", "llvmlite", "ctypes"}
+
+
+def test_help_does_not_import_jax_numba_or_casadi():
+    for module in ("gpi_jax.solve", "cec.compare"):
+        code = (f"import runpy, sys; sys.argv = ['x', '--help']\n"
+                f"try:\n    runpy.run_module({module!r}, run_name='__main__')\nexcept SystemExit:\n    pass\n"
+                "print(sorted(m for m in ('jax', 'numba', 'casadi') if m in sys.modules))")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+        assert out.stdout.strip().splitlines()[-1] == "[]", (module, out.stdout[-300:])
 
 
 def test_importing_the_cec_does_not_load_the_solver():
     code = "import sys, cec; print(sorted(m for m in sys.modules if m.startswith('gpi_jax')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout
-    assert "gpi_jax.solver" not in out and "gpi_jax.bellman" not in out, out
+    assert "gpi_jax.dp.solver" not in out and "gpi_jax.dp.bellman" not in out, out
 
 
 def test_no_dates_or_clock_times_in_the_packages():
     pattern = re.compile(r"20[0-9]{2}-[01][0-9]-|#.*[0-2][0-9]:[0-5][0-9]")
-    hits = [f"{p.relative_to(ROOT)}:{i}" for pkg in ("gpi_jax", "cec") for p in (ROOT / pkg).glob("*.py")
+    hits = [f"{p.relative_to(ROOT)}:{i}" for pkg in ("gpi_jax", "cec") for p in _modules(pkg)
             for i, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert not hits
 
@@ -43,7 +73,7 @@ def test_no_dates_or_clock_times_in_the_packages():
 def test_modules_and_functions_stay_small():
     too_long = []
     for pkg in ("gpi_jax", "cec"):
-        for path in sorted((ROOT / pkg).glob("*.py")):
+        for path in _modules(pkg):
             name = str(path.relative_to(ROOT))
             src = path.read_text()
             if len(src.splitlines()) > 400:

@@ -1,0 +1,274 @@
+"""Command line: compare controllers in closed loop on equal terms.
+
+    gpi-compare --table tables/T.h5 --controllers p,cec,gpi,hybrid --seeds 50
+
+Every controller runs the course stream (seed 10, noise on, 240 steps) and
+``--seeds`` further seeds (``--first-seed`` on); the table shows the course row
+and, over the seeds, the mean of ``C`` with its 95% t-interval. All controllers
+see the same noise on a seed, so when ``cec`` runs, every other controller's C
+minus the CEC's is also given paired over the seeds (and the hybrid's minus the table
+policy's). Writes ``compare.csv``,
+``compare.json``, ``paths.png`` (map, obstacles, reference, every path) and
+``course.gif`` (animation of the course-stream runs) under ``--out``.
+A controller that fails (cannot be built, raises, or returns NaN) is reported
+with its message; the others are still run and reported (exit code 1 then).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+from gpi_jax.cli.args import Formatter, Parser, count, number
+from gpi_jax.control.controller import DEFAULT_POLICY_MODE, POLICY_MODES
+from gpi_jax.control.course import COURSE_STEPS
+
+CONTROLLERS = ("p", "cec", "gpi", "hybrid")
+#: The fields of the objective (taken from the table); the others are the course world's physics.
+COST_FIELDS = ("cost", "w_pos", "w_head", "smoothing", "Q", "R", "q", "gamma", "collision_cost", "safety_margin")
+
+
+def build_parser() -> Parser:
+    ap = Parser(prog="gpi-compare", description=__doc__.split("\n\n")[0], formatter_class=Formatter)
+    ap.add_argument("--table", type=Path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
+    ap.add_argument("--controllers", default="p,cec,gpi,hybrid", help=f"comma-separated, from {','.join(CONTROLLERS)}")
+    ap.add_argument("--seeds", type=count(0), default=50, help="how many extra seeds, noise on")
+    ap.add_argument("--first-seed", type=count(0), default=0,
+                    help="the extra seeds are first-seed, ..., first-seed + seeds - 1 (e.g. held out from tuning)")
+    ap.add_argument("--steps", type=count(1), default=COURSE_STEPS, help="steps per run")
+    ap.add_argument("--gpi-mode", default=DEFAULT_POLICY_MODE, choices=POLICY_MODES,
+                    help="how the table policy acts")
+    ap.add_argument("--horizon", type=count(1), default=None,
+                    help="horizon of cec and hybrid (default: each controller's own, cec.CECSettings and "
+                         "cec.HYBRID_HORIZON)")
+    ap.add_argument("--solver", default=None, help="CEC NLP solver (default: the controller's)")
+    ap.add_argument("--time-limit", type=number(lambda v: v > 0, "> 0"), default=None,
+                    help="wall-clock limit per cec and hybrid call [s], with their fallback (default: none; "
+                         "the limit's worker thread adds about 0.5 ms per call)")
+    ap.add_argument("--track", type=Path, default=None,
+                    help="reference as a CSV file of 'x,y,theta' per step (default: PROBLEM.md's Lissajous curve)")
+    ap.add_argument("--obstacles", default=None,
+                    help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: PROBLEM.md's two)")
+    ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
+    ap.add_argument("--allow-mismatch", action="store_true",
+                    help="use a table solved for another sigma, dt, obstacles or reference anyway")
+    ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    ap.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def make_controller(name: str, problem, table, args):
+    """Builds controller ``name``; raises ValueError with a message when it cannot be built."""
+    from gpi_jax.control.simulate import p_controller
+
+    if name == "p":
+        return p_controller(problem)
+    if name in ("gpi", "hybrid") and table is None:
+        raise ValueError(f"controller {name!r} needs --table")
+    from gpi_jax.control.policy import TablePolicy
+
+    # With --allow-mismatch the table policy keeps the table's own problem; otherwise it is checked.
+    checked = None if args.allow_mismatch else problem
+    if name == "gpi":
+        return TablePolicy(table, args.gpi_mode, problem=checked)
+    import cec
+
+    kwargs = {}
+    if args.horizon is not None:
+        kwargs["horizon"] = args.horizon
+    if args.solver is not None:
+        kwargs["solver"] = args.solver
+    if args.time_limit is not None:
+        kwargs["time_limit"] = args.time_limit
+    if name == "cec":
+        return cec.CECController(problem, **kwargs)
+    # Hybrid: the CEC with the table's value as terminal cost, in the same cost as its stages.
+    return cec.hybrid_controller(table, checked, **kwargs)
+
+
+def _interval(values):
+    import numpy as np
+    from scipy import stats
+
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(v.mean())
+    if v.size < 2:
+        return mean, math.nan, math.nan
+    half = float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+    return mean, mean - half, mean + half
+
+
+def _problem_and_table(ap, args, names):
+    """The course world (PROBLEM.md, or ``--track``, ``--obstacles``, ``--sigma``) with the table cost; the table."""
+    from gpi_jax.problem import Problem, parse_obstacles, read_track
+
+    table = None
+    if args.table is not None:
+        from gpi_jax.io.tables import TableError, load_table
+
+        try:
+            table = load_table(args.table)
+        except TableError as exc:
+            ap.fail(str(exc))
+        if table.problem.cost_name.startswith("user:"):
+            ap.fail(f"table {args.table} was solved with the user cost {table.problem.cost_name!r}; "
+                    "compare it from Python with the Problem that holds it")
+    # Every controller minimises the cost the table was solved for; a table of other physics is
+    # refused below.
+    world = {}
+    try:
+        if args.track is not None:
+            world["track"] = read_track(args.track)
+        if args.obstacles is not None:
+            world["obstacles"] = parse_obstacles(args.obstacles)
+        if args.sigma is not None:
+            try:
+                world["sigma"] = [float(s) for s in args.sigma.split(",")]
+            except ValueError:
+                raise ValueError(f"--sigma must be 'SX,SY,STH' numbers, got {args.sigma!r}") from None
+        problem = Problem(**world)
+        if table is not None:
+            problem = problem.replace(**{name: getattr(table.problem, name) for name in COST_FIELDS})
+    except ValueError as exc:
+        ap.error(str(exc))
+    if table is not None:
+        from gpi_jax.io.tables import table_mismatch
+
+        diff = table_mismatch(table, problem)
+        if diff and not args.allow_mismatch:
+            ap.fail(f"table {args.table} was solved for another problem ({'; '.join(diff)}); "
+                    "pass --allow-mismatch to use it anyway")
+    elif any(n in ("gpi", "hybrid") for n in names):
+        ap.error("controllers gpi and hybrid need --table (solve one with python -m gpi_jax.solve)")
+    return problem, table
+
+
+def _run_all(args, names, problem, table, seed_list):
+    """Runs every controller on the course stream and the seeds; ``(course, seeds, failures)``."""
+    from tqdm.auto import tqdm
+
+    from gpi_jax.control.simulate import run_course, run_seeds
+
+    course, seeds, failures = {}, {}, {}
+    bar = tqdm(total=len(names) * 2, disable=args.no_progress, desc="compare", leave=False)
+    for name in names:
+        bar.set_description(f"{name}: course stream")
+        try:
+            ctrl = make_controller(name, problem, table, args)
+        except Exception as exc:  # noqa: BLE001 - report and go on with the others
+            failures[name] = f"could not be built: {type(exc).__name__}: {exc}"
+            bar.update(2)
+            continue
+        run = run_course(problem, ctrl, steps=args.steps, check=not args.allow_mismatch)
+        bar.update(1)
+        if run.error:
+            failures[name] = run.error
+            bar.update(1)
+            continue
+        course[name] = run
+        if args.seeds:
+            bar.set_description(f"{name}: {args.seeds} seeds")
+            seeds[name] = run_seeds(problem, ctrl, seed_list, steps=args.steps, check=not args.allow_mismatch)
+            errs = [e for e in seeds[name].errors if e]
+            if errs:
+                failures[name] = f"{len(errs)} of {args.seeds} seed runs failed, first: {errs[0]}"
+        bar.update(1)
+    bar.close()
+    return course, seeds, failures
+
+
+def _rows(args, course, seeds) -> list[dict]:
+    """One row per controller: course metrics, the seeds' C with its interval, the paired differences."""
+    rows = []
+    for name, run in course.items():
+        row = dict(controller=name, stream="course", **dict(run.metrics))
+        if name in seeds:
+            sm = seeds[name].metrics
+            mean, lo, hi = _interval(sm["C"])
+            row.update(seeds=args.seeds, seeds_C_mean=mean, seeds_C_lo=lo, seeds_C_hi=hi,
+                       seeds_collision_steps=int(sm["collisions"].sum()),
+                       seeds_runs_with_collision=int((sm["collisions"] > 0).sum()),
+                       seeds_PA_mean=float(sm["PA"].mean()))
+            # Paired against the CEC (every controller) and, for the hybrid, against the table policy too.
+            for other in [o for o in ("cec", "gpi") if o in seeds and o != name and (o == "cec" or name == "hybrid")]:
+                diff = sm["C"] - seeds[other].metrics["C"]
+                mean, lo, hi = _interval(diff)
+                row.update({f"paired_vs_{other}_C_mean": mean, f"paired_vs_{other}_C_lo": lo,
+                            f"paired_vs_{other}_C_hi": hi, f"seeds_better_than_{other}": int((diff < 0).sum())})
+        rows.append(row)
+    return rows
+
+
+def _print_rows(args, rows, failures) -> None:
+    head = f"{'controller':>10} {'C':>7} {'PA':>7} {'coll':>4} {'rms':>6} {'max':>6} {'|eth|':>6} " \
+           f"{'effort':>7} {'ms med':>7} {'p95':>6} {'max':>7} {'fallb':>5}"
+    if args.seeds:
+        head += f" | {'C over seeds (95% CI)':>26} {'coll':>5}"
+    print(head)
+    for row in rows:
+        line = (f"{row['controller']:>10} {row['C']:7.1f} {row['PA']:7.1f} {row['collisions']:4d} "
+                f"{row['rms_pos_error']:6.3f} {row['max_pos_error']:6.3f} {row['mean_abs_heading_error']:6.3f} "
+                f"{row['control_effort']:7.1f} {row['step_ms_median']:7.3f} {row['step_ms_p95']:6.2f} "
+                f"{row['step_ms_max']:7.2f} {row['fallbacks']:5d}")
+        if "seeds_C_mean" in row:
+            line += (f" | {row['seeds_C_mean']:7.1f} [{row['seeds_C_lo']:6.1f}, {row['seeds_C_hi']:6.1f}]"
+                     f" {row['seeds_collision_steps']:8d}")
+        print(line)
+    for row in rows:
+        for other in ("cec", "gpi"):
+            if f"paired_vs_{other}_C_mean" in row:
+                print(f"{row['controller']} C minus {other} C, paired over the seeds: "
+                      f"{row[f'paired_vs_{other}_C_mean']:+.3f} [{row[f'paired_vs_{other}_C_lo']:+.3f}, "
+                      f"{row[f'paired_vs_{other}_C_hi']:+.3f}] (95% CI), "
+                      f"lower on {row[f'seeds_better_than_{other}']} of {args.seeds} seeds")
+    for name, msg in failures.items():
+        print(f"{name}: FAILED: {msg}")
+
+
+def _write(args, problem, rows, failures, course, seeds, seed_list) -> None:
+    from gpi_jax.control.plots import animate_runs, plot_paths
+
+    if rows:
+        keys = sorted({k for r in rows for k in r}, key=lambda k: (k != "controller", k != "stream", k))
+        with open(args.out / "compare.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=keys)
+            writer.writeheader()
+            writer.writerows(rows)
+    per_seed = {n: {k: [float(x) for x in v] for k, v in s.metrics.items()} for n, s in seeds.items()}
+    (args.out / "compare.json").write_text(json.dumps(
+        dict(rows=rows, failures=failures, per_seed=per_seed, table=str(args.table) if args.table else None,
+             steps=args.steps, seeds=seed_list), indent=1, default=float))
+    if course:
+        plot_paths(problem, course, args.out / "paths.png")
+        if not args.no_gif:
+            animate_runs(problem, course, args.out / "course.gif")
+    written = (["compare.csv"] if rows else []) + ["compare.json"] + (["paths.png"] if course else []) \
+        + (["course.gif"] if course and not args.no_gif else [])
+    print(f"wrote {', '.join(f'{args.out}/{name}' for name in written)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    unknown = [n for n in names if n not in CONTROLLERS]
+    if unknown or not names:
+        ap.error(f"unknown controller(s) {unknown or names}; choose from {','.join(CONTROLLERS)}")
+    problem, table = _problem_and_table(ap, args, names)
+    args.out.mkdir(parents=True, exist_ok=True)
+    seed_list = list(range(args.first_seed, args.first_seed + args.seeds))
+    course, seeds, failures = _run_all(args, names, problem, table, seed_list)
+    rows = _rows(args, course, seeds)
+    _print_rows(args, rows, failures)
+    _write(args, problem, rows, failures, course, seeds, seed_list)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

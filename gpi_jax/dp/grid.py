@@ -1,0 +1,196 @@
+"""Grids over the error state ``(k, ex, ey, eth)`` and the control set ``U``.
+
+* ``k``: the reference step, periodic with the reference period ``T``.
+* ``ex, ey``: uniform nodes on ``[-extent, extent]`` (both ends included).
+* ``eth``: ``nth`` nodes on ``[-pi, pi)``, periodic, no duplicated end: uniform
+  (``-pi + 2 pi j / nth``), concentrated near ``eth = 0`` (``theta_concentration``
+  ``c > 0``: ``s - c sin s`` of uniform ``s`` centred on 0, so the spacing is
+  ``(1 - c)`` times the uniform one at 0 and ``(1 + c)`` times at ``pi``), or given
+  by the user (``theta_nodes``).
+* controls: an ``nv x nw`` tensor grid over ``U``, flattened v-major:
+  ``index = iv * nw + iw``.
+
+Values live on the nodes; between nodes they are multilinearly interpolated
+(periodically in ``eth``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from gpi_jax.problem import Problem
+from gpi_jax.problem.inputs import integer
+
+__all__ = ["Grid", "EDGE_RULES", "periodic_index", "multilinear"]
+
+#: What happens to successor mass beyond the ``(ex, ey)`` extent:
+#: ``"clamp"`` moves it to the nearest edge node (value and occupancy of that node);
+#: ``"penalty"`` does the same and also charges the collision cost, as if the
+#: robot had left the free space.
+EDGE_RULES = ("clamp", "penalty")
+
+
+def periodic_index(angle, nodes, xp=np):
+    """Fractional node index of ``angle`` [rad] on the periodic axis ``nodes [H]`` (increasing in ``[-pi, pi)``).
+
+    The map is piecewise linear between nodes, so linear interpolation in index space is linear
+    interpolation in angle. It is continuous across the seam: ``angle + 2 pi`` maps to index ``+ H``,
+    so a row of nearby points keeps nearby indices (take them modulo ``H`` to address nodes).
+    """
+    H = nodes.shape[0]
+    two_pi = 2.0 * np.pi
+    turns = xp.floor((angle - nodes[0]) / two_pi)
+    a = angle - two_pi * turns  # in [nodes[0], nodes[0] + 2 pi)
+    ext = xp.concatenate([nodes, nodes[:1] + two_pi])
+    return xp.interp(a, ext, xp.arange(H + 1, dtype=ext.dtype)) + H * turns
+
+
+def _corners(f, n: int, periodic: bool, xp):
+    """Lower/upper node indices and weights of fractional index ``f`` (clamped unless periodic)."""
+    i0 = xp.floor(f)
+    a = f - i0
+    i0 = i0.astype(int)
+    i1 = i0 + 1
+    if periodic:
+        return (i0 % n, i1 % n), (1 - a, a)
+    return (xp.clip(i0, 0, n - 1), xp.clip(i1, 0, n - 1)), (1 - a, a)
+
+
+def multilinear(values, fx, fy, ft, xp=np):
+    """Multilinear interpolation of ``values [X, Y, H, ...]`` at fractional node indices ``fx, fy, ft [...]``.
+
+    Corners beyond the x/y extent are clamped to the edge node; ``H`` is periodic (``ft`` from
+    :func:`periodic_index`, so any heading spacing). ``xp``: numpy or jax.numpy.
+    """
+    X, Y, H = values.shape[:3]
+    (ix, wx), (iy, wy), (it, wt) = (_corners(fx, X, False, xp), _corners(fy, Y, False, xp),
+                                    _corners(ft, H, True, xp))
+    out = 0.0
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for ct in (0, 1):
+                w = wx[cx] * wy[cy] * wt[ct]
+                val = values[ix[cx], iy[cy], it[ct]]
+                out = out + w.reshape(w.shape + (1,) * (val.ndim - w.ndim)) * val
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """Frozen, hashable grid description (safe as a static jit argument).
+
+    Attributes:
+        nx, ny, nth: nodes along ``ex``, ``ey``, ``eth``.
+        nv, nw: control nodes along ``v`` and ``w``.
+        extent: half-widths ``(Ex, Ey)`` [m] of the ``(ex, ey)`` box.
+        nt: nodes along ``k``; must equal the problem's reference period.
+        edge_rule: one of :data:`EDGE_RULES`.
+        theta_concentration: ``c`` in ``[0, 1)``; 0 is the uniform heading axis.
+        theta_nodes: user heading nodes [rad], strictly increasing in ``[-pi, pi)``
+            (``nth`` must equal their count); overrides ``theta_concentration``.
+    """
+
+    nx: int = 41
+    ny: int = 41
+    nth: int = 41
+    nv: int = 11
+    nw: int = 21
+    extent: tuple[float, float] = (1.0, 1.0)
+    nt: int = 100
+    edge_rule: str = "clamp"
+    theta_concentration: float = 0.85
+    theta_nodes: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("nx", 3), ("ny", 3), ("nth", 3), ("nv", 2), ("nw", 2), ("nt", 2)):
+            object.__setattr__(self, name, integer(name, getattr(self, name), minimum))
+        ext = np.ravel(np.asarray(self.extent, dtype=float))
+        if ext.size == 1:
+            ext = np.repeat(ext, 2)
+        if ext.size != 2 or not np.all(np.isfinite(ext)) or np.any(ext <= 0):
+            raise ValueError(f"extent must be one or two finite half-widths > 0 [m], got {self.extent}")
+        object.__setattr__(self, "extent", (float(ext[0]), float(ext[1])))
+        if self.edge_rule not in EDGE_RULES:
+            raise ValueError(f"edge_rule must be one of {EDGE_RULES}, got {self.edge_rule!r}")
+        c = float(self.theta_concentration)
+        if not (math.isfinite(c) and 0.0 <= c < 1.0):
+            raise ValueError(f"theta_concentration must lie in [0, 1), got {self.theta_concentration}")
+        object.__setattr__(self, "theta_concentration", c)
+        if self.theta_nodes is not None:
+            nodes = np.ravel(np.asarray(self.theta_nodes, dtype=float))
+            if nodes.size != self.nth:
+                raise ValueError(f"theta_nodes holds {nodes.size} nodes but nth={self.nth}")
+            if not (np.all(np.isfinite(nodes)) and np.all(np.diff(nodes) > 0)
+                    and nodes[0] >= -math.pi and nodes[-1] < math.pi):
+                raise ValueError("theta_nodes must be finite and strictly increasing in [-pi, pi) [rad], "
+                                 f"got {nodes.tolist()}")
+            object.__setattr__(self, "theta_nodes", tuple(float(t) for t in nodes))
+
+    @classmethod
+    def for_problem(cls, problem: Problem, **kwargs) -> Grid:
+        """A grid whose ``nt`` matches the problem's reference period."""
+        return cls(nt=problem.ref_period, **kwargs)
+
+    def check(self, problem: Problem) -> None:
+        """Raises ValueError if this grid cannot discretise ``problem``."""
+        if self.nt != problem.ref_period:
+            raise ValueError(f"grid nt={self.nt} must equal the reference period {problem.ref_period}")
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        """``(T, X, Y, H)``."""
+        return (self.nt, self.nx, self.ny, self.nth)
+
+    @property
+    def n_states(self) -> int:
+        return self.nt * self.nx * self.ny * self.nth
+
+    @property
+    def n_controls(self) -> int:
+        return self.nv * self.nw
+
+    @property
+    def uniform_theta(self) -> bool:
+        """Whether the heading nodes are uniformly spaced."""
+        return self.theta_nodes is None and self.theta_concentration == 0.0
+
+    @property
+    def spacing(self) -> tuple[float, float, float]:
+        """Node spacing ``(hx [m], hy [m], hth [rad])``; ``hth`` is the mean ``2 pi / nth`` (:meth:`theta_spacing`)."""
+        return (2 * self.extent[0] / (self.nx - 1), 2 * self.extent[1] / (self.ny - 1), 2 * math.pi / self.nth)
+
+    def theta_axis(self) -> np.ndarray:
+        """Heading nodes ``[H]`` [rad], increasing in ``[-pi, pi)``."""
+        if self.theta_nodes is not None:
+            return np.asarray(self.theta_nodes, dtype=float)
+        if self.theta_concentration == 0.0:
+            return -math.pi + self.spacing[2] * np.arange(self.nth)
+        s = 2 * math.pi * (np.arange(self.nth) - self.nth // 2) / self.nth  # uniform, a node at 0
+        return s - self.theta_concentration * np.sin(s)
+
+    def theta_spacing(self) -> np.ndarray:
+        """``[H]``: gap from each heading node to the next one (periodically) [rad]."""
+        th = self.theta_axis()
+        return np.diff(np.append(th, th[0] + 2 * math.pi))
+
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Node coordinates ``(t [T] int, x [X], y [Y], theta [H])``."""
+        return (
+            np.arange(self.nt),
+            np.linspace(-self.extent[0], self.extent[0], self.nx),
+            np.linspace(-self.extent[1], self.extent[1], self.ny),
+            self.theta_axis(),
+        )
+
+    def control_axes(self, problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+        """Control node values ``(v [V], w [W])``."""
+        return np.linspace(*problem.v_bounds, self.nv), np.linspace(*problem.w_bounds, self.nw)
+
+    def controls(self, problem: Problem) -> np.ndarray:
+        """All controls, ``[A, 2]`` with ``A = nv * nw``, v-major."""
+        v, w = self.control_axes(problem)
+        vv, ww = np.meshgrid(v, w, indexing="ij")
+        return np.stack([vv.ravel(), ww.ravel()], axis=-1)

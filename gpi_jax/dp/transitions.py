@@ -1,0 +1,253 @@
+"""Sparse Gaussian transition model between grid nodes.
+
+The successor of error ``e`` under control ``u`` at step ``k`` is
+``e' = e + d(k, eth, u) + n`` with ``n ~ N(0, diag(sigma)^2)`` and ``d`` the problem's
+:func:`gpi_jax.problem.error_displacement`. Its law is replaced by a discrete one on the grid,
+per dimension, by the 1-D kernels of :mod:`gpi_jax.dp.kernels` (Gauss-Hermite quadrature of the
+noise, then linear interpolation on the nodes, ``eth`` periodically).
+
+Because the noise is diagonal and the interpolation multilinear, the result is
+a product of three 1-D kernels. The displacement does not depend on
+``(ex, ey)``, so the x and y kernels depend on ``(k, eth, v)`` only and the
+``eth`` kernel on ``(k, w)`` only: the model is stored per ``(k, eth, u)`` and
+applied across the whole ``(ex, ey)`` plane as a shift-invariant filter, in
+``O(T H V W_x)`` memory instead of ``O(states x controls x width^3)``.
+
+Each 1-D kernel has a fixed width (the widest support any row needs, so no mass
+is dropped unless the caller caps it with ``max_width``; dropped mass is
+renormalised away and recorded in ``truncated_mass``). Successors beyond the x/y
+extent follow the grid's edge rule, applied by :func:`edge_padded` alone. The
+explicit sparse-matrix form is in :mod:`gpi_jax.io.csr`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gpi_jax import problem as pb
+from gpi_jax.dp.grid import Grid, periodic_index
+from gpi_jax.dp.kernels import QUAD_NODES, gauss_hermite, interp_kernel, kernel_1d
+from gpi_jax.problem import Problem
+
+__all__ = ["TransitionModel", "build_model", "heading_kernel", "displacements", "occupancy", "edge_padded",
+           "QUAD_NODES"]
+
+
+def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: int, max_width: int | None = None):
+    """Heading kernel from every source node: ``eth_l + dth[k, w] + sigma_th z`` interpolated on the heading axis.
+
+    Exact for any node spacing (uniform, concentrated or the user's): each quadrature point splits its
+    probability between its two neighbouring nodes in proportion to the distances.
+
+    Returns:
+        ``(offset [T, H, W] int, weights [T, H, W, Wt], truncated [T, H, W])``: the probability of
+        destination node ``(l + offset[k, l, w] + c) mod H`` is ``weights[k, l, w, c]``.
+    """
+    th = grid.theta_axis()
+    z, wq = gauss_hermite(problem.sigma[2], quad_nodes)
+    pos = th[None, :, None, None] + dth[:, None, :, None] + problem.sigma[2] * z  # [T, H, W, n] rad
+    base, weights, truncated = interp_kernel(periodic_index(pos, th), wq, max_width)
+    return base - np.arange(grid.nth)[None, :, None], weights, truncated
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TransitionModel:
+    """Factored transition model and costs on a grid (a JAX pytree).
+
+    Successor probability of node ``(i + sx + a, j + sy + b, l + st + c)`` from
+    node ``(i, j, l)`` under control ``(iv, iw)`` at step ``k`` is
+    ``kx[k, l, iv, a] * ky[k, l, iv, b] * kt[k, l, iw, c]`` (x, y indices clamped
+    to the grid, heading indices modulo ``H``; ``sx, sy`` at ``[k, l, iv]``, ``st`` at
+    ``[k, l, iw]``). On a uniform heading axis ``st`` and ``kt`` are the same for every
+    source heading ``l``; on a non-uniform one they are not.
+    """
+
+    sx: jax.Array  # [T, H, V] int32, base x offset in nodes
+    kx: jax.Array  # [T, H, V, Wx] float32 (or float64, see build_model)
+    sy: jax.Array  # [T, H, V] int32
+    ky: jax.Array  # [T, H, V, Wy] float32
+    st: jax.Array  # [T, H, W] int32, base eth offset in nodes from the source heading
+    kt: jax.Array  # [T, H, W, Wt] float32
+    occupancy: jax.Array  # [T, X, Y] float32, 1 where the node's world position is outside F
+    state_cost: jax.Array  # [X, Y, H] float32
+    control_cost: jax.Array  # [V, W] float32
+    pad: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))  # (Px, Py, Pt)
+    span: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))  # spread of sx, sy over v; of st over w
+    gamma: float = dataclasses.field(metadata=dict(static=True))
+    collision_cost: float = dataclasses.field(metadata=dict(static=True))
+    edge_rule: str = dataclasses.field(metadata=dict(static=True))
+    truncated_mass: float = dataclasses.field(metadata=dict(static=True))  # largest mass dropped by a row
+    quad_nodes: int = dataclasses.field(metadata=dict(static=True))  # Gauss-Hermite nodes per noise dimension
+
+    @property
+    def widths(self) -> tuple[int, int, int]:
+        """``(Wx, Wy, Wt)``: the 1-D kernels' widths."""
+        return (self.kx.shape[-1], self.ky.shape[-1], self.kt.shape[-1])
+
+    @property
+    def dtype(self) -> str:
+        """``"float32"`` or ``"float64"``: the working precision."""
+        return str(self.kx.dtype)
+
+    def attrs(self) -> dict[str, Any]:
+        """The model's parameters as a table stores them (``solver/<name>``)."""
+        return {"quad_nodes": self.quad_nodes, "dtype": self.dtype, "truncated_mass": self.truncated_mass,
+                "widths": np.asarray(self.widths), "pad": np.asarray(self.pad)}
+
+
+def displacements(problem: Problem, grid: Grid):
+    """Mean displacement of the error state on the grid (:func:`gpi_jax.problem.error_displacement`).
+
+    Returns:
+        ``(dx [T, H, V], dy [T, H, V], dth [T, W])`` in metres and radians.
+    """
+    t, _, _, th = grid.axes()
+    v, w = grid.control_axes(problem)
+    r0, r1 = pb.reference(problem, t), pb.reference(problem, t + 1)
+    dx, dy, _ = pb.error_displacement(problem, th[None, :, None], v[None, None, :], 0.0,
+                                      *(tuple(c[:, None, None] for c in r) for r in (r0, r1)))
+    _, _, dth = pb.error_displacement(problem, 0.0, 0.0, w[None, :], *(tuple(c[:, None] for c in r) for r in (r0, r1)))
+    return dx, dy, dth
+
+
+def edge_padded(edge_rule: str, occupancy, value=None, pad: tuple[int, int] = (1, 1), xp=jnp):
+    """The grid's edge rule, in one place: occupancy (and value) extended by ``pad`` nodes beyond the extent.
+
+    A successor beyond the x/y extent takes the value of the nearest edge node under both rules;
+    its occupancy is the edge node's under ``"clamp"`` and 1 under ``"penalty"`` (it pays the
+    collision cost). Indices clipped into the padded arrays follow the rule at any distance.
+
+    Args:
+        edge_rule: one of :data:`gpi_jax.dp.grid.EDGE_RULES`.
+        occupancy: ``[..., X, Y]``.
+        value: ``[..., X, Y, H]`` or ``None``.
+        pad: ``(Px, Py)`` nodes added on each side.
+        xp: ``numpy`` or ``jax.numpy``.
+
+    Returns:
+        ``(occupancy [..., X + 2 Px, Y + 2 Py], value [..., X + 2 Px, Y + 2 Py, H] or None)``.
+    """
+    px, py = pad
+    lead = [(0, 0)] * (occupancy.ndim - 2)
+    xy = lead + [(px, px), (py, py)]
+    occ = xp.pad(occupancy, xy, constant_values=1.0) if edge_rule == "penalty" else xp.pad(occupancy, xy, mode="edge")
+    val = None if value is None else xp.pad(value, xy + [(0, 0)], mode="edge")
+    return occ, val
+
+
+def occupancy(problem: Problem, grid: Grid) -> np.ndarray:
+    """``[T, X, Y]``: 1.0 where node ``(ex, ey)`` at step ``k`` has its world position outside F.
+
+    F is shrunk by ``problem.safety_margin`` (obstacles and map border inflated).
+    """
+    t, x, y, _ = grid.axes()
+    rx, ry, _ = pb.reference(problem, t)
+    px = x[None, :, None] + rx[:, None, None]
+    py = y[None, None, :] + ry[:, None, None]
+    return pb.collides(problem, px, py, margin=problem.safety_margin).astype(np.float32)
+
+
+
+
+def _kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: int | None):
+    """The three 1-D kernels ``(sx, kx, tx), (sy, ky, ty), (st, kt, tt)`` of the model (numpy; read only).
+
+    The solve CLI asks for the padding (its memory estimate) and then builds the model, so the last
+    kernels are kept and computed once; a problem that cannot be hashed (a user cost object without
+    ``__hash__``) is computed afresh.
+    """
+    try:
+        hash((problem, grid, quad_nodes, max_width))
+    except TypeError:
+        return _compute_kernels(problem, grid, quad_nodes, max_width)
+    return _last_kernels(problem, grid, quad_nodes, max_width)
+
+
+def _compute_kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: int | None):
+    if int(quad_nodes) != quad_nodes or quad_nodes < 1:
+        raise ValueError(f"quad_nodes must be an integer >= 1, got {quad_nodes}")
+    hx, hy, _ = grid.spacing
+    dx, dy, dth = displacements(problem, grid)
+    kernels = (kernel_1d(dx / hx, problem.sigma[0] / hx, quad_nodes, max_width),
+               kernel_1d(dy / hy, problem.sigma[1] / hy, quad_nodes, max_width),
+               heading_kernel(problem, grid, dth, quad_nodes, max_width))
+    for arr in (a for kernel in kernels for a in kernel):
+        arr.setflags(write=False)  # kept for the next caller (_last_kernels)
+    return kernels
+
+
+_last_kernels = functools.lru_cache(maxsize=1)(_compute_kernels)
+
+
+def _padding(kernels) -> tuple[int, int, int]:
+    """Nodes the continuation is padded by on each side: every offset plus its kernel's width."""
+    return tuple(max(0, -int(base.min()), int(base.max()) + weights.shape[-1] - 1) for base, weights, _ in kernels)
+
+
+def padding(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,
+            max_width: int | None = None) -> tuple[int, int, int]:
+    """``(Px, Py, Pt)``: the padding :func:`build_model` gives the model (without building the rest)."""
+    grid.check(problem)
+    return _padding(_kernels(problem, grid, quad_nodes, max_width))
+
+
+def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,
+                max_width: int | None = None, dtype: str = "float32") -> TransitionModel:
+    """Builds the factored transition model (computed in NumPy float64, stored as ``dtype``).
+
+    Args:
+        quad_nodes: Gauss-Hermite nodes per noise dimension.
+        max_width: cap on each 1-D kernel's width (the dropped mass is ``truncated_mass``).
+        dtype: ``"float32"`` (default) or ``"float64"``; the solver computes in the model's dtype.
+            float64 needs JAX's x64 mode (``jax.config.update("jax_enable_x64", True)``); it is
+            about half as fast and removes float32 rounding (~1e-7 of max |V| per backup).
+    """
+    grid.check(problem)
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    if dtype == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ValueError("dtype='float64' needs JAX's x64 mode: call "
+                         "jax.config.update('jax_enable_x64', True) before building the model")
+    kernels = _kernels(problem, grid, quad_nodes, max_width)
+    (sx, kx, tx), (sy, ky, ty), (st, kt, tt) = kernels
+    # A row whose three kernels drop m1, m2, m3 keeps (1-m1)(1-m2)(1-m3).
+    truncated = float(1 - (1 - tx.max()) * (1 - ty.max()) * (1 - tt.max()))
+    span = (int(np.ptp(sx, axis=-1).max()), int(np.ptp(sy, axis=-1).max()), int(np.ptp(st, axis=-1).max()))
+    _, x, y, th = grid.axes()
+    v, w = grid.control_axes(problem)
+    cs = np.broadcast_to(pb.state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :]),
+                         (grid.nx, grid.ny, grid.nth))
+    cu = pb.control_cost(problem, v[:, None], w[None, :])
+    _check_cost_range(problem, cs, cu, dtype)
+    f32 = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
+    return TransitionModel(
+        sx=i32(sx), kx=f32(kx), sy=i32(sy), ky=f32(ky), st=i32(st), kt=f32(kt),
+        occupancy=f32(occupancy(problem, grid)), state_cost=f32(cs), control_cost=f32(cu),
+        pad=_padding(kernels), span=span, gamma=float(problem.gamma), collision_cost=float(problem.collision_cost),
+        edge_rule=grid.edge_rule, truncated_mass=truncated, quad_nodes=int(quad_nodes),
+    )
+
+
+def _check_cost_range(problem: Problem, cs: np.ndarray, cu: np.ndarray, dtype: str) -> None:
+    """Refuses costs whose values overflow the working precision (or are not finite) before any solve.
+
+    Values are bounded by ``max stage cost / (1 - gamma)``; that bound must stay a factor 1e3 below
+    the dtype's largest number, so sums of weighted successors cannot overflow either.
+    """
+    if not (np.all(np.isfinite(cs)) and np.all(np.isfinite(cu))):
+        raise ValueError("the stage cost is not finite on every grid node and control (check the cost and weights)")
+    bound = (float(np.max(cs)) + float(np.max(cu)) + problem.collision_cost) / (1.0 - problem.gamma)
+    limit = float(np.finfo(dtype).max) / 1e3
+    if bound > limit:
+        raise ValueError(f"values up to {bound:.3g} (max stage cost + collision_cost, over 1 - gamma) overflow "
+                         f"{dtype}: lower the weights or collision_cost, or use dtype='float64'")
+
+

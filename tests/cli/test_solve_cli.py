@@ -1,0 +1,78 @@
+"""The solve command line: a real run on a tiny grid and the refusals."""
+
+import subprocess
+import sys
+
+import pytest
+
+from gpi_jax.cli.solve import main
+from gpi_jax.io.tables import load_table
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "gpi_jax.solve", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_small_solve_writes_a_table_and_summary(tmp_path, capsys):
+    out = tmp_path / "t.h5"
+    code = main(["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5",
+                 "--out", str(out), "--no-progress"])
+    text = capsys.readouterr().out
+    assert code == 0
+    for word in ("states", "controls", "passes", "residual", "time", "peak memory", str(out)):
+        assert word in text
+    table = load_table(out)
+    assert table.grid.shape == (100, 5, 5, 6)
+    assert table.problem.gamma == 0.5
+    assert table.solver["converged"]
+
+
+def test_float64_solve_agrees_with_float32(tmp_path):
+    # A subprocess: --dtype float64 switches JAX's x64 mode on for the whole process.
+    common = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5", "--no-progress"]
+    r64 = run_cli(*common, "--dtype", "float64", "--tol", "1e-6", "--out", str(tmp_path / "t64.h5"))
+    assert r64.returncode == 0, r64.stderr
+    assert main([*common, "--tol", "1e-4", "--out", str(tmp_path / "t32.h5")]) == 0
+    t64, t32 = load_table(tmp_path / "t64.h5"), load_table(tmp_path / "t32.h5")
+    assert t64.model["dtype"] == "float64" and t32.model["dtype"] == "float32"
+    assert abs(t64.value - t32.value).max() <= 1e-4 * (1 + abs(t64.value).max()) + 2e-4
+
+
+def test_max_iter_one_reports_not_converged(tmp_path, capsys):
+    code = main(["--nx", "5", "--nv", "2", "--nw", "2", "--max-iter", "1", "--out", str(tmp_path / "t.h5"),
+                 "--no-progress"])
+    assert code == 1
+    assert "NOT converged" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--nx", "2"], "--nx"),
+    (["--gamma", "1"], "--gamma"),
+    (["--gamma", "0"], "--gamma"),
+    (["--sigma", "-0.1"], "--sigma"),
+    (["--extent", "0"], "--extent"),
+    (["--extent", "-1"], "--extent"),
+    (["--bogus"], "--bogus"),
+    (["--nx", "many"], "--nx"),
+])
+def test_bad_arguments_exit_2_with_one_line(args, word):
+    proc = run_cli(*args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and word in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_grid_too_large_is_refused_before_allocating():
+    proc = run_cli("--nx", "101", "--max-memory-gb", "1")
+    assert proc.returncode == 2
+    assert "GiB" in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_help_lists_every_flag_with_default():
+    proc = run_cli("--help")
+    assert proc.returncode == 0
+    for flag in ("--nx", "--ny", "--nth", "--nv", "--nw", "--extent", "--gamma", "--Q", "--R", "--q", "--tol",
+                 "--max-iter", "--out"):
+        assert flag in proc.stdout
+    assert proc.stdout.count("default") >= 13
