@@ -21,7 +21,7 @@ import numpy as np
 
 from cec import CECController
 from gpi_jax import Problem
-from gpi_jax.simulate import run_course
+from gpi_jax.control.simulate import run_course
 
 HERE = Path(__file__).resolve().parent
 # name: (problem, CECController options)

@@ -31,8 +31,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from cec import CECController  # noqa: E402
+from gpi_jax.control.simulate import run_course  # noqa: E402
 from gpi_jax.problem import Problem  # noqa: E402
-from gpi_jax.simulate import run_course  # noqa: E402
 
 CONFIGS = {
     "ipopt-cold": dict(solver="ipopt", warm_start=False),
@@ -132,13 +132,14 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def table1(solver: str, steps: int) -> list[dict]:
     """The seed report's Table 1 weight sets, run with our CEC (N = 10), printed beside the report's."""
-    problem = Problem()
     rows = []
     print(f"Seed report Table 1 vs ours (solver {solver}, N=10, noise on, seed 10; report 'error' = our PA)")
     print(f"{'Q':>4} {'R':>4} {'q':>4} {'gam':>4} | {'rep s':>6} {'rep ms':>7} {'rep err':>8} | "
           f"{'our s':>6} {'our ms':>7} {'our PA':>8} {'C':>7} {'coll':>4} {'fb':>3}")
     for (Q, R, q, g), (rs, rms, rerr) in TABLE1:
-        m = measure(problem, steps=steps, solver=solver, horizon=10, Q=Q, R=R, q=q, gamma=g)
+        # The report's weights are those of the quadratic cost (the Problem's, not the controller's).
+        problem = Problem(cost="quadratic", Q=float(Q), R=float(R), q=float(q), gamma=g)
+        m = measure(problem, steps=steps, solver=solver, horizon=10)
         print(f"{Q:>4} {R:>4} {q:>4} {g:>4} | {rs:6.2f} {rms:7.2f} {rerr:8.2f} | {m['total_s']:6.2f} "
               f"{m['call_ms_mean']:7.2f} {m['PA']:8.2f} {m['C']:7.1f} {m['collisions']:4d} {m['fallbacks']:3d}",
               flush=True)

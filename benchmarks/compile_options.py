@@ -1,15 +1,15 @@
 """XLA's CPU compiler options for the solver's programs: compile time against step time.
 
-For each grid, kernel and dtype it compiles the solver's improvement program (the block of
-``--chunk`` steps, :func:`gpi_jax.sweeps.compile_programs`' ``improve``) in a fresh process with
-XLA's defaults and with the small-step options (:data:`gpi_jax.sweeps._QUICK_COMPILE`), taking
+For each grid and dtype it compiles the solver's improvement program (the block of
+``--chunk`` steps, :func:`gpi_jax.dp.sweeps.compile_programs`' ``improve``) in a fresh process with
+XLA's defaults and with the small-step options (:data:`gpi_jax.dp.sweeps._QUICK_COMPILE`), taking
 turns, and reports per run: the lowering (JAX's tracing and MLIR), XLA's compile, the first block
 call and the median of the later ones (backward sweep from ``V = 0``, two passes). The solver uses
-the small-step options on a CPU for steps of fewer than ``FUSED_MIN_BACKUPS`` backups
-(:func:`gpi_jax.sweeps.quick_compile`); this script shows the trade on both sides of that line.
+the small-step options on a CPU for steps of fewer than ``QUICK_COMPILE_MAX_BACKUPS`` backups
+(:func:`gpi_jax.dp.sweeps.quick_compile`); this script shows the trade on both sides of that line.
 
     python benchmarks/compile_options.py                        # the default cases, 3 rounds
-    python benchmarks/compile_options.py --cases 13:box:float64 21:windows:float32 --rounds 5
+    python benchmarks/compile_options.py --cases 13:float64 21:float32 --rounds 5
 
 Writes ``compile_options.json`` under ``--out`` (``benchmarks/out`` by default).
 """
@@ -23,11 +23,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-DEFAULT_CASES = ("9:box:float64", "13:box:float64", "13:box:float32", "17:box:float64", "21:windows:float32",
-                 "41:windows:float32")
+DEFAULT_CASES = ("9:float64", "13:float64", "13:float32", "17:float64", "21:float32", "41:float32")
 
 
-def _worker(n: int, kernel: str, dtype: str, quick: bool, chunk: int) -> dict:
+def _worker(n: int, dtype: str, quick: bool, chunk: int) -> dict:
     """One fresh process's measurement (run as ``--worker``)."""
     import time
 
@@ -38,7 +37,9 @@ def _worker(n: int, kernel: str, dtype: str, quick: bool, chunk: int) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from gpi_jax import Grid, Problem, build_model, sweeps
+    from gpi_jax import Grid, Problem, build_model
+    from gpi_jax.dp import sweeps
+    from gpi_jax.dp.bellman import improve_step
 
     problem = Problem()
     grid = Grid.for_problem(problem, nx=n, ny=n, nth=n, nv=11, nw=21, extent=(1.5, 1.5))
@@ -52,7 +53,7 @@ def _worker(n: int, kernel: str, dtype: str, quick: bool, chunk: int) -> dict:
     flag = jax.ShapeDtypeStruct((), jnp.bool_)
     t0 = time.perf_counter()
     lowered = sweeps._improve_chunk.lower(model, value, policy, None, k0, k0, flag, length=length, gauss_seidel=True,
-                                          kernel=kernel, mesh=None, batch=1)
+                                          improve=improve_step, mesh=None, batch=1)
     t1 = time.perf_counter()
     exe = lowered.compile(compiler_options=dict(sweeps._QUICK_COMPILE) if quick else None)
     t2 = time.perf_counter()
@@ -67,48 +68,47 @@ def _worker(n: int, kernel: str, dtype: str, quick: bool, chunk: int) -> dict:
             calls.append(time.perf_counter() - t)
     return dict(lower_s=t1 - t0, compile_s=t2 - t1, first_call_s=calls[0],
                 block_s=statistics.median(calls[1:]), steps_per_block=length,
-                backups_per_step=X * Y * H * model.control_cost.size)
+                backups_per_step=sweeps.step_backups(model))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), metavar="N:KERNEL:DTYPE",
-                    help="grid n (n x n x n), XLA kernel (box or windows), dtype")
+    ap.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), metavar="N:DTYPE",
+                    help="grid n (n x n x n) and dtype (float32 or float64)")
     ap.add_argument("--rounds", type=int, default=3, help="fresh processes per case and option set")
     ap.add_argument("--chunk", type=int, default=10, help="steps per block (the solver's default)")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out")
-    ap.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        n, kernel, dtype, quick, chunk = args.worker
-        print(json.dumps(_worker(int(n), kernel, dtype, quick == "1", int(chunk))))
+        n, dtype, quick, chunk = args.worker
+        print(json.dumps(_worker(int(n), dtype, quick == "1", int(chunk))))
         return 0
     cases = []
     for text in args.cases:
         parts = text.split(":")
-        if len(parts) != 3 or not parts[0].isdigit() or parts[1] not in ("box", "windows") \
-                or parts[2] not in ("float32", "float64"):
-            ap.error(f"--cases: expected N:KERNEL:DTYPE (e.g. 13:box:float64), got {text!r}")
-        cases.append((int(parts[0]), parts[1], parts[2]))
+        if len(parts) != 2 or not parts[0].isdigit() or parts[1] not in ("float32", "float64"):
+            ap.error(f"--cases: expected N:DTYPE (e.g. 13:float64), got {text!r}")
+        cases.append((int(parts[0]), parts[1]))
     if args.rounds < 1:
         ap.error(f"--rounds must be at least 1, got {args.rounds}")
     rows = []
-    for n, kernel, dtype in cases:
+    for n, dtype in cases:
         runs = {"default": [], "quick": []}
         for _ in range(args.rounds):
             for name in runs:  # taking turns, so drifts of the host's speed fall on both
-                cmd = [sys.executable, __file__, "--worker", str(n), kernel, dtype, str(int(name == "quick")),
+                cmd = [sys.executable, __file__, "--worker", str(n), dtype, str(int(name == "quick")),
                        str(args.chunk)]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True)
                 runs[name].append(json.loads(out.stdout.strip().splitlines()[-1]))
-        row = dict(n=n, kernel=kernel, dtype=dtype, backups_per_step=runs["default"][0]["backups_per_step"],
+        row = dict(n=n, dtype=dtype, backups_per_step=runs["default"][0]["backups_per_step"],
                    runs=runs)
         for name, rs in runs.items():
             for key in ("lower_s", "compile_s", "first_call_s", "block_s"):
                 row[f"{name}_{key}"] = statistics.median(r[key] for r in rs)
         row["block_ratio"] = row["quick_block_s"] / row["default_block_s"]
         rows.append(row)
-        print(f"{n:>3}^3 {kernel:>7} {dtype}: compile {row['default_compile_s']:.3f} -> "
+        print(f"{n:>3}^3 {dtype}: compile {row['default_compile_s']:.3f} -> "
               f"{row['quick_compile_s']:.3f} s, "
               f"block of {runs['default'][0]['steps_per_block']} steps {1e3 * row['default_block_s']:.1f} -> "
               f"{1e3 * row['quick_block_s']:.1f} ms (x{row['block_ratio']:.2f}), "

@@ -109,7 +109,7 @@ def make_problem_grid(cfg: dict):
 
 def export_blocks(problem, grid, model, *, k_block: int = 1):
     """The pairs of :func:`gpi_jax.to_csr`, ``k_block`` reference steps at a time (see ``csr_blocks``)."""
-    from gpi_jax.csr import csr_blocks
+    from gpi_jax.io.csr import csr_blocks
 
     return csr_blocks(grid, model, k_block=k_block)
 
@@ -224,7 +224,7 @@ def gpi_worker(cfg: dict, folder: str, queue) -> None:
         from gpi_jax import SolverSettings, build_model, solve_model
 
         if cfg.get("compile_cache"):
-            from gpi_jax.cache import enable_compile_cache
+            from gpi_jax.dp.cache import enable_compile_cache
 
             enable_compile_cache(cfg["compile_cache"])
         problem, grid = make_problem_grid(cfg)

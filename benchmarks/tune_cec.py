@@ -28,7 +28,7 @@ import numpy as np
 
 from cec import CECController
 from gpi_jax import Problem
-from gpi_jax.simulate import run_course, run_seeds
+from gpi_jax.control.simulate import run_course, run_seeds
 
 HERE = Path(__file__).resolve().parent
 

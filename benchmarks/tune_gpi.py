@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
-from gpi_jax.policy import TablePolicy
-from gpi_jax.simulate import run_course, run_seeds
-from gpi_jax.tables import load_table, save_table
+from gpi_jax.control.policy import TablePolicy
+from gpi_jax.control.simulate import run_course, run_seeds
+from gpi_jax.io.tables import load_table, save_table
 
 HERE = Path(__file__).resolve().parent
 P0, G0 = Problem(), Grid()

@@ -24,7 +24,7 @@ from tune_cec import closed_loop_row, save_rows  # same directory: this file run
 
 from cec import HYBRID_HORIZON, CECController, CECSettings, hybrid_controller
 from cec.hybrid import HYBRID_BOX, HYBRID_CLEARANCE
-from gpi_jax.tables import TableError, load_table
+from gpi_jax.io.tables import TableError, load_table
 
 HERE = Path(__file__).resolve().parent
 CEC_DEFAULTS = CECSettings()

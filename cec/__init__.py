@@ -13,7 +13,7 @@ CasADi.
 
 from __future__ import annotations
 
-import importlib
+from gpi_jax.lazy import lazy_exports
 
 _EXPORTS = {
     "CECController": "controller", "Plan": "controller",
@@ -26,14 +26,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'cec' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"cec.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports("cec", _EXPORTS, globals())

@@ -8,8 +8,9 @@ importing one part (``gpi_jax.problem`` from the CEC, say) does not load the sol
 
 from __future__ import annotations
 
-import importlib
 from importlib.metadata import PackageNotFoundError, version
+
+from gpi_jax.lazy import lazy_exports
 
 try:
     __version__ = version("gpi-jax")
@@ -31,14 +32,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'gpi_jax' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"gpi_jax.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports("gpi_jax", _EXPORTS, globals())

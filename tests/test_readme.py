@@ -6,6 +6,8 @@ import shlex
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 
@@ -43,6 +45,7 @@ def test_own_track_block_runs(tmp_path, monkeypatch, capsys):
     assert (tmp_path / "tables" / "circle.h5").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_command_line_block_runs(tmp_path):
     for line in block("### From the command line", "bash").strip().splitlines():
         argv = shlex.split(line)

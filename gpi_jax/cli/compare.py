@@ -8,14 +8,15 @@ and, over the seeds, the mean of ``C`` with its 95% t-interval. All controllers
 see the same noise on a seed, so when ``cec`` runs, every other controller's C
 minus the CEC's is also given paired over the seeds (and the hybrid's minus the table
 policy's). Writes ``compare.csv``,
-``compare.json``, ``paths.png`` (map, obstacles, reference, every path) and
-``course.gif`` (animation of the course-stream runs) under ``--out``.
+``compare.json``, ``paths.png`` (map, obstacles, reference, every path) and, with
+``--gif``, ``course.gif`` (animation of the course-stream runs) under ``--out``.
 A controller that fails (cannot be built, raises, or returns NaN) is reported
 with its message; the others are still run and reported (exit code 1 then).
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -56,7 +57,9 @@ def build_parser() -> Parser:
     ap.add_argument("--allow-mismatch", action="store_true",
                     help="use a table solved for another sigma, dt, obstacles or reference anyway")
     ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
-    ap.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    ap.add_argument("--gif", action="store_true",
+                    help="also write course.gif, an animation of the course runs (slow: about a minute)")
+    ap.add_argument("--no-gif", action="store_true", help=argparse.SUPPRESS)  # the old opt-out, now the default
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
@@ -246,10 +249,11 @@ def _write(args, problem, rows, failures, course, seeds, seed_list) -> None:
              steps=args.steps, seeds=seed_list), indent=1, default=float))
     if course:
         plot_paths(problem, course, args.out / "paths.png")
-        if not args.no_gif:
+        if args.gif:
+            print("rendering course.gif ...", flush=True)
             animate_runs(problem, course, args.out / "course.gif")
     written = (["compare.csv"] if rows else []) + ["compare.json"] + (["paths.png"] if course else []) \
-        + (["course.gif"] if course and not args.no_gif else [])
+        + (["course.gif"] if course and args.gif else [])
     print(f"wrote {', '.join(f'{args.out}/{name}' for name in written)}")
 
 

@@ -52,12 +52,13 @@ def _problem_arguments(ap, p0) -> None:
     c.add_argument("--smoothing", type=number(lambda v: v > 0, "> 0"), default=p0.smoothing,
                    help="norm cost: eps of the smoothed absolute value sqrt(a^2 + eps^2) - eps")
     c.add_argument("--Q", type=numbers(2, lambda v: v >= 0, ">= 0"), default=(p0.Q[0][0], p0.Q[1][1]),
-                   help="quadratic cost: position weight, scalar (times I) or 'QX,QY' diagonal")
+                   metavar="QX[,QY]", help="quadratic cost: position weight, scalar (times I) or 'QX,QY' diagonal")
     c.add_argument("--R", type=numbers(2, lambda v: v >= 0, ">= 0"), default=(p0.R[0][0], p0.R[1][1]),
-                   help="control weight: scalar (times I) or 'RV,RW' diagonal")
-    c.add_argument("--q", type=number(lambda v: v >= 0, ">= 0"), default=p0.q, help="quadratic cost: heading weight")
+                   metavar="RV[,RW]", help="control weight: scalar (times I) or 'RV,RW' diagonal")
+    c.add_argument("--q", type=number(lambda v: v >= 0, ">= 0"), default=p0.q, metavar="QH",
+                   help="quadratic cost: heading weight")
     c.add_argument("--sigma", type=numbers(3, lambda v: v >= 0, ">= 0"), default=p0.sigma,
-                   help="noise standard deviations 'SX,SY,STH' (one value applies to all three)")
+                   metavar="SX[,SY,STH]", help="noise standard deviations 'SX,SY,STH' (one value applies to all three)")
     c.add_argument("--collision-cost", type=number(lambda v: v >= 0, ">= 0"), default=p0.collision_cost,
                    help="cost per unit probability of a successor outside the free space")
     c.add_argument("--track", type=Path, default=None,
@@ -155,10 +156,24 @@ def _start_jax(ap, args) -> None:
             ap.fail(f"jax.distributed.initialize failed: {str(exc).splitlines()[0]}")
 
 
+#: The weights each built-in state cost reads; setting another cost's weights does nothing.
+_COST_FLAGS = {"norm": ("w_pos", "w_head", "smoothing"), "quadratic": ("Q", "q")}
+
+
+def _unused_cost_flags(ap, args) -> list[str]:
+    """The flags given a value other than their default that the chosen ``--cost`` does not read."""
+    unused = [name for kind, names in _COST_FLAGS.items() if kind != args.cost for name in names]
+    return [f"--{name.replace('_', '-')}" for name in unused if getattr(args, name) != ap.get_default(name)]
+
+
 def _problem_and_grid(ap, args):
     from gpi_jax.dp.grid import Grid
     from gpi_jax.problem import Problem, parse_obstacles, read_track
 
+    unused = _unused_cost_flags(ap, args)
+    if unused:
+        ap.error(f"{', '.join(unused)} set weights of another cost than --cost {args.cost}, so they would do "
+                 f"nothing; drop them or choose the cost they belong to")
     try:
         world = {} if args.track is None else {"track": read_track(args.track)}
         if args.obstacles is not None:
@@ -167,7 +182,7 @@ def _problem_and_grid(ap, args):
                           smoothing=args.smoothing, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
                           collision_cost=args.collision_cost, safety_margin=args.safety_margin, **world)
         nth = len(args.theta_nodes) if args.theta_nodes else args.nth
-        grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny or args.nx, nth=nth, nv=args.nv, nw=args.nw,
+        grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny, nth=nth, nv=args.nv, nw=args.nw,
                                 extent=args.extent, edge_rule=args.edge_rule,
                                 theta_concentration=args.theta_concentration, theta_nodes=args.theta_nodes)
     except (ValueError, TypeError) as exc:

@@ -83,7 +83,7 @@ class Grid:
     """Frozen, hashable grid description (safe as a static jit argument).
 
     Attributes:
-        nx, ny, nth: nodes along ``ex``, ``ey``, ``eth``.
+        nx, ny, nth: nodes along ``ex``, ``ey``, ``eth``; ``ny=None`` (the default) is ``nx``.
         nv, nw: control nodes along ``v`` and ``w``.
         extent: half-widths ``(Ex, Ey)`` [m] of the ``(ex, ey)`` box.
         nt: nodes along ``k``; must equal the problem's reference period.
@@ -94,7 +94,7 @@ class Grid:
     """
 
     nx: int = 41
-    ny: int = 41
+    ny: int | None = None
     nth: int = 41
     nv: int = 11
     nw: int = 21
@@ -105,6 +105,8 @@ class Grid:
     theta_nodes: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.ny is None:
+            object.__setattr__(self, "ny", self.nx)
         for name, minimum in (("nx", 3), ("ny", 3), ("nth", 3), ("nv", 2), ("nw", 2), ("nt", 2)):
             object.__setattr__(self, name, integer(name, getattr(self, name), minimum))
         ext = np.ravel(np.asarray(self.extent, dtype=float))

@@ -225,13 +225,18 @@ def _end_pass_early(model, prog: Programs, st: _State, seam: int, change: np.nda
 
 def _evaluation_sweeps(model, settings: SolverSettings, prog: Programs, st: _State, bar) -> None:
     for m in range(settings.eval_sweeps):
-        bar.set_description(f"pass {st.it + 1}/{settings.max_iter} evaluate {m + 1}/{settings.eval_sweeps}")
+        bar.set_description_str(_pass_label(st.it, settings.max_iter, f"evaluate {m + 1}/{settings.eval_sweeps}"))
         if settings.sweep != "backward":
             st.src, st.value = st.value, jnp.empty_like(st.value)
         for k_hi in prog.his:
             st.value = prog.evaluate(model, st.value, st.policy, st.src, jnp.int32(k_hi))
             bar.update(prog.length)
         st.n_eval += 1
+
+
+def _pass_label(it: int, max_iter: int, what: str) -> str:
+    """The progress bar's text: ``pass 2 (of at most 50) improve`` (tqdm adds the step count after it)."""
+    return f"pass {it + 1} (of at most {max_iter}) {what}"
 
 
 def _checkpointer(path, every: float, ident: dict):
@@ -253,7 +258,7 @@ def _run_passes(model, settings: SolverSettings, prog: Programs, st: _State, bar
     while st.it < settings.max_iter:
         if st.block < len(prog.his):  # (the rest of) the improvement pass; else resumed after it
             tp, cp = time.perf_counter(), time.process_time()
-            bar.set_description(f"pass {st.it + 1}/{settings.max_iter} improve")
+            bar.set_description_str(_pass_label(st.it, settings.max_iter, "improve"))
             residual = _improvement_pass(model, settings, prog, st, bar, save)
             if not math.isfinite(residual):
                 raise FloatingPointError(f"the value became non-finite in improvement pass {st.it + 1} "

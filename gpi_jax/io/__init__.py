@@ -1,1 +1,1 @@
-"""File formats: HDF5 value/policy tables (:mod:`.tables`, sealed by :mod:`.seal`), the sparse-matrix export (:mod:`.csr`)."""
+"""File formats: HDF5 value/policy tables (:mod:`.tables`, sealed by :mod:`.seal`), the CSR export (:mod:`.csr`)."""

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["as_matrix", "check_user_cost", "checked_state", "checked_track", "NotAnInteger", "finite_number", "finite_tuple", "integer",
-           "parse_obstacles", "read_track"]
+__all__ = ["NotAnInteger", "as_matrix", "check_user_cost", "checked_state", "checked_track", "finite_number",
+           "finite_tuple", "integer", "parse_obstacles", "read_track"]
 
 Pair = tuple[float, float]
 

@@ -27,7 +27,7 @@ def noisy_table_path(tmp_path_factory):
 
 def test_writes_table_csv_json_png_gif(table_path, tmp_path, capsys):
     code = compare.main(["--table", str(table_path), "--controllers", "p,gpi", "--seeds", "3", "--steps", "30",
-                         "--gpi-mode", "lookup", "--out", str(tmp_path), "--no-progress"])
+                         "--gpi-mode", "lookup", "--out", str(tmp_path), "--no-progress", "--gif"])
     out = capsys.readouterr().out
     assert code == 0
     assert "C over seeds" in out and out.count("\n") >= 3
@@ -40,14 +40,20 @@ def test_writes_table_csv_json_png_gif(table_path, tmp_path, capsys):
     assert len(data["per_seed"]["gpi"]["C"]) == 3
 
 
+def test_the_gif_is_opt_in(table_path, tmp_path, capsys):
+    assert compare.main(["--table", str(table_path), "--controllers", "p", "--seeds", "0", "--steps", "5",
+                         "--out", str(tmp_path), "--no-progress"]) == 0
+    assert (tmp_path / "paths.png").exists() and not (tmp_path / "course.gif").exists()
+
+
 def test_mismatched_table_is_refused_unless_overridden(noisy_table_path, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         compare.main(["--table", str(noisy_table_path), "--controllers", "gpi", "--seeds", "0", "--steps", "5",
-                      "--out", str(tmp_path), "--no-progress", "--no-gif"])
+                      "--out", str(tmp_path), "--no-progress"])
     assert exc.value.code == 2
     assert "sigma" in capsys.readouterr().err
     code = compare.main(["--table", str(noisy_table_path), "--controllers", "gpi", "--seeds", "0", "--steps", "5",
-                         "--out", str(tmp_path), "--no-progress", "--no-gif", "--allow-mismatch"])
+                         "--out", str(tmp_path), "--no-progress", "--allow-mismatch"])
     assert code == 0
 
 
@@ -77,7 +83,7 @@ def test_nan_and_raising_controllers_are_reported_and_others_still_run(table_pat
 
     monkeypatch.setattr(compare, "make_controller", fake)
     code = compare.main(["--table", str(table_path), "--controllers", "gpi,cec,p", "--seeds", "2", "--steps", "20",
-                         "--out", str(tmp_path), "--no-progress", "--no-gif"])
+                         "--out", str(tmp_path), "--no-progress"])
     out = capsys.readouterr().out
     assert code == 1
     assert "gpi: FAILED" in out and "non-finite" in out
@@ -114,7 +120,7 @@ def test_first_seed_and_paired_differences_against_the_cec(table_path, tmp_path,
     from gpi_jax.io.tables import load_table
 
     code = compare.main(["--table", str(table_path), "--controllers", "cec,gpi", "--seeds", "3", "--first-seed", "5",
-                         "--steps", "15", "--out", str(tmp_path), "--no-progress", "--no-gif"])
+                         "--steps", "15", "--out", str(tmp_path), "--no-progress"])
     out = capsys.readouterr().out
     assert code == 0
     data = json.loads((tmp_path / "compare.json").read_text())

@@ -11,6 +11,8 @@ import pytest
 
 from gpi_jax.dp.cache import default_cache_dir, enable_compile_cache
 
+pytestmark = pytest.mark.slow  # see pyproject's markers: left out by -m 'not slow'
+
 TINY = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--no-progress"]
 
 

@@ -21,6 +21,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import peers  # noqa: E402
 
+pytestmark = pytest.mark.slow  # see pyproject's markers: left out by -m 'not slow'
+
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):

@@ -19,6 +19,8 @@ import pytest
 from gpi_jax import Grid, Problem, SolverSettings, build_model, load_table, solve_model
 from gpi_jax.dp.checkpoint import CheckpointError
 
+pytestmark = pytest.mark.slow  # see pyproject's markers: left out by -m 'not slow'
+
 # 7 headings over 2 devices: the last block is padded.
 GRID = ["--nx", "7", "--nth", "7", "--nv", "3", "--nw", "4", "--extent", "0.6", "--no-progress",
         "--no-compile-cache"]

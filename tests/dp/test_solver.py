@@ -14,7 +14,7 @@ from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
-from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
+from gpi_jax import Grid, SolverSettings, build_model, solve_model
 from gpi_jax.dp.bellman import evaluate_step, improve_step, improve_step_direct, q_values_step
 from gpi_jax.dp.settings import step_name
 from gpi_jax.dp.sweeps import QUICK_COMPILE_MAX_BACKUPS, _shift, _shift_copy, compile_programs, quick_compile

@@ -152,6 +152,7 @@ def test_the_simulator_refuses_a_table_controller_of_another_problem(small):
     assert run_course(problem.replace(gamma=0.5), pol, steps=3, check=False).error is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("nx, nth", [(5, 6), (15, 21), (25, 41), (41, 81)])
 def test_the_memory_estimate_is_an_upper_bound_of_the_measured_peak(tmp_path, nx, nth):
     out = subprocess.run([sys.executable, "-m", "gpi_jax.solve", "--nx", str(nx), "--nth", str(nth), "--no-progress",

@@ -126,7 +126,7 @@ def test_a_circle_track_from_solve_to_compare(tmp_path, capsys):
     assert loaded.grid.nt == T and loaded.problem.obstacles == parse_obstacles(OBSTACLES)
     out = tmp_path / "cmp"
     args = ["--table", str(table), "--controllers", "p,cec,gpi,hybrid", "--seeds", "2", "--steps", "60",
-            "--out", str(out), "--no-progress", "--no-gif"]
+            "--out", str(out), "--no-progress"]
     assert compare.main([*args, "--track", str(track), "--obstacles", OBSTACLES]) == 0
     rows = {r["controller"]: r for r in json.loads((out / "compare.json").read_text())["rows"]}
     assert set(rows) == {"p", "cec", "gpi", "hybrid"}
