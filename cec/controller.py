@@ -130,7 +130,7 @@ class CECController:
 
     def _window(self, k: int) -> np.ndarray:
         """``[3, N + 1]`` reference poses ``r_k .. r_{k+N}`` (one period tabulated at build time)."""
-        return self._ref_table[:, (k + np.arange(self.horizon + 1)) % self._period]
+        return self._ref_table[:, (k % self._period + np.arange(self.horizon + 1)) % self._period]
 
     def parameters(self, k: int, state: np.ndarray) -> np.ndarray:
         """The NLP parameter vector for course step ``k`` and world state ``state``."""
@@ -142,7 +142,7 @@ class CECController:
             # Keep the heading error continuous with the shifted plan (no 2 pi jump in the NLP).
             ref = float(self._warm_x[self.nlp.e_index[0, 2]])
             e[2] = ref + pb.wrap_angle(e[2] - ref, math)
-        kN = (k + self.horizon) % self._period
+        kN = (k % self._period + self.horizon) % self._period
         p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)]])
         if self._n_tp:
             if self._warm_x is not None and self.nlp.e_index is not None:
@@ -177,6 +177,14 @@ class CECController:
             self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "non-finite state", "success": False,
                              "fallback": "bad state", "cost": math.nan})
             return self.problem.safe_control
+        if self.problem.far_off_map(state):  # no NLP for absurd magnitudes: its solver may not return
+            self.n_fallbacks += 1
+            self.reset()
+            self._warm_x = None
+            u, fb = self._fall_back(k, state, None)
+            self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "state far off the map", "success": False,
+                             "fallback": fb, "cost": math.nan})
+            return self._clipped(u)
         if self._prev_k is not None and k != self._prev_k + 1:
             self.reset()  # a new run (or a jump in k): the shifted plan belongs to another time
         self._prev_k = k
@@ -190,11 +198,13 @@ class CECController:
         else:
             self.n_fallbacks += 1
             u, fb = self._fall_back(k, state, p)
-        (vlo, vhi), (wlo, whi) = self.problem.v_bounds, self.problem.w_bounds
-        v, w = float(min(max(u[0], vlo), vhi)), float(min(max(u[1], wlo), whi))
         self.log.append({"k": k, "solve_s": solve_s, "iter": iters, "status": status, "success": success,
                          "fallback": fb, "cost": cost})
-        return v, w
+        return self._clipped(u)
+
+    def _clipped(self, u) -> tuple[float, float]:
+        (vlo, vhi), (wlo, whi) = self.problem.v_bounds, self.problem.w_bounds
+        return float(min(max(u[0], vlo), vhi)), float(min(max(u[1], wlo), whi))
 
     def _solve_with_retries(self, p: np.ndarray) -> _Solve:
         """The warm-started solve (or the cold one); on failure, cold retries until one succeeds.

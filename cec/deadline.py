@@ -59,6 +59,7 @@ class Deadline:
         """
         if self.busy or timeout <= 0:
             return False, None
+        timeout = min(timeout, threading.TIMEOUT_MAX)  # a longer wait is refused by the OS's timer
         self._done.clear()
         self._job = job
         self._start.set()

@@ -1,6 +1,6 @@
 """The CEC's NLP, transcribed once: variables, constraints, cost, and the solver built on them.
 
-The problem (``shared/PROBLEM.md``) over the error state, with the noise at its mean (zero)::
+The problem (``docs/problem.md``) over the error state, with the noise at its mean (zero)::
 
     min_u  sum_{t<N} gamma^t l(e_t, u_t) + gamma^N terminal(k_N, e_N)
     s.t.   e_{t+1} = e_t + d(k+t, e_t, u_t),  u_t in U,
@@ -31,7 +31,7 @@ from cec.settings import CECSettings, nlpsol_options
 from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
 
-__all__ = ["NLP", "build_nlp", "error_step_function", "error_step_sx", "terminal_param_count"]
+__all__ = ["NLP", "build_nlp", "check_cost_gradient", "error_step_function", "error_step_sx", "terminal_param_count"]
 
 
 def error_step_sx(problem: Problem, e: Any, u: Any, r0: Any, r1: Any) -> Any:
@@ -45,6 +45,33 @@ def error_step_function(problem: Problem) -> ca.Function:
     e, u, r0, r1 = ca.SX.sym("e", 3), ca.SX.sym("u", 2), ca.SX.sym("r0", 3), ca.SX.sym("r1", 3)
     return ca.Function("error_step", [e, u, r0, r1], [error_step_sx(problem, e, u, r0, r1)],
                        ["e", "u", "r0", "r1"], ["e_next"])
+
+
+def check_cost_gradient(problem: Problem) -> None:
+    """Refuses a stage cost whose value or gradient is not finite where the NLP can step.
+
+    A cost like ``sqrt(ex**2 + ey**2)`` has a NaN gradient at zero error, where a tracking NLP
+    starts and ends; CasADi's solvers then never return. Checked on sample errors that put each
+    component at 0 and off it, and at the control bounds.
+
+    Raises:
+        ValueError: naming the first sample where the value or gradient is not finite.
+    """
+    e, u = ca.SX.sym("e", 3), ca.SX.sym("u", 2)
+    cost = pb.stage_cost(problem, e[0], e[1], e[2], u[0], u[1], ca)
+    f = ca.Function("cost_check", [e, u], [cost, ca.gradient(cost, ca.vertcat(e, u))])
+    (vlo, vhi), (wlo, whi) = problem.v_bounds, problem.w_bounds
+    for ex in (0.0, 0.3, -1.0):
+        for ey in (0.0, -0.2, 0.5):
+            for eth in (0.0, 1.0, -2.0, math.pi):
+                for uu in ((vlo, 0.0), (vhi, whi), (0.5 * (vlo + vhi), wlo)):
+                    val, grad = (np.asarray(a, dtype=float) for a in f([ex, ey, eth], uu))
+                    if not (np.all(np.isfinite(val)) and np.all(np.isfinite(grad))):
+                        raise ValueError(
+                            f"the stage cost of {problem.cost_name!r} has a non-finite value or gradient at error "
+                            f"(ex, ey, eth) = ({ex}, {ey}, {eth}) and control {uu} (gradient {grad.tolist()}); the "
+                            "CEC's NLP solver cannot step there and may never return. Smooth the cost, e.g. "
+                            "xp.sqrt(ex**2 + ey**2 + eps**2) instead of xp.sqrt(ex**2 + ey**2)")
 
 
 def terminal_param_count(terminal: Any) -> int:
@@ -224,6 +251,7 @@ def _positions(labels: list[tuple[int, str, int]], kind: str, shape: tuple[int, 
 
 def build_nlp(problem: Problem, settings: CECSettings, terminal: Any = None, solver_options: dict | None = None) -> NLP:
     """Transcribes the CEC's NLP and builds its ``nlpsol`` (see the module docstring)."""
+    check_cost_gradient(problem)
     N = settings.horizon
     n_tp = terminal_param_count(terminal)
     P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1 + n_tp)

@@ -1,7 +1,7 @@
 """Shared fixtures and independent reference implementations for the test suite.
 
 The reference implementations here are deliberately naive (explicit Python
-loops, float64, formulas written out from ``shared/PROBLEM.md``) so that they
+loops, float64, formulas written out from ``docs/problem.md``) so that they
 share as little code as possible with the package under test.
 """
 
@@ -84,7 +84,7 @@ def random_tables(model, seed: int, *, with_src: bool):
 
 
 def outside_free_space(problem: Problem, px: float, py: float, margin: float = 0.0) -> bool:
-    """Written out from PROBLEM.md: outside the map or strictly inside a disc (both grown by ``margin``)."""
+    """Written out from docs/problem.md: outside the map or strictly inside a disc (both grown by ``margin``)."""
     xmin, xmax, ymin, ymax = problem.map_bounds
     if px < xmin + margin or px > xmax - margin or py < ymin + margin or py > ymax - margin:
         return True

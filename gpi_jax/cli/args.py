@@ -35,17 +35,20 @@ class Formatter(argparse.ArgumentDefaultsHelpFormatter):
         return action.help if action.default is None else super()._get_help_string(action)
 
 
-def count(minimum: int):
-    """Parser of an integer ``>= minimum`` (the rule of :func:`gpi_jax.problem.inputs.integer`)."""
+def count(minimum: int, maximum: int | None = None):
+    """Parser of an integer ``>= minimum`` (and ``<= maximum``), the rule of :func:`gpi_jax.problem.inputs.integer`."""
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
         try:
-            return integer("value", value, minimum)
+            value = integer("value", value, minimum)
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}") from None
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {value}")
+        return value
     return parse
 
 
@@ -94,6 +97,13 @@ def writable_file_problem(out: Path) -> str:
     The folder is proven to take a file by creating and removing a temporary one there: permission
     bits say nothing to root (``/proc`` refuses root too).
     """
+    try:
+        return _writable_file_problem(Path(out))
+    except OSError as exc:  # a name too long, a loop of links, ...
+        return exc.strerror or str(exc)
+
+
+def _writable_file_problem(out: Path) -> str:
     if out.is_dir():
         return "is a directory; give a file name"
     if out.exists() and not out.is_file():

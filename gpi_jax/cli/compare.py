@@ -28,18 +28,17 @@ from gpi_jax.control.controller import DEFAULT_POLICY_MODE, POLICY_MODES
 from gpi_jax.control.course import COURSE_STEPS
 
 CONTROLLERS = ("p", "cec", "gpi", "hybrid")
-#: The fields of the objective (taken from the table); the others are the course world's physics.
-COST_FIELDS = ("cost", "w_pos", "w_head", "smoothing", "Q", "R", "q", "gamma", "collision_cost", "safety_margin")
+_MAX_RUNS, _MAX_STEPS = 100_000, 100_000  # seeds per comparison, steps per run: beyond is a typo
 
 
 def build_parser() -> Parser:
     ap = Parser(prog="gpi-compare", description=__doc__.split("\n\n")[0], formatter_class=Formatter)
     ap.add_argument("--table", type=Path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
     ap.add_argument("--controllers", default="p,cec,gpi,hybrid", help=f"comma-separated, from {','.join(CONTROLLERS)}")
-    ap.add_argument("--seeds", type=count(0), default=50, help="how many extra seeds, noise on")
-    ap.add_argument("--first-seed", type=count(0), default=0,
+    ap.add_argument("--seeds", type=count(0, _MAX_RUNS), default=50, help="how many extra seeds, noise on")
+    ap.add_argument("--first-seed", type=count(0, 2**32 - 1 - _MAX_RUNS), default=0,
                     help="the extra seeds are first-seed, ..., first-seed + seeds - 1 (e.g. held out from tuning)")
-    ap.add_argument("--steps", type=count(1), default=COURSE_STEPS, help="steps per run")
+    ap.add_argument("--steps", type=count(1, _MAX_STEPS), default=COURSE_STEPS, help="steps per run")
     ap.add_argument("--gpi-mode", default=DEFAULT_POLICY_MODE, choices=POLICY_MODES,
                     help="how the table policy acts")
     ap.add_argument("--horizon", type=count(1), default=None,
@@ -50,9 +49,9 @@ def build_parser() -> Parser:
                     help="wall-clock limit per cec and hybrid call [s], with their fallback (default: none; "
                          "the limit's worker thread adds about 0.5 ms per call)")
     ap.add_argument("--track", type=Path, default=None,
-                    help="reference as a CSV file of 'x,y,theta' per step (default: PROBLEM.md's Lissajous curve)")
+                    help="reference as a CSV file of 'x,y,theta' per step (default: docs/problem.md's Lissajous curve)")
     ap.add_argument("--obstacles", default=None,
-                    help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: PROBLEM.md's two)")
+                    help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: docs/problem.md's two)")
     ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
     ap.add_argument("--allow-mismatch", action="store_true",
                     help="use a table solved for another sigma, dt, obstacles or reference anyway")
@@ -108,7 +107,7 @@ def _interval(values):
 
 
 def _problem_and_table(ap, args, names):
-    """The course world (PROBLEM.md, or ``--track``, ``--obstacles``, ``--sigma``) with the table cost; the table."""
+    """The world (docs/problem.md, or ``--track``, ``--obstacles``, ``--sigma``) with the table cost; the table."""
     from gpi_jax.problem import Problem, parse_obstacles, read_track
 
     table = None
@@ -122,8 +121,8 @@ def _problem_and_table(ap, args, names):
         if table.problem.cost_name.startswith("user:"):
             ap.fail(f"table {args.table} was solved with the user cost {table.problem.cost_name!r}; "
                     "compare it from Python with the Problem that holds it")
-    # Every controller minimises the cost the table was solved for; a table of other physics is
-    # refused below.
+    # With a table, the world and the cost are the table's; flags override the world (and are then
+    # checked against the table below). Without one, the course world with the flags.
     world = {}
     try:
         if args.track is not None:
@@ -135,9 +134,7 @@ def _problem_and_table(ap, args, names):
                 world["sigma"] = [float(s) for s in args.sigma.split(",")]
             except ValueError:
                 raise ValueError(f"--sigma must be 'SX,SY,STH' numbers, got {args.sigma!r}") from None
-        problem = Problem(**world)
-        if table is not None:
-            problem = problem.replace(**{name: getattr(table.problem, name) for name in COST_FIELDS})
+        problem = table.problem.replace(**world) if table is not None else Problem(**world)
     except ValueError as exc:
         ap.error(str(exc))
     if table is not None:
@@ -257,6 +254,25 @@ def _write(args, problem, rows, failures, course, seeds, seed_list) -> None:
     print(f"wrote {', '.join(f'{args.out}/{name}' for name in written)}")
 
 
+_OUTPUTS = ("compare.csv", "compare.json", "paths.png", "course.gif")
+
+
+def _check_outputs(ap, args) -> None:
+    """The output folder and its files, checked (and the folder made) before any run."""
+    from gpi_jax.cli.args import writable_file_problem
+
+    if args.out.exists() and not args.out.is_dir():
+        ap.fail(f"--out {args.out} exists and is not a folder")
+    for name in _OUTPUTS:
+        why = writable_file_problem(args.out / name)
+        if why:
+            ap.fail(f"--out {args.out}: {name} {why}")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        ap.fail(f"--out {args.out}: {exc.strerror or exc}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -264,8 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in CONTROLLERS]
     if unknown or not names:
         ap.error(f"unknown controller(s) {unknown or names}; choose from {','.join(CONTROLLERS)}")
+    _check_outputs(ap, args)
     problem, table = _problem_and_table(ap, args, names)
-    args.out.mkdir(parents=True, exist_ok=True)
     seed_list = list(range(args.first_seed, args.first_seed + args.seeds))
     course, seeds, failures = _run_all(args, names, problem, table, seed_list)
     rows = _rows(args, course, seeds)

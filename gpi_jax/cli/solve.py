@@ -64,7 +64,7 @@ def _problem_arguments(ap, p0) -> None:
     c.add_argument("--track", type=Path, default=None,
                    help="reference as a CSV file of 'x,y,theta' per step (default: the Lissajous curve)")
     c.add_argument("--obstacles", default=None,
-                   help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: PROBLEM.md's two)")
+                   help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: docs/problem.md's two)")
     c.add_argument("--safety-margin", type=number(lambda v: v >= 0, ">= 0"), default=p0.safety_margin,
                    help="clearance [m] added to obstacles and map border in the planner's collision test")
 
@@ -124,7 +124,10 @@ def build_parser() -> argparse.ArgumentParser:
     _solver_arguments(ap, SolverSettings())
     _scale_arguments(ap)
     o = ap.add_argument_group("output")
-    o.add_argument("--out", type=Path, default=None, help="output file (default: tables/gpi_<grid>.h5)")
+    o.add_argument("--out", type=Path, default=None,
+                   help="output file (default: tables/gpi_<grid>_<problem digest>.h5)")
+    o.add_argument("--force", action="store_true",
+                   help="replace an existing --out that is not a table, or a table of another problem")
     o.add_argument("--compress", action="store_true", help="gzip the table's per-step chunks (smaller, slower)")
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
@@ -272,6 +275,58 @@ def _report(args, grid, settings, result, n_devices, est, times, path) -> None:
     print(f"table       {path}" if path else "table       written by process 0")
 
 
+def _output_path(ap, args, problem, grid) -> Path:
+    """The table's path (default: named by the grid and the problem's digest), checked before any solve.
+
+    An existing table of another problem, or a file that is not a table, is replaced only with
+    ``--force``; a non-regular file never. The folder must take a file and have room for the table.
+    """
+    from gpi_jax.io.files import check_free_space, check_target
+    from gpi_jax.io.records import problem_digest
+    from gpi_jax.io.tables import default_table_path, stored_digest
+
+    digest = problem_digest(problem, grid)
+    out = args.out or default_table_path(grid, digest)
+    for label, path in (("--out", out), ("--checkpoint", args.checkpoint)):
+        why = writable_file_problem(path) if path is not None else ""
+        if why:  # found before the solve, so that no result is lost after it
+            ap.fail(f"{label} {path}: {why}")
+    try:
+        check_target(out, force=args.force)
+        check_free_space(out, grid)
+    except (OSError, ValueError) as exc:
+        ap.fail(f"--out {out}: {exc.strerror if isinstance(exc, OSError) and exc.strerror else exc}")
+    if out.is_file() and not args.force and stored_digest(out) not in (None, digest):
+        ap.fail(f"--out {out} holds a table of another problem or grid; pass --force to replace it")
+    return out
+
+
+def _enable_cache(ap, args) -> None:
+    if args.no_compile_cache:
+        return
+    from gpi_jax.dp.cache import enable_compile_cache
+
+    try:
+        enable_compile_cache(args.compile_cache)
+    except (OSError, ValueError, RuntimeError) as exc:  # RuntimeError: ~user/ of no such user
+        ap.fail(f"--compile-cache: {exc} (or pass --no-compile-cache)")
+
+
+def _write(ap, args, out, problem, grid, result, n_devices, build_s) -> Path:
+    import jax
+
+    from gpi_jax.io.tables import save_table
+
+    try:
+        return save_table(out, problem, grid, result, force=True,  # --out was checked before the solve
+                          extra_solver_attrs={"devices": n_devices, "processes": jax.process_count(),
+                                              "improvement_steps": result.improvement_steps,
+                                              "model_build_seconds": build_s},
+                          compression="gzip" if args.compress else None)
+    except (OSError, ValueError) as exc:
+        ap.fail(f"--out {out}: the table could not be written: {exc}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(join_negative_lists(sys.argv[1:] if argv is None else list(argv), _LIST_OPTIONS))
@@ -282,18 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     problem, grid = _problem_and_grid(ap, args)
     settings, n_devices = _settings(ap, args)
     est = _check_memory(ap, args, problem, grid, n_devices)
-    th = f"th{grid.nth}" + ("" if grid.uniform_theta else "c" if grid.theta_nodes is None else "u")
-    out = args.out or Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_{th}_v{grid.nv}_w{grid.nw}.h5"
-    problem_with_out = writable_file_problem(out)
-    if problem_with_out:  # found before the solve, so that no result is lost after it
-        ap.fail(f"--out {out}: {problem_with_out}")
-    if not args.no_compile_cache:
-        from gpi_jax.dp.cache import enable_compile_cache
-
-        try:
-            enable_compile_cache(args.compile_cache)
-        except (OSError, ValueError) as exc:
-            ap.fail(f"--compile-cache: {exc} (or pass --no-compile-cache)")
+    out = _output_path(ap, args, problem, grid)
+    _enable_cache(ap, args)
     if args.dtype == "float64":
         import jax
 
@@ -302,16 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     import jax
 
-    path = None
-    if jax.process_index() == 0:  # one table for the whole cluster
-        from gpi_jax.io.tables import save_table
-
-        path = save_table(out, problem, grid, result,
-                          extra_solver_attrs={"devices": n_devices,
-                                              "processes": jax.process_count(),
-                                              "improvement_steps": result.improvement_steps,
-                                              "model_build_seconds": build_s},
-                          compression="gzip" if args.compress else None)
+    path = _write(ap, args, out, problem, grid, result, n_devices, build_s) if jax.process_index() == 0 else None
     _report(args, grid, settings, result, n_devices, est, (build_s, time.perf_counter() - t0,
                                                             time.perf_counter() - t_start), path)
     return 0 if result.converged else 1

@@ -22,7 +22,7 @@ COURSE_SEED = 10
 
 
 def course_start(problem: Problem) -> tuple[float, float, float]:
-    """Where the course starts: ``COURSE_START`` (PROBLEM.md) on the Lissajous curve, a track's first pose."""
+    """Where the course starts: ``COURSE_START`` (docs/problem.md) on the Lissajous curve, a track's first pose."""
     return COURSE_START if problem.track is None else problem.track[0]
 
 

@@ -34,6 +34,9 @@ from gpi_jax.problem import Problem
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
 
+_FAR = 1e6  # [m]: positions are clamped to +-_FAR before the float32 lookup
+
+
 class TablePolicy:
     """A controller from a loaded :class:`gpi_jax.io.tables.Table` (see module docstring for modes).
 
@@ -147,6 +150,10 @@ class TablePolicy:
         if not finite:
             self.n_bad_states += 1
             return self.problem.safe_control
+        # In float32 a finite state beyond its range would become inf (and the control NaN): the
+        # position is clamped far past any grid, which the lookup clamps anyway, and the heading
+        # reduced in float64 first (every mode is 2 pi periodic in it).
+        x = np.array([*np.clip(x[:2], -_FAR, _FAR), pb.wrap_angle(x[2])])
         # numpy arguments take jit's C++ dispatch path: a jnp.asarray per call cost 0.1-0.15 ms.
         u = np.asarray(self._single(np.int32(int(k) % self.table.grid.nt), x.astype(np.float32)))
         return float(u[0]), float(u[1])

@@ -1,6 +1,6 @@
 """The shared simulator: runs any controller in closed loop and scores it the same way.
 
-Course loop (``shared/PROBLEM.md``): start ``x_0 = (1.5, 0, pi/2)`` (a track's first pose on a
+Course loop (``docs/problem.md``): start ``x_0 = (1.5, 0, pi/2)`` (a track's first pose on a
 track, :func:`course_start`); at step
 ``k`` the controller sees ``(k, x_k)``, its control is clipped to ``U``, and
 ``x_{k+1}`` follows the motion model with the step's noise. The noise stream is

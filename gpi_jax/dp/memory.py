@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import resource
 
+import numpy as np
+
+from gpi_jax import problem as pb
 from gpi_jax.dp.grid import Grid
+from gpi_jax.dp.kernels import QUAD_NODES, kernel_width
 from gpi_jax.problem import Problem
 
 __all__ = ["MemoryEstimate", "available_bytes", "device_memory_bytes", "estimate_memory", "estimate_solve_bytes",
-           "peak_rss_bytes"]
+           "padding_bound", "peak_rss_bytes"]
 
 _RUNTIME_BYTES = 480 * 2**20  # the JAX/XLA runtime, compiled code, Python
 
@@ -44,18 +49,19 @@ def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep
                     quad_nodes: int | None = None) -> MemoryEstimate:
     """Upper estimate of the memory of building, solving and saving a table, split by where it lives.
 
-    The padded planes' size is the model's own padding (:func:`gpi_jax.dp.transitions.padding` with
-    ``quad_nodes``, default :data:`gpi_jax.dp.transitions.QUAD_NODES`), computed without building the model.
+    Computed from the shapes alone, nothing allocated: the padding is bounded by the largest step
+    and noise spread (:func:`padding_bound`), and building the model's kernels (float64, every
+    quadrature point) is counted, so that a grid too large is refused before anything is built.
     """
-    from gpi_jax.dp.transitions import QUAD_NODES, padding
-
+    q = QUAD_NODES if quad_nodes is None else quad_nodes
     f = 8 if dtype == "float64" else 4  # bytes per working float
     T, X, Y, H = grid.shape
     S = grid.n_states
     A = grid.n_controls
-    px, py, pt = padding(problem, grid, quad_nodes=QUAD_NODES if quad_nodes is None else quad_nodes)
+    (px, wx), (py, wy), (pt, wt) = padding_bound(problem, grid, q)
     xp, yp = X + 2 * px, Y + 2 * py
-    model = f * T * H * grid.nv * 16 + f * T * H * grid.nw * 8 + f * T * X * Y
+    model = f * T * H * (grid.nv * (wx + wy + 2) + grid.nw * (wt + 1)) + f * T * X * Y + f * (X * Y * H + A)
+    build = 8 * T * H * max(grid.nv, grid.nw) * q * (max(wx, wy, wt) + 4) + 8 * (X * Y * H + 2 * A)
     tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + int32 policy index
     step = f * H * grid.nw * xp * yp * 3  # the continuation, its transposed copy, per-heading planes
     per_heading = f * A * X * Y * 3  # one heading's Q-values and reductions
@@ -63,8 +69,32 @@ def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep
     evaluate = f * X * Y * H * 25 * 3 + f * xp * yp * H * grid.nw * 4 if eval_sweeps else 0
     host_copies = S * (f + 4) * 2  # the result as numpy arrays, and the stored dtypes written to HDF5
     per_device = tables + step + per_heading + evaluate + model
-    return MemoryEstimate(host=int(host_copies + model + _RUNTIME_BYTES), per_device=int(per_device),
+    return MemoryEstimate(host=int(host_copies + max(model, build) + _RUNTIME_BYTES), per_device=int(per_device),
                           devices=int(devices), on_host=bool(on_host))
+
+
+def padding_bound(problem: Problem, grid: Grid, quad_nodes: int) -> tuple[tuple[int, int], ...]:
+    """``((Px, Wx), (Py, Wy), (Pt, Wt))``: upper bounds of the model's padding and kernel widths per axis.
+
+    From the largest displacement (the fastest control plus the reference's largest step) and the
+    quadrature's spread, in units of the node spacing (the narrowest heading gap on that axis);
+    nothing of the grid's size is allocated.
+    """
+    k = np.arange(problem.ref_period)
+    r0, r1 = (np.asarray(pb.reference(problem, kk), dtype=float) for kk in (k, k + 1))  # [3, T] each
+    step = np.abs(r1 - r0)
+    step[2] = np.abs(pb.wrap_angle(r1[2] - r0[2]))
+    reach = (problem.dt * max(map(abs, problem.v_bounds)) + step[0].max(),
+             problem.dt * max(map(abs, problem.v_bounds)) + step[1].max(),
+             problem.dt * max(map(abs, problem.w_bounds)) + step[2].max())
+    hx, hy, _ = grid.spacing
+    h_th = 2 * math.pi / grid.nth * (1 - grid.theta_concentration) if grid.theta_nodes is None \
+        else float(np.min(np.diff(np.append(grid.theta_nodes, grid.theta_nodes[0] + 2 * math.pi))))
+    out = []
+    for r, s, h in zip(reach, problem.sigma, (hx, hy, h_th), strict=True):
+        width = kernel_width(s / h, quad_nodes)
+        out.append((int(math.ceil(r / h)) + width + 1, width))
+    return tuple(out)
 
 
 def estimate_solve_bytes(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep: str = "backward",

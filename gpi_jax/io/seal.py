@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["USERBLOCK", "check_seal", "file_digest", "seal"]
+__all__ = ["USERBLOCK", "check_seal", "file_digest", "is_sealed", "seal"]
 
 USERBLOCK = 512
 _SEAL_MAGIC = b"gpi_jax table\nsha256 "
@@ -34,6 +34,15 @@ def seal(path: Path) -> None:
     block = (_SEAL_MAGIC + file_digest(path).encode() + b"\n").ljust(USERBLOCK, b"\0")
     with open(path, "r+b") as fh:
         fh.write(block)
+
+
+def is_sealed(path: Path) -> bool:
+    """Whether ``path`` starts with a gpi_jax table's seal (its digest is not checked)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(len(_SEAL_MAGIC)) == _SEAL_MAGIC
+    except OSError:
+        return False
 
 
 def check_seal(path: Path, error: type[Exception] = ValueError) -> None:

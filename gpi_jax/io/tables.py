@@ -12,7 +12,6 @@ table.
 from __future__ import annotations
 
 import dataclasses
-import datetime
 import functools
 import os
 import tempfile
@@ -22,59 +21,33 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gpi_jax.dp.grid import Grid
+from gpi_jax.io.files import check_free_space, check_target, owner_tag, remove_stale_temporaries, table_bytes
+from gpi_jax.io.records import (
+    FORMAT_VERSION,
+    MODEL_ATTRS,
+    RecordError,
+    check_records,
+    cost_record,
+    problem_digest,
+    read_records,
+    write_records,
+)
 from gpi_jax.io.seal import USERBLOCK, check_seal, seal
-from gpi_jax.problem import Problem, RecordedCost, state_cost
+from gpi_jax.problem import Problem, RecordedCost
 
 if TYPE_CHECKING:
     from gpi_jax.dp.solver import SolveResult
 
 __all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_table",
-           "cost_record", "policy_index_dtype", "MODEL_ATTRS"]
+           "cost_record", "default_table_path", "policy_index_dtype", "MODEL_ATTRS", "problem_digest", "stored_digest",
+           "table_bytes"]
 
-#: 2: the cost is recorded (``cost/<key>``) and the heading axis may be non-uniform.
-#: 3: the file is sealed by a digest in its user block; ``policy_index`` is the smallest unsigned type;
-#: the greedy ``(v, w)`` is not stored twice (``Table.policy`` is ``controls[policy_index]``).
-#: 4: the transition model's parameters (``model/<field>``: quadrature nodes, kernel widths, padding,
-#: dtype, truncated mass) are written by :func:`save_table` itself; ``problem/track`` holds the reference
-#: poses of a track (none for the Lissajous curve).
-FORMAT_VERSION = 4
-#: ``model/<field>`` attributes every table has (:meth:`gpi_jax.dp.transitions.TransitionModel.attrs`).
-MODEL_ATTRS = ("quad_nodes", "dtype", "truncated_mass", "widths", "pad")
 _DATASETS = ("value", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
-_REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol")
 
 
 class TableError(ValueError):
     """A table file that cannot be used: missing, truncated, corrupt, wrong format, incomplete or inconsistent."""
-
-
-def cost_record(problem: Problem, grid_axes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                ) -> dict[str, Any]:
-    """What a table records of the cost: kind, its parameters and, on the grid, a fingerprint.
-
-    Args:
-        grid_axes: ``(x [X], y [Y], theta [H])`` node coordinates; with them the record holds
-            ``digest``, a SHA-256 of the state cost on every node (float64), which identifies a
-            user cost by its values.
-
-    Returns:
-        ``{"kind", "w_pos", "w_head", "smoothing", "Q", "q", "R"[, "digest"]}`` (only the
-        parameters the kind uses, plus ``R``).
-    """
-    import hashlib
-
-    rec: dict[str, Any] = {"kind": problem.cost_name, "R": problem.R}
-    if problem.cost == "norm":
-        rec.update(w_pos=problem.w_pos, w_head=problem.w_head, smoothing=problem.smoothing)
-    elif problem.cost == "quadratic":
-        rec.update(Q=problem.Q, q=problem.q)
-    if grid_axes is not None:
-        x, y, th = (np.asarray(a, dtype=float) for a in grid_axes)
-        vals = np.asarray(state_cost(problem, x[:, None, None], y[None, :, None], th[None, None, :], np), float)
-        vals = np.ascontiguousarray(np.broadcast_to(vals, (x.size, y.size, th.size)))
-        rec["digest"] = hashlib.sha256(vals.tobytes()).hexdigest()
-    return rec
 
 
 def policy_index_dtype(n_controls: int) -> np.dtype:
@@ -122,48 +95,38 @@ class Table:
         return np.take(self.controls.astype(np.float32), self.policy_index, axis=0)
 
 
-def _versions() -> dict[str, str]:
-    from importlib.metadata import version
+def default_table_path(grid: Grid, digest: str) -> Path:
+    """``tables/gpi_t100_x41_y41_th41c_v11_w21_<digest[:8]>.h5``: the grid's shape and the problem's digest."""
+    th = f"th{grid.nth}" + ("" if grid.uniform_theta else "c" if grid.theta_nodes is None else "u")
+    return Path("tables") / f"gpi_t{grid.nt}_x{grid.nx}_y{grid.ny}_{th}_v{grid.nv}_w{grid.nw}_{digest[:8]}.h5"
 
-    return {name: version(dist) for name, dist in
-            (("gpi_jax", "gpi-jax"), ("jax", "jax"), ("numpy", "numpy"), ("h5py", "h5py"))}
 
+def stored_digest(path: str | os.PathLike) -> str | None:
+    """The problem digest a table file records (``None`` if it is not a readable table of this format)."""
+    import h5py
 
-def _write_attrs(f, problem: Problem, grid: Grid, result: SolveResult, extra: dict[str, Any] | None) -> None:
-    """The format version, creation time, versions, problem, cost record, grid and solver attributes."""
-    f.attrs["format_version"] = FORMAT_VERSION
-    f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    for name, val in _versions().items():
-        f.attrs[f"versions/{name}"] = val
-    for name, val in problem.as_attrs().items():
-        f.attrs[f"problem/{name}"] = val
-    for name, val in cost_record(problem, grid.axes()[1:]).items():
-        f.attrs[f"cost/{name}"] = val if isinstance(val, str) else np.asarray(val, dtype=float)
-    for fld in dataclasses.fields(grid):
-        val = getattr(grid, fld.name)
-        if fld.name == "theta_nodes":  # None (a generated axis) is stored as no nodes
-            val = np.asarray(val if val is not None else [], dtype=float)
-        f.attrs[f"grid/{fld.name}"] = val if isinstance(val, str) else np.asarray(val)
-    for name, val in result.model.items():
-        f.attrs[f"model/{name}"] = val
-    s = result.settings
-    solver = {"method": s.method, "sweep": s.sweep, "eval_sweeps": s.eval_sweeps, "passes": result.passes,
-              "residual": result.residual, "converged": result.converged, "tol": s.tol,
-              "max_iter": s.max_iter, "error_bound": result.error_bound,
-              "wall_seconds": result.wall_seconds, "compile_seconds": result.compile_seconds,
-              "improve": result.improve}
-    solver.update(extra or {})
-    for name, val in solver.items():
-        f.attrs[f"solver/{name}"] = val
+    try:
+        check_seal(Path(path), TableError)
+        with h5py.File(path, "r") as f:
+            val = f.attrs.get("digest")
+    except Exception:  # noqa: BLE001 - anything unreadable records no digest
+        return None
+    return val.decode() if isinstance(val, bytes) else (str(val) if val is not None else None)
 
 
 def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: SolveResult,
-               *, extra_solver_attrs: dict[str, Any] | None = None, compression: str | None = None) -> Path:
+               *, extra_solver_attrs: dict[str, Any] | None = None, compression: str | None = None,
+               force: bool = False) -> Path:
     """Writes a solve result atomically; returns the final path.
 
     ``value`` and ``policy_index`` are chunked per step ``k`` and written one step at a time, so
     no second full copy of either is made; ``compression="gzip"`` compresses those chunks (the
     policy index compresses well, the values little; reading and writing get slower).
+
+    Raises:
+        ValueError: a result of the wrong shape or with non-finite values, or a target that may not
+            be replaced (:func:`check_target`; ``force`` replaces a regular file that is not a table).
+        OSError: not enough free space for the table (checked before writing).
     """
     if compression not in (None, "gzip", "lzf"):
         raise ValueError(f"compression must be None, 'gzip' or 'lzf', got {compression!r}")
@@ -176,14 +139,18 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
                          f"{grid.shape}")
     if not np.all(np.isfinite(value)):
         raise ValueError("result value holds non-finite entries; a table of them is refused (nothing written)")
+    if policy.min(initial=0) < 0 or policy.max(initial=0) >= grid.n_controls:
+        raise ValueError(f"result policy holds indices outside [0, {grid.n_controls}); nothing written")
+    check_target(path, force=force)
     path.parent.mkdir(parents=True, exist_ok=True)
+    check_free_space(path, grid)
     controls = grid.controls(problem)
-    _remove_stale_temporaries(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{owner_tag()}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
-            _write_attrs(f, problem, grid, result, extra_solver_attrs)
+            write_records(f, problem, grid, result, extra_solver_attrs)
             for name, arr, dtype in (("value", value, np.float32),
                                      ("policy_index", policy, policy_index_dtype(len(controls)))):
                 ds = f.create_dataset(name, shape=grid.shape, dtype=dtype, chunks=(1,) + grid.shape[1:],
@@ -206,43 +173,20 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     return path
 
 
-def _remove_stale_temporaries(path: Path) -> None:
-    """Deletes temporary files of earlier writes of ``path`` whose process is gone (killed mid-write)."""
-    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
-        pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
-        if not pid.isdigit():
-            continue
-        try:
-            os.kill(int(pid), 0)  # still running: its write may be in progress
-        except ProcessLookupError:
-            tmp.unlink(missing_ok=True)
-        except PermissionError:
-            pass
-
-
-def _attrs_with_prefix(attrs, prefix: str) -> dict[str, Any]:
-    out = {}
-    for key, val in attrs.items():
-        if key.startswith(prefix):
-            if isinstance(val, np.ndarray):
-                val = val.tolist()
-            elif isinstance(val, np.generic):
-                val = val.item()
-            out[key[len(prefix):]] = val
-    return out
-
-
 def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> Table:
     """Reads a table; raises :class:`TableError` naming the problem if the file is unusable.
 
-    Everything is checked: the seal (the digest of the file's bytes), every dataset's dtype and
-    shape against the grid, the axes against the grid, finite values, policy indices in range, the
-    problem and grid attributes through the validation of :class:`Problem` and :class:`Grid`, and
-    that the solve converged (``allow_unconverged=True`` reads a table that did not).
+    Everything is checked before the arrays are read: the seal (the digest of the file's bytes), that
+    every object is stored in the file itself (no links, no external or virtual storage), every
+    dataset's dtype and shape against the grid, the records (:func:`gpi_jax.io.records.check_records`);
+    then the axes against the grid, finite values, policy indices in range, and that the solve
+    converged (``allow_unconverged=True`` reads a table that did not).
     """
     import h5py
 
     path = Path(path)
+    if path.exists() and not path.is_file():
+        raise TableError(f"table file {str(path)!r} is not a regular file")
     if not path.is_file():
         raise TableError(f"table file {str(path)!r} does not exist")
     check_seal(path, TableError)
@@ -256,79 +200,95 @@ def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> T
             return _load_open(f, path, allow_unconverged)
     except TableError:
         raise
+    except RecordError as exc:
+        raise TableError(f"table file {str(path)!r} {exc}") from None
     except Exception as exc:  # noqa: BLE001 - a damaged file fails in many places; all are the file's fault
         raise TableError(f"table file {str(path)!r} could not be read (corrupt?): "
                          f"{type(exc).__name__}: {exc}") from None
 
 
+def _check_storage(f, where: str) -> None:
+    """Refuses links (soft, external) and datasets stored outside the file (external or virtual)."""
+    import h5py
+
+    def visit(group, prefix):
+        for name in group:
+            link = group.get(name, getlink=True)
+            if not isinstance(link, h5py.HardLink):
+                raise TableError(f"{where}: {prefix}{name} is a {type(link).__name__}; tables hold their data "
+                                 "themselves")
+            obj = group[name]
+            if isinstance(obj, h5py.Group):
+                visit(obj, f"{prefix}{name}/")
+            elif obj.external or obj.is_virtual:
+                raise TableError(f"{where}: dataset {prefix}{name} is stored outside the file")
+
+    visit(f, "")
+
+
 def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
+    where = f"table file {str(path)!r}"
     version = f.attrs.get("format_version")
     if version is None:
-        raise TableError(f"table file {str(path)!r} has no format_version attribute; not a gpi_jax table")
+        raise TableError(f"{where} has no format_version attribute; not a gpi_jax table")
     if not (np.ndim(version) == 0 and float(version) == FORMAT_VERSION):
-        raise TableError(f"table file {str(path)!r} has format version {version}; this gpi_jax reads "
-                         f"version {FORMAT_VERSION} (older tables do not record their cost: solve again)")
+        raise TableError(f"{where} has format version {version}; this gpi_jax reads version {FORMAT_VERSION} "
+                         "(solve again)")
+    _check_storage(f, where)
     missing = [name for name in _DATASETS if name not in f]
     if missing:
-        raise TableError(f"table file {str(path)!r} lacks dataset(s) {', '.join(missing)}")
-    problem_attrs = _attrs_with_prefix(f.attrs, "problem/")
-    grid_attrs = _attrs_with_prefix(f.attrs, "grid/")
-    solver = _attrs_with_prefix(f.attrs, "solver/")
-    model = _attrs_with_prefix(f.attrs, "model/")
-    cost = _attrs_with_prefix(f.attrs, "cost/")
-    if "kind" not in cost or "R" not in cost:
-        raise TableError(f"table file {str(path)!r} lacks the cost attributes cost/kind and cost/R")
-    for label, fields, have in (("problem", dataclasses.fields(Problem), problem_attrs),
-                                ("grid", dataclasses.fields(Grid), grid_attrs)):
-        lacking = [fl.name for fl in fields if fl.name not in have and fl.name != "cost"]
-        if lacking:
-            raise TableError(f"table file {str(path)!r} lacks {label} attribute(s) {', '.join(lacking)}")
-    for label, names, have in (("solver", _REQUIRED_SOLVER_ATTRS, solver), ("model", MODEL_ATTRS, model)):
-        lacking = [name for name in names if name not in have]
-        if lacking:
-            raise TableError(f"table file {str(path)!r} lacks {label} attribute(s) {', '.join(lacking)}")
+        raise TableError(f"{where} lacks dataset(s) {', '.join(missing)}")
+    rec = read_records(f)
+    problem, grid = _problem_and_grid(rec, where)
+    _check_shapes(f, where, grid)
+    check_records(problem, grid, rec)
     try:
         data = {name: f[name][()] for name in _DATASETS}
     except OSError as exc:
-        raise TableError(f"table file {str(path)!r} could not be read (truncated?): {exc}") from None
-    versions = _attrs_with_prefix(f.attrs, "versions/")
-    created = str(f.attrs.get("created", ""))
+        raise TableError(f"{where} could not be read (truncated?): {exc}") from None
+    _check_contents(where, problem, grid, data, rec["solver"], allow_unconverged)
+    return Table(
+        value=data["value"], policy_index=data["policy_index"], controls=data["controls"],
+        residual_history=data["residual_history"],
+        axes=(data["axes/t"], data["axes/x"], data["axes/y"], data["axes/theta"]),
+        problem=problem, grid=grid, cost=rec["cost"], model=rec["model"], solver=rec["solver"],
+        versions=rec["versions"], created=str(f.attrs.get("created", "")), path=str(path),
+    )
+
+
+def _problem_and_grid(rec: dict[str, dict[str, Any]], where: str) -> tuple[Problem, Grid]:
+    problem_attrs, grid_attrs, cost = dict(rec["problem"]), dict(rec["grid"]), rec["cost"]
     problem_attrs["obstacles"] = tuple(tuple(o) for o in np.reshape(problem_attrs["obstacles"], (-1, 3)).tolist())
     problem_attrs["track"] = tuple(tuple(p) for p in np.reshape(problem_attrs["track"], (-1, 3)).tolist()) or None
     kind = str(cost["kind"])
     problem_attrs["cost"] = RecordedCost(kind, str(cost.get("digest", ""))) if kind.startswith("user:") else kind
     grid_attrs["theta_nodes"] = tuple(np.ravel(grid_attrs.get("theta_nodes", []))) or None
     try:
-        problem = Problem(**problem_attrs)
-        grid = Grid(**grid_attrs)
-    except (TypeError, ValueError) as exc:
-        raise TableError(f"table file {str(path)!r} holds an invalid problem or grid: {exc}") from None
-    _check_contents(path, problem, grid, data, solver, allow_unconverged)
-    return Table(
-        value=data["value"], policy_index=data["policy_index"], controls=data["controls"],
-        residual_history=data["residual_history"],
-        axes=(data["axes/t"], data["axes/x"], data["axes/y"], data["axes/theta"]),
-        problem=problem, grid=grid, cost=cost, model=model, solver=solver, versions=versions, created=created,
-        path=str(path),
-    )
-
-
-def _check_contents(path: Path, problem: Problem, grid: Grid, data: dict[str, np.ndarray], solver: dict[str, Any],
-                    allow_unconverged: bool) -> None:
-    """Raises :class:`TableError` unless the datasets are what the grid and the problem imply."""
-    where = f"table file {str(path)!r}"
-    try:
+        problem, grid = Problem(**problem_attrs), Grid(**grid_attrs)
         grid.check(problem)
-    except ValueError as exc:
-        raise TableError(f"{where}: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise TableError(f"{where} holds an invalid problem or grid: {exc}") from None
+    return problem, grid
+
+
+def _check_shapes(f, where: str, grid: Grid) -> None:
+    """Each dataset's declared dtype and shape against the grid, before anything is read."""
     S, A = grid.shape, grid.n_controls
-    want = {"value": (np.float32, S), "policy_index": (policy_index_dtype(A), S),
-            "controls": (np.float64, (A, 2))}
+    want = {"value": (np.float32, S), "policy_index": (policy_index_dtype(A), S), "controls": (np.float64, (A, 2)),
+            "axes/t": (None, (grid.nt,)), "axes/x": (None, (grid.nx,)), "axes/y": (None, (grid.ny,)),
+            "axes/theta": (None, (grid.nth,))}
     for name, (dtype, shape) in want.items():
-        arr = data[name]
-        if arr.dtype != dtype or arr.shape != shape:
-            raise TableError(f"{where}: dataset {name} is {arr.dtype} {arr.shape}, expected "
-                             f"{np.dtype(dtype)} {shape} for its grid")
+        ds = f[name]
+        if ds.shape != shape or (dtype is not None and ds.dtype != dtype):
+            raise TableError(f"{where}: dataset {name} is {ds.dtype} {ds.shape}, expected "
+                             f"{np.dtype(dtype) if dtype is not None else 'float'} {shape} for its grid")
+    if f["residual_history"].ndim != 1 or f["residual_history"].shape[0] > 10**6:
+        raise TableError(f"{where}: dataset residual_history has shape {f['residual_history'].shape}")
+
+
+def _check_contents(where: str, problem: Problem, grid: Grid, data: dict[str, np.ndarray], solver: dict[str, Any],
+                    allow_unconverged: bool) -> None:
+    """Raises :class:`TableError` unless the datasets' values are what the grid and the problem imply."""
     for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True):
         if not np.array_equal(data[f"axes/{name}"], ax):
             raise TableError(f"{where}: axes/{name} does not match the grid attributes")
@@ -336,21 +296,40 @@ def _check_contents(path: Path, problem: Problem, grid: Grid, data: dict[str, np
         raise TableError(f"{where}: controls do not match the grid and the control bounds")
     if not np.all(np.isfinite(data["value"])):
         raise TableError(f"{where}: dataset value holds non-finite values")
+    A = grid.n_controls
     idx = data["policy_index"]
     if idx.max() >= A:
         raise TableError(f"{where}: policy_index outside [0, {A}) (got up to {idx.max()})")
-    if not isinstance(solver.get("converged"), (bool, np.bool_, int)):
-        raise TableError(f"{where}: solver/converged is {solver.get('converged')!r}, expected a bool")
     if not bool(solver["converged"]) and not allow_unconverged:
         raise TableError(f"{where}: the solve did not converge (residual {solver.get('residual')}); "
                          "pass allow_unconverged=True to use it anyway")
+
+
+def _summary(a: Any) -> str:
+    """A value as a message shows it: small ones whole, arrays by shape and digest."""
+    arr = np.asarray(a, dtype=float)
+    if arr.size <= 6:
+        return str(a)
+    import hashlib
+
+    return f"array {list(arr.shape)} sha256 {hashlib.sha256(np.ascontiguousarray(arr).tobytes()).hexdigest()[:12]}"
+
+
+def _differs(name: str, a: Any, b: Any) -> str:
+    """``"name: table A vs B"``, arrays summarised with their first differing index."""
+    first = ""
+    arr_a, arr_b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if arr_a.shape == arr_b.shape and arr_a.size > 6:
+        first = f" (first difference at index {tuple(int(i) for i in np.argwhere(arr_a != arr_b)[0])})"
+    return f"{name}: table {_summary(a)} vs {_summary(b)}{first}"
 
 
 def table_mismatch(table: Table, problem: Problem) -> list[str]:
     """The fields on which ``problem`` differs from the one ``table`` was solved for (empty: it matches).
 
     Every :class:`Problem` field is compared; the cost through its record (kind, parameters and, for
-    a user cost, its fingerprint on the table's grid).
+    a user cost, its fingerprint on the table's grid). Arrays (a track) are named by their shape, a
+    digest and the first index that differs, never written out whole.
     """
     out = []
     for fld in dataclasses.fields(Problem):
@@ -360,7 +339,9 @@ def table_mismatch(table: Table, problem: Problem) -> list[str]:
         if a is None and b is None:
             continue
         if (a is None) != (b is None) or not np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)):
-            out.append(f"{fld.name}: table {a} vs {b}")
+            out.append(_differs(fld.name, a, b) if a is not None and b is not None
+                       else f"{fld.name}: table {_summary(a) if a is not None else None} vs "
+                            f"{_summary(b) if b is not None else None}")
     mine = cost_record(problem, table.axes[1:] if problem.cost_name.startswith("user:") else None)
     for key in sorted(set(mine) | set(table.cost)):
         if key == "digest" and not mine["kind"].startswith("user:"):

@@ -6,7 +6,7 @@ namespace ``xp`` (``numpy``, ``jax.numpy`` or ``casadi``), so the same formula
 serves numeric arrays and symbolic expressions. States and controls are passed
 as separate components (``ex, ey, eth``), which works for all three namespaces.
 
-Conventions (see ``shared/PROBLEM.md``):
+Conventions (see ``docs/problem.md``):
     world state ``x = (px, py, theta)``, control ``u = (v, w)``,
     error state ``e = (ex, ey, eth)`` with ``eth = wrap(theta - alpha_k)``,
     motion ``x' = x + dt [v cos theta, v sin theta, w] + noise``,
@@ -59,6 +59,7 @@ COST_KINDS = ("norm", "quadratic")
 
 Pair = tuple[float, float]
 
+_MAX_MAP = 1e6  # [m]: map coordinates beyond this are refused (squares of them overflow nowhere)
 _LISSAJOUS_PERIOD = 100  # the default ref_period (a track replaces it by its own length)
 
 
@@ -83,7 +84,7 @@ class RecordedCost:
 class Problem:
     """Frozen, hashable description of the tracking problem.
 
-    World, reference, dynamics and noise default to ``shared/PROBLEM.md``. The
+    World, reference, dynamics and noise default to ``docs/problem.md``. The
     stage cost is ``state_cost(e) + u' R u``; its state part is chosen by ``cost``:
 
     * ``"norm"`` (default): ``w_pos * s(||e_p||) + w_head * s(|wrap(eth)|)`` with the
@@ -206,6 +207,34 @@ class Problem:
         if max(sigma[:2]) > size / 4 or sigma[2] > math.pi:
             raise ValueError(f"sigma {sigma} is absurd for a {size:.3g} m map: position noise must be <= "
                              f"{size / 4:.3g} m, heading noise <= pi rad")
+        self._check_scales(size)
+
+    def _check_scales(self, size: float) -> None:
+        """Refuses finite magnitudes no map of this size can mean (they overflow or hang later)."""
+        xmin, xmax, ymin, ymax = self.map_bounds
+        if max(map(abs, self.map_bounds)) > _MAX_MAP or size > _MAX_MAP:
+            raise ValueError(f"map_bounds {self.map_bounds} reach beyond {_MAX_MAP:g} m; use a smaller unit of length")
+        for cx, cy, r in self.obstacles:
+            if not (xmin - size <= cx <= xmax + size and ymin - size <= cy <= ymax + size and r <= size):
+                raise ValueError(f"obstacle ({cx}, {cy}, {r}) lies beyond the map by more than its diagonal "
+                                 f"{size:.3g} m, or is wider than it")
+        if max(map(abs, self.ref_amplitude)) > size:
+            raise ValueError(f"ref_amplitude {self.ref_amplitude} is larger than the map's diagonal {size:.3g} m")
+        if self.dt * max(map(abs, self.w_bounds)) > 2 * math.pi:
+            raise ValueError(f"w_bounds {self.w_bounds} turn the robot more than a full turn a step (dt = {self.dt} s)")
+        if self.safety_margin > size:
+            raise ValueError(f"safety_margin {self.safety_margin} m is larger than the map's diagonal {size:.3g} m")
+
+    def far_off_map(self, state: Any) -> bool:
+        """Whether world ``state (x, y, theta)`` lies beyond the map by more than its diagonal.
+
+        No controller can mean anything there; the CEC answers such states with its fallback
+        without building an NLP (whose solver can fail to return on absurd magnitudes).
+        """
+        xmin, xmax, ymin, ymax = self.map_bounds
+        d = math.hypot(xmax - xmin, ymax - ymin)
+        x, y = float(state[0]), float(state[1])
+        return not (xmin - d <= x <= xmax + d and ymin - d <= y <= ymax + d and abs(float(state[2])) <= 1e6)
 
     def replace(self, **changes: Any) -> Problem:
         """Returns a copy with some fields changed (validated again)."""
@@ -268,6 +297,8 @@ def reference(problem: Problem, k: Any, xp: Any = np) -> tuple[Any, Any, Any]:
     else the Lissajous curve, whose ``alpha`` is the heading of the reference velocity, in
     ``(-pi, pi]``.
     """
+    if isinstance(k, (int, np.integer)):
+        k = int(k) % problem.ref_period  # Python's int: no overflow for any integer step
     if problem.track is not None:
         if not hasattr(xp, "mod"):
             raise TypeError("a track reference is a table of poses: evaluate it at numeric steps k "

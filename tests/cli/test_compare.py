@@ -46,15 +46,38 @@ def test_the_gif_is_opt_in(table_path, tmp_path, capsys):
     assert (tmp_path / "paths.png").exists() and not (tmp_path / "course.gif").exists()
 
 
-def test_mismatched_table_is_refused_unless_overridden(noisy_table_path, tmp_path, capsys):
+def test_the_world_comes_from_the_table_and_overrides_are_checked(noisy_table_path, tmp_path, capsys):
+    # The table's own (noisier) world runs without repeating its flags ...
+    base = ["--table", str(noisy_table_path), "--controllers", "gpi", "--seeds", "0", "--steps", "5",
+            "--out", str(tmp_path), "--no-progress"]
+    assert compare.main(base) == 0
+    # ... and a flag that changes it is checked against the table: refused unless --allow-mismatch.
     with pytest.raises(SystemExit) as exc:
-        compare.main(["--table", str(noisy_table_path), "--controllers", "gpi", "--seeds", "0", "--steps", "5",
-                      "--out", str(tmp_path), "--no-progress"])
+        compare.main([*base, "--sigma", "0.04,0.04,0.004"])
     assert exc.value.code == 2
     assert "sigma" in capsys.readouterr().err
-    code = compare.main(["--table", str(noisy_table_path), "--controllers", "gpi", "--seeds", "0", "--steps", "5",
-                         "--out", str(tmp_path), "--no-progress", "--allow-mismatch"])
-    assert code == 0
+    assert compare.main([*base, "--sigma", "0.04,0.04,0.004", "--allow-mismatch"]) == 0
+
+
+@pytest.mark.parametrize("make_bad, what", [(lambda p: p.write_text("x"), "is not a folder"),
+                                            (lambda p: (p.mkdir(), (p / "compare.csv").mkdir()), "compare.csv")])
+def test_bad_output_folders_are_refused_before_any_run(table_path, tmp_path, capsys, make_bad, what):
+    out = tmp_path / "out"
+    make_bad(out)
+    with pytest.raises(SystemExit) as exc:
+        compare.main(["--table", str(table_path), "--controllers", "p", "--seeds", "1", "--out", str(out),
+                      "--no-progress"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and what in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("flag", [["--seeds", "1e9"], ["--seeds", "1000000000"], ["--steps", "1e9"],
+                                  ["--steps", "1000000000"]])
+def test_absurd_counts_are_refused_in_one_line(flag, capsys):
+    with pytest.raises(SystemExit) as exc:
+        compare.main(["--controllers", "p", *flag])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.count("\n") == 1 and flag[0] in err
 
 
 def test_table_needed_for_gpi(tmp_path, capsys):

@@ -10,7 +10,7 @@ from gpi_jax.io.tables import load_table, save_table
 
 
 def independent_course(steps=240):
-    """The course loop of PROBLEM.md with its P controller, written from the spec alone."""
+    """The course loop of docs/problem.md with its P controller, written from the spec alone."""
     def ref(k):
         k = k % 100
         a = 2 * np.pi / 50
@@ -42,7 +42,7 @@ def independent_course(steps=240):
 
 def test_course_loop_reproduces_the_p_controller_figures():
     c, pa, coll = independent_course()
-    assert round(c, 1) == 277.2 and round(pa, 1) == 189.6 and coll == 7  # PROBLEM.md's figures
+    assert round(c, 1) == 277.2 and round(pa, 1) == 189.6 and coll == 7  # docs/problem.md's figures
     problem = Problem()
     run = run_course(problem, p_controller(problem))
     assert run.C == np.float64(c) or abs(run.C - c) < 1e-9
@@ -107,6 +107,18 @@ def test_table_policy_lookup_returns_stored_control_on_nodes(tmp_path):
             state = np.array([xs[i] + rx, ys[j] + ry, ths[l] + al + 2 * np.pi])  # unwrapped angle
             # float32 policy arithmetic: a node lands within ~1e-6 of itself in index units
             np.testing.assert_allclose(pol(k, state), table.policy[k, i, j, l], atol=1e-5)
+
+
+@pytest.mark.parametrize("state", [[1e39, 0.0, 0.0], [3.3e38, 0.0, 0.0], [0.0, 0.0, 1e39], [-1e300, 1e300, 1e300]])
+def test_every_mode_answers_finite_states_beyond_float32_range_with_a_finite_control(tmp_path, state):
+    problem = Problem(gamma=0.5)
+    grid = Grid.for_problem(problem, nx=5, ny=5, nth=8, nv=3, nw=3)
+    table = load_table(save_table(tmp_path / "t.h5", problem, grid,
+                                  solve_model(build_model(problem, grid), progress=False)))
+    for mode in ("lookup", "nearest", "lookahead"):
+        v, w = TablePolicy(table, mode)(3, np.array(state))
+        assert np.isfinite(v) and np.isfinite(w), (mode, state)
+    assert all(np.isfinite(TablePolicy(table)(2**63, np.array([1.5, 0.0, 1.0]))))
 
 
 def test_lookahead_agrees_with_the_solver_on_nodes(tmp_path):

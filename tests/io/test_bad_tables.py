@@ -45,8 +45,17 @@ def _replace(name, fn):
 
 
 def _set_attr(key, val):
+    """Sets ``group/name`` in that record group's attributes, a plain ``name`` at the root."""
+    group, _, name = key.rpartition("/")
     def edit(f):
-        f.attrs[key] = val
+        (f[group] if group else f).attrs[name] = val
+    return edit
+
+
+def _edits(*edits):
+    def edit(f):
+        for e in edits:
+            e(f)
     return edit
 
 
@@ -80,7 +89,9 @@ CASES = {
     "unknown problem attribute": (_set_attr("problem/colour", 3.0), "invalid problem or grid"),
     "invalid problem attribute": (_set_attr("problem/gamma", 2.0), "gamma"),
     "invalid grid attribute": (_set_attr("grid/theta_concentration", 1.5), "theta_concentration"),
-    "not converged": (_set_attr("solver/converged", False), "did not converge"),
+    "not converged": (_edits(_set_attr("solver/converged", False), _set_attr("solver/residual", 1.0)),
+                      "did not converge"),
+    "converged against its residual": (_set_attr("solver/residual", 1.0), "disagrees with residual"),
 }
 
 
@@ -123,7 +134,7 @@ def test_policy_index_is_stored_in_the_smallest_type(good):
 
 
 def test_an_unconverged_table_loads_when_asked_for(good, tmp_path):
-    path = _tampered(good, tmp_path, _set_attr("solver/converged", False))
+    path = _tampered(good, tmp_path, _edits(_set_attr("solver/converged", False), _set_attr("solver/residual", 1.0)))
     assert load_table(path, allow_unconverged=True).solver["converged"] is False
 
 

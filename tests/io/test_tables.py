@@ -44,9 +44,11 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
         assert "policy" not in f  # stored once, as policy_index
         assert f["policy_index"].dtype == np.uint8  # the smallest type for the grid's controls
         assert int(f.attrs["format_version"]) == FORMAT_VERSION
-        for field in dataclasses.fields(Problem):
-            assert f"problem/{field.name}" in f.attrs or field.name == "cost"
-        assert f.attrs["cost/kind"] == "norm" and len(f.attrs["cost/digest"]) == 64
+        for field in dataclasses.fields(Problem):  # records are groups with attributes
+            assert field.name in f["problem"].attrs or field.name == "cost"
+        assert f["cost"].attrs["kind"] == "norm" and len(f["cost"].attrs["digest"]) == 64
+        assert set(f["grid"].attrs) >= {"nx", "ny", "nth"} and "quad_nodes" in f["model"].attrs
+        assert len(f.attrs["digest"]) == 64  # the problem and grid's digest
     assert not [p for p in path.parent.iterdir() if p.name != "t.h5"], "temporary file left behind"
 
 
@@ -85,10 +87,11 @@ def test_missing_dataset_is_refused(solved, tmp_path, drop):
 @pytest.mark.parametrize("drop", ["problem/sigma", "grid/extent", "solver/residual"])
 def test_missing_attribute_is_refused(solved, tmp_path, drop):
     path = save_table(tmp_path / "t.h5", *solved)
+    group, name = drop.split("/")
     with h5py.File(path, "a") as f:
-        del f.attrs[drop]
+        del f[group].attrs[name]
     _seal(path)
-    with pytest.raises(TableError, match=drop.split("/")[1]):
+    with pytest.raises(TableError, match=name):
         load_table(path)
 
 

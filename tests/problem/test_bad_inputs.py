@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ import pytest
 from gpi_jax import Grid, Problem, SolverSettings, TableError, build_model, run_course, solve_model
 from gpi_jax.control.policy import TablePolicy
 from gpi_jax.control.simulate import p_controller
+from gpi_jax.io.files import owner_tag
 from gpi_jax.io.tables import load_table, save_table
 
 NAN, INF = math.nan, math.inf
@@ -83,18 +85,28 @@ def test_stale_temporaries_of_a_killed_write_are_removed_and_the_mode_follows_th
     problem, grid, res, _ = small
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    stale = tmp_path / f".t.h5.{dead.pid}.x1y2.tmp"
+    here = owner_tag().rsplit("-", 1)[0]  # this host and boot
+    stale = tmp_path / f".t.h5.{here}-{dead.pid}.x1y2.tmp"
     stale.write_bytes(b"half a table")
-    alive = tmp_path / f".t.h5.{os.getpid()}.z3.tmp"  # a write in progress in a live process is left alone
+    alive = tmp_path / f".t.h5.{owner_tag()}.z3.tmp"  # a write in progress in a live process is left alone
     alive.write_bytes(b"")
+    # Another container or host on a shared folder: its PID means nothing here, so its live-looking
+    # temporary is left alone, and only a week-old one is taken for a dead writer's.
+    elsewhere = tmp_path / f".t.h5.otherhost-abcd1234-{dead.pid}.q.tmp"
+    elsewhere.write_bytes(b"")
+    old_elsewhere = tmp_path / f".t.h5.otherhost-abcd1234-{dead.pid}.r.tmp"
+    old_elsewhere.write_bytes(b"")
+    week = time.time() - 8 * 24 * 3600
+    os.utime(old_elsewhere, (week, week))
     old = os.umask(0o027)
     try:
         path = save_table(tmp_path / "t.h5", problem, grid, res)
     finally:
         os.umask(old)
     assert not stale.exists() and alive.exists()
+    assert elsewhere.exists() and not old_elsewhere.exists()
     assert (path.stat().st_mode & 0o777) == 0o640
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["t.h5", alive.name])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["t.h5", alive.name, elsewhere.name])
 
 
 def _controllers(small):

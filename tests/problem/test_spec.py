@@ -1,4 +1,4 @@
-"""The problem definition reproduces the facts of shared/PROBLEM.md and validates its inputs."""
+"""The problem definition reproduces the facts of docs/problem.md and validates its inputs."""
 
 from __future__ import annotations
 

@@ -127,7 +127,7 @@ def test_a_circle_track_from_solve_to_compare(tmp_path, capsys):
     out = tmp_path / "cmp"
     args = ["--table", str(table), "--controllers", "p,cec,gpi,hybrid", "--seeds", "2", "--steps", "60",
             "--out", str(out), "--no-progress"]
-    assert compare.main([*args, "--track", str(track), "--obstacles", OBSTACLES]) == 0
+    assert compare.main(args) == 0  # the world (track, obstacles) comes from the table
     rows = {r["controller"]: r for r in json.loads((out / "compare.json").read_text())["rows"]}
     assert set(rows) == {"p", "cec", "gpi", "hybrid"}
     for name in ("cec", "gpi", "hybrid"):
@@ -136,11 +136,15 @@ def test_a_circle_track_from_solve_to_compare(tmp_path, capsys):
         assert rows[name]["C"] < rows["p"]["C"]
     assert (out / "paths.png").stat().st_size > 0
     capsys.readouterr()
-    # The course world without the track is another problem: the table is refused, naming the track.
+    # A flag that changes the world is checked: another track is refused, naming the track in a
+    # short line (the poses summarised by shape, digest and first difference, not dumped).
+    other = tmp_path / "other.csv"
+    write_csv(other, circle() + np.array([0.1, 0.0, 0.0]))
     with pytest.raises(SystemExit) as exc:
-        compare.main([*args, "--obstacles", OBSTACLES])
+        compare.main([*args, "--track", str(other)])
     assert exc.value.code == 2
-    assert "track" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "track: table array [40, 3]" in err and "first difference at index (0, 0)" in err and len(err) < 500
 
 
 def test_the_cli_refuses_a_bad_track_file_in_one_line(tmp_path, capsys):

@@ -1,0 +1,106 @@
+"""Safe table writes: what a target may be, the temporary's name, free space, and stale temporaries.
+
+A table is written to a temporary file beside its target and renamed into place. The temporary is
+named with its writer's host, boot and PID, so that a later write can tell a dead writer's
+leftover from a live writer's file, even on a folder shared between hosts or containers.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import time
+from pathlib import Path
+
+from gpi_jax.dp.grid import Grid
+from gpi_jax.io.seal import is_sealed
+
+__all__ = ["check_free_space", "check_target", "owner_tag", "remove_stale_temporaries", "table_bytes",
+           "temporary_name"]
+
+
+def table_bytes(grid: Grid) -> int:
+    """Bytes a table of ``grid`` takes on disk, uncompressed (values, policy index, axes, attributes)."""
+    index = 1 if grid.n_controls <= 256 else 2 if grid.n_controls <= 65536 else 4  # the policy index's type
+    return grid.n_states * (4 + index) + 16 * grid.n_controls + 8 * (grid.nt + grid.nx + grid.ny + grid.nth) + 2**16
+
+
+def _boot_id() -> str:
+    """This host's boot identity (Linux), so that a temporary's owner is known across PID namespaces."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as fh:
+            return fh.read().strip()[:8]
+    except OSError:
+        return "noboot"
+
+
+def owner_tag() -> str:
+    """``host-boot-pid`` of this writer."""
+    return f"{socket.gethostname()[:32]}-{_boot_id()}-{os.getpid()}"
+
+
+def temporary_name(path: Path) -> str:
+    """The name a write of ``path`` uses until it is renamed into place (the folder's name limit applies)."""
+    return f".{path.name}.{owner_tag()}.XXXXXXXX.tmp"
+
+
+def check_target(path: Path, *, force: bool = False) -> None:
+    """Raises ``ValueError`` unless a table may be written at ``path``.
+
+    A non-regular file (a device, a FIFO, a folder, a link to one) is never replaced; an existing
+    file that is not a gpi_jax table only with ``force``; the temporary's name must fit the folder.
+    """
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        raise ValueError(f"{path} exists and is not a regular file; a table never replaces it")
+    if path.exists() and not force and not is_sealed(path):
+        raise ValueError(f"{path} exists and is not a gpi_jax table; pass force=True (--force) to replace it")
+    folder = path.parent if path.parent.exists() else Path(".")
+    try:
+        limit = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    if len(temporary_name(path).encode()) > limit:
+        raise ValueError(f"the name {path.name!r} is too long: its temporary file would pass the folder's "
+                         f"{limit}-byte name limit")
+
+
+def check_free_space(path: Path, grid: Grid) -> None:
+    """Raises ``OSError`` (ENOSPC) unless the folder of ``path`` has room for a table of ``grid``."""
+    folder = path.parent
+    while not folder.exists():
+        folder = folder.parent
+    need, free = table_bytes(grid), shutil.disk_usage(folder).free
+    if free < need:
+        raise OSError(28, f"not enough free space in {folder}: a table of {grid.shape} needs about "
+                          f"{need / 2**20:.1f} MiB, {free / 2**20:.1f} MiB are free")
+
+
+_STALE_AFTER_S = 7 * 24 * 3600  # a temporary of another host or boot is removed only once this old
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Deletes temporaries of earlier writes of ``path`` whose writer is surely gone.
+
+    A temporary is named with its writer's host, boot and PID. One of this host and boot whose PID
+    no longer runs is removed; one of another host or boot (a shared folder) only once it is a week
+    old, since its writer's PID means nothing here.
+    """
+    host_boot = owner_tag().rsplit("-", 1)[0]
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        owner = tmp.name[len(path.name) + 2:].split(".", 1)[0]
+        tag, _, pid = owner.rpartition("-")
+        try:
+            if tag == host_boot and pid.isdigit():
+                try:
+                    os.kill(int(pid), 0)  # still running: its write may be in progress
+                    continue
+                except ProcessLookupError:
+                    pass
+                except PermissionError:
+                    continue
+            elif time.time() - tmp.stat().st_mtime < _STALE_AFTER_S:
+                continue
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            continue
