@@ -523,7 +523,7 @@ def plot(result: dict, path: Path, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     rows = result["rows"]
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.2))
     series = {"gpi_jax": [(r["states"], r["gpi_jax"]["wall_s"], r["gpi_jax"].get("peak_gib")) for r in rows]}
     for name in PEERS:
         pts = [(r["states"], r["peers"][name]["wall_s"], r["peers"][name].get("peak_gib"))
@@ -550,9 +550,10 @@ def plot(result: dict, path: Path, title: str = "") -> None:
     for ax in axes:
         ax.set_xlabel("states (100 n^3)")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+    # One legend for both panels (the same colours), below them, where it covers no data.
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.2, 1, 1))
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=8, frameon=False)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

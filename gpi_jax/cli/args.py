@@ -14,11 +14,25 @@ from pathlib import Path
 
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["Formatter", "Parser", "count", "join_negative_lists", "number", "numbers", "writable_file_problem"]
+__all__ = ["Formatter", "Parser", "count", "join_negative_lists", "number", "numbers", "path", "writable_file_problem"]
 
 
 class Parser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose errors are one line and exit code 2, with no usage dump."""
+    """An ``ArgumentParser`` whose errors are one line and exit code 2, with no usage dump.
+
+    Its warnings (Python ``warnings`` raised while the command runs) are one line each too, after
+    :meth:`parse_args`.
+    """
+
+    def parse_args(self, *args, **kwargs):
+        import sys
+        import warnings
+
+        def show(message, *_, **__):
+            print(f"{self.prog}: warning: {message}", file=sys.stderr)
+
+        warnings.showwarning = show
+        return super().parse_args(*args, **kwargs)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
@@ -50,6 +64,13 @@ def count(minimum: int, maximum: int | None = None):
             raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {value}")
         return value
     return parse
+
+
+def path(text: str) -> Path:
+    """Parser of a path that is not empty (``Path("")`` would silently be the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a path, got an empty string")
+    return Path(text)
 
 
 def number(check, what: str):

@@ -23,7 +23,7 @@ import math
 import sys
 from pathlib import Path
 
-from gpi_jax.cli.args import Formatter, Parser, count, number
+from gpi_jax.cli.args import Formatter, Parser, count, number, path
 from gpi_jax.control.controller import DEFAULT_POLICY_MODE, POLICY_MODES
 from gpi_jax.control.course import COURSE_STEPS
 
@@ -33,7 +33,7 @@ _MAX_RUNS, _MAX_STEPS = 100_000, 100_000  # seeds per comparison, steps per run:
 
 def build_parser() -> Parser:
     ap = Parser(prog="gpi-compare", description=__doc__.split("\n\n")[0], formatter_class=Formatter)
-    ap.add_argument("--table", type=Path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
+    ap.add_argument("--table", type=path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
     ap.add_argument("--controllers", default="p,cec,gpi,hybrid", help=f"comma-separated, from {','.join(CONTROLLERS)}")
     ap.add_argument("--seeds", type=count(0, _MAX_RUNS), default=50, help="how many extra seeds, noise on")
     ap.add_argument("--first-seed", type=count(0, 2**32 - 1 - _MAX_RUNS), default=0,
@@ -48,14 +48,14 @@ def build_parser() -> Parser:
     ap.add_argument("--time-limit", type=number(lambda v: v > 0, "> 0"), default=None,
                     help="wall-clock limit per cec and hybrid call [s], with their fallback (default: none; "
                          "the limit's worker thread adds about 0.5 ms per call)")
-    ap.add_argument("--track", type=Path, default=None,
+    ap.add_argument("--track", type=path, default=None,
                     help="reference as a CSV file of 'x,y,theta' per step (default: docs/problem.md's Lissajous curve)")
     ap.add_argument("--obstacles", default=None,
                     help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: docs/problem.md's two)")
     ap.add_argument("--sigma", default=None, help="simulate with other noise 'SX,SY,STH' (a table then mismatches)")
     ap.add_argument("--allow-mismatch", action="store_true",
                     help="use a table solved for another sigma, dt, obstacles or reference anyway")
-    ap.add_argument("--out", type=Path, default=Path("results"), help="output folder")
+    ap.add_argument("--out", type=path, default=Path("results"), help="output folder")
     ap.add_argument("--gif", action="store_true",
                     help="also write course.gif, an animation of the course runs (slow: about a minute)")
     ap.add_argument("--no-gif", action="store_true", help=argparse.SUPPRESS)  # the old opt-out, now the default

@@ -12,12 +12,12 @@ import sys
 import time
 from pathlib import Path
 
-from gpi_jax.cli.args import Formatter, Parser, count, join_negative_lists, number, numbers, writable_file_problem
+from gpi_jax.cli.args import Formatter, Parser, count, join_negative_lists, number, numbers, path, writable_file_problem
 
 
 def _grid_arguments(ap, g0) -> None:
     from gpi_jax.dp.grid import EDGE_RULES
-    from gpi_jax.dp.kernels import QUAD_NODES
+    from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES
 
     g = ap.add_argument_group("grid")
     g.add_argument("--nx", type=count(3), default=g0.nx, help="nodes along ex (>= 3)")
@@ -34,7 +34,7 @@ def _grid_arguments(ap, g0) -> None:
                    help="half-width of the (ex, ey) box [m]; one value or 'EX,EY'")
     g.add_argument("--edge-rule", choices=EDGE_RULES, default=g0.edge_rule,
                    help="successors beyond the extent: clamp to the edge node, or also pay the collision cost")
-    g.add_argument("--quad-nodes", type=count(1), default=QUAD_NODES,
+    g.add_argument("--quad-nodes", type=count(1, MAX_QUAD_NODES), default=QUAD_NODES,
                    help="Gauss-Hermite nodes per noise dimension")
 
 
@@ -61,7 +61,7 @@ def _problem_arguments(ap, p0) -> None:
                    metavar="SX[,SY,STH]", help="noise standard deviations 'SX,SY,STH' (one value applies to all three)")
     c.add_argument("--collision-cost", type=number(lambda v: v >= 0, ">= 0"), default=p0.collision_cost,
                    help="cost per unit probability of a successor outside the free space")
-    c.add_argument("--track", type=Path, default=None,
+    c.add_argument("--track", type=path, default=None,
                    help="reference as a CSV file of 'x,y,theta' per step (default: the Lissajous curve)")
     c.add_argument("--obstacles", default=None,
                    help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: docs/problem.md's two)")
@@ -82,7 +82,7 @@ def _solver_arguments(ap, s0) -> None:
     s.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="working precision (float64 turns on JAX's x64 mode; about half as fast; "
                         "tables are stored as float32 either way)")
-    s.add_argument("--compile-cache", type=Path, default=None,
+    s.add_argument("--compile-cache", type=path, default=None,
                    help="private directory for JAX's compilation cache (default: $XDG_CACHE_HOME/gpi_jax/xla)")
     s.add_argument("--no-compile-cache", action="store_true", help="compile afresh; write no cache")
 
@@ -99,7 +99,7 @@ def _scale_arguments(ap) -> None:
     s.add_argument("--coordinator", default=None, help="HOST:PORT of process 0, for other launchers")
     s.add_argument("--num-processes", type=count(1), default=None, help="with --coordinator")
     s.add_argument("--process-id", type=count(0), default=None, help="with --coordinator")
-    s.add_argument("--checkpoint", type=Path, default=None,
+    s.add_argument("--checkpoint", type=path, default=None,
                    help="write the solve state here after every pass (and within passes, see --checkpoint-every)")
     s.add_argument("--checkpoint-every", type=number(lambda v: v >= 0, ">= 0"), default=600.0,
                    help="seconds between checkpoints within a pass")
@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     _solver_arguments(ap, SolverSettings())
     _scale_arguments(ap)
     o = ap.add_argument_group("output")
-    o.add_argument("--out", type=Path, default=None,
+    o.add_argument("--out", type=path, default=None,
                    help="output file (default: tables/gpi_<grid>_<problem digest>.h5)")
     o.add_argument("--force", action="store_true",
                    help="replace an existing --out that is not a table, or a table of another problem")
@@ -287,10 +287,10 @@ def _output_path(ap, args, problem, grid) -> Path:
 
     digest = problem_digest(problem, grid)
     out = args.out or default_table_path(grid, digest)
-    for label, path in (("--out", out), ("--checkpoint", args.checkpoint)):
-        why = writable_file_problem(path) if path is not None else ""
+    for label, target in (("--out", out), ("--checkpoint", args.checkpoint)):
+        why = writable_file_problem(target) if target is not None else ""
         if why:  # found before the solve, so that no result is lost after it
-            ap.fail(f"{label} {path}: {why}")
+            ap.fail(f"{label} {target}: {why}")
     try:
         check_target(out, force=args.force)
         check_free_space(out, grid)

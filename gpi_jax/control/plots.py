@@ -37,23 +37,34 @@ def draw_world(ax, problem: Problem, *, reference: bool = True, offset=(0.0, 0.0
         ax.plot(rx - ox, ry - oy, "--", color="0.5", lw=1, label="reference")
 
 
-def plot_paths(problem: Problem, runs: Mapping[str, object], path, *, title: str = "") -> None:
-    """PNG of the map with obstacles, the reference and each run's path (``runs``: name -> Rollout)."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 7))
-    draw_world(ax, problem)
-    for name, run in runs.items():
-        s = run.states
-        label = f"{name}: C={run.metrics.get('C', float('nan')):.1f}, collisions={run.metrics.get('collisions', 0)}"
-        ax.plot(s[:, 0], s[:, 1], lw=1.4, label=label)
-        ax.plot(s[0, 0], s[0, 1], "ko", ms=4)
+_LINESTYLES = ("-", "--", (0, (5, 2, 1, 2)), ":", (0, (8, 3)))
+
+
+def _frame(ax, problem: Problem) -> None:
+    """Equal axes over the map with a margin, labelled in metres."""
     ax.set_aspect("equal")
     xmin, xmax, ymin, ymax = problem.map_bounds
     ax.set_xlim(xmin - 0.2, xmax + 0.2)
     ax.set_ylim(ymin - 0.2, ymax + 0.2)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.legend(loc="upper right", fontsize=8)
+
+
+def plot_paths(problem: Problem, runs: Mapping[str, object], path, *, title: str = "") -> None:
+    """PNG of the map with obstacles, the reference and each run's path (``runs``: name -> Rollout)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 7.8))
+    draw_world(ax, problem)
+    for i, (name, run) in enumerate(runs.items()):
+        s = run.states
+        label = f"{name}: C={run.metrics.get('C', float('nan')):.1f}, collisions={run.metrics.get('collisions', 0)}"
+        # Paths that nearly coincide (the CEC and the hybrid) stay visible: each later one is
+        # narrower and dashed in its own pattern over the earlier ones.
+        ax.plot(s[:, 0], s[:, 1], lw=max(2.4 - 0.5 * i, 0.8), ls=_LINESTYLES[i % len(_LINESTYLES)], label=label)
+        ax.plot(s[0, 0], s[0, 1], "ko", ms=4)
+    _frame(ax, problem)
+    # Below the map, where it covers neither the obstacles nor the paths.
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=8, frameon=False)
     ax.set_title(title or "closed loop on the course stream")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -65,22 +76,20 @@ def animate_runs(problem: Problem, runs: Mapping[str, object], path, *, fps: int
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    fig, ax = plt.subplots(figsize=(5.5, 6.2))
     draw_world(ax, problem)
-    ax.set_aspect("equal")
-    xmin, xmax, ymin, ymax = problem.map_bounds
-    ax.set_xlim(xmin - 0.2, xmax + 0.2)
-    ax.set_ylim(ymin - 0.2, ymax + 0.2)
+    _frame(ax, problem)
     n = max(len(r.states) for r in runs.values())
     refs = np.stack(pb.reference(problem, np.arange(n)), -1)
     (ref_dot,) = ax.plot([], [], "kx", ms=8, label="reference now")
     trails, heads = [], []
-    for name in runs:
-        (trail,) = ax.plot([], [], lw=1.2, label=name)
+    for i, name in enumerate(runs):
+        (trail,) = ax.plot([], [], lw=max(2.0 - 0.4 * i, 0.8), ls=_LINESTYLES[i % len(_LINESTYLES)], label=name)
         (head,) = ax.plot([], [], "o", ms=6, color=trail.get_color())
         trails.append(trail)
         heads.append(head)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=7, frameon=False)
+    fig.tight_layout()
     text = ax.set_title("")
 
     def frame(i):
@@ -164,6 +173,9 @@ def plot_convergence(residual_history, path=None, *, ax=None, tol: float | None 
     if tol is not None:
         ax.axhline(tol, color="k", ls="--", lw=1, label=f"tol {tol:g}")
         ax.legend()
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # passes are whole numbers
     ax.set_xlabel("improvement pass")
     ax.set_ylabel("sup-norm Bellman residual")
     ax.grid(True, which="both", alpha=0.3)

@@ -33,6 +33,16 @@ def _check_private(path: Path) -> None:
                          "JAX would run its contents as trusted code: chmod 700 it or use another directory")
 
 
+def _check_ancestors(path: Path) -> None:
+    """Refuses a cache whose parent folders others may write without the sticky bit (they could swap it)."""
+    for parent in path.resolve().parents:
+        info = parent.stat()
+        if info.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not info.st_mode & stat.S_ISVTX:
+            raise ValueError(f"compile cache {path} lies under {parent}, which others may write (mode "
+                             f"{stat.S_IMODE(info.st_mode):o}, no sticky bit) and so replace the cache: use "
+                             "a directory of your own")
+
+
 def enable_compile_cache(path: str | os.PathLike | None = None) -> Path:
     """Points JAX's persistent compilation cache at a private directory, created if missing.
 
@@ -50,9 +60,12 @@ def enable_compile_cache(path: str | os.PathLike | None = None) -> Path:
     """
     import jax
 
+    if path is not None and not str(path).strip():
+        raise ValueError("compile cache path is empty; give a directory (or none for the default)")
     cache = Path(path).expanduser() if path is not None else default_cache_dir()
     cache.mkdir(mode=0o700, parents=True, exist_ok=True)
     _check_private(cache)
+    _check_ancestors(cache)
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

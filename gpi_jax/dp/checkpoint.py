@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -54,11 +55,14 @@ def _jsonable(val: Any) -> Any:
 def save_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], counters: dict[str, Any],
                     identity: dict[str, Any]) -> None:
     """Writes a checkpoint atomically (a temporary file in the same folder, then a rename)."""
+    from gpi_jax.io.files import owner_tag, remove_stale_temporaries
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = json.dumps({"version": _VERSION, "counters": _jsonable(counters),
                        "identity": {k: _jsonable(v) for k, v in identity.items()}})
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temporaries(path)  # a writer killed mid-write (SIGKILL) leaves its temporary
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{owner_tag()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, __meta__=np.frombuffer(meta.encode(), np.uint8), **arrays)
@@ -71,12 +75,60 @@ def save_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], coun
         raise
 
 
-def load_checkpoint(path: str | os.PathLike, identity: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+#: The counters of a solve's state and the types they must have.
+_COUNTERS = {"it": int, "block": int, "delta": float, "history": list, "pass_seconds": list, "pass_cpu": float,
+             "n_steps": int, "n_eval": int, "ended_early": bool}
+
+
+def _check_arrays(where: str, arrays: dict[str, np.ndarray], tables: dict[str, tuple], n_controls: int) -> None:
+    """Each table present with its shape and dtype, values finite, policy indices in range."""
+    for name, (shape, dtype, required) in tables.items():
+        arr = arrays.get(name)
+        if arr is None:
+            if required:
+                raise CheckpointError(f"{where} lacks the {name} table")
+            continue
+        if arr.shape != tuple(shape) or arr.dtype != np.dtype(dtype):
+            raise CheckpointError(f"{where}: {name} is {arr.dtype} {arr.shape}, expected {np.dtype(dtype)} "
+                                  f"{tuple(shape)} for this solve")
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            raise CheckpointError(f"{where}: {name} holds non-finite values")
+        if arr.dtype.kind == "i" and arr.size and (arr.min() < 0 or arr.max() >= n_controls):
+            raise CheckpointError(f"{where}: {name} holds control indices outside [0, {n_controls})")
+    extra = sorted(set(arrays) - set(tables))
+    if extra:
+        raise CheckpointError(f"{where} holds unknown arrays {extra}")
+
+
+def _check_counters(where: str, counters: Any) -> dict[str, Any]:
+    if not isinstance(counters, dict) or set(counters) != set(_COUNTERS):
+        raise CheckpointError(f"{where}: its counters are not the solve state's {sorted(_COUNTERS)}")
+    for name, kind in _COUNTERS.items():
+        val = counters[name]
+        ok = isinstance(val, kind) and not (kind is int and isinstance(val, bool))
+        if kind is float:
+            ok = isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
+        if kind is list:
+            ok = ok and all(isinstance(v, (int, float)) and math.isfinite(v) for v in val)
+        if kind is int:
+            ok = ok and val >= 0
+        if not ok:
+            raise CheckpointError(f"{where}: counter {name} is {val!r}, expected {kind.__name__}")
+    return counters
+
+
+def load_checkpoint(path: str | os.PathLike, identity: dict[str, Any], tables: dict[str, tuple] | None = None,
+                    n_controls: int = 2**31 - 1) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Reads a checkpoint written for ``identity``; returns ``(arrays, counters)``.
 
+    Args:
+        tables: ``{name: (shape, dtype, required)}`` the arrays must match (checked before use).
+        n_controls: control indices in an integer table must lie in ``[0, n_controls)``.
+
     Raises:
-        CheckpointError: missing or unreadable, another checkpoint version, or written for another
-            identity (the message names every field that differs).
+        CheckpointError: missing or unreadable, another checkpoint version, written for another
+            identity (the message names every field that differs), or holding arrays or counters
+            that are not this solve's state (shapes, dtypes, non-finite values, types).
     """
     path = Path(path)
     if not path.is_file():
@@ -87,11 +139,17 @@ def load_checkpoint(path: str | os.PathLike, identity: dict[str, Any]) -> tuple[
             arrays = {name: npz[name] for name in npz.files if name != "__meta__"}
     except Exception as exc:  # noqa: BLE001 - a damaged file fails in many places
         raise CheckpointError(f"checkpoint {str(path)!r} could not be read (damaged?): {exc}") from None
-    if meta.get("version") != _VERSION:
-        raise CheckpointError(f"checkpoint {str(path)!r} has version {meta.get('version')}, expected {_VERSION}")
-    have, want = meta["identity"], {k: _jsonable(v) for k, v in identity.items()}
+    where = f"checkpoint {str(path)!r}"
+    if not isinstance(meta, dict) or meta.get("version") != _VERSION:
+        raise CheckpointError(f"{where} has version {meta.get('version') if isinstance(meta, dict) else None}, "
+                              f"expected {_VERSION}")
+    have, want = meta.get("identity"), {k: _jsonable(v) for k, v in identity.items()}
+    if not isinstance(have, dict):
+        raise CheckpointError(f"{where} records no identity")
     diff = [f"{key}: checkpoint {have.get(key)!r} vs {want.get(key)!r}"
             for key in sorted(set(have) | set(want)) if have.get(key) != want.get(key)]
     if diff:
-        raise CheckpointError(f"checkpoint {str(path)!r} belongs to another solve: {'; '.join(diff)}")
-    return arrays, meta["counters"]
+        raise CheckpointError(f"{where} belongs to another solve: {'; '.join(diff)}")
+    if tables is not None:
+        _check_arrays(where, arrays, tables, n_controls)
+    return arrays, _check_counters(where, meta.get("counters"))

@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["QUAD_NODES", "gauss_hermite", "kernel_width", "kernel_1d", "interp_kernel"]
+__all__ = ["MAX_QUAD_NODES", "QUAD_NODES", "gauss_hermite", "kernel_width", "kernel_1d", "interp_kernel"]
 
 #: Gauss-Hermite nodes per noise dimension (the default of :func:`gpi_jax.dp.transitions.build_model`).
 QUAD_NODES = 3
+#: The most nodes accepted: the rule is exact to degree ``2 n - 1`` already, and far more nodes only
+#: widen every kernel (and numpy's Hermite nodes lose accuracy past about a hundred).
+MAX_QUAD_NODES = 20
 
 
 def gauss_hermite(s: float, quad_nodes: int) -> tuple[np.ndarray, np.ndarray]:

@@ -156,8 +156,13 @@ class _State:
         return cls(value=make(dtype), policy=make(np.int32), src=None if settings.sweep == "backward" else make(dtype))
 
     @classmethod
-    def load(cls, path, identity) -> _State:
-        arrays, counters = load_checkpoint(path, identity)
+    def load(cls, path, identity, model: TransitionModel, settings: SolverSettings) -> _State:
+        """The state a checkpoint holds, its tables checked against this solve's shapes first."""
+        shape = model.occupancy.shape[:1] + model.state_cost.shape
+        dtype = model.state_cost.dtype
+        tables = {"value": (shape, dtype, True), "policy": (shape, np.int32, True),
+                  "src": (shape, dtype, settings.sweep != "backward")}
+        arrays, counters = load_checkpoint(path, identity, tables, int(model.control_cost.size))
         return cls(value=jnp.asarray(arrays["value"]), policy=jnp.asarray(arrays["policy"]),
                    src=jnp.asarray(arrays["src"]) if "src" in arrays else None, **counters)
 
@@ -310,7 +315,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     ident = dict(identity or {}, model=model_fingerprint(model), sweep=settings.sweep,
                  eval_sweeps=settings.eval_sweeps, chunk=chunk_length(T, settings.chunk),
                  improve=step_name(improve), evaluate=step_name(evaluate))
-    st = _State.load(checkpoint, ident) if resume else _State.start(model, settings)
+    st = _State.load(checkpoint, ident, model, settings) if resume else _State.start(model, settings)
     model = _replicated(model, mesh)
     st.value, st.policy, st.src = _replicated((st.value, st.policy, st.src), mesh)
     t0 = time.perf_counter()

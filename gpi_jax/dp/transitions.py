@@ -32,8 +32,9 @@ import numpy as np
 
 from gpi_jax import problem as pb
 from gpi_jax.dp.grid import Grid, periodic_index
-from gpi_jax.dp.kernels import QUAD_NODES, gauss_hermite, interp_kernel, kernel_1d
+from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel, kernel_1d
 from gpi_jax.problem import Problem
+from gpi_jax.problem.inputs import integer
 
 __all__ = ["TransitionModel", "build_model", "heading_kernel", "displacements", "occupancy", "edge_padded",
            "QUAD_NODES"]
@@ -171,8 +172,10 @@ def _kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: int | Non
 
 
 def _compute_kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: int | None):
-    if int(quad_nodes) != quad_nodes or quad_nodes < 1:
-        raise ValueError(f"quad_nodes must be an integer >= 1, got {quad_nodes}")
+    integer("quad_nodes", quad_nodes, 1)
+    if quad_nodes > MAX_QUAD_NODES:
+        raise ValueError(f"quad_nodes must be <= {MAX_QUAD_NODES}, got {quad_nodes}")
+    integer("max_width", max_width, 1, none_ok=True)
     hx, hy, _ = grid.spacing
     dx, dy, dth = displacements(problem, grid)
     kernels = (kernel_1d(dx / hx, problem.sigma[0] / hx, quad_nodes, max_width),

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gpi_jax.dp.grid import Grid
+from gpi_jax.dp.kernels import MAX_QUAD_NODES
 from gpi_jax.problem import Problem, state_cost
 
 if TYPE_CHECKING:
@@ -36,7 +37,6 @@ GROUPS = ("problem", "cost", "grid", "model", "solver", "versions")
 #: ``model`` attributes every table has (:meth:`gpi_jax.dp.transitions.TransitionModel.attrs`).
 MODEL_ATTRS = ("quad_nodes", "dtype", "truncated_mass", "widths", "pad")
 _REQUIRED_SOLVER_ATTRS = ("method", "sweep", "eval_sweeps", "passes", "residual", "converged", "tol")
-_MAX_QUAD_NODES = 20  # Gauss-Hermite nodes per axis beyond which no table is plausible
 
 
 class RecordError(ValueError):
@@ -161,8 +161,8 @@ def check_records(problem: Problem, grid: Grid, records: dict[str, dict[str, Any
     problem's own, and ``converged`` must agree with ``residual <= tol``.
     """
     model, solver, cost = records["model"], records["solver"], records["cost"]
-    if not _is_int(model["quad_nodes"], 1, _MAX_QUAD_NODES):
-        raise RecordError(f"model/quad_nodes is {model['quad_nodes']!r}, expected an integer in [1, {_MAX_QUAD_NODES}]")
+    if not _is_int(model["quad_nodes"], 1, MAX_QUAD_NODES):
+        raise RecordError(f"model/quad_nodes is {model['quad_nodes']!r}, expected an integer in [1, {MAX_QUAD_NODES}]")
     if model["dtype"] not in ("float32", "float64"):
         raise RecordError(f"model/dtype is {model['dtype']!r}, expected 'float32' or 'float64'")
     from gpi_jax.dp.transitions import _kernels, _padding

@@ -169,7 +169,10 @@ def check_user_cost(fn: Any) -> None:
     ex, ey, eth = np.array([0.0, 0.3, -1.0]), np.array([0.0, -0.2, 0.5]), np.array([0.0, 3.0, -2.0])
     try:
         with np.errstate(all="ignore"):  # a non-finite result is reported below, not warned about
-            val = np.broadcast_to(np.asarray(fn(ex, ey, eth, np), dtype=float), ex.shape)
+            raw = np.asarray(fn(ex, ey, eth, np))
+            if np.iscomplexobj(raw):
+                raise TypeError(f"it returned complex values ({raw.dtype}); a cost is real")
+            val = np.broadcast_to(np.asarray(raw, dtype=float), ex.shape)
     except Exception as exc:  # noqa: BLE001 - any failure is the user's function's
         raise ValueError(f"user cost {fn!r} failed on numpy arrays of shape (3,): "
                          f"{type(exc).__name__}: {exc}") from None

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -187,7 +188,9 @@ class Problem:
             raise ValueError(f"ref_period must be an integer >= 2, got {self.ref_period}")
         set_(self, "ref_period", int(self.ref_period))
         if self.track is not None:
-            track = tuple((x, y, float(wrap_angle(t))) for x, y, t in checked_track(self.track))
+            given = checked_track(self.track)
+            object.__setattr__(self, "_raw_headings", tuple(t for _, _, t in given))  # before wrapping
+            track = tuple((x, y, float(wrap_angle(t))) for x, y, t in given)
             if self.ref_period not in (len(track), _LISSAJOUS_PERIOD):
                 raise ValueError(f"ref_period {self.ref_period} differs from the track's {len(track)} poses "
                                  "(a track sets the period; leave ref_period at its default)")
@@ -208,6 +211,32 @@ class Problem:
             raise ValueError(f"sigma {sigma} is absurd for a {size:.3g} m map: position noise must be <= "
                              f"{size / 4:.3g} m, heading noise <= pi rad")
         self._check_scales(size)
+        if self.track is not None:
+            self._check_track()
+
+    def _check_track(self) -> None:
+        """Refuses headings in degrees; warns about a track faster than ``v_max`` or through obstacles."""
+        track = self._track_array
+        raw = np.asarray(self._raw_headings, dtype=float)
+        step = np.roll(track[:, :2], -1, axis=0) - track[:, :2]
+        dist = np.hypot(step[:, 0], step[:, 1])
+        moving = dist > 1e-9
+        if np.abs(raw).max() > 2 * math.pi and moving.sum() >= 3:
+            travel = np.arctan2(step[moving, 1], step[moving, 0])
+            agree = lambda th: np.mean(np.abs(wrap_angle(th[moving] - travel)) < math.pi / 4)  # noqa: E731
+            if agree(np.radians(raw)) > 0.8 > agree(raw):
+                raise ValueError(f"the track's headings look like degrees (up to {np.abs(raw).max():.4g}; read as "
+                                 "radians they disagree with the direction of travel): give radians, "
+                                 "numpy.radians(theta)")
+        fast = int((dist / self.dt > self.v_bounds[1] * (1 + 1e-9)).sum())
+        if fast:
+            warnings.warn(f"the track moves faster than v_max = {self.v_bounds[1]:g} m/s at {fast} of {len(track)} "
+                          f"steps (up to {dist.max() / self.dt:.3g} m/s): no controller can keep up there",
+                          UserWarning, stacklevel=4)
+        inside = int(np.sum(collides(self, track[:, 0], track[:, 1])))
+        if inside:
+            warnings.warn(f"{inside} of the track's {len(track)} poses lie inside an obstacle or outside the map: "
+                          "a safe tracker must leave the track there", UserWarning, stacklevel=4)
 
     def _check_scales(self, size: float) -> None:
         """Refuses finite magnitudes no map of this size can mean (they overflow or hang later)."""

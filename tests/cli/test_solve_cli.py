@@ -76,3 +76,18 @@ def test_help_lists_every_flag_with_default():
                  "--max-iter", "--out"):
         assert flag in proc.stdout
     assert proc.stdout.count("default") >= 13
+
+
+def test_help_texts_read_well():
+    solve = run_cli("--help").stdout
+    assert "--Q QX[,QY]" in solve and "--q QH" in solve  # two weights, two names
+    compare = subprocess.run([sys.executable, "-m", "cec.compare", "--help"], capture_output=True, text=True).stdout
+    assert "(default: None)" not in compare and "(default: None)" not in solve
+    assert "--gif" in compare
+
+
+def test_the_progress_bar_reads_pass_of_at_most(tmp_path):
+    run = run_cli("--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--max-iter", "7",
+                  "--out", str(tmp_path / "t.h5"), "--no-compile-cache")
+    assert run.returncode == 0, run.stderr
+    assert "pass 1 (of at most 7) improve: " in run.stderr and ": :" not in run.stderr

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import time
 
 import h5py
 import numpy as np
@@ -157,3 +159,63 @@ def test_corrupted_bytes_are_refused_or_change_nothing(good, tmp_path_factory, h
         a, b = getattr(got, name), getattr(want, name)
         assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
     assert got.problem == want.problem and got.grid == want.grid and got.solver == want.solver
+
+
+def _external_link(target):
+    def edit(f):
+        del f["value"]
+        f["value"] = h5py.ExternalLink(str(target), "value")
+    return edit
+
+
+def test_an_external_link_to_an_unsealed_file_is_refused(good, tmp_path):
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as g:
+        g["value"] = np.zeros((4, 5, 5, 6), np.float32)
+    with pytest.raises(TableError, match="value is a ExternalLink"):
+        load_table(_tampered(good, tmp_path, _external_link(other)))
+
+
+def test_a_link_to_a_fifo_is_refused_without_opening_it(good, tmp_path):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    t0 = time.perf_counter()
+    with pytest.raises(TableError, match="ExternalLink"):
+        load_table(_tampered(good, tmp_path, _external_link(fifo)))
+    assert time.perf_counter() - t0 < 5
+
+
+def test_a_soft_link_is_refused(good, tmp_path):
+    def edit(f):
+        f["value_copy"] = h5py.SoftLink("/value")
+    with pytest.raises(TableError, match="value_copy is a SoftLink"):
+        load_table(_tampered(good, tmp_path, edit))
+
+
+def test_a_huge_declared_dataset_is_refused_before_it_is_read(good, tmp_path):
+    # (100, 9, 9, 20000) float32 declared in a file of a few hundred KB: 650 MB if it were read.
+    def edit(f):
+        del f["value"]
+        f.create_dataset("value", shape=(100, 9, 9, 20000), dtype=np.float32, chunks=(1, 9, 9, 2000))
+    t0 = time.perf_counter()
+    with pytest.raises(TableError, match=r"dataset value is float32 \(100, 9, 9, 20000\)"):
+        load_table(_tampered(good, tmp_path, edit))
+    assert time.perf_counter() - t0 < 5
+
+
+@pytest.mark.parametrize("quad_nodes", [1, 0, -3, 5000, 2.5])
+def test_a_crafted_quadrature_order_is_refused(good, tmp_path, quad_nodes):
+    with pytest.raises(TableError, match="quad_nodes|model/widths|model/pad"):
+        load_table(_tampered(good, tmp_path, _set_attr("model/quad_nodes", quad_nodes)))
+
+
+@pytest.mark.parametrize("key, val, match", [("cost/w_pos", 7.0, "cost/w_pos"), ("model/dtype", "float16", "dtype"),
+                                             ("model/pad", np.array([1, 1, 1]), "model/pad")])
+def test_records_that_disagree_with_each_other_are_refused(good, tmp_path, key, val, match):
+    with pytest.raises(TableError, match=match):
+        load_table(_tampered(good, tmp_path, _set_attr(key, val)))
+
+
+def test_a_table_is_read_only_where_it_is_a_regular_file(tmp_path):
+    with pytest.raises(TableError, match="not a regular file"):
+        load_table(tmp_path)

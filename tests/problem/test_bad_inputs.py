@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -190,3 +192,92 @@ def test_the_cec_never_raises_on_finite_states_far_off_the_reference():
         ctrl.reset()
         v, w = ctrl(k, state)
         assert problem.v_bounds[0] <= v <= problem.v_bounds[1] and problem.w_bounds[0] <= w <= problem.w_bounds[1]
+
+
+# --------------------------------------------------------------------------- #
+# The new-user report and the probe's inputs
+# --------------------------------------------------------------------------- #
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(obstacles=((0.0, 0.0, 1e308),)), "obstacle"),
+    (dict(obstacles=((1e300, 0.0, 0.5),)), "obstacle"),
+    (dict(w_bounds=(-1e8, 1e8)), "w_bounds"),
+    (dict(ref_amplitude=(1e308, 2.0)), "ref_amplitude"),
+    (dict(map_bounds=(-1e308, 1e308, -3.0, 3.0)), "map_bounds"),
+    (dict(safety_margin=1e300), "safety_margin"),
+])
+def test_absurd_finite_magnitudes_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        Problem(**kw)
+
+
+def test_a_complex_user_cost_is_refused():
+    with pytest.raises(ValueError, match="complex"):
+        Problem(cost=lambda ex, ey, eth, xp: ex + 1j * ey)
+
+
+def test_model_building_refuses_bad_widths_and_quadrature_orders():
+    problem = Problem()
+    grid = Grid.for_problem(problem, nx=5, nth=6, nv=3, nw=3)
+    for kw, match in ((dict(max_width=0), "max_width"), (dict(quad_nodes=400), "quad_nodes"),
+                      (dict(quad_nodes=0), "quad_nodes")):
+        with pytest.raises(ValueError, match=match):
+            build_model(problem, grid, **kw)
+
+
+def test_save_table_refuses_policy_indices_out_of_range(small, tmp_path):
+    problem, grid, res, _ = small
+    bad = dataclasses.replace(res, policy=np.full(grid.shape, -1, np.int32))
+    with pytest.raises(ValueError, match="policy holds indices outside"):
+        save_table(tmp_path / "t.h5", problem, grid, bad)
+    assert not (tmp_path / "t.h5").exists()
+
+
+def test_grid_ny_defaults_to_nx_in_one_place():
+    problem = Problem()
+    assert Grid.for_problem(problem, nx=21, nth=21).shape == (100, 21, 21, 21)
+    assert Grid(nx=7, ny=9).ny == 9 and Grid().ny == Grid().nx
+
+
+def test_load_policy_defaults_to_lookup_and_lists_the_modes():
+    import inspect
+
+    from gpi_jax import load_policy
+    from gpi_jax.control.controller import DEFAULT_POLICY_MODE, POLICY_MODES
+
+    assert inspect.signature(load_policy).parameters["mode"].default == DEFAULT_POLICY_MODE == "lookup"
+    assert all(mode in load_policy.__doc__ for mode in POLICY_MODES)
+
+
+def _circle(n=40, radius=1.5, degrees=False):
+    angle = 2 * np.pi * np.arange(n) / n
+    heading = angle + np.pi / 2
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle), np.degrees(heading) if degrees else heading], -1)
+
+
+def test_a_track_in_degrees_is_refused_and_one_in_radians_accepted():
+    with pytest.raises(ValueError, match="look like degrees"):
+        Problem(track=_circle(degrees=True))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Problem(track=_circle(), obstacles=())  # unwrapped radians beyond 2 pi are fine
+
+
+def test_a_track_too_fast_or_through_obstacles_is_warned_about_with_counts():
+    with pytest.warns(UserWarning, match=r"faster than v_max = 1 m/s at 20 of 20 steps \(up to 1.2"):
+        Problem(track=_circle(n=20, radius=2.0), obstacles=())
+    # Poses k = 39, 0, 1 lie within 0.35 m of (1.5, 0): 2 * 1.5 * sin(pi k / 40) is 0, 0.235, 0.467.
+    with pytest.warns(UserWarning, match="3 of the track's 40 poses lie inside an obstacle"):
+        Problem(track=_circle(), obstacles=((1.5, 0.0, 0.35),))
+
+
+def test_the_compile_cache_refuses_an_empty_path_and_a_parent_others_may_write(tmp_path):
+    from gpi_jax.dp.cache import enable_compile_cache
+
+    with pytest.raises(ValueError, match="empty"):
+        enable_compile_cache("")
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o777)
+    with pytest.raises(ValueError, match="others may write"):
+        enable_compile_cache(shared / "mine")

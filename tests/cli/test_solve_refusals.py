@@ -1,0 +1,148 @@
+"""What the solve CLI refuses, in one line and exit code 2, before any solve: the probe's exact inputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
+from gpi_jax.cli.solve import main
+from gpi_jax.dp.checkpoint import CheckpointError
+from gpi_jax.io.tables import load_table
+
+SMALL = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--no-progress", "--no-compile-cache"]
+
+
+def cli(*args, cwd=None, timeout=120):
+    t0 = time.perf_counter()
+    run = subprocess.run([sys.executable, "-m", "gpi_jax.solve", *args], capture_output=True, text=True,
+                         cwd=cwd, timeout=timeout)
+    return run, time.perf_counter() - t0
+
+
+def refused(run) -> str:
+    assert run.returncode == 2, run.stderr[-2000:]
+    assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    return run.stderr
+
+
+@pytest.mark.parametrize("args, what", [
+    (["--out", "/proc/x.h5"], "does not take a file"),
+    (["--nx", str(10**30)], "host memory"),
+    (["--nx", "100", "--nth", "50000"], "host memory"),
+    (["--nth", "10000000"], "host memory"),
+    (["--nv", "100000", "--nw", "100000"], "host memory"),
+    (["--compile-cache", "~nouser/x"], "--compile-cache"),
+    (["--obstacles", "0,0,1e308"], "obstacle"),
+    (["--Q", "1e39"], "--Q"),
+    (["--checkpoint", "/tmp"], "is a directory"),
+    (["--out", "a" * 253 + ".h5"], "--out"),
+    (["--out", "a" * 235 + ".h5"], "name limit"),
+])
+def test_bad_runs_are_refused_in_one_line_within_5_s(tmp_path, args, what):
+    run, seconds = cli("--no-progress", *args, cwd=tmp_path)
+    assert what in refused(run)
+    assert seconds < 5 and not list(tmp_path.glob("*.h5")) and not (tmp_path / "tables").exists()
+
+
+def test_two_worlds_write_two_tables_and_overwriting_another_problem_needs_force(tmp_path):
+    a, _ = cli(*SMALL, cwd=tmp_path)
+    b, _ = cli(*SMALL, "--obstacles", "none", cwd=tmp_path)
+    assert a.returncode == b.returncode == 0, (a.stderr, b.stderr)
+    tables = sorted((tmp_path / "tables").glob("*.h5"))
+    assert len(tables) == 2  # the default name carries the problem's digest
+    with_discs = next(t for t in tables if load_table(t).problem.obstacles)
+    again, _ = cli(*SMALL, "--obstacles", "none", "--out", str(with_discs), cwd=tmp_path)
+    assert "another problem" in refused(again)
+    forced, _ = cli(*SMALL, "--obstacles", "none", "--out", str(with_discs), "--force", cwd=tmp_path)
+    assert forced.returncode == 0 and load_table(with_discs).problem.obstacles == ()
+    same, _ = cli(*SMALL, "--obstacles", "none", "--out", str(with_discs), cwd=tmp_path)
+    assert same.returncode == 0  # solving the same problem again replaces its own table
+
+
+def test_what_is_not_a_table_is_never_replaced_blindly(tmp_path):
+    text = tmp_path / "notes.h5"
+    text.write_text("my notes")
+    assert "not a gpi_jax table" in refused(cli(*SMALL, "--out", str(text))[0])
+    assert text.read_text() == "my notes"
+    fifo = tmp_path / "fifo.h5"
+    os.mkfifo(fifo)
+    link = tmp_path / "link.h5"
+    link.symlink_to(text)
+    for target in (fifo, link, "/dev/null"):
+        assert "not a regular file" in refused(cli(*SMALL, "--out", str(target), "--force")[0])
+    assert text.read_text() == "my notes" and os.path.exists("/dev/null")
+
+
+def test_a_full_disk_is_found_before_the_solve(tmp_path, monkeypatch, capsys):
+    import shutil
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: usage(10**9, 10**9, 1000))
+    with pytest.raises(SystemExit) as exc:
+        main([*SMALL, "--out", str(tmp_path / "t.h5")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "not enough free space" in err and err.count("\n") == 1
+    assert not (tmp_path / "t.h5").exists()
+
+
+@pytest.fixture(scope="module")
+def checkpointed(tmp_path_factory):
+    problem = Problem(ref_period=6)
+    grid = Grid.for_problem(problem, nx=5, nth=6, nv=3, nw=3, extent=0.6)
+    model = build_model(problem, grid)
+    ckpt = tmp_path_factory.mktemp("c") / "c.npz"
+    solve_model(model, SolverSettings(max_iter=1), progress=False, checkpoint=ckpt)
+    return model, ckpt
+
+
+def _crafted(ckpt, tmp_path, *, arrays=None, meta=None):
+    with np.load(ckpt) as npz:
+        data = {k: npz[k] for k in npz.files}
+    m = json.loads(bytes(data["__meta__"]).decode())
+    if meta:
+        meta(m)
+    data["__meta__"] = np.frombuffer(json.dumps(m).encode(), np.uint8)
+    if arrays:
+        arrays(data)
+    out = tmp_path / "crafted.npz"
+    np.savez(out, **data)
+    return out
+
+
+@pytest.mark.parametrize("how, match", [
+    (dict(arrays=lambda d: d.update(value=d["value"][:, :3])), "value is float32"),
+    (dict(arrays=lambda d: d.update(value=d["value"].astype(np.float64))), "value is float64"),
+    (dict(arrays=lambda d: d["value"].__setitem__((0, 0, 0, 0), np.nan)), "non-finite"),
+    (dict(arrays=lambda d: d["policy"].__setitem__((0, 0, 0, 0), 99)), "control indices"),
+    (dict(arrays=lambda d: d.pop("policy")), "lacks the policy"),
+    (dict(meta=lambda m: m["counters"].update(it="x")), "counter it"),
+    (dict(meta=lambda m: m["counters"].update(block=-1)), "counter block"),
+    (dict(meta=lambda m: m["counters"].pop("delta")), "counters"),
+    (dict(meta=lambda m: m.update(identity=[1])), "identity"),
+])
+def test_crafted_checkpoints_are_refused_on_resume(checkpointed, tmp_path, how, match):
+    model, ckpt = checkpointed
+    bad = _crafted(ckpt, tmp_path, **how)
+    with pytest.raises(CheckpointError, match=match):
+        solve_model(model, SolverSettings(), progress=False, checkpoint=bad, resume=True)
+
+
+def test_a_checkpoint_temporary_left_by_a_kill_is_removed_by_the_next_write(checkpointed, tmp_path):
+    from gpi_jax.io.files import owner_tag
+
+    model, _ = checkpointed
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    ckpt = tmp_path / "c.npz"
+    left = tmp_path / f".c.npz.{owner_tag().rsplit('-', 1)[0]}-{dead.pid}.abc.tmp"
+    left.write_bytes(b"half")
+    solve_model(model, SolverSettings(max_iter=1), progress=False, checkpoint=ckpt)
+    assert ckpt.exists() and not left.exists()
