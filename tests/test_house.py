@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import importlib
 import pathlib
 import re
 import subprocess
@@ -83,3 +84,13 @@ def test_modules_and_functions_stay_small():
                         node.end_lineno - node.lineno + 1 > 60:
                     too_long.append(f"{name}:{node.lineno} {node.name}: {node.end_lineno - node.lineno + 1} lines")
     assert not too_long
+
+
+def test_the_package_ships_its_license_types_marker_and_console_scripts():
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert (ROOT / "LICENSE").read_text().startswith("MIT License") and 'license = { text = "MIT" }' in pyproject
+    assert (ROOT / "gpi_jax" / "py.typed").exists() and 'gpi_jax = ["py.typed"]' in pyproject
+    for script, target in (("gpi-solve", "gpi_jax.cli.solve:main"), ("gpi-compare", "gpi_jax.cli.compare:main")):
+        assert f'{script} = "{target}"' in pyproject
+        module, func = target.split(":")
+        assert callable(getattr(importlib.import_module(module), func))

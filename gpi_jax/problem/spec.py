@@ -18,11 +18,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import warnings
 from typing import Any
 
 import numpy as np
 
+from gpi_jax.problem.checks import check_scales, check_track
 from gpi_jax.problem.inputs import (
     as_matrix,
     check_user_cost,
@@ -60,7 +60,6 @@ COST_KINDS = ("norm", "quadratic")
 
 Pair = tuple[float, float]
 
-_MAX_MAP = 1e6  # [m]: map coordinates beyond this are refused (squares of them overflow nowhere)
 _LISSAJOUS_PERIOD = 100  # the default ref_period (a track replaces it by its own length)
 
 
@@ -210,49 +209,9 @@ class Problem:
         if max(sigma[:2]) > size / 4 or sigma[2] > math.pi:
             raise ValueError(f"sigma {sigma} is absurd for a {size:.3g} m map: position noise must be <= "
                              f"{size / 4:.3g} m, heading noise <= pi rad")
-        self._check_scales(size)
+        check_scales(self, size)
         if self.track is not None:
-            self._check_track()
-
-    def _check_track(self) -> None:
-        """Refuses headings in degrees; warns about a track faster than ``v_max`` or through obstacles."""
-        track = self._track_array
-        raw = np.asarray(self._raw_headings, dtype=float)
-        step = np.roll(track[:, :2], -1, axis=0) - track[:, :2]
-        dist = np.hypot(step[:, 0], step[:, 1])
-        moving = dist > 1e-9
-        if np.abs(raw).max() > 2 * math.pi and moving.sum() >= 3:
-            travel = np.arctan2(step[moving, 1], step[moving, 0])
-            agree = lambda th: np.mean(np.abs(wrap_angle(th[moving] - travel)) < math.pi / 4)  # noqa: E731
-            if agree(np.radians(raw)) > 0.8 > agree(raw):
-                raise ValueError(f"the track's headings look like degrees (up to {np.abs(raw).max():.4g}; read as "
-                                 "radians they disagree with the direction of travel): give radians, "
-                                 "numpy.radians(theta)")
-        fast = int((dist / self.dt > self.v_bounds[1] * (1 + 1e-9)).sum())
-        if fast:
-            warnings.warn(f"the track moves faster than v_max = {self.v_bounds[1]:g} m/s at {fast} of {len(track)} "
-                          f"steps (up to {dist.max() / self.dt:.3g} m/s): no controller can keep up there",
-                          UserWarning, stacklevel=4)
-        inside = int(np.sum(collides(self, track[:, 0], track[:, 1])))
-        if inside:
-            warnings.warn(f"{inside} of the track's {len(track)} poses lie inside an obstacle or outside the map: "
-                          "a safe tracker must leave the track there", UserWarning, stacklevel=4)
-
-    def _check_scales(self, size: float) -> None:
-        """Refuses finite magnitudes no map of this size can mean (they overflow or hang later)."""
-        xmin, xmax, ymin, ymax = self.map_bounds
-        if max(map(abs, self.map_bounds)) > _MAX_MAP or size > _MAX_MAP:
-            raise ValueError(f"map_bounds {self.map_bounds} reach beyond {_MAX_MAP:g} m; use a smaller unit of length")
-        for cx, cy, r in self.obstacles:
-            if not (xmin - size <= cx <= xmax + size and ymin - size <= cy <= ymax + size and r <= size):
-                raise ValueError(f"obstacle ({cx}, {cy}, {r}) lies beyond the map by more than its diagonal "
-                                 f"{size:.3g} m, or is wider than it")
-        if max(map(abs, self.ref_amplitude)) > size:
-            raise ValueError(f"ref_amplitude {self.ref_amplitude} is larger than the map's diagonal {size:.3g} m")
-        if self.dt * max(map(abs, self.w_bounds)) > 2 * math.pi:
-            raise ValueError(f"w_bounds {self.w_bounds} turn the robot more than a full turn a step (dt = {self.dt} s)")
-        if self.safety_margin > size:
-            raise ValueError(f"safety_margin {self.safety_margin} m is larger than the map's diagonal {size:.3g} m")
+            check_track(self)
 
     def far_off_map(self, state: Any) -> bool:
         """Whether world ``state (x, y, theta)`` lies beyond the map by more than its diagonal.

@@ -44,6 +44,9 @@ def refused(run) -> str:
     (["--checkpoint", "/tmp"], "is a directory"),
     (["--out", "a" * 253 + ".h5"], "--out"),
     (["--out", "a" * 235 + ".h5"], "name limit"),
+    (["--compile-cache", ""], "empty"),
+    (["--quad-nodes", "400"], "must be <= 20"),
+    (["--cost", "quadratic", "--Q", "1e39"], "overflow"),
 ])
 def test_bad_runs_are_refused_in_one_line_within_5_s(tmp_path, args, what):
     run, seconds = cli("--no-progress", *args, cwd=tmp_path)

@@ -1,0 +1,65 @@
+"""Checks of a Problem's magnitudes and of a track, run when the Problem is made.
+
+A value that no map can mean is refused (it overflows or hangs later); a track that can be meant but
+will score badly (faster than the robot, through an obstacle) is warned about with counts.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+
+__all__ = ["check_scales", "check_track"]
+
+
+def _wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+_MAX_MAP = 1e6  # [m]: map coordinates beyond this are refused (squares of them overflow nowhere)
+
+
+def check_track(problem) -> None:
+    """Refuses ``problem.track``'s headings in degrees; warns about a track too fast or through obstacles."""
+    track = problem._track_array
+    raw = np.asarray(problem._raw_headings, dtype=float)
+    step = np.roll(track[:, :2], -1, axis=0) - track[:, :2]
+    dist = np.hypot(step[:, 0], step[:, 1])
+    moving = dist > 1e-9
+    if np.abs(raw).max() > 2 * math.pi and moving.sum() >= 3:
+        travel = np.arctan2(step[moving, 1], step[moving, 0])
+        agree = lambda th: np.mean(np.abs(_wrap(th[moving] - travel)) < math.pi / 4)  # noqa: E731
+        if agree(np.radians(raw)) > 0.8 > agree(raw):
+            raise ValueError(f"the track's headings look like degrees (up to {np.abs(raw).max():.4g}; read as "
+                             "radians they disagree with the direction of travel): give radians, "
+                             "numpy.radians(theta)")
+    fast = int((dist / problem.dt > problem.v_bounds[1] * (1 + 1e-9)).sum())
+    if fast:
+        warnings.warn(f"the track moves faster than v_max = {problem.v_bounds[1]:g} m/s at {fast} of {len(track)} "
+                      f"steps (up to {dist.max() / problem.dt:.3g} m/s): no controller can keep up there",
+                      UserWarning, stacklevel=4)
+    from gpi_jax.problem.spec import collides  # the spec imports this module
+
+    inside = int(np.sum(collides(problem, track[:, 0], track[:, 1])))
+    if inside:
+        warnings.warn(f"{inside} of the track's {len(track)} poses lie inside an obstacle or outside the map: "
+                      "a safe tracker must leave the track there", UserWarning, stacklevel=4)
+
+
+def check_scales(problem, size: float) -> None:
+    """Refuses magnitudes of ``problem`` no map of diagonal ``size`` [m] can mean (they overflow or hang later)."""
+    xmin, xmax, ymin, ymax = problem.map_bounds
+    if max(map(abs, problem.map_bounds)) > _MAX_MAP or size > _MAX_MAP:
+        raise ValueError(f"map_bounds {problem.map_bounds} reach beyond {_MAX_MAP:g} m; use a smaller unit of length")
+    for cx, cy, r in problem.obstacles:
+        if not (xmin - size <= cx <= xmax + size and ymin - size <= cy <= ymax + size and r <= size):
+            raise ValueError(f"obstacle ({cx}, {cy}, {r}) lies beyond the map by more than its diagonal "
+                             f"{size:.3g} m, or is wider than it")
+    if max(map(abs, problem.ref_amplitude)) > size:
+        raise ValueError(f"ref_amplitude {problem.ref_amplitude} is larger than the map's diagonal {size:.3g} m")
+    if problem.dt * max(map(abs, problem.w_bounds)) > 2 * math.pi:
+        raise ValueError(f"w_bounds {problem.w_bounds} turn the robot more than a full turn a step "
+                         f"(dt = {problem.dt} s)")
+    if problem.safety_margin > size:
+        raise ValueError(f"safety_margin {problem.safety_margin} m is larger than the map's diagonal {size:.3g} m")
