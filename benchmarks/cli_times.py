@@ -49,7 +49,7 @@ def series(load: str, grids, reps: int) -> list[dict]:
         for grid in grids:
             for i in range(reps + 1):
                 row = dict(load=load, grid=grid, cache="cold" if i == 0 else "warm",
-                           **run_once(grid, cache, str(Path(folder) / "t.h5")))
+                           **run_once(grid, cache, str(Path(folder) / f"{grid.replace(' ', '')}.h5")))
                 print(row, flush=True)
                 rows.append(row)
     return rows

@@ -34,6 +34,8 @@ The order of the filters does not change the operator, only the rounding.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -42,7 +44,7 @@ from jax.sharding import Mesh
 from gpi_jax.dp.sharding import map_headings
 from gpi_jax.dp.transitions import TransitionModel, edge_padded
 
-__all__ = ["continuation", "evaluate_step", "improve_step", "improve_step_direct", "q_values_step"]
+__all__ = ["continuation", "evaluate_step", "improve_step", "improve_step_direct", "improve_with", "q_values_step"]
 
 
 def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
@@ -173,26 +175,27 @@ def _q_windows(model: TransitionModel, cont: jax.Array, l, kern) -> jax.Array:
                                     feature_group_count=nv, precision=_HI)  # [W, V, X, Y]
 
 
-def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, mesh, batch: int):
+def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, mesh, batch: int, q_fn, axes):
     """Minimum over controls and its first minimiser, ``([H, X, Y], [H, X, Y] int32)``.
 
     One source heading at a time (:func:`gpi_jax.dp.sharding.map_headings`, over the devices of
     ``mesh`` when one is given): the destinations its controls reach form one box, whose
-    expectation :func:`_q_windows` takes.
+    expectation ``q_fn(model, cont, l, kern) -> [W, V, X, Y]`` takes from the continuation laid out
+    as ``axes`` (a permutation of ``(x, y, eth)``).
     """
     T = model.occupancy.shape[0]
     H = model.state_cost.shape[2]
-    cont = jnp.transpose(continuation(model, v_next, (k + 1) % T), (2, 0, 1))  # [Hp, Xp, Yp]
-    return map_headings(_min_one_heading, H, mesh, model, cont, k, batch=batch)
+    cont = jnp.transpose(continuation(model, v_next, (k + 1) % T), axes)
+    return map_headings(functools.partial(_min_one_heading, q_fn=q_fn), H, mesh, model, cont, k, batch=batch)
 
 
-def _min_one_heading(l, model: TransitionModel, cont: jax.Array, k):
+def _min_one_heading(l, model: TransitionModel, cont: jax.Array, k, *, q_fn):
     """``(best [X, Y], first minimiser [X, Y] int32)`` over all controls from source heading ``l``."""
     nv, nw = model.control_cost.shape
     kern = _heading_kernels(model, k, l)
     # The control cost is laid out here, inside the loop body: a transposed copy made outside and
     # captured by the loop makes XLA's CPU backend run this step far slower.
-    q = _q_windows(model, cont, l, kern) + model.control_cost.T[:, :, None, None]  # [W, V, X, Y]
+    q = q_fn(model, cont, l, kern) + model.control_cost.T[:, :, None, None]  # [W, V, X, Y]
     # XLA's CPU argmin over more than about 21 values is several times slower per element, so w
     # is reduced in balanced chunks of at most 21.
     n_chunks = -(-nw // 21)
@@ -206,6 +209,14 @@ def _min_one_heading(l, model: TransitionModel, cont: jax.Array, k):
     for v in range(nv):
         best, idx = _strict_min(best, idx, qm[v], qa[v] + v * nw)
     return best, idx
+
+
+def improve_with(model: TransitionModel, v_next: jax.Array, k: jax.Array, q_fn, axes, *, mesh: Mesh | None = None,
+                 heading_batch: int = 1):
+    """``(T V)_k`` and its greedy control, with the per-heading expectation ``q_fn`` (see :func:`improve_step`)."""
+    best, arg = _min_per_heading(model, v_next, k, mesh, heading_batch, q_fn, axes)
+    value = model.state_cost + jnp.transpose(best, (1, 2, 0))
+    return value, jnp.transpose(arg, (1, 2, 0))
 
 
 def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, mesh: Mesh | None = None,
@@ -223,9 +234,7 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, mes
         ``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` in the model's dtype and its
         greedy control index (first minimiser).
     """
-    best, arg = _min_per_heading(model, v_next, k, mesh, heading_batch)
-    value = model.state_cost + jnp.transpose(best, (1, 2, 0))
-    return value, jnp.transpose(arg, (1, 2, 0))
+    return improve_with(model, v_next, k, _q_windows, (2, 0, 1), mesh=mesh, heading_batch=heading_batch)
 
 
 def improve_step_direct(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, mesh: Mesh | None = None,

@@ -2,8 +2,8 @@
 
 The command line builds its parser from these defaults, so this module imports neither JAX nor
 the solver. Variants of the algorithm are values here: ``sweep`` is one of :data:`SWEEPS`, and
-``improve`` / ``evaluate`` are step functions (:func:`gpi_jax.dp.bellman.improve_step` and
-:func:`gpi_jax.dp.bellman.evaluate_step` when ``None``).
+``improve`` / ``evaluate`` are step functions (when ``None``, the improvement step
+:func:`gpi_jax.dp.box.cheaper_step` picks for the grid, and :func:`gpi_jax.dp.bellman.evaluate_step`).
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ class SolverSettings:
         heading_batch: source headings evaluated at once per device (``None``: 1 on a CPU, 8 on
             an accelerator, :func:`gpi_jax.dp.sharding.default_heading_batch`).
         improve: the improvement step ``improve(model, v_next, k, *, mesh, heading_batch) -> (value
-            [X, Y, H], policy [X, Y, H] int32)``; ``None``: :func:`gpi_jax.dp.bellman.improve_step`.
+            [X, Y, H], policy [X, Y, H] int32)``; ``None``: the one :func:`gpi_jax.dp.box.cheaper_step`
+            picks for the grid (:func:`gpi_jax.dp.bellman.improve_step` from about 21^3 on).
             A module-level function, so that it is hashable and names itself in checkpoints.
         evaluate: the policy backup ``evaluate(model, v_next, k, policy, *, mesh, heading_batch) ->
             [X, Y, H]``; ``None``: :func:`gpi_jax.dp.bellman.evaluate_step`.
@@ -71,11 +72,11 @@ class SolverSettings:
         """``"value_iteration"`` or ``"gpi(m=N)"``, as tables record it."""
         return "value_iteration" if self.eval_sweeps == 0 else f"gpi(m={self.eval_sweeps})"
 
-    def steps(self) -> tuple[Callable, Callable]:
-        """``(improve, evaluate)``, the defaults filled in (imports the JAX operators)."""
-        from gpi_jax.dp import bellman
+    def steps(self, model) -> tuple[Callable, Callable]:
+        """``(improve, evaluate)`` for ``model``, the defaults filled in (imports the JAX operators)."""
+        from gpi_jax.dp import bellman, box
 
-        return self.improve or bellman.improve_step, self.evaluate or bellman.evaluate_step
+        return self.improve or box.cheaper_step(model), self.evaluate or bellman.evaluate_step
 
 
 def step_name(fn: Callable) -> str:

@@ -311,7 +311,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     t_start = time.perf_counter()
     T = model.occupancy.shape[0]
     mesh = heading_mesh(settings.devices)
-    improve, evaluate = settings.steps()
+    improve, evaluate = settings.steps(model)
     ident = dict(identity or {}, model=model_fingerprint(model), sweep=settings.sweep,
                  eval_sweeps=settings.eval_sweeps, chunk=chunk_length(T, settings.chunk),
                  improve=step_name(improve), evaluate=step_name(evaluate))

@@ -171,7 +171,7 @@ def compile_programs(model: TransitionModel, settings, mesh, batch: int = 1) -> 
     gs = settings.sweep == "backward"
     length = chunk_length(T, settings.chunk)
     his = tuple(range(T - 1, -1, -length))
-    improve_fn, evaluate_fn = settings.steps()
+    improve_fn, evaluate_fn = settings.steps(model)
     # Shapes, dtypes and placement only: nothing is allocated to compile.
     where = None if mesh is None else NamedSharding(mesh, PartitionSpec())
     value = jax.ShapeDtypeStruct((T, X, Y, H), model.state_cost.dtype, sharding=where)

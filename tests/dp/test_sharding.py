@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, load_table, solve_model
+from gpi_jax.dp.bellman import improve_step
+from gpi_jax.dp.box import improve_step_box
 from gpi_jax.dp.checkpoint import CheckpointError
 
 pytestmark = pytest.mark.slow  # see pyproject's markers: left out by -m 'not slow'
@@ -183,11 +185,13 @@ def test_half_of_the_multi_process_flags_is_refused():
     assert run.returncode == 2 and "go together" in run.stderr
 
 
-def test_batched_headings_give_the_same_table(small):
+@pytest.mark.parametrize("order", ["windows", "box"])
+def test_batched_headings_give_the_same_table(small, order):
     # How accelerators run the step (several source headings per call), checked on the CPU.
     _, _, model = small
-    one = solve_model(model, SolverSettings(heading_batch=1), progress=False)
-    four = solve_model(model, SolverSettings(heading_batch=4), progress=False)
+    step = improve_step if order == "windows" else improve_step_box
+    one = solve_model(model, SolverSettings(heading_batch=1, improve=step), progress=False)
+    four = solve_model(model, SolverSettings(heading_batch=4, improve=step), progress=False)
     np.testing.assert_allclose(four.value, one.value, rtol=1e-6, atol=1e-5)
     np.testing.assert_array_equal(four.policy, one.policy)
     with pytest.raises(ValueError, match="heading_batch"):

@@ -14,12 +14,14 @@ from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
-from gpi_jax import Grid, SolverSettings, build_model, solve_model
+from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.dp.bellman import evaluate_step, improve_step, improve_step_direct, q_values_step
+from gpi_jax.dp.box import cheaper_step, improve_step_box, work_per_heading
 from gpi_jax.dp.settings import step_name
 from gpi_jax.dp.sweeps import QUICK_COMPILE_MAX_BACKUPS, _shift, _shift_copy, compile_programs, quick_compile
 
 _improve = jax.jit(improve_step)
+_STEPS = {"windows": jax.jit(improve_step), "box": jax.jit(improve_step_box)}
 _evaluate = jax.jit(evaluate_step)
 _q_values = jax.jit(q_values_step)
 
@@ -433,8 +435,9 @@ def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, 
     np.testing.assert_array_equal(again.value, first.value)
 
 
+@pytest.mark.parametrize("order", sorted(_STEPS))
 @pytest.mark.parametrize("controls", [None, (2, 45)])
-def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls):
+def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls, order):
     # improve_step's convolutions against q_values_step's eth-first direct sums, ties included;
     # 45 values of w are minimised over in three chunks.
     model = tiny_model
@@ -446,12 +449,13 @@ def test_improve_step_equals_the_direct_sums(tiny_problem, tiny_model, controls)
     v_next = v_next.at[0, 0, 0].set(v_next[0, 0, 1])  # some exact ties between neighbouring nodes
     for k in range(T):
         want = np.asarray(_q_values(model, v_next, jnp.int32(k))).reshape(X, Y, H, -1)
-        got_v, got_p = _improve(model, v_next, jnp.int32(k))
+        got_v, got_p = _STEPS[order](model, v_next, jnp.int32(k))
         np.testing.assert_allclose(got_v, want.min(-1), rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(got_p, want.argmin(-1))
 
 
-def test_improve_step_ties_take_the_first_control(tiny_problem):
+@pytest.mark.parametrize("order", sorted(_STEPS))
+def test_improve_step_ties_take_the_first_control(tiny_problem, order):
     # Two copies of one control, in different v and in different chunks of w, tie exactly; the
     # policy is the first of them (argmin's rule), across the w chunks and the v fold.
     import dataclasses
@@ -471,11 +475,12 @@ def test_improve_step_ties_take_the_first_control(tiny_problem):
     for k in range(2):
         q = np.asarray(_q_values(model, v_next, jnp.int32(k)))
         assert np.array_equal(q[..., 0, 3], q[..., 1, 40])  # the four copies really tie
-        _, pol = _improve(model, v_next, jnp.int32(k))
+        _, pol = _STEPS[order](model, v_next, jnp.int32(k))
         np.testing.assert_array_equal(pol, 3)
 
 
-def test_improve_step_window_at_the_pad_edge(tiny_model):
+@pytest.mark.parametrize("order", sorted(_STEPS))
+def test_improve_step_window_at_the_pad_edge(tiny_model, order):
     # A heading whose x and y offsets all sit at the largest one needs a window clamped to the
     # padded plane's far edge; each v's window must follow the clamped start. A step whose eth
     # offsets all sit at the largest one does the same along eth.
@@ -493,7 +498,7 @@ def test_improve_step_window_at_the_pad_edge(tiny_model):
     v_next = jnp.asarray(np.random.default_rng(2).uniform(0, 50, (X, Y, H)), jnp.float32)
     for k in (0, 1):
         want = q_values_step(m, v_next, jnp.int32(k)).reshape(X, Y, H, -1)
-        got = improve_step(m, v_next, jnp.int32(k))
+        got = (improve_step if order == "windows" else improve_step_box)(m, v_next, jnp.int32(k))
         np.testing.assert_allclose(got[0], want.min(-1), rtol=1e-6, atol=1e-4)
         np.testing.assert_array_equal(got[1], want.argmin(-1))
 
@@ -503,9 +508,24 @@ def test_a_solve_with_the_direct_sum_step_gives_the_same_table(tiny_model):
     # convolutions, solve to the same table, and the result names the step it used.
     ref = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100), progress=False)
     got = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100, improve=improve_step_direct), progress=False)
-    assert ref.improve == step_name(improve_step) and got.improve == step_name(improve_step_direct)
+    assert ref.improve == step_name(cheaper_step(tiny_model)) and got.improve == step_name(improve_step_direct)
     np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-5)
     np.testing.assert_array_equal(got.policy, ref.policy)
+
+
+def test_the_default_step_is_the_order_that_counts_less_work():
+    # The box order pays for the spread of offsets over controls (spans), the windows order does
+    # not: a coarse uniform grid has small spans (box), a concentrated heading axis a wide one.
+    problem = Problem()
+    coarse = build_model(problem, Grid.for_problem(problem, nx=9, ny=9, nth=9, theta_concentration=0.0))
+    dense = build_model(problem, Grid.for_problem(problem, nx=15, ny=15, nth=41, theta_concentration=0.9))
+    assert coarse.span[2] < dense.span[2]
+    for model in (coarse, dense):
+        work = work_per_heading(model)
+        assert cheaper_step(model) is (improve_step if 2 * work["windows"] < work["box"] else improve_step_box)
+    assert cheaper_step(coarse) is improve_step_box and cheaper_step(dense) is improve_step
+    assert SolverSettings().steps(coarse)[0] is improve_step_box
+    assert SolverSettings(improve=improve_step).steps(coarse)[0] is improve_step
 
 
 def test_settings_refuse_a_step_that_is_not_callable():
