@@ -26,7 +26,8 @@ true widths, then takes the minimum over controls. Its work per backup,
 ``Wt + Wx + Wy`` multiply-adds and a copy, does not grow with the spread of the
 controls' offsets (which grows with resolution). It is written once, in JAX, and
 runs on every backend; :class:`gpi_jax.dp.settings.SolverSettings` takes another
-step function of the same signature (``improve=``), such as :func:`improve_step_direct`.
+step function of the same signature (``improve=``), such as the box order of
+:mod:`gpi_jax.dp.box` (faster on coarse grids) or :func:`improve_step_direct`.
 :func:`q_values_step` and :func:`evaluate_step` filter ``eth`` first and then
 sum shifted planes directly; they are the independent reference for the tests.
 The order of the filters does not change the operator, only the rounding.
