@@ -149,3 +149,26 @@ def test_a_checkpoint_temporary_left_by_a_kill_is_removed_by_the_next_write(chec
     left.write_bytes(b"half")
     solve_model(model, SolverSettings(max_iter=1), progress=False, checkpoint=ckpt)
     assert ckpt.exists() and not left.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_solve_ends_at_once_and_leaves_nothing_behind(tmp_path, sig):
+    # Ctrl-C (or SIGTERM) mid-pass: the process ends within seconds, writes no table and no temporary,
+    # and leaves no thread spinning (the process is gone).
+    import signal
+
+    out = tmp_path / "t.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "gpi_jax.solve", "--nx", "41", "--nth", "81", "--out", str(out),
+                             "--no-compile-cache"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while "improve" not in (line := proc.stderr.read(200) or "") and time.time() < deadline:
+        if proc.poll() is not None:
+            break
+    assert proc.poll() is None, "the solve ended before it could be interrupted"
+    time.sleep(0.5)  # inside a pass
+    t0 = time.perf_counter()
+    proc.send_signal(getattr(signal, sig))
+    proc.wait(timeout=30)
+    assert time.perf_counter() - t0 < 10 and proc.returncode != 0
+    assert not out.exists() and not list(tmp_path.glob(".*tmp")), line
