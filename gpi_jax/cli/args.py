@@ -14,7 +14,8 @@ from pathlib import Path
 
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["Formatter", "Parser", "count", "join_negative_lists", "number", "numbers", "path", "writable_file_problem"]
+__all__ = ["Formatter", "Parser", "count", "join_negative_lists", "number", "numbers", "path", "program",
+           "writable_file_problem"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -47,6 +48,13 @@ class Formatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action):
         return action.help if action.default is None else super()._get_help_string(action)
+
+
+def program(script: str, module: str) -> str:
+    """The name a command was started by: its console script's, else ``python -m module``."""
+    import sys
+
+    return script if Path(sys.argv[0]).name == script else f"python -m {module}"
 
 
 def count(minimum: int, maximum: int | None = None):

@@ -23,7 +23,7 @@ import math
 import sys
 from pathlib import Path
 
-from gpi_jax.cli.args import Formatter, Parser, count, number, path
+from gpi_jax.cli.args import Formatter, Parser, count, number, path, program
 from gpi_jax.control.controller import DEFAULT_POLICY_MODE, POLICY_MODES
 from gpi_jax.control.course import COURSE_STEPS
 
@@ -32,7 +32,8 @@ _MAX_RUNS, _MAX_STEPS = 100_000, 100_000  # seeds per comparison, steps per run:
 
 
 def build_parser() -> Parser:
-    ap = Parser(prog="gpi-compare", description=__doc__.split("\n\n")[0], formatter_class=Formatter)
+    ap = Parser(prog=program("gpi-compare", "cec.compare"), description=__doc__.split("\n\n")[0],
+                formatter_class=Formatter)
     ap.add_argument("--table", type=path, default=None, help="GPI table (HDF5); needed by gpi and hybrid")
     ap.add_argument("--controllers", default="p,cec,gpi,hybrid", help=f"comma-separated, from {','.join(CONTROLLERS)}")
     ap.add_argument("--seeds", type=count(0, _MAX_RUNS), default=50, help="how many extra seeds, noise on")

@@ -12,7 +12,17 @@ import sys
 import time
 from pathlib import Path
 
-from gpi_jax.cli.args import Formatter, Parser, count, join_negative_lists, number, numbers, path, writable_file_problem
+from gpi_jax.cli.args import (
+    Formatter,
+    Parser,
+    count,
+    join_negative_lists,
+    number,
+    numbers,
+    path,
+    program,
+    writable_file_problem,
+)
 
 
 def _grid_arguments(ap, g0) -> None:
@@ -113,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     from gpi_jax.dp.settings import SolverSettings
     from gpi_jax.problem import Problem
 
-    ap = Parser(prog="python -m gpi_jax.solve",
+    ap = Parser(prog=program("gpi-solve", "gpi_jax.solve"),
                  description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
                  epilog="Compiled code is cached on disk (--compile-cache) so that the next run of the same "
                         "shapes starts at once; JAX trusts that directory's contents, so it must stay "

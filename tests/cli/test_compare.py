@@ -25,6 +25,7 @@ def noisy_table_path(tmp_path_factory):
     return save_table(tmp_path_factory.mktemp("t") / "t.h5", problem, grid, res)
 
 
+@pytest.mark.slow
 def test_writes_table_csv_json_png_gif(table_path, tmp_path, capsys):
     code = compare.main(["--table", str(table_path), "--controllers", "p,gpi", "--seeds", "3", "--steps", "30",
                          "--gpi-mode", "lookup", "--out", str(tmp_path), "--no-progress", "--gif"])

@@ -32,6 +32,7 @@ def refused(run) -> str:
     return run.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, what", [
     (["--out", "/proc/x.h5"], "does not take a file"),
     (["--nx", str(10**30)], "host memory"),
@@ -54,6 +55,7 @@ def test_bad_runs_are_refused_in_one_line_within_5_s(tmp_path, args, what):
     assert seconds < 5 and not list(tmp_path.glob("*.h5")) and not (tmp_path / "tables").exists()
 
 
+@pytest.mark.slow
 def test_two_worlds_write_two_tables_and_overwriting_another_problem_needs_force(tmp_path):
     a, _ = cli(*SMALL, cwd=tmp_path)
     b, _ = cli(*SMALL, "--obstacles", "none", cwd=tmp_path)
@@ -69,6 +71,7 @@ def test_two_worlds_write_two_tables_and_overwriting_another_problem_needs_force
     assert same.returncode == 0  # solving the same problem again replaces its own table
 
 
+@pytest.mark.slow
 def test_what_is_not_a_table_is_never_replaced_blindly(tmp_path):
     text = tmp_path / "notes.h5"
     text.write_text("my notes")

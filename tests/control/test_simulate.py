@@ -121,6 +121,7 @@ def test_every_mode_answers_finite_states_beyond_float32_range_with_a_finite_con
     assert all(np.isfinite(TablePolicy(table)(2**63, np.array([1.5, 0.0, 1.0]))))
 
 
+@pytest.mark.slow
 def test_lookahead_agrees_with_the_solver_on_nodes(tmp_path):
     """On grid nodes the lookahead reproduces the solver's Q-values, so its choice is greedy (ties aside)."""
     import jax.numpy as jnp
@@ -179,6 +180,7 @@ def _heading_index(angle, nodes):
     return m + (a - ext[m]) / (ext[m + 1] - ext[m])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("edge_rule", ["clamp", "penalty"])
 @pytest.mark.parametrize("concentration", [0.0, 0.6])
 def test_lookahead_equals_brute_force_quadrature_off_nodes(tmp_path, edge_rule, concentration):

@@ -54,6 +54,7 @@ def test_kernel_1d_rows_mean_variance(mu, s, quad):
     assert np.all(var <= s * s + 0.25 + 1e-9)
 
 
+@pytest.mark.slow
 @given(**KERNEL_CASES)
 def test_kernel_1d_fixed_width_in_jax_equals_the_numpy_kernel(mu, s, quad):
     import jax
