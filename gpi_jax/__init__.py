@@ -27,6 +27,7 @@ _EXPORTS = {
     "TablePolicy": "control.policy", "load_policy": "control.policy",
     "p_controller": "control.simulate", "run_course": "control.simulate", "run_seeds": "control.simulate",
     "Controller": "control.controller",
+    "GridMDP": "dp.grid_mdp", "MDPResult": "dp.solve_mdp", "solve_mdp": "dp.solve_mdp",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

@@ -1,0 +1,183 @@
+r"""Value iteration and modified policy iteration for a :class:`gpi_jax.dp.grid_mdp.GridMDP`.
+
+Operators (``C_k = \lambda\, occ_k + \gamma V_k`` the continuation, successors per
+:mod:`gpi_jax.dp.grid_mdp`):
+
+.. math:: (T V)_k(x) = \min_u \big(\ell_k(x, u) + \textstyle\sum_j p_j(x, u)\, C_{k+1}(x_j)\big),
+          \qquad (T_\pi V)_k(x) = \ell_k(x, \pi) + \textstyle\sum_j p_j(x, \pi)\, C_{k+1}(x_j),
+
+both monotone ``gamma``-contractions in the sup norm (``k + 1`` modulo ``T``; ``T = 1`` is stationary).
+Each iteration is one synchronous improvement ``(T V, greedy policy)`` followed by ``eval_sweeps``
+applications of ``T_pi`` (0: value iteration). **Stopping rule:** the first iteration whose exact
+residual ``r = ||T V - V||_inf`` is at most ``tol``; the returned ``V`` is the one that residual was
+measured at, the returned policy is greedy with respect to it, and ``||V - V*||_inf <= r / (1 - gamma)``.
+At most ``max_iter`` iterations, honoured exactly.
+
+Two ways to apply the operator, with the same arithmetic: **stored** (every successor entry computed
+once, :func:`gpi_jax.dp.grid_mdp.stored_model`) where it fits ``memory_fraction`` of the memory
+available, else **matrix-free** (recomputed in every backup, in state chunks: no memory for ``P``).
+The whole loop runs on the device (``lax.while_loop``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from gpi_jax.dp.grid_mdp import GridMDP, node_states, occupied_nodes, stored_model, successors
+from gpi_jax.dp.settings import SolverSettings
+
+__all__ = ["MDPResult", "choose_path", "solve_mdp"]
+
+PATHS = ("stored", "matrix-free")
+
+
+@dataclasses.dataclass(frozen=True)
+class MDPResult:
+    """What :func:`solve_mdp` returns.
+
+    Attributes:
+        value: ``[T, n1, ..., nN]`` value per step and node.
+        policy_index: ``[T, n1, ..., nN]`` int32, greedy control index into ``mdp.controls``.
+        converged: whether ``residual <= tol``.
+        residual: sup-norm Bellman residual ``||T V - V||`` of the returned value.
+        error_bound: ``residual / (1 - gamma)``, a bound on ``||V - V*||``.
+        iterations: improvement iterations run.
+        residual_history: residual of each iteration.
+        path: ``"stored"`` or ``"matrix-free"``.
+        compile_seconds, solve_seconds: wall time compiling, and running the compiled loop.
+    """
+
+    value: np.ndarray
+    policy_index: np.ndarray
+    converged: bool
+    residual: float
+    error_bound: float
+    iterations: int
+    residual_history: tuple[float, ...]
+    path: str
+    compile_seconds: float
+    solve_seconds: float
+
+
+def stored_bytes(mdp: GridMDP, itemsize: int = 4) -> int:
+    """Bytes the stored successor entries take (indices and probabilities, plus the costs)."""
+    pairs = mdp.steps * mdp.n_states * mdp.n_controls
+    return pairs * (mdp.n_successors * (4 + itemsize) + itemsize)
+
+
+def choose_path(mdp: GridMDP, *, memory_fraction: float = 0.25, itemsize: int = 4) -> str:
+    """``"stored"`` where the successor entries fit ``memory_fraction`` of the memory available, else matrix-free."""
+    from gpi_jax.dp.memory import available_bytes
+
+    return "stored" if stored_bytes(mdp, itemsize) <= memory_fraction * available_bytes() else "matrix-free"
+
+
+def _q_stored(model, cont, k_next):
+    """``[T, S, A]`` state-action values from the stored entries and ``cont [T, S]``."""
+    c = cont[k_next]  # [T, S]: the continuation of each step's successor step
+    return model.cost + jnp.einsum("tsak,tsak->tsa", model.prob, jax.vmap(lambda ct, idx: ct[idx])(c, model.succ))
+
+
+def _q_free(mdp: GridMDP, x_chunks, cont, k_next, dtype):
+    """The same, recomputing the entries chunk by chunk (``x_chunks [C, B, N]``)."""
+    def per_k(k):
+        def per_chunk(xc):
+            succ, prob, cost = successors(mdp, k, xc, dtype)
+            return cost + jnp.einsum("bak,bak->ba", prob, cont[k_next[k]][succ])
+        q = lax.map(per_chunk, x_chunks)  # [C, B, A]
+        return q.reshape(-1, q.shape[-1])[: mdp.n_states]
+    return jnp.stack([per_k(k) for k in range(mdp.steps)])
+
+
+def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int):
+    """The compiled loop ``(V0, occ, model) -> (V, policy, residual, iterations, history)``."""
+    T, S = mdp.steps, mdp.n_states
+    k_next = jnp.asarray((np.arange(T) + 1) % T)
+    x = node_states(mdp, jnp).astype(dtype)
+    n_chunks = -(-S // chunk)
+    x_chunks = jnp.concatenate([x, jnp.repeat(x[-1:], n_chunks * chunk - S, 0)]).reshape(n_chunks, chunk, -1)
+
+    def q_values(V, occ, model):
+        cont = mdp.collision_cost * occ + mdp.gamma * V  # [T, S]
+        return _q_stored(model, cont, k_next) if path == "stored" else _q_free(mdp, x_chunks, cont, k_next, dtype)
+
+    def evaluate(V, pol, occ, model):
+        q = q_values(V, occ, model)
+        return jnp.take_along_axis(q, pol[..., None], -1)[..., 0]
+
+    def body(carry):
+        V, _, _, it, hist, occ, model = carry
+        q = q_values(V, occ, model)
+        TV, pol = q.min(-1), q.argmin(-1).astype(jnp.int32)
+        r = jnp.abs(TV - V).max()
+        done = r <= settings.tol
+        Vn = lax.fori_loop(0, settings.eval_sweeps, lambda _, v: evaluate(v, pol, occ, model), TV)
+        # The value the last iteration returns (converged, or at max_iter) is the one its residual
+        # was measured at, so that the bound holds for it and the policy is greedy with respect to it.
+        V_out = jnp.where(done | (it + 1 >= settings.max_iter), V, Vn)
+        return V_out, pol, r, it + 1, hist.at[it].set(r), occ, model
+
+    def cond(carry):
+        _, _, r, it, _, _, _ = carry
+        return (it < settings.max_iter) & (r > settings.tol)
+
+    @jax.jit
+    def run(V0, occ, model):
+        hist = jnp.full((settings.max_iter,), jnp.nan, dtype)
+        init = (V0, jnp.zeros((T, S), jnp.int32), jnp.asarray(jnp.inf, dtype), jnp.int32(0), hist, occ, model)
+        V, pol, r, it, hist, _, _ = lax.while_loop(cond, body, init)
+        return V, pol, r, it, hist
+
+    return run
+
+
+def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str | None = None,
+              dtype: str = "float32", chunk: int = 4096) -> MDPResult:
+    """Solves ``mdp`` by value iteration (``settings.eval_sweeps == 0``) or modified policy iteration.
+
+    Args:
+        settings: ``tol``, ``max_iter`` and ``eval_sweeps`` are used (default ``SolverSettings()``).
+        path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory).
+        dtype: ``"float32"`` or ``"float64"`` (x64 mode needed).
+        chunk: states per matrix-free batch (bounds its peak memory).
+
+    Raises:
+        ValueError: an unknown path, or non-finite step, sigma or cost values on the nodes.
+        FloatingPointError: the value became non-finite.
+    """
+    settings = settings or SolverSettings()
+    if not isinstance(mdp, GridMDP):
+        raise TypeError(f"mdp must be a GridMDP, got {type(mdp).__name__}")
+    path = path or choose_path(mdp, itemsize=np.dtype(dtype).itemsize)
+    if path not in PATHS:
+        raise ValueError(f"path must be one of {PATHS} or None, got {path!r}")
+    if dtype == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ValueError("dtype='float64' needs JAX's x64 mode (jax.config.update('jax_enable_x64', True))")
+    jdt = jnp.dtype(dtype)
+    model = stored_model(mdp, jdt) if path == "stored" else None
+    if model is None:  # the matrix-free path checks the user's functions on a first chunk
+        probe = successors(mdp, 0, node_states(mdp, jnp)[:chunk].astype(jdt), jdt)
+        if not all(bool(jnp.all(jnp.isfinite(a))) for a in probe[1:]):
+            raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
+    occ = occupied_nodes(mdp, jdt)
+    V0 = jnp.zeros((mdp.steps, mdp.n_states), jdt)
+    run = _solver(mdp, settings, path, jdt, min(chunk, mdp.n_states))
+    t0 = time.perf_counter()
+    compiled = run.lower(V0, occ, model).compile()
+    t1 = time.perf_counter()
+    V, pol, r, it, hist = jax.block_until_ready(compiled(V0, occ, model))
+    t2 = time.perf_counter()
+    residual, iterations = float(r), int(it)
+    if not np.isfinite(residual):
+        raise FloatingPointError(f"the value became non-finite (residual {residual}); the costs overflow {dtype}")
+    return MDPResult(value=np.asarray(V).reshape(mdp.shape), policy_index=np.asarray(pol).reshape(mdp.shape),
+                     converged=residual <= settings.tol, residual=residual,
+                     error_bound=residual / (1 - mdp.gamma), iterations=iterations,
+                     residual_history=tuple(float(h) for h in np.asarray(hist)[:iterations]), path=path,
+                     compile_seconds=t1 - t0, solve_seconds=t2 - t1)

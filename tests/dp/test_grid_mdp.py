@@ -1,0 +1,199 @@
+"""Any MDP on a grid: against brute-force value iteration written here, both paths, QuantEcon, refusals."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpi_jax import GridMDP, SolverSettings, solve_mdp
+from gpi_jax.dp.grid_mdp import node_states, stored_model, to_sa_pairs
+
+TIGHT = SolverSettings(tol=1e-7, max_iter=5000)
+
+
+def _interp_row(p: float, nodes: np.ndarray, periodic: bool) -> dict[int, float]:
+    """Linear interpolation weights of ``p`` on ``nodes`` (clamped, or wrapped with period n h)."""
+    n = len(nodes)
+    if periodic:
+        h = nodes[1] - nodes[0]
+        f = (p - nodes[0]) / h
+        i = int(np.floor(f))
+        t = f - i
+        return {i % n: 1 - t, (i + 1) % n: t} if i % n != (i + 1) % n else {i % n: 1.0}
+    p = min(max(p, nodes[0]), nodes[-1])
+    i = min(int(np.searchsorted(nodes, p, side="right")) - 1, n - 2)
+    t = (p - nodes[i]) / (nodes[i + 1] - nodes[i])
+    return {i: 1 - t, i + 1: t}
+
+
+def _brute_force(axes, periodic, step, cost, sigma, controls, gamma, q=3, free=None, lam=0.0, T=1):
+    """Dense ``P [T, S, A, S]``, ``R [T, S, A]`` from explicit loops, then value iteration to 1e-11."""
+    z, w = np.polynomial.hermite_e.hermegauss(q)
+    w = w / w.sum()
+    grid = list(itertools.product(*axes))
+    S, A, N = len(grid), len(controls), len(axes)
+    strides = np.cumprod((1,) + tuple(len(a) for a in axes[::-1]))[:-1][::-1]
+    P, R = np.zeros((T, S, A, S)), np.zeros((T, S, A))
+    for k, (s, x), (a, u) in itertools.product(range(T), enumerate(grid), enumerate(controls)):
+        xa, ua = np.array(x), np.array(u)
+        mean = np.asarray(step(k, xa, ua, np), float)
+        R[k, s, a] = float(cost(k, xa, ua, np))
+        noisy = [i for i in range(N) if sigma[i] > 0]
+        for combo in itertools.product(range(q), repeat=len(noisy)):
+            pos, wt = mean.copy(), 1.0
+            for i, j in zip(noisy, combo, strict=True):
+                pos[i] += sigma[i] * z[j]
+                wt *= w[j]
+            rows = [_interp_row(pos[i], np.asarray(axes[i]), periodic[i]) for i in range(N)]
+            for corner in itertools.product(*(r.items() for r in rows)):
+                flat = sum(int(strides[i]) * c[0] for i, c in enumerate(corner))
+                P[k, s, a, flat] += wt * np.prod([c[1] for c in corner])
+    occ = np.zeros((T, S)) if free is None else np.array([[0.0 if free(k, np.array(x), np) else 1.0 for x in grid]
+                                                          for k in range(T)])
+    V = np.zeros((T, S))
+    for _ in range(20000):
+        cont = lam * occ + gamma * V
+        Q = R + np.stack([P[k] @ cont[(k + 1) % T] for k in range(T)])
+        Vn = Q.min(-1)
+        if np.abs(Vn - V).max() < 1e-11:
+            break
+        V = Vn
+    return V, Q.argmin(-1), P
+
+
+def _one_d(**kw):
+    nodes = np.linspace(-1.0, 1.0, 9)
+    return dict(axes=[nodes], periodic=[False], step=lambda k, x, u, xp: 0.9 * x + 0.2 * u,
+                cost=lambda k, x, u, xp: x[..., 0] ** 2 + 0.1 * u[..., 0] ** 2, sigma=(0.15,),
+                controls=np.array([[-1.0], [0.0], [1.0]]), gamma=0.9, **kw)
+
+
+def _two_d_periodic(**kw):
+    th = -np.pi + 2 * np.pi * np.arange(8) / 8
+    v = np.linspace(-1.0, 1.0, 5)
+
+    def step(k, x, u, xp):
+        return xp.stack([x[..., 0] + 0.3 * x[..., 1], 0.8 * x[..., 1] + 0.3 * u[..., 0]], -1)
+
+    def cost(k, x, u, xp):
+        return (1 - xp.cos(x[..., 0])) + 0.2 * x[..., 1] ** 2 + 0.05 * u[..., 0] ** 2
+
+    return dict(axes=[th, v], periodic=[True, False], step=step, cost=cost, sigma=(0.05, 0.1),
+                controls=np.array([[-1.0], [0.0], [1.0]]), gamma=0.85, **kw)
+
+
+def _mdp(spec):
+    return GridMDP(step=spec["step"], cost=spec["cost"], axes=spec["axes"], controls=spec["controls"],
+                   sigma=spec["sigma"], gamma=spec["gamma"], periodic=spec["periodic"],
+                   steps=spec.get("T", 1), free=spec.get("free"), collision_cost=spec.get("lam", 0.0))
+
+
+@pytest.mark.parametrize("make", [_one_d, _two_d_periodic])
+@pytest.mark.parametrize("path", ["stored", "matrix-free"])
+def test_value_iteration_equals_brute_force(make, path):
+    spec = make()
+    want, pol, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
+                                spec["controls"], spec["gamma"])
+    with jax.enable_x64(True):
+        got = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64")
+    assert got.converged and got.path == path
+    np.testing.assert_allclose(got.value.reshape(1, -1), want, atol=1e-6)
+    np.testing.assert_array_equal(got.policy_index.reshape(1, -1), pol)
+    assert got.error_bound == pytest.approx(got.residual / (1 - spec["gamma"]))
+
+
+def test_a_time_periodic_mdp_with_a_free_space_equals_brute_force():
+    spec = _one_d(T=3, lam=5.0, free=lambda k, x, xp: x[..., 0] < 0.6 - 0.2 * k)
+    spec["step"] = lambda k, x, u, xp: 0.9 * x + 0.2 * u + 0.05 * k
+    want, pol, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
+                                spec["controls"], spec["gamma"], free=spec["free"], lam=5.0, T=3)
+    with jax.enable_x64(True):
+        got = solve_mdp(_mdp(spec), TIGHT, dtype="float64")
+    assert got.value.shape == (3, 9)
+    np.testing.assert_allclose(got.value, want, atol=1e-6)
+    np.testing.assert_array_equal(got.policy_index, pol)
+
+
+def test_modified_policy_iteration_reaches_the_same_table_in_fewer_iterations():
+    mdp = _mdp(_two_d_periodic())
+    vi = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=5000))
+    mpi = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=5000, eval_sweeps=10))
+    assert mpi.iterations < vi.iterations
+    np.testing.assert_allclose(mpi.value, vi.value, atol=2 * (vi.error_bound + mpi.error_bound))
+
+
+def test_stored_and_matrix_free_paths_agree_to_float32_rounding():
+    mdp = _mdp(_two_d_periodic())
+    a, b = (solve_mdp(mdp, SolverSettings(tol=1e-5), path=p) for p in ("stored", "matrix-free"))
+    np.testing.assert_allclose(a.value, b.value, rtol=1e-5, atol=1e-5)
+    assert (a.policy_index == b.policy_index).mean() > 0.99
+
+
+def test_successor_probabilities_sum_to_one_and_keep_the_mean():
+    spec = _two_d_periodic()
+    mdp = _mdp(spec)
+    m = stored_model(mdp, jnp.float32)
+    np.testing.assert_allclose(np.asarray(m.prob).sum(-1), 1.0, atol=1e-5)
+    # The mean of the discrete successor law is the noise-free step (interior, non-periodic axis).
+    x = node_states(mdp)
+    k = 2 * 5 + 2  # theta node 2, v node 2 (v = 0): the step stays inside the v box
+    succ, prob = np.asarray(m.succ[0, k, 1]), np.asarray(m.prob[0, k, 1])
+    v_nodes = np.asarray(spec["axes"][1])
+    mean_v = float((prob * v_nodes[succ % 5]).sum())
+    assert mean_v == pytest.approx(float(spec["step"](0, x[k], np.array([0.0]), np)[1]), abs=1e-6)
+
+
+def test_the_quadrature_matches_monte_carlo_moments():
+    # Successor law of one state against samples of the true dynamics: mean exact, variance the noise's
+    # plus at most h^2 / 4 of interpolation.
+    spec = _one_d()
+    mdp = _mdp(spec)
+    m = stored_model(mdp, jnp.float32)
+    nodes = np.asarray(spec["axes"][0])
+    s, a = 4, 2  # x = 0, u = 1: mean 0.2
+    succ, prob = np.asarray(m.succ[0, s, a]), np.asarray(m.prob[0, s, a])
+    mean = float((prob * nodes[succ]).sum())
+    var = float((prob * (nodes[succ] - mean) ** 2).sum())
+    samples = 0.2 + 0.15 * np.random.default_rng(0).standard_normal(200_000)
+    h = nodes[1] - nodes[0]
+    assert mean == pytest.approx(samples.mean(), abs=3e-3)
+    assert samples.var() - 3e-3 <= var <= samples.var() + h**2 / 4 + 3e-3
+
+
+def test_the_state_action_pair_export_gives_quantecon_the_same_values():
+    quantecon = pytest.importorskip("quantecon")
+    spec = _two_d_periodic()
+    mdp = _mdp(spec)
+    with jax.enable_x64(True):
+        ours = solve_mdp(mdp, TIGHT, dtype="float64")
+        R, Q, s_idx, a_idx = to_sa_pairs(mdp)
+    np.testing.assert_allclose(np.asarray(Q.sum(axis=1)).ravel(), 1.0, atol=1e-12)
+    res = quantecon.markov.DiscreteDP(-R, Q, spec["gamma"], s_idx, a_idx).solve(method="policy_iteration")
+    np.testing.assert_allclose(-res.v, ours.value.reshape(-1), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(axes=[np.array([0.0])]), "at least 2"),
+    (dict(axes=[np.array([0.0, 0.0, 1.0])]), "strictly increasing"),
+    (dict(axes=[np.linspace(0, 1, 3)] * 5, sigma=(0.1,) * 5, periodic=None), "1 to 4 axes"),
+    (dict(sigma=(-0.1,)), "sigma"),
+    (dict(gamma=1.0), "gamma"),
+    (dict(controls=np.array([[np.nan]])), "controls"),
+    (dict(T=0), "steps"),
+])
+def test_bad_mdps_are_refused(change, match):
+    spec = {**_one_d(), **change}
+    with pytest.raises((ValueError, TypeError), match=match):
+        _mdp(spec)
+
+
+@pytest.mark.parametrize("path", ["stored", "matrix-free"])
+def test_a_step_with_non_finite_outputs_is_refused_before_the_solve(path):
+    spec = _one_d()
+    spec["step"] = lambda k, x, u, xp: xp.log(x - 0.5)  # NaN below 0.5
+    with pytest.raises(ValueError, match="non-finite"):
+        solve_mdp(_mdp(spec), path=path)
