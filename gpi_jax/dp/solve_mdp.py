@@ -107,9 +107,21 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
         cont = mdp.collision_cost * occ + mdp.gamma * V  # [T, S]
         return _q_stored(model, cont, k_next) if path == "stored" else _q_free(mdp, x_chunks, cont, k_next, dtype)
 
-    def evaluate(V, pol, occ, model):
-        q = q_values(V, occ, model)
-        return jnp.take_along_axis(q, pol[..., None], -1)[..., 0]
+    def evaluations(V, pol, occ, model):
+        """``eval_sweeps`` applications of ``T_pi`` to ``V``."""
+        if path == "stored":  # the policy's entries picked once: a sweep costs 1 / A of an improvement
+            def pick(a):
+                return jnp.take_along_axis(a, pol.reshape(pol.shape + (1,) * (a.ndim - 2)), 2)[:, :, 0]
+
+            succ, prob, cost = pick(model.succ), pick(model.prob), pick(model.cost)  # [T, S, K] / [T, S]
+            def sweep(_, v):
+                cont = mdp.collision_cost * occ + mdp.gamma * v
+                return cost + (prob * jax.vmap(lambda ct, idx: ct[idx])(cont[k_next], succ)).sum(-1)
+        else:
+            def sweep(_, v):
+                q = q_values(v, occ, model)
+                return jnp.take_along_axis(q, pol[..., None], -1)[..., 0]
+        return lax.fori_loop(0, settings.eval_sweeps, sweep, V)
 
     def body(carry):
         V, _, _, it, hist, occ, model = carry
@@ -117,7 +129,7 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
         TV, pol = q.min(-1), q.argmin(-1).astype(jnp.int32)
         r = jnp.abs(TV - V).max()
         done = r <= settings.tol
-        Vn = lax.fori_loop(0, settings.eval_sweeps, lambda _, v: evaluate(v, pol, occ, model), TV)
+        Vn = evaluations(TV, pol, occ, model) if settings.eval_sweeps else TV
         # The value the last iteration returns (converged, or at max_iter) is the one its residual
         # was measured at, so that the bound holds for it and the policy is greedy with respect to it.
         V_out = jnp.where(done | (it + 1 >= settings.max_iter), V, Vn)
