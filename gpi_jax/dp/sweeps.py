@@ -1,8 +1,9 @@
 """The compiled programs of a solve: blocks of step backups swept over ``k`` (the seam check is one).
 
-A block is ``length`` consecutive steps in one ``lax.scan`` (one compiled call, the unit of
-progress and of checkpoints). Programs are compiled ahead of time for the solve's shapes and kept
-per process (:func:`compiled`), so a second solve of a grid of the same shape compiles nothing.
+A block is ``length`` consecutive steps in one compiled call (a ``lax.fori_loop`` for improvement,
+a ``lax.scan`` for evaluation), the unit of progress and of checkpoints. Programs are compiled ahead
+of time for the solve's shapes and kept per process (:func:`compiled`), so a second solve of a grid
+of the same shape compiles nothing.
 """
 
 from __future__ import annotations

@@ -73,10 +73,15 @@ def _jsonable(val: Any) -> Any:
     return np.asarray(val).tolist() if isinstance(val, (np.ndarray, np.generic, tuple)) else val
 
 
-def problem_digest(problem: Problem, grid: Grid) -> str:
-    """SHA-256 (hex) of the problem record, the cost record on the grid, and the grid: which problem a table solves."""
+def problem_digest(problem: Problem, grid: Grid, cost: dict[str, Any] | None = None) -> str:
+    """SHA-256 (hex) of the problem record, the cost record on the grid, and the grid: which problem a table solves.
+
+    Args:
+        cost: ``cost_record(problem, grid.axes()[1:])`` when the caller has it (it evaluates the cost on every node).
+    """
+    cost = cost if cost is not None else cost_record(problem, grid.axes()[1:])
     record = {"problem": {k: _jsonable(v) for k, v in problem.as_attrs().items()},
-              "cost": {k: _jsonable(v) for k, v in cost_record(problem, grid.axes()[1:]).items()},
+              "cost": {k: _jsonable(v) for k, v in cost.items()},
               "grid": {f.name: _jsonable(getattr(grid, f.name)) for f in dataclasses.fields(grid)}}
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
@@ -92,7 +97,8 @@ def write_records(f, problem: Problem, grid: Grid, result: SolveResult, extra: d
     """The root attributes and one group of attributes per record (see the module docstring)."""
     f.attrs["format_version"] = FORMAT_VERSION
     f.attrs["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    f.attrs["digest"] = problem_digest(problem, grid)
+    cost = cost_record(problem, grid.axes()[1:])
+    f.attrs["digest"] = problem_digest(problem, grid, cost)
     grid_rec = {}
     for fld in dataclasses.fields(grid):
         val = getattr(grid, fld.name)
@@ -106,8 +112,7 @@ def write_records(f, problem: Problem, grid: Grid, result: SolveResult, extra: d
               "wall_seconds": result.wall_seconds, "compile_seconds": result.compile_seconds,
               "improve": result.improve, **(extra or {})}
     records = {"problem": problem.as_attrs(),
-               "cost": {k: v if isinstance(v, str) else np.asarray(v, dtype=float)
-                        for k, v in cost_record(problem, grid.axes()[1:]).items()},
+               "cost": {k: v if isinstance(v, str) else np.asarray(v, dtype=float) for k, v in cost.items()},
                "grid": grid_rec, "model": result.model, "solver": solver, "versions": _versions()}
     for name in GROUPS:
         group = f.create_group(name)
