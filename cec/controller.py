@@ -179,8 +179,7 @@ class CECController:
             return self.problem.safe_control
         if self.problem.far_off_map(state):  # no NLP for absurd magnitudes: its solver may not return
             self.n_fallbacks += 1
-            self.reset()
-            self._warm_x = None
+            self.reset()  # also drops the plan, so the fallback is the user's or the default
             u, fb = self._fall_back(k, state, None)
             self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "state far off the map", "success": False,
                              "fallback": fb, "cost": math.nan})

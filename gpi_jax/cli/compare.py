@@ -23,7 +23,7 @@ import math
 import sys
 from pathlib import Path
 
-from gpi_jax.cli.args import Formatter, Parser, count, number, path, program
+from gpi_jax.cli.args import Formatter, Parser, count, number, path, program, writable_file_problem
 from gpi_jax.control.controller import DEFAULT_POLICY_MODE, POLICY_MODES
 from gpi_jax.control.course import COURSE_STEPS
 
@@ -260,8 +260,6 @@ _OUTPUTS = ("compare.csv", "compare.json", "paths.png", "course.gif")
 
 def _check_outputs(ap, args) -> None:
     """The output folder and its files, checked (and the folder made) before any run."""
-    from gpi_jax.cli.args import writable_file_problem
-
     if args.out.exists() and not args.out.is_dir():
         ap.fail(f"--out {args.out} exists and is not a folder")
     for name in _OUTPUTS:

@@ -143,8 +143,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-
-
 _LIST_OPTIONS = ("--sigma", "--extent", "--Q", "--R", "--theta-nodes")
 
 

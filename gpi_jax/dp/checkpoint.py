@@ -13,7 +13,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -55,14 +54,13 @@ def _jsonable(val: Any) -> Any:
 def save_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], counters: dict[str, Any],
                     identity: dict[str, Any]) -> None:
     """Writes a checkpoint atomically (a temporary file in the same folder, then a rename)."""
-    from gpi_jax.io.files import owner_tag, remove_stale_temporaries
+    from gpi_jax.io.files import temporary_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = json.dumps({"version": _VERSION, "counters": _jsonable(counters),
                        "identity": {k: _jsonable(v) for k, v in identity.items()}})
-    remove_stale_temporaries(path)  # a writer killed mid-write (SIGKILL) leaves its temporary
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{owner_tag()}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = temporary_file(path)
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, __meta__=np.frombuffer(meta.encode(), np.uint8), **arrays)

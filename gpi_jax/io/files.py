@@ -10,19 +10,27 @@ from __future__ import annotations
 import os
 import shutil
 import socket
+import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from gpi_jax.dp.grid import Grid
 from gpi_jax.io.seal import is_sealed
 
-__all__ = ["check_free_space", "check_target", "owner_tag", "remove_stale_temporaries", "table_bytes",
-           "temporary_name"]
+__all__ = ["check_free_space", "check_target", "owner_tag", "policy_index_dtype", "remove_stale_temporaries",
+           "table_bytes", "temporary_file", "temporary_name"]
+
+
+def policy_index_dtype(n_controls: int) -> np.dtype:
+    """The smallest unsigned integer type that holds ``n_controls - 1``: the stored policy index's."""
+    return np.dtype(np.min_scalar_type(max(n_controls - 1, 0)))
 
 
 def table_bytes(grid: Grid) -> int:
     """Bytes a table of ``grid`` takes on disk, uncompressed (values, policy index, axes, attributes)."""
-    index = 1 if grid.n_controls <= 256 else 2 if grid.n_controls <= 65536 else 4  # the policy index's type
+    index = policy_index_dtype(grid.n_controls).itemsize
     return grid.n_states * (4 + index) + 16 * grid.n_controls + 8 * (grid.nt + grid.nx + grid.ny + grid.nth) + 2**16
 
 
@@ -36,13 +44,23 @@ def _boot_id() -> str:
 
 
 def owner_tag() -> str:
-    """``host-boot-pid`` of this writer."""
-    return f"{socket.gethostname()[:32]}-{_boot_id()}-{os.getpid()}"
+    """``host-boot-pid`` of this writer (dots in the host name become ``_``: a dot ends the tag in a name)."""
+    return f"{socket.gethostname()[:32].replace('.', '_')}-{_boot_id()}-{os.getpid()}"
+
+
+def _prefix(path: Path) -> str:
+    return f".{path.name}.{owner_tag()}."
 
 
 def temporary_name(path: Path) -> str:
     """The name a write of ``path`` uses until it is renamed into place (the folder's name limit applies)."""
-    return f".{path.name}.{owner_tag()}.XXXXXXXX.tmp"
+    return f"{_prefix(path)}XXXXXXXX.tmp"
+
+
+def temporary_file(path: Path) -> tuple[int, str]:
+    """``(fd, name)`` of a new temporary beside ``path`` (:func:`tempfile.mkstemp`), after removing stale ones."""
+    remove_stale_temporaries(path)  # a writer killed mid-write (SIGKILL) leaves its temporary
+    return tempfile.mkstemp(prefix=_prefix(path), suffix=".tmp", dir=path.parent)
 
 
 def check_target(path: Path, *, force: bool = False) -> None:

@@ -14,14 +14,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gpi_jax.dp.grid import Grid
-from gpi_jax.io.files import check_free_space, check_target, owner_tag, remove_stale_temporaries, table_bytes
+from gpi_jax.io.files import check_free_space, check_target, policy_index_dtype, table_bytes, temporary_file
 from gpi_jax.io.records import (
     FORMAT_VERSION,
     MODEL_ATTRS,
@@ -48,11 +47,6 @@ _DATASETS = ("value", "policy_index", "controls", "residual_history",
 
 class TableError(ValueError):
     """A table file that cannot be used: missing, truncated, corrupt, wrong format, incomplete or inconsistent."""
-
-
-def policy_index_dtype(n_controls: int) -> np.dtype:
-    """The smallest unsigned integer type that holds ``n_controls - 1``."""
-    return np.dtype(np.min_scalar_type(max(n_controls - 1, 0)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,8 +139,7 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     path.parent.mkdir(parents=True, exist_ok=True)
     check_free_space(path, grid)
     controls = grid.controls(problem)
-    remove_stale_temporaries(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{owner_tag()}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = temporary_file(path)
     os.close(fd)
     try:
         with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:

@@ -20,10 +20,10 @@ def _wrap(a):
 _MAX_MAP = 1e6  # [m]: map coordinates beyond this are refused (squares of them overflow nowhere)
 
 
-def check_track(problem) -> None:
+def check_track(problem, raw_headings) -> None:
     """Refuses ``problem.track``'s headings in degrees; warns about a track too fast or through obstacles."""
     track = problem._track_array
-    raw = np.asarray(problem._raw_headings, dtype=float)
+    raw = np.asarray(raw_headings, dtype=float)  # [T] as given, before the Problem wrapped them
     step = np.roll(track[:, :2], -1, axis=0) - track[:, :2]
     dist = np.hypot(step[:, 0], step[:, 1])
     moving = dist > 1e-9

@@ -186,9 +186,10 @@ class Problem:
         if int(self.ref_period) != self.ref_period or self.ref_period < 2:
             raise ValueError(f"ref_period must be an integer >= 2, got {self.ref_period}")
         set_(self, "ref_period", int(self.ref_period))
+        raw_headings = None  # the track's headings as given, before wrapping (check_track reads them)
         if self.track is not None:
             given = checked_track(self.track)
-            object.__setattr__(self, "_raw_headings", tuple(t for _, _, t in given))  # before wrapping
+            raw_headings = [t for _, _, t in given]
             track = tuple((x, y, float(wrap_angle(t))) for x, y, t in given)
             if self.ref_period not in (len(track), _LISSAJOUS_PERIOD):
                 raise ValueError(f"ref_period {self.ref_period} differs from the track's {len(track)} poses "
@@ -210,8 +211,8 @@ class Problem:
             raise ValueError(f"sigma {sigma} is absurd for a {size:.3g} m map: position noise must be <= "
                              f"{size / 4:.3g} m, heading noise <= pi rad")
         check_scales(self, size)
-        if self.track is not None:
-            check_track(self)
+        if raw_headings is not None:
+            check_track(self, raw_headings)
 
     def far_off_map(self, state: Any) -> bool:
         """Whether world ``state (x, y, theta)`` lies beyond the map by more than its diagonal.
