@@ -116,7 +116,7 @@ class CECController:
 
     def margin(self, stage: int) -> float:
         """Obstacle clearance at ``stage`` [m] (:meth:`cec.settings.CECSettings.margin`)."""
-        return self.settings.margin(self.problem.sigma, stage)
+        return self.settings.margin(self.problem.sigma_bound, stage)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:

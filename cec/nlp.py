@@ -138,6 +138,8 @@ class _Builder:
         self.xs, self.x_labels, self.lbx, self.ubx, self.x_guess = [], [], [], [], []
         self.gs, self.g_labels, self.lbg, self.ubg, self.equality = [], [], [], [], []
         (vlo, vhi), (wlo, whi) = problem.v_bounds, problem.w_bounds
+        if problem.n_controls == 1:  # the first control is unused: pinned where the grid puts it
+            vlo = vhi = problem.safe_control[0]
         self.u_bounds, self.u_guess = ([vlo, wlo], [vhi, whi]), [0.5 * (vlo + vhi), 0.0]
 
     def add_x(self, sym: Any, stage: int, kind: str, lo: list[float], hi: list[float], guess: list[float]) -> Any:
@@ -164,7 +166,7 @@ class _Builder:
         if not st.soft:
             return None, 0
         n = len(self.problem.obstacles)
-        m = st.margin(self.problem.sigma, stage)
+        m = st.margin(self.problem.sigma_bound, stage)
         hi = [(rad + m) ** 2 - (rad + st.hard_margin) ** 2 for _, _, rad in self.problem.obstacles]
         s = self.add_x(ca.SX.sym(f"s{stage}", n), stage, "s", [0.0] * n, hi, [0.0] * n)
         return s, st.soft_penalty * (ca.sum1(s) + 10.0 * ca.sumsqr(s))
@@ -178,7 +180,7 @@ class _Builder:
         shrunk by ``hard_margin`` (by ``m`` without the soft margin).
         """
         st = self.settings
-        m = st.margin(self.problem.sigma, stage)
+        m = st.margin(self.problem.sigma_bound, stage)
         px, py = e[0] + r[0], e[1] + r[1]
         g, lb, ub = [], [], []
         for i, (cx, cy, rad) in enumerate(self.problem.obstacles):

@@ -9,9 +9,10 @@ import math
 
 import numpy as np
 
+from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
 
-__all__ = ["COURSE_SEED", "COURSE_START", "COURSE_STEPS", "course_noise", "course_start"]
+__all__ = ["COURSE_SEED", "COURSE_START", "COURSE_STEPS", "course_noise", "course_start", "scaled_noise"]
 
 #: Start pose ``(x [m], y [m], theta [rad])`` on the Lissajous curve.
 COURSE_START = (1.5, 0.0, math.pi / 2)
@@ -27,11 +28,23 @@ def course_start(problem: Problem) -> tuple[float, float, float]:
 
 
 def course_noise(problem: Problem, seed: int = COURSE_SEED, steps: int = COURSE_STEPS) -> np.ndarray:
-    """``[steps, 3]`` noise of the course stream for ``seed`` (numpy's legacy generator, course order)."""
+    """``[steps, 3]`` noise of the course stream for ``seed`` (numpy's legacy generator, course order).
+
+    With a noise function (``Problem.sigma`` callable) these are the standard normal draws, which the
+    simulator scales by the deviations of each step's control (:func:`scaled_noise`).
+    """
     rs = np.random.RandomState(seed)
-    sx, sy, sth = problem.sigma
+    sx, sy, sth = (1.0, 1.0, 1.0) if callable(problem.sigma) else problem.sigma
     out = np.empty((steps, 3))
     for k in range(steps):
         out[k, :2] = rs.normal(0.0, 1.0, 2) * (sx, sy)
         out[k, 2] = rs.normal(0.0, 1.0, 1)[0] * sth
     return out
+
+
+def scaled_noise(problem: Problem, draw, v, w, xp=np) -> tuple:
+    """The noise of one step: ``draw`` (a row of :func:`course_noise`, ``[..., 3]``) under control ``(v, w)``."""
+    parts = tuple(draw[..., i] for i in range(3))
+    if not callable(problem.sigma):
+        return parts  # course_noise scaled them already
+    return tuple(d * s for d, s in zip(parts, pb.noise_std(problem, v, w, xp), strict=True))

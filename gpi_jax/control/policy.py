@@ -72,8 +72,15 @@ class TablePolicy:
             # Noise standard deviations in node units (x, y; the heading's in units of its narrowest
             # gap, which bounds the width there); each axis' kernel has a static width.
             spacing = (*grid.spacing[:2], float(np.min(grid.theta_spacing())))
-            self._sig = tuple(float(sg) / float(h) for sg, h in zip(self.problem.sigma, spacing, strict=True))
-            self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
+            if callable(self.problem.sigma):  # per table control [A], in node units
+                v, w = table.controls[:, 0], table.controls[:, 1]
+                sig = [np.broadcast_to(np.asarray(sg, float), v.shape) for sg in pb.noise_std(self.problem, v, w)]
+                self._sig = tuple(jnp.asarray(sg / h, jnp.float32) for sg, h in zip(sig, spacing, strict=True))
+                self._widths = tuple(kernel_width(float(np.max(sg)) / h, self._quad_nodes)
+                                     for sg, h in zip(sig, spacing, strict=True))
+            else:
+                self._sig = tuple(float(sg) / float(h) for sg, h in zip(self.problem.sigma, spacing, strict=True))
+                self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
         self.n_bad_states = 0  # calls with a non-finite state (answered with problem.safe_control)
         self._single = jax.jit(self.batch)
         # Compile now, not in the loop, with the argument types __call__ passes (jnp ones trace again).
@@ -90,11 +97,22 @@ class TablePolicy:
         ``f`` is a fractional index for x and y, and the heading [rad] for ``axis == 2``.
         """
         width = self._widths[axis]
-        if axis < 2:
-            base, wts, _ = kernel_1d(f, self._sig[axis], self._quad_nodes, xp=jnp, width=width)
+        sig = self._sig[axis]
+        if axis < 2 and not callable(self.problem.sigma):
+            base, wts, _ = kernel_1d(f, sig, self._quad_nodes, xp=jnp, width=width)
+        elif axis < 2:  # one deviation per control
+            z, wq = gauss_hermite(1.0, self._quad_nodes)
+            pos = f[:, None] + sig[:, None] * jnp.asarray(z, jnp.float32)
+            base, wts, _ = interp_kernel(pos, jnp.asarray(wq, jnp.float32), xp=jnp, width=width)
         else:
-            z, wq = gauss_hermite(self.problem.sigma[2], self._quad_nodes)
-            pos = periodic_index(f[:, None] + self.problem.sigma[2] * jnp.asarray(z, jnp.float32), self._theta, jnp)
+            if callable(self.problem.sigma):
+                s_th = pb.noise_std(self.problem, self._controls[:, 0], self._controls[:, 1], jnp)[2]
+                scale = jnp.broadcast_to(jnp.asarray(s_th, jnp.float32), f.shape)[:, None]  # [A, 1] rad
+                z, wq = gauss_hermite(1.0, self._quad_nodes)
+            else:
+                scale = self.problem.sigma[2]
+                z, wq = gauss_hermite(scale, self._quad_nodes)
+            pos = periodic_index(f[:, None] + scale * jnp.asarray(z, jnp.float32), self._theta, jnp)
             base, wts, _ = interp_kernel(pos, jnp.asarray(wq, jnp.float32), xp=jnp, width=width)
         return base[:, None] + jnp.arange(width), wts
 

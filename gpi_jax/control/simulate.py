@@ -29,7 +29,14 @@ import numpy as np
 
 from gpi_jax import problem as pb
 from gpi_jax.control.controller import BatchController, Controller, ReportsFallback, TableController
-from gpi_jax.control.course import COURSE_SEED, COURSE_START, COURSE_STEPS, course_noise, course_start
+from gpi_jax.control.course import (
+    COURSE_SEED,
+    COURSE_START,
+    COURSE_STEPS,
+    course_noise,
+    course_start,
+    scaled_noise,
+)
 from gpi_jax.problem import Problem
 
 __all__ = ["Rollout", "SeedRuns", "run_course", "run_seeds", "course_noise", "score", "p_controller",
@@ -141,7 +148,7 @@ def run_course(problem: Problem, controller: Controller, *, steps: int = COURSE_
         falls.append(isinstance(controller, ReportsFallback) and bool(controller.last_fallback))
         v = float(np.clip(v, *problem.v_bounds))
         om = float(np.clip(om, *problem.w_bounds))
-        x = np.array(pb.motion(problem, x[0], x[1], x[2], v, om, np, tuple(w[k])), dtype=float)
+        x = np.array(pb.motion(problem, x[0], x[1], x[2], v, om, np, scaled_noise(problem, w[k], v, om)), dtype=float)
         states.append(x.copy())
         controls.append((v, om))
     states = np.array(states)
@@ -186,7 +193,7 @@ def _batched_table_states(problem: Problem, policy, noise: np.ndarray, start) ->
             k, n = inp
             u = f(k, x)
             x1 = jnp.stack(pb.motion(problem, x[:, 0], x[:, 1], x[:, 2], u[:, 0], u[:, 1], jnp,
-                                     (n[:, 0], n[:, 1], n[:, 2])), -1)
+                                     scaled_noise(problem, n, u[:, 0], u[:, 1], jnp)), -1)
             return x1, (x1, u)
 
         _, (xs, us) = jax.lax.scan(step, x0, (jnp.arange(noise_t.shape[0]), noise_t))

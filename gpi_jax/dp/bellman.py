@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.sharding import Mesh
 
+from gpi_jax.dp.pairs import evaluate_pairs_one_heading, q_pairs, q_values_pairs
 from gpi_jax.dp.sharding import map_headings
 from gpi_jax.dp.transitions import TransitionModel, edge_padded
 
@@ -234,8 +235,11 @@ def improve_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, mes
     Returns:
         ``(value [X, Y, H], policy [X, Y, H] int32)``: ``(T V)_k`` in the model's dtype and its
         greedy control index (first minimiser).
+
+    A coupled model (kernels per control pair) is read pair by pair (:func:`gpi_jax.dp.pairs.q_pairs`).
     """
-    return improve_with(model, v_next, k, _q_windows, (2, 0, 1), mesh=mesh, heading_batch=heading_batch)
+    q_fn = q_pairs if model.coupled else _q_windows
+    return improve_with(model, v_next, k, q_fn, (2, 0, 1), mesh=mesh, heading_batch=heading_batch)
 
 
 def improve_step_direct(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, mesh: Mesh | None = None,
@@ -254,6 +258,8 @@ def improve_step_direct(model: TransitionModel, v_next: jax.Array, k: jax.Array,
 
 def q_values_step(model: TransitionModel, v_next: jax.Array, k: jax.Array) -> jax.Array:
     """All state-action values at step ``k``: ``[X, Y, H, V, W]`` (small grids)."""
+    if model.coupled:
+        return q_values_pairs(model, v_next, k)
     T = model.occupancy.shape[0]
     cont = continuation(model, v_next, (k + 1) % T)
     H = model.state_cost.shape[2]
@@ -272,7 +278,8 @@ def evaluate_step(model: TransitionModel, v_next: jax.Array, k: jax.Array, polic
     T = model.occupancy.shape[0]
     H = model.state_cost.shape[2]
     cont = continuation(model, v_next, (k + 1) % T)  # [Xp, Yp, Hp]
-    out = map_headings(_evaluate_one_heading, H, mesh, model, cont, k, policy, batch=heading_batch)  # [H, X, Y]
+    one = evaluate_pairs_one_heading if model.coupled else _evaluate_one_heading
+    out = map_headings(one, H, mesh, model, cont, k, policy, batch=heading_batch)  # [H, X, Y]
     return jnp.transpose(out, (1, 2, 0))
 
 

@@ -44,6 +44,8 @@ def work_per_heading(model: TransitionModel) -> dict[str, int]:
 def cheaper_step(model: TransitionModel) -> Callable:
     """The improvement step that counts less work for this grid: the windows order (the default from
     about 21^3 on) or the box (coarse grids)."""
+    if model.coupled:
+        return improve_step  # the box order needs the factored kernels
     work = work_per_heading(model)
     return improve_step if _WINDOWS_WORK_FACTOR * work["windows"] < work["box"] else improve_step_box
 
@@ -84,5 +86,12 @@ def _q_box(model: TransitionModel, cont: jax.Array, l, kern) -> jax.Array:
 
 def improve_step_box(model: TransitionModel, v_next: jax.Array, k: jax.Array, *, mesh: Mesh | None = None,
                      heading_batch: int = 1):
-    """:func:`gpi_jax.dp.bellman.improve_step` in the box order (same signature, same operator, other rounding)."""
+    """:func:`gpi_jax.dp.bellman.improve_step` in the box order (same signature, same operator, other rounding).
+
+    Raises:
+        ValueError: the model is coupled (kernels per control pair), which the box order cannot read.
+    """
+    if model.coupled:
+        raise ValueError("the box order needs x/y kernels independent of the second control and a heading kernel "
+                         "independent of the first; this motion's model is coupled: use improve=None or improve_step")
     return improve_with(model, v_next, k, _q_box, (0, 2, 1), mesh=mesh, heading_batch=heading_batch)

@@ -84,7 +84,7 @@ class Grid:
 
     Attributes:
         nx, ny, nth: nodes along ``ex``, ``ey``, ``eth``; ``ny=None`` (the default) is ``nx``.
-        nv, nw: control nodes along ``v`` and ``w``.
+        nv, nw: control nodes along ``v`` and ``w`` (``nv = 1`` for a one-control motion such as ``"dubins"``).
         extent: half-widths ``(Ex, Ey)`` [m] of the ``(ex, ey)`` box.
         nt: nodes along ``k``; must equal the problem's reference period.
         edge_rule: one of :data:`EDGE_RULES`.
@@ -107,7 +107,7 @@ class Grid:
     def __post_init__(self) -> None:
         if self.ny is None:
             object.__setattr__(self, "ny", self.nx)
-        for name, minimum in (("nx", 3), ("ny", 3), ("nth", 3), ("nv", 2), ("nw", 2), ("nt", 2)):
+        for name, minimum in (("nx", 3), ("ny", 3), ("nth", 3), ("nv", 1), ("nw", 2), ("nt", 2)):
             object.__setattr__(self, name, integer(name, getattr(self, name), minimum))
         ext = np.ravel(np.asarray(self.extent, dtype=float))
         if ext.size == 1:
@@ -140,6 +140,11 @@ class Grid:
         """Raises ValueError if this grid cannot discretise ``problem``."""
         if self.nt != problem.ref_period:
             raise ValueError(f"grid nt={self.nt} must equal the reference period {problem.ref_period}")
+        if problem.n_controls == 1 and self.nv != 1:
+            raise ValueError(f"the {problem.motion_record} motion has one control (w): the grid needs nv=1, "
+                             f"got nv={self.nv}")
+        if problem.n_controls == 2 and self.nv < 2:
+            raise ValueError(f"nv must be >= 2 for a motion of two controls, got nv={self.nv}")
 
     @property
     def shape(self) -> tuple[int, int, int, int]:
@@ -188,7 +193,9 @@ class Grid:
         )
 
     def control_axes(self, problem: Problem) -> tuple[np.ndarray, np.ndarray]:
-        """Control node values ``(v [V], w [W])``."""
+        """Control node values ``(v [V], w [W])`` (a one-control motion's unused first control: its safe value)."""
+        if problem.n_controls == 1:
+            return np.full(1, problem.safe_control[0]), np.linspace(*problem.w_bounds, self.nw)
         return np.linspace(*problem.v_bounds, self.nv), np.linspace(*problem.w_bounds, self.nw)
 
     def controls(self, problem: Problem) -> np.ndarray:

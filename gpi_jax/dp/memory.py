@@ -60,8 +60,10 @@ def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep
     A = grid.n_controls
     (px, wx), (py, wy), (pt, wt) = padding_bound(problem, grid, q)
     xp, yp = X + 2 * px, Y + 2 * py
-    model = f * T * H * (grid.nv * (wx + wy + 2) + grid.nw * (wt + 1)) + f * T * X * Y + f * (X * Y * H + A)
-    build = 8 * T * H * max(grid.nv, grid.nw) * q * (max(wx, wy, wt) + 4) + 8 * (X * Y * H + 2 * A)
+    # A motion other than the unicycle's (or a noise of the control) may couple the kernels: per pair.
+    nv, nw = (A, A) if problem.motion not in ("unicycle", "dubins") or callable(problem.sigma) else (grid.nv, grid.nw)
+    model = f * T * H * (nv * (wx + wy + 2) + nw * (wt + 1)) + f * T * X * Y + f * (X * Y * H + A)
+    build = 8 * T * H * max(nv, nw) * q * (max(wx, wy, wt) + 4) + 8 * (X * Y * H + 2 * A) + 8 * 3 * T * H * A
     tables = S * (f + 4) * (2 if sweep == "synchronous" else 1)  # value + int32 policy index
     step = f * H * grid.nw * xp * yp * 3  # the continuation, its transposed copy, per-heading planes
     per_heading = f * A * X * Y * 3  # one heading's Q-values and reductions
@@ -84,14 +86,15 @@ def padding_bound(problem: Problem, grid: Grid, quad_nodes: int) -> tuple[tuple[
     r0, r1 = (np.asarray(pb.reference(problem, kk), dtype=float) for kk in (k, k + 1))  # [3, T] each
     step = np.abs(r1 - r0)
     step[2] = np.abs(pb.wrap_angle(r1[2] - r0[2]))
-    reach = (problem.dt * max(map(abs, problem.v_bounds)) + step[0].max(),
-             problem.dt * max(map(abs, problem.v_bounds)) + step[1].max(),
-             problem.dt * max(map(abs, problem.w_bounds)) + step[2].max())
+    v, w = grid.control_axes(problem)
+    th = np.linspace(-math.pi, math.pi, 64, endpoint=False)
+    moves = problem.motion_model(th[:, None, None], v[None, :, None], w[None, None, :], problem.dt, np)
+    reach = tuple(float(np.max(np.abs(d))) + st.max() for d, st in zip(moves, step, strict=True))
     hx, hy, _ = grid.spacing
     h_th = 2 * math.pi / grid.nth * (1 - grid.theta_concentration) if grid.theta_nodes is None \
         else float(np.min(np.diff(np.append(grid.theta_nodes, grid.theta_nodes[0] + 2 * math.pi))))
     out = []
-    for r, s, h in zip(reach, problem.sigma, (hx, hy, h_th), strict=True):
+    for r, s, h in zip(reach, problem.sigma_bound, (hx, hy, h_th), strict=True):
         width = kernel_width(s / h, quad_nodes)
         out.append((int(math.ceil(r / h)) + width + 1, width))
     return tuple(out)

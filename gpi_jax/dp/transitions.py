@@ -36,23 +36,36 @@ from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp
 from gpi_jax.problem import Problem
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["TransitionModel", "build_model", "heading_kernel", "displacements", "occupancy", "edge_padded",
-           "QUAD_NODES"]
+__all__ = ["TransitionModel", "build_model", "heading_kernel", "displacements", "control_noise", "is_coupled",
+           "occupancy", "edge_padded", "QUAD_NODES"]
 
 
-def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: int, max_width: int | None = None):
-    """Heading kernel from every source node: ``eth_l + dth[k, w] + sigma_th z`` interpolated on the heading axis.
+def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: int, max_width: int | None = None,
+                   sigma_th=None):
+    """Heading kernel from every source node: ``eth_l + dth[k, l, c] + sigma_th z`` interpolated on the heading axis.
 
     Exact for any node spacing (uniform, concentrated or the user's): each quadrature point splits its
     probability between its two neighbouring nodes in proportion to the distances.
 
+    Args:
+        dth: ``[T, H, C]`` mean heading moves [rad] per step, source heading and control column ``c``
+            (the ``w`` nodes, or every control pair of a coupled model); ``[T, C]`` is the same move
+            from every source heading.
+        sigma_th: ``[C]`` heading-noise deviations [rad]; default the problem's constant one.
+
     Returns:
-        ``(offset [T, H, W] int, weights [T, H, W, Wt], truncated [T, H, W])``: the probability of
-        destination node ``(l + offset[k, l, w] + c) mod H`` is ``weights[k, l, w, c]``.
+        ``(offset [T, H, C] int, weights [T, H, C, Wt], truncated [T, H, C])``: the probability of
+        destination node ``(l + offset[k, l, c] + j) mod H`` is ``weights[k, l, c, j]``.
     """
     th = grid.theta_axis()
-    z, wq = gauss_hermite(problem.sigma[2], quad_nodes)
-    pos = th[None, :, None, None] + dth[:, None, :, None] + problem.sigma[2] * z  # [T, H, W, n] rad
+    dth = dth[:, None, :] if np.ndim(dth) == 2 else dth
+    s = problem.sigma_bound[2] if sigma_th is None else sigma_th
+    if np.ndim(s) == 0:
+        z, wq = gauss_hermite(float(s), quad_nodes)
+        pos = th[None, :, None, None] + dth[..., None] + float(s) * z  # [T, H, C, n] rad
+    else:
+        z, wq = gauss_hermite(1.0 if np.any(s) else 0.0, quad_nodes)
+        pos = th[None, :, None, None] + dth[..., None] + s[:, None] * z
     base, weights, truncated = interp_kernel(periodic_index(pos, th), wq, max_width)
     return base - np.arange(grid.nth)[None, :, None], weights, truncated
 
@@ -68,14 +81,19 @@ class TransitionModel:
     to the grid, heading indices modulo ``H``; ``sx, sy`` at ``[k, l, iv]``, ``st`` at
     ``[k, l, iw]``). On a uniform heading axis ``st`` and ``kt`` are the same for every
     source heading ``l``; on a non-uniform one they are not.
+
+    A motion whose position move depends on the second control, or whose heading move (or noise)
+    on the first, gives a *coupled* model: every kernel is then stored per control pair
+    ``a = iv * W + iw`` (``sx, kx, sy, ky, st, kt`` of shapes ``[T, H, A(, width)]``) and the
+    Bellman steps read them pair by pair (:mod:`gpi_jax.dp.pairs`).
     """
 
-    sx: jax.Array  # [T, H, V] int32, base x offset in nodes
-    kx: jax.Array  # [T, H, V, Wx] float32 (or float64, see build_model)
-    sy: jax.Array  # [T, H, V] int32
-    ky: jax.Array  # [T, H, V, Wy] float32
-    st: jax.Array  # [T, H, W] int32, base eth offset in nodes from the source heading
-    kt: jax.Array  # [T, H, W, Wt] float32
+    sx: jax.Array  # [T, H, V] int32, base x offset in nodes ([T, H, A] when coupled)
+    kx: jax.Array  # [T, H, V, Wx] float32 (or float64, see build_model; [T, H, A, Wx] when coupled)
+    sy: jax.Array  # [T, H, V] int32 ([T, H, A] when coupled)
+    ky: jax.Array  # [T, H, V, Wy] float32 ([T, H, A, Wy] when coupled)
+    st: jax.Array  # [T, H, W] int32, base eth offset in nodes from the source heading ([T, H, A] when coupled)
+    kt: jax.Array  # [T, H, W, Wt] float32 ([T, H, A, Wt] when coupled)
     occupancy: jax.Array  # [T, X, Y] float32, 1 where the node's world position is outside F
     state_cost: jax.Array  # [X, Y, H] float32
     control_cost: jax.Array  # [V, W] float32
@@ -86,6 +104,7 @@ class TransitionModel:
     edge_rule: str = dataclasses.field(metadata=dict(static=True))
     truncated_mass: float = dataclasses.field(metadata=dict(static=True))  # largest mass dropped by a row
     quad_nodes: int = dataclasses.field(metadata=dict(static=True))  # Gauss-Hermite nodes per noise dimension
+    coupled: bool = dataclasses.field(default=False, metadata=dict(static=True))  # kernels per control pair
 
     @property
     def widths(self) -> tuple[int, int, int]:
@@ -100,22 +119,61 @@ class TransitionModel:
     def attrs(self) -> dict[str, Any]:
         """The model's parameters as a table stores them (``solver/<name>``)."""
         return {"quad_nodes": self.quad_nodes, "dtype": self.dtype, "truncated_mass": self.truncated_mass,
-                "widths": np.asarray(self.widths), "pad": np.asarray(self.pad)}
+                "widths": np.asarray(self.widths), "pad": np.asarray(self.pad), "coupled": self.coupled}
 
 
 def displacements(problem: Problem, grid: Grid):
     """Mean displacement of the error state on the grid (:func:`gpi_jax.problem.error_displacement`).
 
     Returns:
-        ``(dx [T, H, V], dy [T, H, V], dth [T, W])`` in metres and radians.
+        ``(dx, dy, dth)``, each ``[T, H, V, W]``, in metres and radians.
     """
     t, _, _, th = grid.axes()
     v, w = grid.control_axes(problem)
     r0, r1 = pb.reference(problem, t), pb.reference(problem, t + 1)
-    dx, dy, _ = pb.error_displacement(problem, th[None, :, None], v[None, None, :], 0.0,
-                                      *(tuple(c[:, None, None] for c in r) for r in (r0, r1)))
-    _, _, dth = pb.error_displacement(problem, 0.0, 0.0, w[None, :], *(tuple(c[:, None] for c in r) for r in (r0, r1)))
-    return dx, dy, dth
+    shape = (grid.nt, grid.nth, v.size, w.size)
+    out = pb.error_displacement(problem, th[None, :, None, None], v[None, None, :, None], w[None, None, None, :],
+                                *(tuple(c[:, None, None, None] for c in r) for r in (r0, r1)))
+    return tuple(np.broadcast_to(np.asarray(d, dtype=float), shape) for d in out)
+
+
+def control_noise(problem: Problem, grid: Grid) -> np.ndarray:
+    """``[V, W, 3]`` noise deviations ``(x [m], y [m], theta [rad])`` at every control node."""
+    v, w = grid.control_axes(problem)
+    sig = pb.noise_std(problem, v[:, None], w[None, :])
+    return np.stack([np.broadcast_to(np.asarray(s, dtype=float), (v.size, w.size)) for s in sig], -1)
+
+
+def _varies(a: np.ndarray, axis: int) -> bool:
+    return bool(np.any(np.ptp(a, axis=axis) > 0))
+
+
+def is_coupled(problem: Problem, grid: Grid, moves=None) -> bool:
+    """Whether the x/y kernels depend on the second control or the heading kernel on the first.
+
+    Args:
+        moves: :func:`displacements` when the caller has them.
+    """
+    dx, dy, dth = displacements(problem, grid) if moves is None else moves
+    sig = control_noise(problem, grid)
+    return (_varies(dx, 3) or _varies(dy, 3) or _varies(sig[..., 0], 1) or _varies(sig[..., 1], 1)
+            or _varies(dth, 2) or _varies(sig[..., 2], 0))
+
+
+def _check_moves(moves) -> None:
+    for name, d in zip(("dx", "dy", "dth"), moves, strict=True):
+        if not np.all(np.isfinite(d)):
+            bad = np.argwhere(~np.isfinite(d))[0]
+            raise ValueError(f"the motion gives a non-finite {name} on the grid (step {bad[0]}, heading node "
+                             f"{bad[1]}, control node ({bad[2]}, {bad[3]})); every control must give a finite move")
+
+
+def _axis_kernel(mu: np.ndarray, s, quad_nodes: int, max_width: int | None):
+    """:func:`gpi_jax.dp.kernels.kernel_1d` for a scalar ``s``, or per row for ``s`` broadcasting against ``mu``."""
+    if np.ndim(s) == 0:
+        return kernel_1d(mu, float(s), quad_nodes, max_width)
+    z, wq = gauss_hermite(1.0 if np.any(s) else 0.0, quad_nodes)
+    return interp_kernel(mu[..., None] + np.asarray(s)[..., None] * z, wq, max_width)
 
 
 def edge_padded(edge_rule: str, occupancy, value=None, pad: tuple[int, int] = (1, 1), xp=jnp):
@@ -177,10 +235,23 @@ def _compute_kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: i
         raise ValueError(f"quad_nodes must be <= {MAX_QUAD_NODES}, got {quad_nodes}")
     integer("max_width", max_width, 1, none_ok=True)
     hx, hy, _ = grid.spacing
-    dx, dy, dth = displacements(problem, grid)
-    kernels = (kernel_1d(dx / hx, problem.sigma[0] / hx, quad_nodes, max_width),
-               kernel_1d(dy / hy, problem.sigma[1] / hy, quad_nodes, max_width),
-               heading_kernel(problem, grid, dth, quad_nodes, max_width))
+    with np.errstate(all="ignore"):  # a non-finite move is refused below, by name
+        moves = displacements(problem, grid)
+    _check_moves(moves)
+    dx, dy, dth = moves
+    sig = control_noise(problem, grid)  # [V, W, 3]
+    T, H, V, W = dx.shape
+    if is_coupled(problem, grid, moves):  # every kernel per control pair a = iv * W + iw
+        flat = lambda a: a.reshape(T, H, V * W)  # noqa: E731
+        dx, dy, dth, sig = flat(dx), flat(dy), flat(dth), sig.reshape(V * W, 3)
+    else:
+        dx, dy, dth, sig = dx[..., 0], dy[..., 0], dth[:, :, 0, :], sig
+    sxy, sth = (sig[:, 0, :2], sig[0, :, 2]) if sig.ndim == 3 else (sig[:, :2], sig[:, 2])
+    # A constant noise keeps kernel_1d's scalar path (and its float64 values, bit for bit).
+    one = lambda s: float(s.flat[0]) if np.ptp(s) == 0 else s  # noqa: E731
+    kernels = (_axis_kernel(dx / hx, one(sxy[:, 0]) / hx, quad_nodes, max_width),
+               _axis_kernel(dy / hy, one(sxy[:, 1]) / hy, quad_nodes, max_width),
+               heading_kernel(problem, grid, dth, quad_nodes, max_width, one(sth)))
     for arr in (a for kernel in kernels for a in kernel):
         arr.setflags(write=False)  # kept for the next caller (_last_kernels)
     return kernels
@@ -220,6 +291,7 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,
                          "jax.config.update('jax_enable_x64', True) before building the model")
     kernels = _kernels(problem, grid, quad_nodes, max_width)
     (sx, kx, tx), (sy, ky, ty), (st, kt, tt) = kernels
+    coupled = sx.shape[-1] != grid.nv  # [.., A] per pair, [.., V] factored (W >= 2)
     # A row whose three kernels drop m1, m2, m3 keeps (1-m1)(1-m2)(1-m3).
     truncated = float(1 - (1 - tx.max()) * (1 - ty.max()) * (1 - tt.max()))
     span = (int(np.ptp(sx, axis=-1).max()), int(np.ptp(sy, axis=-1).max()), int(np.ptp(st, axis=-1).max()))
@@ -235,7 +307,7 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,
         sx=i32(sx), kx=f32(kx), sy=i32(sy), ky=f32(ky), st=i32(st), kt=f32(kt),
         occupancy=f32(occupancy(problem, grid)), state_cost=f32(cs), control_cost=f32(cu),
         pad=_padding(kernels), span=span, gamma=float(problem.gamma), collision_cost=float(problem.collision_cost),
-        edge_rule=grid.edge_rule, truncated_mass=truncated, quad_nodes=int(quad_nodes),
+        edge_rule=grid.edge_rule, truncated_mass=truncated, quad_nodes=int(quad_nodes), coupled=coupled,
     )
 
 

@@ -52,10 +52,12 @@ def csr_blocks(grid: Grid, model: TransitionModel, *, k_block: int = 1):
         ks = np.arange(k0, min(T, k0 + k_block))
         k, i, j, l, iv, iw = np.meshgrid(ks, *(np.arange(n) for n in (X, Y, H, V, W)), indexing="ij")
         k, i, j, l, iv, iw = (a.ravel() for a in (k, i, j, l, iv, iw))  # state-major, then v, w
-        xi = i[:, None] + sx[k, l, iv][:, None] + a_  # [P, Wx] unclamped
-        yj = j[:, None] + sy[k, l, iv][:, None] + b_
-        tl = (l[:, None] + st[k, l, iw][:, None] + c_) % H
-        px, py, pt = kx[k, l, iv], ky[k, l, iv], kt[k, l, iw]
+        # A coupled model keeps every kernel per control pair.
+        ixy, ith = (iv * W + iw, iv * W + iw) if model.coupled else (iv, iw)
+        xi = i[:, None] + sx[k, l, ixy][:, None] + a_  # [P, Wx] unclamped
+        yj = j[:, None] + sy[k, l, ixy][:, None] + b_
+        tl = (l[:, None] + st[k, l, ith][:, None] + c_) % H
+        px, py, pt = kx[k, l, ixy], ky[k, l, ixy], kt[k, l, ith]
         kn = (k + 1) % T
         hit = occ[kn[:, None, None], np.clip(xi, -1, X)[:, :, None] + 1, np.clip(yj, -1, Y)[:, None, :] + 1]
         xi, yj = np.clip(xi, 0, X - 1), np.clip(yj, 0, Y - 1)  # successors beyond the extent: the edge node's value

@@ -31,7 +31,9 @@ __all__ = ["FORMAT_VERSION", "GROUPS", "MODEL_ATTRS", "RecordError", "check_reco
 #: index is the smallest unsigned type. 4: the transition model's parameters are recorded; a track's
 #: poses too. 5: each record is an HDF5 group with attributes (``f["problem"].attrs``), and the root
 #: holds ``digest``, which identifies the problem and grid.
-FORMAT_VERSION = 5
+#: 6: the problem records its motion (a name, or a user function's fingerprint), a noise function's
+#: fingerprint and its obstacles as shape records (text); the model records whether it is coupled.
+FORMAT_VERSION = 6
 #: The record groups, in the order they are written.
 GROUPS = ("problem", "cost", "grid", "model", "solver", "versions")
 #: ``model`` attributes every table has (:meth:`gpi_jax.dp.transitions.TransitionModel.attrs`).
@@ -165,19 +167,27 @@ def check_records(problem: Problem, grid: Grid, records: dict[str, dict[str, Any
     grid (a changed ``quad_nodes`` would silently change the lookahead policy), the cost record the
     problem's own, and ``converged`` must agree with ``residual <= tol``.
     """
-    model, solver, cost = records["model"], records["solver"], records["cost"]
+    model = records["model"]
     if not _is_int(model["quad_nodes"], 1, MAX_QUAD_NODES):
         raise RecordError(f"model/quad_nodes is {model['quad_nodes']!r}, expected an integer in [1, {MAX_QUAD_NODES}]")
     if model["dtype"] not in ("float32", "float64"):
         raise RecordError(f"model/dtype is {model['dtype']!r}, expected 'float32' or 'float64'")
     from gpi_jax.dp.transitions import _kernels, _padding
+    from gpi_jax.problem import RecordedFunction
 
+    if isinstance(problem.motion, RecordedFunction) or isinstance(problem.sigma, RecordedFunction):
+        return _check_cost_and_solver(problem, records)  # the user's functions are not here to rebuild the kernels
     kernels = _kernels(problem, grid, int(model["quad_nodes"]), None)
     want = {"widths": [int(w.shape[-1]) for _, w, _ in kernels], "pad": list(_padding(kernels))}
     for key, val in want.items():
         if list(np.ravel(model[key])) != val:
             raise RecordError(f"model/{key} is {model[key]}, but quad_nodes = {model['quad_nodes']} on this "
                               f"problem and grid gives {val}")
+    _check_cost_and_solver(problem, records)
+
+
+def _check_cost_and_solver(problem: Problem, records: dict[str, dict[str, Any]]) -> None:
+    solver, cost = records["solver"], records["cost"]
     mine = cost_record(problem)
     for key, val in mine.items():
         if key != "kind" and not np.array_equal(np.asarray(cost.get(key), dtype=float), np.asarray(val, dtype=float)):

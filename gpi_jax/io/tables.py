@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,7 +33,7 @@ from gpi_jax.io.records import (
     write_records,
 )
 from gpi_jax.io.seal import USERBLOCK, check_seal, seal
-from gpi_jax.problem import Problem, RecordedCost
+from gpi_jax.problem import Problem, RecordedCost, RecordedFunction
 
 if TYPE_CHECKING:
     from gpi_jax.dp.solver import SolveResult
@@ -253,6 +254,9 @@ def _problem_and_grid(rec: dict[str, dict[str, Any]], where: str) -> tuple[Probl
     problem_attrs, grid_attrs, cost = dict(rec["problem"]), dict(rec["grid"]), rec["cost"]
     problem_attrs["obstacles"] = tuple(tuple(o) for o in np.reshape(problem_attrs["obstacles"], (-1, 3)).tolist())
     problem_attrs["track"] = tuple(tuple(p) for p in np.reshape(problem_attrs["track"], (-1, 3)).tolist()) or None
+    for name in ("motion", "sigma"):  # a user function is known by its record only
+        if isinstance(problem_attrs.get(name), str) and problem_attrs[name].startswith("user:"):
+            problem_attrs[name] = RecordedFunction(problem_attrs[name], name)
     kind = str(cost["kind"])
     problem_attrs["cost"] = RecordedCost(kind, str(cost.get("digest", ""))) if kind.startswith("user:") else kind
     grid_attrs["theta_nodes"] = tuple(np.ravel(grid_attrs.get("theta_nodes", []))) or None
@@ -303,8 +307,6 @@ def _summary(a: Any) -> str:
     arr = np.asarray(a, dtype=float)
     if arr.size <= 6:
         return str(a)
-    import hashlib
-
     return f"array {list(arr.shape)} sha256 {hashlib.sha256(np.ascontiguousarray(arr).tobytes()).hexdigest()[:12]}"
 
 
@@ -317,6 +319,14 @@ def _differs(name: str, a: Any, b: Any) -> str:
     return f"{name}: table {_summary(a)} vs {_summary(b)}{first}"
 
 
+def _text_summary(text: Any) -> str:
+    """A recorded text (a motion's name, the obstacles' record) short enough for one line."""
+    text = str(text)
+    if len(text) <= 80:
+        return repr(text)
+    return f"text of {len(text)} characters sha256 {hashlib.sha256(text.encode()).hexdigest()[:12]}"
+
+
 def table_mismatch(table: Table, problem: Problem) -> list[str]:
     """The fields on which ``problem`` differs from the one ``table`` was solved for (empty: it matches).
 
@@ -325,16 +335,19 @@ def table_mismatch(table: Table, problem: Problem) -> list[str]:
     digest and the first index that differs, never written out whole.
     """
     out = []
-    for fld in dataclasses.fields(Problem):
-        if fld.name == "cost":
+    mine_attrs, table_attrs = problem.as_attrs(), table.problem.as_attrs()
+    for name in mine_attrs:
+        a, b = table_attrs.get(name), mine_attrs[name]
+        if isinstance(a, str) or isinstance(b, str):
+            if a != b:
+                out.append(f"{name}: table {_text_summary(a)} vs {_text_summary(b)}")
             continue
-        a, b = getattr(table.problem, fld.name), getattr(problem, fld.name)
-        if a is None and b is None:
+        if a.shape == b.shape and np.array_equal(a, b):
             continue
-        if (a is None) != (b is None) or not np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)):
-            out.append(_differs(fld.name, a, b) if a is not None and b is not None
-                       else f"{fld.name}: table {_summary(a) if a is not None else None} vs "
-                            f"{_summary(b) if b is not None else None}")
+        ta, tb = getattr(table.problem, name), getattr(problem, name)
+        out.append(_differs(name, ta, tb) if ta is not None and tb is not None
+                   else f"{name}: table {_summary(ta) if ta is not None else None} vs "
+                        f"{_summary(tb) if tb is not None else None}")
     mine = cost_record(problem, table.axes[1:] if problem.cost_name.startswith("user:") else None)
     for key in sorted(set(mine) | set(table.cost)):
         if key == "digest" and not mine["kind"].startswith("user:"):

@@ -9,8 +9,9 @@ as separate components (``ex, ey, eth``), which works for all three namespaces.
 Conventions (see ``docs/problem.md``):
     world state ``x = (px, py, theta)``, control ``u = (v, w)``,
     error state ``e = (ex, ey, eth)`` with ``eth = wrap(theta - alpha_k)``,
-    motion ``x' = x + dt [v cos theta, v sin theta, w] + noise``,
-    noise ``~ N(0, diag(sigma)^2)`` (``sigma`` are standard deviations).
+    motion ``x' = x + m(theta, u, dt) + noise`` with ``m`` the problem's motion
+    (:mod:`gpi_jax.problem.motion`; the default unicycle ``dt [v cos theta, v sin theta, w]``),
+    noise ``~ N(0, diag(sigma)^2)`` (``sigma`` are standard deviations, constant or ``sigma(u1, u2, xp)``).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from gpi_jax.problem.checks import check_scales, check_track
+from gpi_jax.problem.cost import control_cost, smooth_abs, stage_cost, state_cost
+from gpi_jax.problem.dynamics import collides, error_displacement, error_step, motion, noise_std
 from gpi_jax.problem.inputs import (
     as_matrix,
     check_user_cost,
@@ -33,6 +36,10 @@ from gpi_jax.problem.inputs import (
     parse_obstacles,
     read_track,
 )
+from gpi_jax.problem.motion import MOTIONS, Motion, builtin_motion, check_motion, motion_fingerprint
+from gpi_jax.problem.recorded import RecordedCost, RecordedFunction
+from gpi_jax.problem.recorded import function_record as _function_record
+from gpi_jax.problem.reference import reference, wrap_angle
 
 __all__ = [
     "Problem",
@@ -50,6 +57,9 @@ __all__ = [
     "collides",
     "COST_KINDS",
     "RecordedCost",
+    "RecordedFunction",
+    "MOTIONS",
+    "noise_std",
     "checked_state",
 ]
 
@@ -61,23 +71,6 @@ COST_KINDS = ("norm", "quadratic")
 Pair = tuple[float, float]
 
 _LISSAJOUS_PERIOD = 100  # the default ref_period (a track replaces it by its own length)
-
-
-@dataclasses.dataclass(frozen=True)
-class RecordedCost:
-    """A user state cost known only by its record in a table (name and fingerprint on the grid).
-
-    A loaded table cannot rebuild the user's function: its ``problem.cost`` is this stand-in,
-    which refuses to be evaluated. Pass the :class:`Problem` that holds the function to the
-    table's consumers instead (they check it against this record).
-    """
-
-    name: str  # "user:<function name>"
-    digest: str  # SHA-256 of the state cost on the table's grid
-
-    def __call__(self, *_args: Any) -> Any:
-        raise ValueError(f"this table was solved with the user cost {self.name!r}; pass the Problem that holds "
-                         "that function (e.g. load_policy(path, problem=...))")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,7 +98,8 @@ class Problem:
 
     Attributes:
         dt: time step [s].
-        sigma: motion-noise standard deviations ``(x [m], y [m], theta [rad])``.
+        sigma: motion-noise standard deviations ``(x [m], y [m], theta [rad])``, or a callable
+            ``sigma(u1, u2, xp) -> (sx, sy, sth)`` of the control (noise that grows with speed, say).
         cost: ``"norm"``, ``"quadratic"`` or a user state-cost callable (see above).
         w_pos: ``"norm"`` cost: weight of the position error [1/m].
         w_head: ``"norm"`` cost: weight of the heading error [1/rad].
@@ -114,8 +108,10 @@ class Problem:
         R: control weight, 2x2 (every cost kind).
         q: ``"quadratic"`` cost: heading-error weight on ``(1 - cos eth)^2``.
         gamma: discount factor in (0, 1).
-        v_bounds: ``(v_min, v_max)`` [m/s].
-        w_bounds: ``(w_min, w_max)`` [rad/s].
+        v_bounds: ``(low, high)`` of the first control (``v`` [m/s] for every built-in motion; unused by
+            ``"dubins"``).
+        w_bounds: ``(low, high)`` of the second control (``w`` [rad/s]; the steering angle ``delta`` [rad]
+            of ``"bicycle"``).
         map_bounds: ``(x_min, x_max, y_min, y_max)`` [m].
         obstacles: discs ``((cx, cy, radius), ...)`` [m].
         ref_amplitude: Lissajous amplitudes ``(Ax, Ay)`` [m].
@@ -131,6 +127,10 @@ class Problem:
         safety_margin: clearance [m] added to obstacle radii and map borders in the
             GPI model's collision test (the CEC has its own ``safety_margin``); the
             simulator always scores against the true free space.
+        motion: a name of :data:`gpi_jax.problem.motion.MOTIONS` (default ``"unicycle"``) or a callable
+            ``motion(theta, u1, u2, dt, xp) -> (dx, dy, dth)`` (:mod:`gpi_jax.problem.motion`).
+        wheelbase: ``"bicycle"``: the distance ``L`` between the axles [m].
+        speed: ``"dubins"``: the constant speed [m/s].
     """
 
     dt: float = 0.5
@@ -154,9 +154,14 @@ class Problem:
     track: tuple[tuple[float, float, float], ...] | None = None
     collision_cost: float = 100.0
     safety_margin: float = 0.05
+    motion: Any = "unicycle"
+    wheelbase: float = 0.5
+    speed: float = 0.5
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
+        for name in ("wheelbase", "speed"):
+            set_(self, name, finite_number(name, getattr(self, name), True))
         set_(self, "Q", as_matrix(self.Q, "Q"))
         set_(self, "R", as_matrix(self.R, "R"))
         for name, positive in (("dt", True), ("q", False), ("w_pos", False), ("w_head", False),
@@ -197,22 +202,104 @@ class Problem:
             set_(self, "track", track)
             set_(self, "ref_period", len(track))
         set_(self, "ref_amplitude", finite_tuple("ref_amplitude", self.ref_amplitude, 2))
-        sigma = finite_tuple("sigma", self.sigma, 3)
-        if min(sigma) < 0:
-            raise ValueError(f"sigma must be three finite standard deviations >= 0, got {self.sigma}")
-        set_(self, "sigma", sigma)
+        self._check_motion()
+        sigma = self._checked_sigma()
         # Absurd scales: a step or a noise draw larger than the map makes every grid meaningless
         # (and the transition kernels as wide as memory allows).
         size = math.hypot(xmax - xmin, ymax - ymin)
-        if self.dt * max(abs(v) for v in self.v_bounds) > size:
-            raise ValueError(f"dt = {self.dt} s moves the robot up to {self.dt * max(map(abs, self.v_bounds)):.3g} m "
-                             f"a step, more than the map's diagonal {size:.3g} m")
+        reach = self.step_reach
+        if reach > size:
+            raise ValueError(f"dt = {self.dt} s moves the robot up to {reach:.3g} m a step, more than the map's "
+                             f"diagonal {size:.3g} m")
         if max(sigma[:2]) > size / 4 or sigma[2] > math.pi:
             raise ValueError(f"sigma {sigma} is absurd for a {size:.3g} m map: position noise must be <= "
                              f"{size / 4:.3g} m, heading noise <= pi rad")
         check_scales(self, size)
         if raw_headings is not None:
             check_track(self, raw_headings)
+
+    def _checked_sigma(self) -> tuple[float, float, float]:
+        """Validates ``sigma`` (three deviations >= 0, or a function giving finite ones); returns its bound."""
+        if not callable(self.sigma):
+            sigma = finite_tuple("sigma", self.sigma, 3)
+            if min(sigma) < 0:
+                raise ValueError(f"sigma must be three finite standard deviations >= 0, got {self.sigma}")
+            object.__setattr__(self, "sigma", sigma)
+            return sigma
+        if isinstance(self.sigma, RecordedFunction):
+            return (0.0, 0.0, 0.0)
+        check_motion(_as_motion(self.sigma), self.dt, self.v_bounds, self.w_bounds, "sigma")
+        if min(self.sigma_bound) < 0:
+            raise ValueError(f"sigma {self.sigma!r} must return standard deviations >= 0, got {self.sigma_bound}")
+        return self.sigma_bound
+
+    def _check_motion(self) -> None:
+        """Validates ``motion`` (a known name, or a callable giving finite moves over the control box)."""
+        if isinstance(self.motion, RecordedFunction):
+            return
+        if callable(self.motion):
+            check_motion(self.motion, self.dt, self.v_bounds, self.w_bounds)
+        elif self.motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {MOTIONS} or a callable motion(theta, u1, u2, dt, xp), "
+                             f"got {self.motion!r}")
+        if self.motion == "bicycle" and max(map(abs, self.w_bounds)) >= 0.5 * math.pi:
+            raise ValueError(f"the bicycle's steering angle bounds w_bounds {self.w_bounds} must lie inside "
+                             "(-pi/2, pi/2) [rad]")
+
+    @functools.cached_property
+    def motion_model(self) -> Motion:
+        """The motion as a :class:`gpi_jax.problem.motion.Motion`: a built-in bound to its parameters, or the user's."""
+        if callable(self.motion):
+            return Motion(self.motion_record, self.motion)
+        return builtin_motion(self.motion, wheelbase=self.wheelbase, speed=self.speed)
+
+    @property
+    def motion_record(self) -> str:
+        """How a table records the motion: its name, or ``"user:<name>#<fingerprint>"``."""
+        if isinstance(self.motion, RecordedFunction):
+            return self.motion.record
+        if callable(self.motion):
+            return _function_record(self.motion, motion_fingerprint(self.motion, self.dt, self.v_bounds,
+                                                                    self.w_bounds))
+        return self.motion
+
+    @property
+    def sigma_record(self) -> Any:
+        """How a table records the noise: the three deviations, or ``"user:<name>#<fingerprint>"``."""
+        if isinstance(self.sigma, RecordedFunction):
+            return self.sigma.record
+        if callable(self.sigma):
+            return _function_record(self.sigma, motion_fingerprint(_as_motion(self.sigma), self.dt, self.v_bounds,
+                                                                   self.w_bounds))
+        return self.sigma
+
+    @functools.cached_property
+    def sigma_bound(self) -> tuple[float, float, float]:
+        """The largest noise deviations over the control box ``(x [m], y [m], theta [rad])`` (``sigma`` if constant)."""
+        if not callable(self.sigma):
+            return self.sigma
+        if isinstance(self.sigma, RecordedFunction):
+            raise ValueError(f"this problem's sigma is only a record ({self.sigma.record!r}); pass the Problem "
+                             "that holds the function")
+        u1, u2 = np.meshgrid(np.linspace(*self.v_bounds, 11), np.linspace(*self.w_bounds, 11), indexing="ij")
+        out = self.sigma(u1, u2, np)
+        return tuple(float(np.max(np.broadcast_to(np.asarray(o, float), u1.shape))) if np.size(o) else 0.0
+                     for o in out)
+
+    @property
+    def n_controls(self) -> int:
+        """Controls the motion reads: 2, or 1 for ``"dubins"`` (whose first control is unused)."""
+        return 2 if callable(self.motion) else self.motion_model.n_controls
+
+    @property
+    def step_reach(self) -> float:
+        """The longest position move of one step over the control box [m] (sampled for a user motion)."""
+        if isinstance(self.motion, RecordedFunction):
+            return self.dt * max(abs(v) for v in self.v_bounds)
+        th, u1, u2 = np.meshgrid(np.linspace(-math.pi, math.pi, 8), np.linspace(*self.v_bounds, 9),
+                                 np.linspace(*self.w_bounds, 9), indexing="ij")
+        dx, dy, _ = self.motion_model(th, u1, u2, self.dt, np)
+        return float(np.max(np.hypot(dx, dy)))
 
     def far_off_map(self, state: Any) -> bool:
         """Whether world ``state (x, y, theta)`` lies beyond the map by more than its diagonal.
@@ -239,6 +326,10 @@ class Problem:
         for f in dataclasses.fields(self):
             if f.name == "cost":
                 continue
+            if f.name in ("motion", "sigma"):
+                rec = self.motion_record if f.name == "motion" else self.sigma_record
+                out[f.name] = rec if isinstance(rec, str) else np.asarray(rec, dtype=float)
+                continue
             if f.name == "track":  # no track (the Lissajous curve) is stored as no poses
                 out[f.name] = np.asarray(self.track if self.track is not None else np.zeros((0, 3)), dtype=float)
                 continue
@@ -254,7 +345,9 @@ class Problem:
 
     @property
     def safe_control(self) -> tuple[float, float]:
-        """The control every controller applies to a non-finite state: stop, do not turn (clipped to U)."""
+        """The control every controller applies to a non-finite state: stop, do not turn (clipped to U).
+
+        It is also the one value of an unused first control (``"dubins"``)."""
         return (min(max(0.0, self.v_bounds[0]), self.v_bounds[1]), min(max(0.0, self.w_bounds[0]), self.w_bounds[1]))
 
     @property
@@ -267,122 +360,6 @@ class Problem:
         return np.asarray(self.track, dtype=float)  # [T, 3]
 
 
-def wrap_angle(a: Any, xp: Any = np) -> Any:
-    """Wraps angles to ``[-pi, pi)``; works for numpy, jax.numpy and casadi."""
-    two_pi = 2.0 * math.pi
-    r = a - two_pi * xp.floor((a + math.pi) / two_pi)
-    if hasattr(xp, "where"):
-        # (a + pi) / 2pi can round up to the next integer just below pi, which
-        # would land one ulp under -pi; fold that back (symbolic casadi skips it).
-        r = xp.where(r < -math.pi, r + two_pi, r)
-        r = xp.where(r >= math.pi, r - two_pi, r)
-    return r
-
-
-def reference(problem: Problem, k: Any, xp: Any = np) -> tuple[Any, Any, Any]:
-    """Reference pose ``(rx, ry, alpha)`` at step ``k`` (any integer, periodic).
-
-    The problem's ``track`` where it has one (``k`` numeric then: numpy or jax.numpy integers);
-    else the Lissajous curve, whose ``alpha`` is the heading of the reference velocity, in
-    ``(-pi, pi]``.
-    """
-    if isinstance(k, (int, np.integer)):
-        k = int(k) % problem.ref_period  # Python's int: no overflow for any integer step
-    if problem.track is not None:
-        if not hasattr(xp, "mod"):
-            raise TypeError("a track reference is a table of poses: evaluate it at numeric steps k "
-                            "(numpy or jax.numpy), not with casadi symbols")
-        poses = xp.asarray(problem._track_array)  # [T, 3]
-        idx = xp.mod(xp.asarray(k), problem.ref_period)
-        return poses[idx, 0], poses[idx, 1], poses[idx, 2]
-    a = problem.omega
-    b = problem.ref_ratio * a
-    # The reference is periodic in k, so reducing k first keeps tau small (and
-    # float32-accurate) for arbitrarily long runs; casadi has no mod, and CEC
-    # passes numeric k anyway.
-    if hasattr(xp, "mod"):
-        k = xp.mod(k, problem.ref_period)
-    tau = k * problem.dt
-    ax, ay = problem.ref_amplitude
-    rx = ax * xp.sin(a * tau + problem.ref_phase)
-    ry = ay * xp.sin(b * tau)
-    alpha = xp.arctan2(ay * b * xp.cos(b * tau), ax * a * xp.cos(a * tau + problem.ref_phase))
-    return rx, ry, alpha
-
-
-def motion(problem: Problem, px: Any, py: Any, th: Any, v: Any, w: Any, xp: Any = np,
-           noise: tuple[Any, Any, Any] = (0.0, 0.0, 0.0)) -> tuple[Any, Any, Any]:
-    """World motion model ``x' = x + dt [v cos th, v sin th, w] + noise``; angle not wrapped."""
-    dt = problem.dt
-    return (px + dt * v * xp.cos(th) + noise[0],
-            py + dt * v * xp.sin(th) + noise[1],
-            th + dt * w + noise[2])
-
-
-def error_displacement(problem: Problem, eth: Any, v: Any, w: Any, r0: tuple[Any, Any, Any],
-                       r1: tuple[Any, Any, Any], xp: Any = np) -> tuple[Any, Any, Any]:
-    """Mean move ``d`` of the error state between reference poses ``r0 = r_k`` and ``r1 = r_{k+1}``.
-
-    ``d = dt [v cos(eth + alpha_k), v sin(eth + alpha_k), w] + (r_k - r_{k+1})``, the heading part
-    ``dt w + wrap(alpha_k - alpha_{k+1})`` (not wrapped further, so it stays smooth in ``w``). It
-    depends on ``(k, eth, u)`` only, not on ``(ex, ey)``: the transition model, the CEC's NLP and
-    :func:`error_step` all compose the error dynamics from this one function. Any broadcastable
-    shapes; the pose components may be symbols (casadi).
-    """
-    rx0, ry0, a0 = r0
-    rx1, ry1, a1 = r1
-    px, py, _ = motion(problem, 0.0, 0.0, eth + a0, v, w, xp)
-    _, _, turn = motion(problem, 0.0, 0.0, 0.0, v, w, xp)  # dt w, exactly
-    return px + (rx0 - rx1), py + (ry0 - ry1), turn + wrap_angle(a0 - a1, xp)
-
-
-def error_step(problem: Problem, k: Any, ex: Any, ey: Any, eth: Any, v: Any, w: Any, xp: Any = np,
-               noise: tuple[Any, Any, Any] = (0.0, 0.0, 0.0)) -> tuple[Any, Any, Any]:
-    """Error dynamics from step ``k`` to ``k + 1``: ``e' = e + d(k, eth, u) + noise``, angle wrapped.
-
-    ``d`` is :func:`error_displacement` between the reference poses of steps ``k`` and ``k + 1``.
-    """
-    dx, dy, dth = error_displacement(problem, eth, v, w, reference(problem, k, xp), reference(problem, k + 1, xp), xp)
-    return ex + dx + noise[0], ey + dy + noise[1], wrap_angle(eth + dth + noise[2], xp)
-
-
-def smooth_abs(a: Any, eps: float, xp: Any = np) -> Any:
-    """``sqrt(a^2 + eps^2) - eps``: ``|a|`` rounded off within ``eps`` of 0 (never above ``|a|``)."""
-    return xp.sqrt(a * a + eps * eps) - eps
-
-
-def state_cost(problem: Problem, ex: Any, ey: Any, eth: Any, xp: Any = np) -> Any:
-    """The state part of the stage cost (``problem.cost``, see :class:`Problem`)."""
-    if callable(problem.cost):
-        return problem.cost(ex, ey, eth, xp)
-    if problem.cost == "norm":
-        eps = problem.smoothing
-        pos = xp.sqrt(ex * ex + ey * ey + eps * eps) - eps
-        return problem.w_pos * pos + problem.w_head * smooth_abs(wrap_angle(eth, xp), eps, xp)
-    (q00, q01), (_, q11) = problem.Q
-    return q00 * ex * ex + 2.0 * q01 * ex * ey + q11 * ey * ey + problem.q * (1.0 - xp.cos(eth)) ** 2
-
-
-def control_cost(problem: Problem, v: Any, w: Any) -> Any:
-    """``u' R u``."""
-    (r00, r01), (_, r11) = problem.R
-    return r00 * v * v + 2.0 * r01 * v * w + r11 * w * w
-
-
-def stage_cost(problem: Problem, ex: Any, ey: Any, eth: Any, v: Any, w: Any, xp: Any = np) -> Any:
-    """Stage cost ``ep' Q ep + q (1 - cos eth)^2 + u' R u``."""
-    return state_cost(problem, ex, ey, eth, xp) + control_cost(problem, v, w)
-
-
-def collides(problem: Problem, px: Any, py: Any, margin: float = 0.0) -> Any:
-    """True where a world position is outside the free space ``F`` (numpy/jax arrays).
-
-    Args:
-        px, py: world positions [m], any broadcastable shapes.
-        margin: extra clearance [m] added to obstacle radii and map borders.
-    """
-    xmin, xmax, ymin, ymax = problem.map_bounds
-    hit = (px < xmin + margin) | (px > xmax - margin) | (py < ymin + margin) | (py > ymax - margin)
-    for cx, cy, r in problem.obstacles:
-        hit = hit | ((px - cx) ** 2 + (py - cy) ** 2 < (r + margin) ** 2)
-    return hit
+def _as_motion(sigma: Any) -> Any:
+    """A noise function ``sigma(u1, u2, xp)`` with a motion's signature (for the motion's checks)."""
+    return lambda _theta, u1, u2, _dt, xp: sigma(u1, u2, xp)

@@ -58,8 +58,8 @@ def test_the_model_moves_the_error_as_error_step_does_on_a_track():
             for iv, vv in enumerate(v):
                 for iw, ww in enumerate(w):
                     ex, ey, et = pb.error_step(p, k, 0.0, 0.0, eth, vv, ww)
-                    assert (ex, ey) == pytest.approx((dx[k, ih, iv], dy[k, ih, iv]), abs=1e-12)
-                    assert pb.wrap_angle(et - eth - dth[k, iw]) == pytest.approx(0.0, abs=1e-12)
+                    assert (ex, ey) == pytest.approx((dx[k, ih, iv, iw], dy[k, ih, iv, iw]), abs=1e-12)
+                    assert pb.wrap_angle(et - eth - dth[k, ih, iv, iw]) == pytest.approx(0.0, abs=1e-12)
 
 
 @pytest.mark.parametrize(("track", "match"), [
