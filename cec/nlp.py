@@ -167,30 +167,37 @@ class _Builder:
             return None, 0
         n = len(self.problem.obstacles)
         m = st.margin(self.problem.sigma_bound, stage)
-        hi = [(rad + m) ** 2 - (rad + st.hard_margin) ** 2 for _, _, rad in self.problem.obstacles]
+        hi = [_bound(ob, m) - _bound(ob, st.hard_margin) for ob in self.problem.obstacles]
         s = self.add_x(ca.SX.sym(f"s{stage}", n), stage, "s", [0.0] * n, hi, [0.0] * n)
         return s, st.soft_penalty * (ca.sum1(s) + 10.0 * ca.sumsqr(s))
 
     def path(self, e: Any, r: Any, stage: int, s: Any) -> None:
         """Obstacle and map constraints on one predicted state.
 
-        Obstacles: ``|p - c|^2 (+ s) >= (radius + m)^2`` with ``m = margin(stage)``; with the soft
-        margin the slack ``s in [0, (radius + m)^2 - (radius + hard_margin)^2]`` (penalised) lets the
-        state enter the margin ring but never the disc grown by ``hard_margin``. Map bounds are hard,
-        shrunk by ``hard_margin`` (by ``m`` without the soft margin).
+        Obstacles: ``g(p) (+ s) >= bound(m)`` with ``m = margin(stage)``: for a disc ``g = |p - c|^2``
+        and ``bound = (radius + m)^2``; for any other shape ``g`` its smooth clearance
+        (:meth:`gpi_jax.problem.obstacles.Polygon.casadi_clearance`, a map's distance-field interpolant)
+        and ``bound = m``. With the soft margin the slack ``s in [0, bound(m) - bound(hard_margin)]``
+        (penalised) lets the state enter the margin ring but never the shape grown by ``hard_margin``.
+        Map bounds are hard, shrunk by ``hard_margin`` (by ``m`` without the soft margin).
         """
         st = self.settings
         m = st.margin(self.problem.sigma_bound, stage)
         px, py = e[0] + r[0], e[1] + r[1]
         g, lb, ub = [], [], []
-        for i, (cx, cy, rad) in enumerate(self.problem.obstacles):
-            d2 = (px - cx) ** 2 + (py - cy) ** 2
-            g.append(d2 if s is None else d2 + s[i])
-            lb.append((rad + m) ** 2)
+        for i, ob in enumerate(self.problem.obstacles):
+            d = (px - ob.cx) ** 2 + (py - ob.cy) ** 2 if ob.kind == "disc" else ob.casadi_clearance(px, py)
+            g.append(d if s is None else d + s[i])
+            lb.append(_bound(ob, m))
             ub.append(math.inf)
         xmin, xmax, ymin, ymax = self.problem.map_bounds
         hm = st.hard_margin if st.soft else m
         self.add_g(g + [px, py], stage, "path", lb + [xmin + hm, ymin + hm], ub + [xmax - hm, ymax - hm], False)
+
+
+def _bound(ob: Any, m: float) -> float:
+    """The lower bound of obstacle ``ob``'s constraint at clearance ``m``: ``(radius + m)^2`` or ``m``."""
+    return (ob.radius + m) ** 2 if ob.kind == "disc" else m
 
 
 def _single_shooting(b: _Builder, e0: Any, Rw: Any) -> tuple[Any, list[Any]]:

@@ -129,8 +129,8 @@ class QuadraticTableTerminal:
             rx, ry, _ = reference(self.problem, int(k))
             px, py = pts[:, 0] + rx, pts[:, 1] + ry
             free = np.ones(px.shape, bool)
-            for cx, cy, rad in self.problem.obstacles:
-                free &= np.hypot(px - cx, py - cy) > rad + self.clearance
+            for ob in self.problem.obstacles:
+                free &= ob.signed_distance(px, py) > self.clearance
             if free.sum() < 0.5 * free.size:
                 return np.concatenate([f0, np.zeros(4 + 16)])
             pts, vals = pts[free], vals[free]

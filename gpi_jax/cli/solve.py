@@ -23,6 +23,7 @@ from gpi_jax.cli.args import (
     program,
     writable_file_problem,
 )
+from gpi_jax.cli.world import add_world_arguments, world_kwargs
 
 
 def _grid_arguments(ap, g0) -> None:
@@ -38,7 +39,7 @@ def _grid_arguments(ap, g0) -> None:
                    help="heading nodes concentrated near eth = 0: spacing (1 - c) x uniform there; 0 = uniform")
     g.add_argument("--theta-nodes", type=numbers(0, lambda v: abs(v) <= 4, "an angle [rad]"), default=None,
                    help="explicit heading nodes 'T1,T2,...' [rad], increasing in [-pi, pi) (sets --nth)")
-    g.add_argument("--nv", type=count(2), default=g0.nv, help="control nodes along v")
+    g.add_argument("--nv", type=count(1), default=g0.nv, help="control nodes along v (1 for --motion dubins)")
     g.add_argument("--nw", type=count(2), default=g0.nw, help="control nodes along w")
     g.add_argument("--extent", type=numbers(2, lambda v: v > 0, "> 0"), default=g0.extent,
                    help="half-width of the (ex, ey) box [m]; one value or 'EX,EY'")
@@ -73,8 +74,7 @@ def _problem_arguments(ap, p0) -> None:
                    help="cost per unit probability of a successor outside the free space")
     c.add_argument("--track", type=path, default=None,
                    help="reference as a CSV file of 'x,y,theta' per step (default: the Lissajous curve)")
-    c.add_argument("--obstacles", default=None,
-                   help="obstacle discs 'CX,CY,R;CX,CY,R' [m], or 'none' (default: docs/problem.md's two)")
+    add_world_arguments(c, p0)
     c.add_argument("--safety-margin", type=number(lambda v: v >= 0, ">= 0"), default=p0.safety_margin,
                    help="clearance [m] added to obstacles and map border in the planner's collision test")
 
@@ -179,7 +179,7 @@ def _unused_cost_flags(ap, args) -> list[str]:
 
 def _problem_and_grid(ap, args):
     from gpi_jax.dp.grid import Grid
-    from gpi_jax.problem import Problem, parse_obstacles, read_track
+    from gpi_jax.problem import Problem, read_track
 
     unused = _unused_cost_flags(ap, args)
     if unused:
@@ -187,13 +187,14 @@ def _problem_and_grid(ap, args):
                  f"nothing; drop them or choose the cost they belong to")
     try:
         world = {} if args.track is None else {"track": read_track(args.track)}
-        if args.obstacles is not None:
-            world["obstacles"] = parse_obstacles(args.obstacles)
+        world.update(world_kwargs(args, Problem()))
         problem = Problem(gamma=args.gamma, cost=args.cost, w_pos=args.w_pos, w_head=args.w_head,
                           smoothing=args.smoothing, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
                           collision_cost=args.collision_cost, safety_margin=args.safety_margin, **world)
         nth = len(args.theta_nodes) if args.theta_nodes else args.nth
-        grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny, nth=nth, nv=args.nv, nw=args.nw,
+        # A one-control motion (dubins) takes one node of its unused first control unless --nv says otherwise.
+        nv = 1 if problem.n_controls == 1 and args.nv == ap.get_default("nv") else args.nv
+        grid = Grid.for_problem(problem, nx=args.nx, ny=args.ny, nth=nth, nv=nv, nw=args.nw,
                                 extent=args.extent, edge_rule=args.edge_rule,
                                 theta_concentration=args.theta_concentration, theta_nodes=args.theta_nodes)
     except (ValueError, TypeError) as exc:

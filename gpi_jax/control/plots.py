@@ -25,13 +25,20 @@ def _plt():
 
 def draw_world(ax, problem: Problem, *, reference: bool = True, offset=(0.0, 0.0)) -> None:
     """Map border, obstacles and (optionally) the reference curve, shifted by ``-offset``."""
-    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Polygon, Rectangle
 
     ox, oy = offset
     xmin, xmax, ymin, ymax = problem.map_bounds
     ax.add_patch(Rectangle((xmin - ox, ymin - oy), xmax - xmin, ymax - ymin, fill=False, lw=1.5, ec="k"))
-    for cx, cy, r in problem.obstacles:
-        ax.add_patch(Circle((cx - ox, cy - oy), r, color="tab:red", alpha=0.45, lw=0))
+    for ob in problem.obstacles:
+        outline = ob.outline()
+        if outline is None:  # an occupancy grid: its occupied cells, image row 0 at the top
+            x0, x1, y0, y1 = ob.extent
+            ax.imshow(np.ma.masked_where(~ob.array, ob.array), extent=(x0 - ox, x1 - ox, y0 - oy, y1 - oy),
+                      cmap=ListedColormap(["tab:red"]), alpha=0.45, interpolation="nearest", zorder=0)
+            continue
+        ax.add_patch(Polygon(outline - (ox, oy), closed=True, color="tab:red", alpha=0.45, lw=0))
     if reference:
         rx, ry, _ = pb.reference(problem, np.arange(problem.ref_period + 1))
         ax.plot(rx - ox, ry - oy, "--", color="0.5", lw=1, label="reference")

@@ -154,10 +154,14 @@ def is_coupled(problem: Problem, grid: Grid, moves=None) -> bool:
     Args:
         moves: :func:`displacements` when the caller has them.
     """
-    dx, dy, dth = displacements(problem, grid) if moves is None else moves
-    sig = control_noise(problem, grid)
-    return (_varies(dx, 3) or _varies(dy, 3) or _varies(sig[..., 0], 1) or _varies(sig[..., 1], 1)
-            or _varies(dth, 2) or _varies(sig[..., 2], 0))
+    return any(_dependence(displacements(problem, grid) if moves is None else moves, control_noise(problem, grid)))
+
+
+def _dependence(moves, sig: np.ndarray) -> tuple[bool, bool]:
+    """``(x/y kernels depend on w, heading kernel on v)`` from the moves ``[T, H, V, W]`` and noise ``[V, W, 3]``."""
+    dx, dy, dth = moves
+    return (_varies(dx, 3) or _varies(dy, 3) or _varies(sig[..., 0], 1) or _varies(sig[..., 1], 1),
+            _varies(dth, 2) or _varies(sig[..., 2], 0))
 
 
 def _check_moves(moves) -> None:
@@ -166,6 +170,26 @@ def _check_moves(moves) -> None:
             bad = np.argwhere(~np.isfinite(d))[0]
             raise ValueError(f"the motion gives a non-finite {name} on the grid (step {bad[0]}, heading node "
                              f"{bad[1]}, control node ({bad[2]}, {bad[3]})); every control must give a finite move")
+
+
+def _pairs_last(a: np.ndarray) -> np.ndarray:
+    """``[T, H, V, W]`` as ``[T, H, V * W]`` (pair ``a = iv * W + iw``)."""
+    return a.reshape(a.shape[:2] + (-1,))
+
+
+def _pairs(kernel, dep: str, V: int, W: int):
+    """A 1-D kernel ``(base, weights, truncated)`` over ``[T, H, C(, width)]`` spread to every pair ``[T, H, V * W]``.
+
+    ``dep`` says what ``C`` is: ``"v"`` (the V speeds), ``"w"`` (the W turn rates) or ``"vw"`` (pairs already).
+    """
+    if dep == "vw":
+        return kernel
+    out = []
+    for arr in kernel:
+        spread = arr[:, :, :, None] if dep == "v" else arr[:, :, None, :]
+        spread = np.broadcast_to(spread, arr.shape[:2] + (V, W) + arr.shape[3:])
+        out.append(np.ascontiguousarray(spread.reshape(arr.shape[:2] + (V * W,) + arr.shape[3:])))
+    return tuple(out)
 
 
 def _axis_kernel(mu: np.ndarray, s, quad_nodes: int, max_width: int | None):
@@ -240,18 +264,23 @@ def _compute_kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: i
     _check_moves(moves)
     dx, dy, dth = moves
     sig = control_noise(problem, grid)  # [V, W, 3]
-    T, H, V, W = dx.shape
-    if is_coupled(problem, grid, moves):  # every kernel per control pair a = iv * W + iw
-        flat = lambda a: a.reshape(T, H, V * W)  # noqa: E731
-        dx, dy, dth, sig = flat(dx), flat(dy), flat(dth), sig.reshape(V * W, 3)
-    else:
-        dx, dy, dth, sig = dx[..., 0], dy[..., 0], dth[:, :, 0, :], sig
-    sxy, sth = (sig[:, 0, :2], sig[0, :, 2]) if sig.ndim == 3 else (sig[:, :2], sig[:, 2])
     # A constant noise keeps kernel_1d's scalar path (and its float64 values, bit for bit).
     one = lambda s: float(s.flat[0]) if np.ptp(s) == 0 else s  # noqa: E731
-    kernels = (_axis_kernel(dx / hx, one(sxy[:, 0]) / hx, quad_nodes, max_width),
-               _axis_kernel(dy / hy, one(sxy[:, 1]) / hy, quad_nodes, max_width),
-               heading_kernel(problem, grid, dth, quad_nodes, max_width, one(sth)))
+    # Each kernel is computed on the controls it depends on: x and y per v (or per pair where they
+    # depend on w too), the heading per w (or per pair); a coupled model then spreads them to pairs.
+    xy_w, th_v = _dependence(moves, sig)
+    pick = lambda a, s, w_dep: (_pairs_last(a), s.reshape(-1)) if w_dep else (a[..., 0], s[:, 0])  # noqa: E731
+    (mx, sxx), (my, syy) = pick(dx, sig[..., 0], xy_w), pick(dy, sig[..., 1], xy_w)
+    mt, stt = (dth, sig[..., 2]) if th_v else (dth[:, :, 0, :], sig[0, :, 2])
+    kernels = [_axis_kernel(mx / hx, one(sxx) / hx, quad_nodes, max_width),
+               _axis_kernel(my / hy, one(syy) / hy, quad_nodes, max_width),
+               heading_kernel(problem, grid, _pairs_last(mt) if th_v else mt, quad_nodes, max_width,
+                              one(stt.reshape(-1)))]
+    if xy_w or th_v:  # coupled: every kernel per control pair a = iv * W + iw
+        V, W = sig.shape[:2]
+        kernels = [_pairs(kern, dep, V, W) for kern, dep in
+                   ((kernels[0], "vw" if xy_w else "v"), (kernels[1], "vw" if xy_w else "v"),
+                    (kernels[2], "vw" if th_v else "w"))]
     for arr in (a for kernel in kernels for a in kernel):
         arr.setflags(write=False)  # kept for the next caller (_last_kernels)
     return kernels

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,6 +35,7 @@ from gpi_jax.io.records import (
 )
 from gpi_jax.io.seal import USERBLOCK, check_seal, seal
 from gpi_jax.problem import Problem, RecordedCost, RecordedFunction
+from gpi_jax.problem.obstacles import from_record
 
 if TYPE_CHECKING:
     from gpi_jax.dp.solver import SolveResult
@@ -252,7 +254,10 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
 
 def _problem_and_grid(rec: dict[str, dict[str, Any]], where: str) -> tuple[Problem, Grid]:
     problem_attrs, grid_attrs, cost = dict(rec["problem"]), dict(rec["grid"]), rec["cost"]
-    problem_attrs["obstacles"] = tuple(tuple(o) for o in np.reshape(problem_attrs["obstacles"], (-1, 3)).tolist())
+    try:
+        problem_attrs["obstacles"] = tuple(from_record(r) for r in json.loads(str(problem_attrs["obstacles"])))
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise TableError(f"{where} holds an invalid obstacles record: {exc}") from None
     problem_attrs["track"] = tuple(tuple(p) for p in np.reshape(problem_attrs["track"], (-1, 3)).tolist()) or None
     for name in ("motion", "sigma"):  # a user function is known by its record only
         if isinstance(problem_attrs.get(name), str) and problem_attrs[name].startswith("user:"):

@@ -52,10 +52,12 @@ def check_scales(problem, size: float) -> None:
     xmin, xmax, ymin, ymax = problem.map_bounds
     if max(map(abs, problem.map_bounds)) > _MAX_MAP or size > _MAX_MAP:
         raise ValueError(f"map_bounds {problem.map_bounds} reach beyond {_MAX_MAP:g} m; use a smaller unit of length")
-    for cx, cy, r in problem.obstacles:
-        if not (xmin - size <= cx <= xmax + size and ymin - size <= cy <= ymax + size and r <= size):
-            raise ValueError(f"obstacle ({cx}, {cy}, {r}) lies beyond the map by more than its diagonal "
-                             f"{size:.3g} m, or is wider than it")
+    for ob in problem.obstacles:
+        bx0, bx1, by0, by1 = ob.bounds()
+        if not (xmin - size <= bx0 and bx1 <= xmax + size and ymin - size <= by0 and by1 <= ymax + size):
+            what = f"({ob.cx}, {ob.cy}, {ob.radius})" if ob.kind == "disc" else f"{ob.kind} with bounds {ob.bounds()}"
+            raise ValueError(f"obstacle {what} lies beyond the map by more than its diagonal {size:.3g} m, "
+                             "or is wider than it")
     if max(map(abs, problem.ref_amplitude)) > size:
         raise ValueError(f"ref_amplitude {problem.ref_amplitude} is larger than the map's diagonal {size:.3g} m")
     if problem.dt * max(map(abs, problem.w_bounds)) > 2 * math.pi:

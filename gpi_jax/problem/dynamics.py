@@ -62,15 +62,19 @@ def error_step(problem: Problem, k: Any, ex: Any, ey: Any, eth: Any, v: Any, w: 
     return ex + dx + noise[0], ey + dy + noise[1], wrap_angle(eth + dth + noise[2], xp)
 
 
-def collides(problem: Problem, px: Any, py: Any, margin: float = 0.0) -> Any:
+def collides(problem: Problem, px: Any, py: Any, margin: float = 0.0, xp: Any = np) -> Any:
     """True where a world position is outside the free space ``F`` (numpy/jax arrays).
+
+    Outside the map, or inside an obstacle (each shape's exact test,
+    :meth:`gpi_jax.problem.obstacles.Disc.inside` and its siblings).
 
     Args:
         px, py: world positions [m], any broadcastable shapes.
-        margin: extra clearance [m] added to obstacle radii and map borders.
+        margin: extra clearance [m] added to obstacles and map borders.
+        xp: ``numpy`` or ``jax.numpy``.
     """
     xmin, xmax, ymin, ymax = problem.map_bounds
     hit = (px < xmin + margin) | (px > xmax - margin) | (py < ymin + margin) | (py > ymax - margin)
-    for cx, cy, r in problem.obstacles:
-        hit = hit | ((px - cx) ** 2 + (py - cy) ** 2 < (r + margin) ** 2)
+    for ob in problem.obstacles:
+        hit = hit | ob.inside(px, py, margin, xp)
     return hit

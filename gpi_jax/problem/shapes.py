@@ -120,6 +120,10 @@ class Disc(_Shape):
     def __post_init__(self):
         _check_fields(self, positive=("radius",))
 
+    def __iter__(self):
+        """``cx, cy, radius = disc``, as the ``(cx, cy, radius)`` triple it replaces."""
+        return iter((self.cx, self.cy, self.radius))
+
     def inside(self, px: Any, py: Any, margin: float = 0.0, xp: Any = np) -> Any:
         """``(px - cx)**2 + (py - cy)**2 < (radius + margin)**2`` [m]; arrays (numpy, jax) pass untouched."""
         px, py = (v if hasattr(v, "shape") else xp.asarray(v) for v in (px, py))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 from typing import Any
 
@@ -37,6 +38,7 @@ from gpi_jax.problem.inputs import (
     read_track,
 )
 from gpi_jax.problem.motion import MOTIONS, Motion, builtin_motion, check_motion, motion_fingerprint
+from gpi_jax.problem.obstacles import as_shape
 from gpi_jax.problem.recorded import RecordedCost, RecordedFunction
 from gpi_jax.problem.recorded import function_record as _function_record
 from gpi_jax.problem.reference import reference, wrap_angle
@@ -113,7 +115,8 @@ class Problem:
         w_bounds: ``(low, high)`` of the second control (``w`` [rad/s]; the steering angle ``delta`` [rad]
             of ``"bicycle"``).
         map_bounds: ``(x_min, x_max, y_min, y_max)`` [m].
-        obstacles: discs ``((cx, cy, radius), ...)`` [m].
+        obstacles: shapes of :mod:`gpi_jax.problem.obstacles` (discs, rectangles, rotated rectangles, convex
+            polygons, occupancy grids); a ``(cx, cy, radius)`` triple [m] is a :class:`Disc`.
         ref_amplitude: Lissajous amplitudes ``(Ax, Ay)`` [m].
         ref_period: reference period in steps (the time index is periodic); with a ``track``, its length.
         ref_ratio: frequency ratio ``b / a`` of the y to the x component.
@@ -146,7 +149,7 @@ class Problem:
     v_bounds: Pair = (0.0, 1.0)
     w_bounds: Pair = (-1.0, 1.0)
     map_bounds: tuple[float, float, float, float] = (-3.0, 3.0, -3.0, 3.0)
-    obstacles: tuple[tuple[float, float, float], ...] = ((-2.0, -2.0, 0.5), (1.0, 2.0, 0.5))
+    obstacles: tuple[Any, ...] = ((-2.0, -2.0, 0.5), (1.0, 2.0, 0.5))
     ref_amplitude: Pair = (2.0, 2.0)
     ref_period: int = 100
     ref_ratio: float = 3.0
@@ -184,10 +187,15 @@ class Problem:
         if not (xmin < xmax and ymin < ymax):
             raise ValueError(f"map_bounds must be (x_min, x_max, y_min, y_max), got {self.map_bounds}")
         set_(self, "map_bounds", (xmin, xmax, ymin, ymax))
-        obstacles = tuple(finite_tuple("obstacles", ob, 3) for ob in self.obstacles)
-        if any(ob[2] <= 0 for ob in obstacles):
-            raise ValueError(f"obstacles must be (cx, cy, radius > 0) triples, got {self.obstacles}")
-        set_(self, "obstacles", obstacles)
+        if not isinstance(self.obstacles, (tuple, list)):
+            raise TypeError(f"obstacles must be a tuple of shapes or (cx, cy, radius) triples, got {self.obstacles!r}")
+        shapes = []
+        for i, ob in enumerate(self.obstacles):
+            try:
+                shapes.append(as_shape(ob))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"obstacles[{i}]: {exc}") from None
+        set_(self, "obstacles", tuple(shapes))
         if int(self.ref_period) != self.ref_period or self.ref_period < 2:
             raise ValueError(f"ref_period must be an integer >= 2, got {self.ref_period}")
         set_(self, "ref_period", int(self.ref_period))
@@ -329,6 +337,9 @@ class Problem:
             if f.name in ("motion", "sigma"):
                 rec = self.motion_record if f.name == "motion" else self.sigma_record
                 out[f.name] = rec if isinstance(rec, str) else np.asarray(rec, dtype=float)
+                continue
+            if f.name == "obstacles":  # shape records as JSON text (a map with its bits and digest)
+                out[f.name] = json.dumps([ob.record() for ob in self.obstacles], sort_keys=True)
                 continue
             if f.name == "track":  # no track (the Lissajous curve) is stored as no poses
                 out[f.name] = np.asarray(self.track if self.track is not None else np.zeros((0, 3)), dtype=float)

@@ -352,7 +352,7 @@ def test_backoff_grows_the_soft_margin_with_the_stage(problem):
     for t in range(1, ctrl.horizon + 1):
         assert ctrl.margin(t) == pytest.approx(0.05 + 2.5 * sxy * np.sqrt(t))
     # The NLP's obstacle bounds are the grown discs, stage by stage.
-    rad = problem.obstacles[0][2]
+    rad = problem.obstacles[0].radius
     lbs = {s: ctrl.nlp.lbg[j] for j, (s, kind, i) in enumerate(ctrl.nlp.g_labels) if kind == "path" and i == 0}
     assert sorted(lbs) == list(range(1, ctrl.horizon + 1))
     for t, lb in lbs.items():

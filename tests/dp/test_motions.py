@@ -3,6 +3,7 @@ brute-force value iteration, the coupled layout, and refusals of non-finite move
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import jax.numpy as jnp
@@ -88,6 +89,12 @@ def test_successor_moments_match_monte_carlo_for_each_motion(motion_model, case)
         assert mc * 0.95 <= var <= (mc + h * h / 4) * 1.05
 
 
+def _corners(f: float) -> tuple[tuple[int, float], tuple[int, float]]:
+    """The two nodes around fractional index ``f`` and their linear weights."""
+    lo = math.floor(f)
+    return (lo, 1.0 - (f - lo)), (lo + 1, f - lo)
+
+
 def _brute_force_value(p: Problem, g: Grid, tol: float = 1e-10) -> np.ndarray:
     """Value iteration on a dense P built from the problem alone: tensor Gauss-Hermite points around
     ``error_step``'s mean, multilinear weights on the nodes (x, y clamped, heading periodic)."""
@@ -105,24 +112,20 @@ def _brute_force_value(p: Problem, g: Grid, tol: float = 1e-10) -> np.ndarray:
             mex, mey, met = pb.error_step(p, k, xs[i], ys[j], ths[l], v, w)
             row = s * A + a
             cost[row] = pb.stage_cost(p, xs[i], ys[j], ths[l], v, w)
+            kn = (k + 1) % T
+            rx, ry, _ = pb.reference(p, kn)
             for zx, wx in zip(z, wq, strict=True):
                 for zy, wy in zip(z, wq, strict=True):
                     for zt, wt in zip(z, wq, strict=True):
                         fx = (mex + p.sigma[0] * zx - xs[0]) / hx
                         fy = (mey + p.sigma[1] * zy - ys[0]) / hy
                         ft = (met + p.sigma[2] * zt - ths[0]) / ht
-                        for cx, px_ in ((math.floor(fx), 1 - (fx - math.floor(fx))), (math.floor(fx) + 1, fx - math.floor(fx))):
-                            for cy, py_ in ((math.floor(fy), 1 - (fy - math.floor(fy))), (math.floor(fy) + 1, fy - math.floor(fy))):
-                                for ct, pt_ in ((math.floor(ft), 1 - (ft - math.floor(ft))), (math.floor(ft) + 1, ft - math.floor(ft))):
-                                    prob = wx * wy * wt * px_ * py_ * pt_
-                                    if prob == 0:
-                                        continue
-                                    ii, jj, ll = min(max(cx, 0), X - 1), min(max(cy, 0), Y - 1), ct % H
-                                    kn = (k + 1) % T
-                                    rx, ry, _ = pb.reference(p, kn)
-                                    if pb.collides(p, xs[ii] + rx, ys[jj] + ry, margin=p.safety_margin):
-                                        cost[row] += p.collision_cost * prob
-                                    P[row, np.ravel_multi_index((kn, ii, jj, ll), g.shape)] += prob
+                        for (cx, px_), (cy, py_), (ct, pt_) in itertools.product(*map(_corners, (fx, fy, ft))):
+                            prob = wx * wy * wt * px_ * py_ * pt_
+                            ii, jj, ll = min(max(cx, 0), X - 1), min(max(cy, 0), Y - 1), ct % H
+                            if pb.collides(p, xs[ii] + rx, ys[jj] + ry, margin=p.safety_margin):
+                                cost[row] += p.collision_cost * prob
+                            P[row, np.ravel_multi_index((kn, ii, jj, ll), g.shape)] += prob
     V = np.zeros(S)
     while True:
         new = (cost + p.gamma * (P @ V)).reshape(S, A).min(1)

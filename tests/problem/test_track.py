@@ -123,7 +123,7 @@ def test_a_circle_track_from_solve_to_compare(tmp_path, capsys):
                        "--nw", "5", "--extent", "0.8", "--out", str(table), "--no-progress"])
     assert code == 0
     loaded = load_table(table)
-    assert loaded.grid.nt == T and loaded.problem.obstacles == parse_obstacles(OBSTACLES)
+    assert loaded.grid.nt == T and tuple(map(tuple, loaded.problem.obstacles)) == parse_obstacles(OBSTACLES)
     out = tmp_path / "cmp"
     args = ["--table", str(table), "--controllers", "p,cec,gpi,hybrid", "--seeds", "2", "--steps", "60",
             "--out", str(out), "--no-progress"]
