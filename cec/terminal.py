@@ -43,6 +43,9 @@ class QuadraticTableTerminal:
     ``l`` at ``e = 0``, which no quadratic follows, while the expectation is smooth.
     With ``clearance`` [m], samples whose world position is within that distance of a disc are left
     out of the fit (and the fit is zero when most are): V's collision wall is the NLP constraints' job.
+    Other shapes (walls, shelves, maps) are not: between two walls closer than the fit's box the
+    filter leaves one side or nothing, and the hybrid then stalls at an aisle's mouth (the warehouse
+    of ``notebooks/own_vehicle.ipynb``: seeds 0-49, mean C 48.5 with the filter on every shape).
     With ``problem`` given, the table must have been solved for it (``gpi_jax.io.tables.check_table``).
     ``benchmarks/tune_hybrid.py`` chooses the neighbourhood (README).
 
@@ -130,7 +133,8 @@ class QuadraticTableTerminal:
             px, py = pts[:, 0] + rx, pts[:, 1] + ry
             free = np.ones(px.shape, bool)
             for ob in self.problem.obstacles:
-                free &= ob.signed_distance(px, py) > self.clearance
+                if ob.kind == "disc":  # walls of aisles narrower than the fit's box would leave one side only
+                    free &= ob.signed_distance(px, py) > self.clearance
             if free.sum() < 0.5 * free.size:
                 return np.concatenate([f0, np.zeros(4 + 16)])
             pts, vals = pts[free], vals[free]

@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-_LIST_OPTIONS = ("--sigma", "--extent", "--Q", "--R", "--theta-nodes")
+_LIST_OPTIONS = ("--sigma", "--extent", "--Q", "--R", "--theta-nodes", "--map-extent", "--polygons", "--obstacles")
 
 
 def _start_jax(ap, args) -> None:

@@ -187,15 +187,7 @@ class Problem:
         if not (xmin < xmax and ymin < ymax):
             raise ValueError(f"map_bounds must be (x_min, x_max, y_min, y_max), got {self.map_bounds}")
         set_(self, "map_bounds", (xmin, xmax, ymin, ymax))
-        if not isinstance(self.obstacles, (tuple, list)):
-            raise TypeError(f"obstacles must be a tuple of shapes or (cx, cy, radius) triples, got {self.obstacles!r}")
-        shapes = []
-        for i, ob in enumerate(self.obstacles):
-            try:
-                shapes.append(as_shape(ob))
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"obstacles[{i}]: {exc}") from None
-        set_(self, "obstacles", tuple(shapes))
+        set_(self, "obstacles", _shapes(self.obstacles))
         if int(self.ref_period) != self.ref_period or self.ref_period < 2:
             raise ValueError(f"ref_period must be an integer >= 2, got {self.ref_period}")
         set_(self, "ref_period", int(self.ref_period))
@@ -369,6 +361,19 @@ class Problem:
     @functools.cached_property
     def _track_array(self) -> np.ndarray:
         return np.asarray(self.track, dtype=float)  # [T, 3]
+
+
+def _shapes(obstacles: Any) -> tuple[Any, ...]:
+    """``obstacles`` as a tuple of shapes (a triple is a disc); ValueError names the bad one."""
+    if not isinstance(obstacles, (tuple, list)):
+        raise TypeError(f"obstacles must be a tuple of shapes or (cx, cy, radius) triples, got {obstacles!r}")
+    shapes = []
+    for i, ob in enumerate(obstacles):
+        try:
+            shapes.append(as_shape(ob))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"obstacles[{i}]: {exc}") from None
+    return tuple(shapes)
 
 
 def _as_motion(sigma: Any) -> Any:
