@@ -23,6 +23,9 @@ def main() -> None:
     ap.add_argument("b", type=Path)
     ap.add_argument("--tie", type=float, default=1e-6, help="Q gap counted as a tie, relative to max |V|")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--a-raw", action="store_true",
+                    help="read A's value and policy_index datasets only (a table of an older format version, "
+                         "of the same problem and grid as B)")
     args = ap.parse_args()
 
     import jax
@@ -33,7 +36,16 @@ def main() -> None:
     from gpi_jax import build_model, load_table
     from gpi_jax.dp.bellman import q_values_step
 
-    ta, tb = load_table(args.a), load_table(args.b)
+    tb = load_table(args.b)
+    if args.a_raw:
+        import dataclasses
+
+        import h5py
+
+        with h5py.File(args.a, "r") as f:
+            ta = dataclasses.replace(tb, value=f["value"][()], policy_index=f["policy_index"][()], path=str(args.a))
+    else:
+        ta = load_table(args.a)
     if ta.value.shape != tb.value.shape:
         raise SystemExit(f"tables of different shapes: {ta.value.shape} and {tb.value.shape}")
     scale = float(np.abs(ta.value).max())

@@ -78,7 +78,7 @@ def polygons_text(shapes=SHELVES) -> str:
 def _run(cmd: list[str], log: Path) -> None:
     print("$", " ".join(cmd), flush=True)
     run = subprocess.run(cmd, capture_output=True, text=True)
-    log.write_text("$ " + " ".join(cmd) + "\n" + run.stdout + run.stderr.split("\r")[-1])
+    log.write_text("$ " + " ".join(cmd) + "\n" + run.stdout)  # stdout: the figures (stderr: progress bars)
     print(run.stdout[-3000:])
     if run.returncode != 0:
         sys.exit(f"failed ({run.returncode}): {run.stderr[-2000:]}")

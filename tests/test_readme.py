@@ -61,3 +61,12 @@ def test_the_two_commands_are_the_ones_that_install_and_test():
     assert test in (ROOT / ".ci" / "run").read_text()  # CI calls the README's test command
     assert 'pip install -e ".[dev]"' in test
     assert re.search(r"^dev = \[", (ROOT / "pyproject.toml").read_text(), re.M)
+
+
+def test_the_own_vehicle_block_makes_a_bicycle_among_shelves(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {"__name__": "__readme__"}
+    exec(compile(block("### Your own vehicle and map", "python"), "README own vehicle", "exec"), scope)
+    bike, noisy = scope["bike"], scope["noisy"]
+    assert bike.motion == "bicycle" and [ob.kind for ob in bike.obstacles] == ["rectangle", "rotated_rectangle"]
+    assert noisy.sigma_bound == pytest.approx((0.06, 0.06, 0.004))
