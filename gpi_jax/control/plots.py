@@ -142,7 +142,10 @@ def plot_value_slice(table, k: int, theta_index: int, path=None, *, ax=None, wha
     if own:
         fig, ax = plt.subplots(figsize=(5.5, 4.5))
     im = ax.pcolormesh(xs, ys, data.T, shading="auto", cmap="viridis" if what == "value" else "coolwarm")
-    ax.figure.colorbar(im, ax=ax, label={"value": "V", "v": "v [m/s]", "w": "w [rad/s]"}[what])
+    motion = table.problem.motion_model  # the controls' own names and units ("delta [rad]" for a bicycle)
+    names = dict(zip(("v", "w")[-motion.n_controls:], zip(motion.controls, motion.units, strict=True), strict=True))
+    label = "V" if what == "value" else "{} [{}]".format(*names.get(what, (what, "unused")))
+    ax.figure.colorbar(im, ax=ax, label=label)
     mask = _obstacle_mask(table.problem, k, xs, ys)
     if mask.any():
         ax.contourf(xs, ys, mask.T.astype(float), levels=[0.5, 1.5], hatches=["//"], colors="none")
@@ -150,7 +153,7 @@ def plot_value_slice(table, k: int, theta_index: int, path=None, *, ax=None, wha
     ax.set_xlabel("ex [m]")
     ax.set_ylabel("ey [m]")
     ax.set_aspect("equal")
-    ax.set_title(f"{what} at k={k}, eth={ths[theta_index]:+.2f} rad")
+    ax.set_title(f"{label.split(' [')[0]} at k={k}, eth={ths[theta_index]:+.2f} rad")
     return _finish(ax, own, path)
 
 

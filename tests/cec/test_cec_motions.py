@@ -59,3 +59,19 @@ def test_the_bicycle_turns_by_its_wheelbase():
         Problem(motion="bicycle", w_bounds=(-2.0, 2.0))
     with pytest.raises(ValueError, match="motion must be one of"):
         Problem(motion="tank")
+
+
+def test_the_cec_keeps_clear_of_an_occupancy_map_and_of_polygons():
+    from cec import CECController
+    from gpi_jax.control.simulate import p_controller, run_course
+    from gpi_jax.problem.obstacles import Disc, OccupancyGrid, Polygon
+
+    # the default course's discs as a 3 cm map, and a triangle beside the reference's start
+    drawn = OccupancyGrid.from_shapes((Disc(-2.0, -2.0, 0.5), Disc(1.0, 2.0, 0.5)), (-3.0, 3.0, -3.0, 3.0), 0.03)
+    p = Problem(obstacles=(drawn, Polygon(((2.3, 0.4), (2.9, 0.4), (2.6, 1.0)))))
+    run = run_course(p, CECController(p), steps=120)
+    assert run.error is None and run.metrics["collisions"] == 0
+    assert run.metrics["C"] < 0.5 * run_course(p, p_controller(p), steps=120).metrics["C"]  # it tracks
+    # the plan's obstacle constraints are built from the map's interpolant and the polygon's clearance
+    far = [ob.signed_distance(run.states[:, 0], run.states[:, 1]).min() for ob in p.obstacles]
+    assert min(far) > 0
