@@ -1,0 +1,93 @@
+"""Policies and closed loops of any grid MDP: lookup in N dimensions, the simulator, the pendulum swing-up."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gpi_jax import GridMDP, SolverSettings, solve_mdp
+from gpi_jax.control.mdp_policy import MDPPolicy
+from gpi_jax.control.simulate_mdp import simulate_mdp
+
+G, DT, W_MAX = 9.81, 0.05, 8.0
+
+
+def pendulum(n: int = 101) -> GridMDP:
+    """Angle periodic (0 upright), angular velocity in [-8, 8] rad/s, 11 torques in [-2, 2] (below gravity)."""
+    def step(k, x, u, xp):
+        w = xp.clip(x[..., 1] + DT * (G * xp.sin(x[..., 0]) + u[..., 0]), -W_MAX, W_MAX)
+        return xp.stack([x[..., 0] + DT * w, w], -1)
+
+    def cost(k, x, u, xp):
+        th = (x[..., 0] + math.pi) % (2 * math.pi) - math.pi
+        return th**2 + 0.1 * x[..., 1] ** 2 + 0.01 * u[..., 0] ** 2
+
+    theta = -math.pi + 2 * math.pi * np.arange(n) / n
+    return GridMDP(step=step, cost=cost, axes=[theta, np.linspace(-W_MAX, W_MAX, n)],
+                   controls=np.linspace(-2.0, 2.0, 11)[:, None], sigma=(0.0, 0.05), gamma=0.98,
+                   periodic=[True, False])
+
+
+@pytest.fixture(scope="module")
+def solved():
+    mdp = pendulum()
+    return mdp, solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=10_000))
+
+
+def test_the_pendulum_swings_up_from_hanging_and_holds_upright_on_20_of_20_seeds(solved):
+    mdp, res = solved
+    assert res.converged
+    runs = simulate_mdp(mdp, MDPPolicy(mdp, res.policy_index), (math.pi, 0.0), steps=400, seeds=range(20))
+    th = np.abs((runs.states[:, :, 0] + math.pi) % (2 * math.pi) - math.pi)  # [20, 401] from upright
+    assert np.all(th[:, 0] > 3.0)  # starts hanging
+    assert np.all(np.abs(runs.controls) <= 2.0 + 1e-6)  # never more torque than allowed: it had to pump
+    reached = np.argmax(th < 0.1, axis=1)
+    assert np.all(th[np.arange(20), reached] < 0.1)  # every seed gets within 0.1 rad of upright ...
+    assert max(reached) < 300 and np.all(th[:, 300:] < 0.1)  # ... and stays there
+
+
+def test_lookup_returns_the_node_control_on_nodes_and_clamps_outside_the_box(solved):
+    mdp, res = solved
+    pol = MDPPolicy(mdp, res.policy_index)
+    theta, omega = mdp.axes
+    for i, j in ((3, 50), (70, 10), (0, 100)):
+        want = mdp.controls[res.policy_index[0, i, j]]
+        np.testing.assert_allclose(pol(0, (theta[i], omega[j])), want, atol=1e-6)
+        np.testing.assert_allclose(MDPPolicy(mdp, res.policy_index, "nearest")(0, (theta[i], omega[j])), want)
+    assert pol.n_clamped == 0
+    inside = pol(0, (theta[5], W_MAX))
+    np.testing.assert_allclose(pol(0, (theta[5], 50.0)), inside)  # beyond the velocity box: its edge
+    assert pol.n_clamped == 1
+    np.testing.assert_allclose(pol(0, (theta[5] + 2 * math.pi, 0.0)), pol(0, (theta[5], 0.0)), atol=1e-6)  # periodic
+    assert pol.n_clamped == 1
+    pol(0, (math.nan, 0.0))
+    assert pol.n_bad_states == 1
+    with pytest.raises(ValueError, match="shape"):
+        pol(0, (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="policy_index has shape"):
+        MDPPolicy(mdp, res.policy_index[:, :5])
+    with pytest.raises(ValueError, match="mode"):
+        MDPPolicy(mdp, res.policy_index, "cubic")
+
+
+def test_the_simulator_applies_step_and_scaled_noise_as_written():
+    def step(k, x, u, xp):
+        return 0.5 * x + u
+
+    mdp = GridMDP(step=step, cost=lambda k, x, u, xp: x[..., 0] ** 2, axes=[np.linspace(-2, 2, 9)],
+                  controls=np.array([[0.1]]), sigma=(0.2,), gamma=0.9)
+
+    def controller(k, x):
+        return np.array([0.1])
+
+    runs = simulate_mdp(mdp, controller, (1.0,), steps=5, seeds=[3], metric=lambda s, c: s[-1, 0])
+    z = np.random.RandomState(3).standard_normal((5, 1))
+    x = 1.0
+    for t in range(5):
+        x = 0.5 * x + 0.1 + 0.2 * z[t, 0]
+        assert runs.states[0, t + 1, 0] == pytest.approx(x, abs=1e-6)
+    assert runs.metric[0] == pytest.approx(x, abs=1e-6)
+    with pytest.raises(ValueError, match="x0 must have shape"):
+        simulate_mdp(mdp, controller, (1.0, 2.0), steps=5, seeds=[0])

@@ -1,0 +1,31 @@
+"""The tracking problem as a generic GridMDP agrees with the structured model (a known answer for the generic path)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_mdp, solve_model
+from gpi_jax.dp.tracking_mdp import tracking_mdp
+
+
+def test_the_generic_tracking_table_agrees_with_the_structured_one():
+    angle = 2 * np.pi * np.arange(8) / 8
+    track = np.stack([0.6 * np.cos(angle), 0.6 * np.sin(angle), angle + np.pi / 2], axis=-1)
+    p = Problem(track=track, obstacles=((0.0, 0.0, 0.3),))
+    g = Grid.for_problem(p, nx=7, nth=8, nv=3, nw=3, theta_concentration=0.0)
+    settings = SolverSettings(tol=1e-5, max_iter=5000)
+    structured = solve_model(build_model(p, g), settings, progress=False)
+    generic = solve_mdp(tracking_mdp(p, g), settings)
+    assert structured.converged and generic.converged
+    scale = np.abs(structured.value).max()
+    assert np.abs(np.asarray(structured.value) - generic.value).max() <= 1e-4 * scale
+    assert np.mean(np.asarray(structured.policy) != generic.policy_index) < 0.01  # ties at most
+
+
+def test_only_a_uniform_heading_axis_and_clamped_edges_have_a_generic_counterpart():
+    p = Problem()
+    with pytest.raises(ValueError, match="uniform"):
+        tracking_mdp(p, Grid.for_problem(p, nx=5, nth=6))
+    with pytest.raises(ValueError, match="clamps"):
+        tracking_mdp(p, Grid.for_problem(p, nx=5, nth=6, theta_concentration=0.0, edge_rule="penalty"))
