@@ -8,7 +8,9 @@ Operators (``C_k = \lambda\, occ_k + \gamma V_k`` the continuation, successors p
 
 both monotone ``gamma``-contractions in the sup norm (``k + 1`` modulo ``T``; ``T = 1`` is stationary).
 Each iteration is one synchronous improvement ``(T V, greedy policy)`` followed by ``eval_sweeps``
-applications of ``T_pi`` (0: value iteration). **Stopping rule:** the first iteration whose exact
+applications of ``T_pi`` (0: value iteration), or, with ``policy_iteration=True``, by applications of
+``T_pi`` until ``||T_pi v - v|| <= tol (1 - gamma)`` (Howard's policy iteration, the evaluation
+done iteratively on the device). **Stopping rule:** the first iteration whose exact
 residual ``r = ||T V - V||_inf`` is at most ``tol``; the returned ``V`` is the one that residual was
 measured at, the returned policy is greedy with respect to it, and ``||V - V*||_inf <= r / (1 - gamma)``.
 At most ``max_iter`` iterations, honoured exactly.
@@ -35,6 +37,7 @@ from gpi_jax.dp.settings import SolverSettings
 __all__ = ["MDPResult", "choose_path", "solve_mdp"]
 
 PATHS = ("stored", "matrix-free")
+_MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +53,7 @@ class MDPResult:
         iterations: improvement iterations run.
         residual_history: residual of each iteration.
         path: ``"stored"`` or ``"matrix-free"``.
+        method: ``"value_iteration"``, ``"gpi(m=N)"`` or ``"policy_iteration"``.
         compile_seconds, solve_seconds: wall time compiling, and running the compiled loop.
     """
 
@@ -61,6 +65,7 @@ class MDPResult:
     iterations: int
     residual_history: tuple[float, ...]
     path: str
+    method: str
     compile_seconds: float
     solve_seconds: float
 
@@ -95,7 +100,7 @@ def _q_free(mdp: GridMDP, x_chunks, cont, k_next, dtype):
     return jnp.stack([per_k(k) for k in range(mdp.steps)])
 
 
-def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int):
+def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int, exact: bool):
     """The compiled loop ``(V0, occ, model) -> (V, policy, residual, iterations, history)``."""
     T, S = mdp.steps, mdp.n_states
     k_next = jnp.asarray((np.arange(T) + 1) % T)
@@ -121,7 +126,20 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
             def sweep(_, v):
                 q = q_values(v, occ, model)
                 return jnp.take_along_axis(q, pol[..., None], -1)[..., 0]
-        return lax.fori_loop(0, settings.eval_sweeps, sweep, V)
+        if not exact:
+            return lax.fori_loop(0, settings.eval_sweeps, sweep, V)
+        # Policy iteration: evaluate until the evaluation residual is far below the stopping tolerance.
+        eval_tol = settings.tol * (1.0 - mdp.gamma)
+
+        def go(c):
+            return (c[2] > eval_tol) & (c[1] < _MAX_EVAL_SWEEPS)
+
+        def one(c):
+            v, n, _ = c
+            vn = sweep(n, v)
+            return vn, n + 1, jnp.abs(vn - v).max()
+
+        return lax.while_loop(go, one, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))[0]
 
     def body(carry):
         V, _, _, it, hist, occ, model = carry
@@ -129,7 +147,7 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
         TV, pol = q.min(-1), q.argmin(-1).astype(jnp.int32)
         r = jnp.abs(TV - V).max()
         done = r <= settings.tol
-        Vn = evaluations(TV, pol, occ, model) if settings.eval_sweeps else TV
+        Vn = evaluations(TV, pol, occ, model) if settings.eval_sweeps or exact else TV
         # The value the last iteration returns (converged, or at max_iter) is the one its residual
         # was measured at, so that the bound holds for it and the policy is greedy with respect to it.
         V_out = jnp.where(done | (it + 1 >= settings.max_iter), V, Vn)
@@ -150,11 +168,13 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
 
 
 def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str | None = None,
-              dtype: str = "float32", chunk: int = 4096) -> MDPResult:
-    """Solves ``mdp`` by value iteration (``settings.eval_sweeps == 0``) or modified policy iteration.
+              dtype: str = "float32", chunk: int = 4096, policy_iteration: bool = False) -> MDPResult:
+    """Solves ``mdp`` by value iteration (``settings.eval_sweeps == 0``), modified policy iteration, or
+    policy iteration (``policy_iteration=True``; ``eval_sweeps`` is then unused).
 
     Args:
         settings: ``tol``, ``max_iter`` and ``eval_sweeps`` are used (default ``SolverSettings()``).
+        policy_iteration: evaluate each greedy policy to ``tol (1 - gamma)`` before the next improvement.
         path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory).
         dtype: ``"float32"`` or ``"float64"`` (x64 mode needed).
         chunk: states per matrix-free batch (bounds its peak memory).
@@ -179,7 +199,7 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
             raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
     occ = occupied_nodes(mdp, jdt)
     V0 = jnp.zeros((mdp.steps, mdp.n_states), jdt)
-    run = _solver(mdp, settings, path, jdt, min(chunk, mdp.n_states))
+    run = _solver(mdp, settings, path, jdt, min(chunk, mdp.n_states), bool(policy_iteration))
     t0 = time.perf_counter()
     compiled = run.lower(V0, occ, model).compile()
     t1 = time.perf_counter()
@@ -192,4 +212,5 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
                      converged=residual <= settings.tol, residual=residual,
                      error_bound=residual / (1 - mdp.gamma), iterations=iterations,
                      residual_history=tuple(float(h) for h in np.asarray(hist)[:iterations]), path=path,
+                     method="policy_iteration" if policy_iteration else settings.method,
                      compile_seconds=t1 - t0, solve_seconds=t2 - t1)

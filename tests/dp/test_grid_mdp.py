@@ -126,6 +126,20 @@ def test_modified_policy_iteration_reaches_the_same_table_in_fewer_iterations():
     np.testing.assert_allclose(mpi.value, vi.value, atol=2 * (vi.error_bound + mpi.error_bound))
 
 
+@pytest.mark.parametrize("path", ["stored", "matrix-free"])
+def test_policy_iteration_equals_brute_force_in_a_few_improvements(path):
+    spec = _two_d_periodic()
+    want, pol, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
+                                spec["controls"], spec["gamma"])
+    with jax.enable_x64(True):
+        got = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64", policy_iteration=True)
+        vi = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64")
+    assert got.converged and got.method == "policy_iteration" and vi.method == "value_iteration"
+    assert got.iterations <= 10 < vi.iterations  # Howard: a handful of improvements
+    np.testing.assert_allclose(got.value.reshape(1, -1), want, atol=1e-6)
+    np.testing.assert_array_equal(got.policy_index.reshape(1, -1), pol)
+
+
 def test_stored_and_matrix_free_paths_agree_to_float32_rounding():
     mdp = _mdp(_two_d_periodic())
     a, b = (solve_mdp(mdp, SolverSettings(tol=1e-5), path=p) for p in ("stored", "matrix-free"))
