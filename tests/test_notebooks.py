@@ -21,7 +21,7 @@ nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-NOTEBOOKS = ("value_slices", "closed_loop", "own_vehicle")
+NOTEBOOKS = ("value_slices", "closed_loop", "own_vehicle", "any_mdp")
 
 
 def save_figures(nb, folder: pathlib.Path, stem: str) -> list[pathlib.Path]:
