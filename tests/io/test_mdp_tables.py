@@ -1,0 +1,76 @@
+"""Grid-MDP tables: N-D round trips, the seal, and refusals of another MDP or a damaged file."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gpi_jax import GridMDP, SolverSettings, load_mdp_policy, load_mdp_table, save_mdp_table, solve_mdp
+from gpi_jax.io.tables import TableError
+
+
+def _mdp(**changes) -> GridMDP:
+    def step(k, x, u, xp):
+        return xp.stack([x[..., 0] + 0.2 * x[..., 1], 0.9 * x[..., 1] + 0.2 * u[..., 0], x[..., 2] + 0.3], -1)
+
+    def cost(k, x, u, xp):
+        return x[..., 0] ** 2 + 0.1 * x[..., 1] ** 2 + 0.01 * u[..., 0] ** 2 + 0.0 * x[..., 2]
+
+    kw = dict(step=step, cost=cost, axes=[np.linspace(-1, 1, 7), np.linspace(-1, 1, 5),
+                                          -np.pi + 2 * np.pi * np.arange(6) / 6],
+              controls=np.array([[-1.0], [0.0], [1.0]]), sigma=(0.0, 0.05, 0.1), gamma=0.9,
+              periodic=[False, False, True], steps=2)
+    return GridMDP(**{**kw, **changes})
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    mdp = _mdp()
+    res = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=2000))
+    path = save_mdp_table(tmp_path_factory.mktemp("mdp") / "three_d.h5", mdp, res)
+    return mdp, res, path
+
+
+def test_a_three_dimensional_table_round_trips(saved):
+    mdp, res, path = saved
+    table = load_mdp_table(path, mdp)
+    assert table.value.shape == (2, 7, 5, 6) and np.array_equal(table.policy_index, res.policy_index)
+    np.testing.assert_array_equal(table.value, res.value.astype(np.float32))
+    assert table.solver["method"] == "value_iteration" and table.solver["converged"]
+    pol = load_mdp_policy(path, mdp)
+    x = (mdp.axes[0][2], mdp.axes[1][3], mdp.axes[2][4])
+    np.testing.assert_allclose(pol(1, x), mdp.controls[res.policy_index[1, 2, 3, 4]], atol=1e-6)
+
+
+@pytest.mark.parametrize("change, field", [
+    (dict(gamma=0.8), "gamma"),
+    (dict(sigma=(0.0, 0.05, 0.2)), "sigma"),
+    (dict(cost=lambda k, x, u, xp: x[..., 0] ** 2 + 0.0 * u[..., 0]), "cost"),
+    (dict(step=lambda k, x, u, xp: x + 0.0 * u[..., :1]), "step"),
+    (dict(controls=np.array([[-2.0], [0.0], [2.0]])), "controls"),
+    (dict(axes=[np.linspace(-1, 1, 7), np.linspace(-2, 2, 5), -np.pi + 2 * np.pi * np.arange(6) / 6]), "axes[1]"),
+])
+def test_a_table_of_another_mdp_is_refused_naming_the_field(saved, change, field):
+    _, _, path = saved
+    with pytest.raises(TableError, match=f"another MDP: .*{field.replace('[', '.').replace(']', '.')}"):
+        load_mdp_policy(path, _mdp(**change))
+
+
+def test_a_tampered_unconverged_or_foreign_file_is_refused(saved, tmp_path):
+    mdp, res, path = saved
+    bad = tmp_path / "bad.h5"
+    data = bytearray(path.read_bytes())
+    data[-100] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    with pytest.raises(TableError, match="seal|digest"):
+        load_mdp_table(bad)
+    loose = save_mdp_table(tmp_path / "loose.h5", mdp, dataclasses.replace(res, converged=False))
+    with pytest.raises(TableError, match="did not converge"):
+        load_mdp_table(loose)
+    assert load_mdp_table(loose, allow_unconverged=True).solver["converged"] is False
+    with pytest.raises(ValueError, match="shape"):
+        save_mdp_table(tmp_path / "x.h5", _mdp(steps=1), res)
+    with pytest.raises(TableError, match="does not exist"):
+        load_mdp_table(tmp_path / "missing.h5")
