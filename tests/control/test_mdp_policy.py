@@ -91,3 +91,24 @@ def test_the_simulator_applies_step_and_scaled_noise_as_written():
     assert runs.metric[0] == pytest.approx(x, abs=1e-6)
     with pytest.raises(ValueError, match="x0 must have shape"):
         simulate_mdp(mdp, controller, (1.0, 2.0), steps=5, seeds=[0])
+
+
+def test_the_mountain_car_rocks_back_and_reaches_the_goal_on_every_seed():
+    def step(k, x, u, xp):
+        pos, vel = x[..., 0], x[..., 1]
+        v2 = xp.clip(vel + 0.001 * u[..., 0] - 0.0025 * xp.cos(3 * pos), -0.07, 0.07)
+        p2 = xp.clip(pos + v2, -1.2, 0.6)
+        v2 = xp.where(p2 <= -1.2, xp.maximum(v2, 0.0), v2)
+        done = pos >= 0.5
+        return xp.stack([xp.where(done, pos, p2), xp.where(done, 0.0, v2)], -1)
+
+    def cost(k, x, u, xp):
+        return xp.where(x[..., 0] >= 0.5, 0.0, 1.0) + 0.0 * u[..., 0]
+
+    car = GridMDP(step=step, cost=cost, axes=[np.linspace(-1.2, 0.6, 121), np.linspace(-0.07, 0.07, 121)],
+                  controls=np.array([[-1.0], [0.0], [1.0]]), sigma=(0.0, 0.0005), gamma=0.99)
+    res = solve_mdp(car, SolverSettings(tol=1e-3, max_iter=20_000))
+    runs = simulate_mdp(car, MDPPolicy(car, res.policy_index), (-0.5, 0.0), steps=300, seeds=range(10))
+    pos = runs.states[:, :, 0]
+    assert np.all(pos.max(1) >= 0.5)  # every seed reaches the goal ...
+    assert np.all(pos.min(1) < -0.7)  # ... after rocking back up the left slope first (the engine is too weak)
