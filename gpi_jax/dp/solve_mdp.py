@@ -33,6 +33,7 @@ from jax import lax
 
 from gpi_jax.dp.grid_mdp import GridMDP, node_states, occupied_nodes, stored_model, successors
 from gpi_jax.dp.settings import SolverSettings
+from gpi_jax.problem.inputs import integer
 
 __all__ = ["MDPResult", "choose_path", "solve_mdp"]
 
@@ -101,7 +102,9 @@ def _q_free(mdp: GridMDP, x_chunks, cont, k_next, dtype):
 
 
 def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int, exact: bool):
-    """The compiled loop ``(V0, occ, model) -> (V, policy, residual, iterations, history)``."""
+    """The loop ``(V, policy, residual, iterations, history, stop_at, occ, model) -> (V, policy, residual,
+    iterations, history)``: iterations continue from the given state until ``stop_at`` (a checkpoint's
+    boundary, or ``max_iter``) or convergence."""
     T, S = mdp.steps, mdp.n_states
     k_next = jnp.asarray((np.arange(T) + 1) % T)
     x = node_states(mdp, jnp).astype(dtype)
@@ -153,28 +156,30 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
         V_out = jnp.where(done | (it + 1 >= settings.max_iter), V, Vn)
         return V_out, pol, r, it + 1, hist.at[it].set(r), occ, model
 
-    def cond(carry):
-        _, _, r, it, _, _, _ = carry
-        return (it < settings.max_iter) & (r > settings.tol)
-
     @jax.jit
-    def run(V0, occ, model):
-        hist = jnp.full((settings.max_iter,), jnp.nan, dtype)
-        init = (V0, jnp.zeros((T, S), jnp.int32), jnp.asarray(jnp.inf, dtype), jnp.int32(0), hist, occ, model)
-        V, pol, r, it, hist, _, _ = lax.while_loop(cond, body, init)
+    def run(V, pol, r, it, hist, stop_at, occ, model):
+        def cond(carry):
+            return (carry[3] < stop_at) & (carry[2] > settings.tol)
+
+        V, pol, r, it, hist, _, _ = lax.while_loop(cond, body, (V, pol, r, it, hist, occ, model))
         return V, pol, r, it, hist
 
     return run
 
 
 def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str | None = None,
-              dtype: str = "float32", chunk: int = 4096, policy_iteration: bool = False) -> MDPResult:
+              dtype: str = "float32", chunk: int = 4096, policy_iteration: bool = False,
+              checkpoint=None, checkpoint_every: int = 50, resume: bool = False) -> MDPResult:
     """Solves ``mdp`` by value iteration (``settings.eval_sweeps == 0``), modified policy iteration, or
     policy iteration (``policy_iteration=True``; ``eval_sweeps`` is then unused).
 
     Args:
         settings: ``tol``, ``max_iter`` and ``eval_sweeps`` are used (default ``SolverSettings()``).
         policy_iteration: evaluate each greedy policy to ``tol (1 - gamma)`` before the next improvement.
+        checkpoint: a file the solve state is written to every ``checkpoint_every`` iterations
+            (:func:`gpi_jax.io.mdp_tables.write_mdp_checkpoint`, sealed and atomic).
+        resume: continue from ``checkpoint`` (refused when it belongs to another MDP or method); the
+            result is the one an uninterrupted solve gives.
         path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory).
         dtype: ``"float32"`` or ``"float64"`` (x64 mode needed).
         chunk: states per matrix-free batch (bounds its peak memory).
@@ -198,13 +203,32 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
         if not all(bool(jnp.all(jnp.isfinite(a))) for a in probe[1:]):
             raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
     occ = occupied_nodes(mdp, jdt)
-    V0 = jnp.zeros((mdp.steps, mdp.n_states), jdt)
     run = _solver(mdp, settings, path, jdt, min(chunk, mdp.n_states), bool(policy_iteration))
+    method = "policy_iteration" if policy_iteration else settings.method
+    state = (jnp.zeros((mdp.steps, mdp.n_states), jdt), jnp.zeros((mdp.steps, mdp.n_states), jnp.int32),
+             jnp.asarray(jnp.inf, jdt), jnp.int32(0), jnp.full((settings.max_iter,), jnp.nan, jdt))
+    if checkpoint is not None:
+        from gpi_jax.io import mdp_tables
+
+        if resume:
+            state = tuple(jnp.asarray(a, b.dtype) for a, b in
+                          zip(mdp_tables.read_mdp_checkpoint(checkpoint, mdp, method, settings), state, strict=True))
+    elif resume:
+        raise ValueError("resume needs the checkpoint file to continue from")
+    integer("checkpoint_every", checkpoint_every, 1)
     t0 = time.perf_counter()
-    compiled = run.lower(V0, occ, model).compile()
+    compiled = run.lower(*state, jnp.int32(0), occ, model).compile()
     t1 = time.perf_counter()
-    V, pol, r, it, hist = jax.block_until_ready(compiled(V0, occ, model))
+    while True:
+        it = int(state[3])
+        stop = settings.max_iter if checkpoint is None else min(it + checkpoint_every, settings.max_iter)
+        state = jax.block_until_ready(compiled(*state, jnp.int32(stop), occ, model))
+        if checkpoint is not None:
+            mdp_tables.write_mdp_checkpoint(checkpoint, mdp, method, settings, state)
+        if float(state[2]) <= settings.tol or int(state[3]) >= settings.max_iter:
+            break
     t2 = time.perf_counter()
+    V, pol, r, it, hist = state
     residual, iterations = float(r), int(it)
     if not np.isfinite(residual):
         raise FloatingPointError(f"the value became non-finite (residual {residual}); the costs overflow {dtype}")
@@ -212,5 +236,5 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
                      converged=residual <= settings.tol, residual=residual,
                      error_bound=residual / (1 - mdp.gamma), iterations=iterations,
                      residual_history=tuple(float(h) for h in np.asarray(hist)[:iterations]), path=path,
-                     method="policy_iteration" if policy_iteration else settings.method,
+                     method=method,
                      compile_seconds=t1 - t0, solve_seconds=t2 - t1)

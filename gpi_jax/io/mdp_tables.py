@@ -24,7 +24,8 @@ from gpi_jax.io.files import check_target, policy_index_dtype, temporary_file
 from gpi_jax.io.seal import USERBLOCK, check_seal, seal
 from gpi_jax.io.tables import TableError
 
-__all__ = ["MDP_FORMAT", "MDPTable", "load_mdp_policy", "load_mdp_table", "mdp_record", "save_mdp_table"]
+__all__ = ["MDP_FORMAT", "MDPTable", "load_mdp_policy", "load_mdp_table", "mdp_record", "read_mdp_checkpoint",
+           "save_mdp_table", "write_mdp_checkpoint"]
 
 #: The root ``format`` attribute of a grid-MDP table.
 MDP_FORMAT = "gpi_jax.mdp/1"
@@ -175,3 +176,60 @@ def load_mdp_policy(path: str | os.PathLike, mdp: GridMDP, mode: str = "lookup")
     from gpi_jax.control.mdp_policy import MDPPolicy
 
     return MDPPolicy(mdp, load_mdp_table(path, mdp).policy_index, mode)
+
+
+def write_mdp_checkpoint(path: str | os.PathLike, mdp: GridMDP, method: str, settings, state) -> None:
+    """Writes a :func:`gpi_jax.solve_mdp` state ``(V, policy, residual, iterations, history)`` atomically, sealed."""
+    import h5py
+
+    path = Path(path)
+    check_target(path, force=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = temporary_file(path)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
+            f.attrs["format"] = MDP_FORMAT + "/checkpoint"
+            f.attrs["method"], f.attrs["tol"], f.attrs["max_iter"] = method, settings.tol, settings.max_iter
+            group = f.create_group("mdp")
+            for key, val in mdp_record(mdp).items():
+                group.attrs[key] = val
+            for name, arr in zip(("value", "policy_index", "residual", "iterations", "history"), state, strict=True):
+                f.create_dataset(name, data=np.asarray(arr))
+        seal(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_mdp_checkpoint(path: str | os.PathLike, mdp: GridMDP, method: str, settings) -> tuple[np.ndarray, ...]:
+    """The state a checkpoint holds, after checking it belongs to ``mdp``, ``method`` and ``settings``.
+
+    Raises:
+        TableError: missing, unsealed or tampered, another MDP (naming the field), method, ``tol`` or
+            ``max_iter``, or arrays of the wrong shape.
+    """
+    import h5py
+
+    path = Path(path)
+    where = f"checkpoint {str(path)!r}"
+    if not path.is_file():
+        raise TableError(f"{where} does not exist")
+    check_seal(path, TableError)
+    with h5py.File(path, "r") as f:
+        attrs = _plain(f.attrs)
+        rec = _plain(f["mdp"].attrs)
+        state = tuple(f[n][()] for n in ("value", "policy_index", "residual", "iterations", "history"))
+    if attrs.get("format") != MDP_FORMAT + "/checkpoint":
+        raise TableError(f"{where} is not a grid-MDP checkpoint")
+    for key, want in (("method", method), ("tol", settings.tol), ("max_iter", settings.max_iter)):
+        if attrs.get(key) != want:
+            raise TableError(f"{where} was written by another solve: {key} {attrs.get(key)!r} vs {want!r}")
+    table = MDPTable(value=state[0], policy_index=state[1], controls=mdp.controls, axes=mdp.axes, mdp=rec,
+                     solver={}, path=str(path))
+    _check(table, mdp, where)
+    if state[0].shape != (mdp.steps, mdp.n_states) or state[4].shape != (settings.max_iter,):
+        raise TableError(f"{where} holds arrays of the wrong shape for this MDP")
+    return state

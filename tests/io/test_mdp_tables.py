@@ -74,3 +74,38 @@ def test_a_tampered_unconverged_or_foreign_file_is_refused(saved, tmp_path):
         save_mdp_table(tmp_path / "x.h5", _mdp(steps=1), res)
     with pytest.raises(TableError, match="does not exist"):
         load_mdp_table(tmp_path / "missing.h5")
+
+
+def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    from gpi_jax.io import mdp_tables
+
+    mdp = _mdp()
+    settings = SolverSettings(tol=1e-5, max_iter=2000)
+    whole = solve_mdp(mdp, settings)
+    ckpt = tmp_path / "solve.ckpt"
+    np.testing.assert_array_equal(solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=7).value, whole.value)
+
+    # killed after its third checkpoint (21 iterations), then resumed
+    write, writes = mdp_tables.write_mdp_checkpoint, []
+
+    def dies_after_three(*args):
+        write(*args)
+        writes.append(int(args[-1][3]))
+        if len(writes) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(mdp_tables, "write_mdp_checkpoint", dies_after_three)
+    with pytest.raises(KeyboardInterrupt):
+        solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=7)
+    monkeypatch.undo()
+    assert writes == [7, 14, 21]
+    resumed = solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=7, resume=True)
+    np.testing.assert_array_equal(resumed.value, whole.value)
+    np.testing.assert_array_equal(resumed.policy_index, whole.policy_index)
+    assert resumed.iterations == whole.iterations and resumed.residual == whole.residual
+    with pytest.raises(TableError, match="another MDP: gamma"):
+        solve_mdp(_mdp(gamma=0.8), settings, checkpoint=ckpt, resume=True)
+    with pytest.raises(TableError, match="another solve: method"):
+        solve_mdp(mdp, settings, checkpoint=ckpt, resume=True, policy_iteration=True)
+    with pytest.raises(ValueError, match="resume needs"):
+        solve_mdp(mdp, settings, resume=True)
