@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from gpi_jax.dp.grid_mdp import GridMDP, node_states, occupied_nodes, stored_model, successors
+from gpi_jax.dp.grid_mdp import GridMDP, StoredModel, node_states, occupied_nodes, stored_model, successors
 from gpi_jax.dp.settings import SolverSettings
 from gpi_jax.problem.inputs import integer
 
@@ -167,9 +167,28 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
     return run
 
 
+def _sharded(model, devices: int | None):
+    """The stored entries split along the states over ``devices`` local devices (as is for one)."""
+    n = jax.local_device_count() if devices is None else integer("devices", devices, 1)
+    if n > jax.local_device_count():
+        raise ValueError(f"devices={n} but this process has {jax.local_device_count()} local devices")
+    if model is None or n == 1:
+        return model
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.local_devices()[:n]), ("states",))
+    S = model.cost.shape[1]
+    if S % n:
+        raise ValueError(f"{S} states do not split evenly over {n} devices; choose a divisor of the state count")
+    split = NamedSharding(mesh, PartitionSpec(None, "states"))
+    return jax.device_put(model, StoredModel(succ=split, prob=split, cost=split,
+                                             occupied=NamedSharding(mesh, PartitionSpec())))
+
+
 def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str | None = None,
               dtype: str = "float32", chunk: int = 4096, policy_iteration: bool = False,
-              checkpoint=None, checkpoint_every: int = 50, resume: bool = False) -> MDPResult:
+              checkpoint=None, checkpoint_every: int = 50, resume: bool = False,
+              devices: int | None = 1) -> MDPResult:
     """Solves ``mdp`` by value iteration (``settings.eval_sweeps == 0``), modified policy iteration, or
     policy iteration (``policy_iteration=True``; ``eval_sweeps`` is then unused).
 
@@ -180,6 +199,8 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
             (:func:`gpi_jax.io.mdp_tables.write_mdp_checkpoint`, sealed and atomic).
         resume: continue from ``checkpoint`` (refused when it belongs to another MDP or method); the
             result is the one an uninterrupted solve gives.
+        devices: the stored successor entries are split over this many local devices along the
+            states (``None``: all); XLA partitions the loop, and the table is the same bit for bit.
         path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory).
         dtype: ``"float32"`` or ``"float64"`` (x64 mode needed).
         chunk: states per matrix-free batch (bounds its peak memory).
@@ -216,6 +237,7 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
     elif resume:
         raise ValueError("resume needs the checkpoint file to continue from")
     integer("checkpoint_every", checkpoint_every, 1)
+    model = _sharded(model, devices)
     t0 = time.perf_counter()
     compiled = run.lower(*state, jnp.int32(0), occ, model).compile()
     t1 = time.perf_counter()

@@ -109,3 +109,35 @@ def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monk
         solve_mdp(mdp, settings, checkpoint=ckpt, resume=True, policy_iteration=True)
     with pytest.raises(ValueError, match="resume needs"):
         solve_mdp(mdp, settings, resume=True)
+
+
+@pytest.mark.slow
+def test_the_stored_solve_split_over_two_devices_is_the_same_bit_for_bit():
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    code = textwrap.dedent(f"""
+        import jax
+        jax.config.update("jax_num_cpu_devices", 2)
+        import sys
+        import numpy as np
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_mdp_tables import _mdp
+        from gpi_jax import SolverSettings, solve_mdp
+        st = SolverSettings(tol=1e-5, max_iter=2000)
+        a, b = (solve_mdp(_mdp(), st, path="stored", devices=n) for n in (1, 2))
+        assert jax.local_device_count() == 2
+        same = (np.array_equal(a.value, b.value), np.array_equal(a.policy_index, b.policy_index))
+        print(*same, a.iterations == b.iterations)
+        try:
+            solve_mdp(_mdp(), st, path="stored", devices=3)
+        except ValueError as exc:
+            print("refused:", exc)
+    """)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    lines = run.stdout.splitlines()
+    assert lines[0] == "True True True"
+    assert "devices=3 but this process has 2 local devices" in lines[1]
