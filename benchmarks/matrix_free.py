@@ -1,0 +1,50 @@
+"""Matrix-free throughput of ``solve_mdp``: state-action backups per second at about 10^6 states.
+
+    python benchmarks/matrix_free.py --out docs/data/matrix_free.json
+
+The pendulum of ``benchmarks/pendulum.py`` on an ``n x n`` grid (default 1000 x 1000 = 10^6 states),
+11 torques, 3-point Gauss-Hermite quadrature on the noisy velocity axis (12 successor entries per
+pair), ``--iterations`` value-iteration sweeps on the matrix-free path; throughput is
+``iterations x states x controls / solve seconds`` (compilation apart). Peak RSS is the process's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--chunk", type=int, default=4096)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from pendulum import pendulum
+
+    from gpi_jax import SolverSettings, solve_mdp
+
+    mdp = pendulum(n=args.n)
+    t0 = time.perf_counter()
+    res = solve_mdp(mdp, SolverSettings(tol=1e-12, max_iter=args.iterations), path="matrix-free", chunk=args.chunk)
+    wall = time.perf_counter() - t0
+    backups = res.iterations * mdp.n_states * mdp.n_controls
+    out = dict(states=mdp.n_states, controls=mdp.n_controls, successors_per_pair=mdp.n_successors,
+               iterations=res.iterations, chunk=args.chunk, compile_s=res.compile_seconds, solve_s=res.solve_seconds,
+               wall_s=wall, backups_per_s=backups / res.solve_seconds,
+               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
+    print(json.dumps(out, indent=1))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
