@@ -101,6 +101,19 @@ def _q_free(mdp: GridMDP, x_chunks, cont, k_next, dtype):
     return jnp.stack([per_k(k) for k in range(mdp.steps)])
 
 
+def _evaluated(sweep, V, eval_tol: float):
+    """Policy iteration's evaluation: ``sweep`` applied until the evaluation residual is ``<= eval_tol``."""
+    def go(c):
+        return (c[2] > eval_tol) & (c[1] < _MAX_EVAL_SWEEPS)
+
+    def one(c):
+        v, n, _ = c
+        vn = sweep(n, v)
+        return vn, n + 1, jnp.abs(vn - v).max()
+
+    return lax.while_loop(go, one, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))[0]
+
+
 def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int, exact: bool):
     """The loop ``(V, policy, residual, iterations, history, stop_at, occ, model) -> (V, policy, residual,
     iterations, history)``: iterations continue from the given state until ``stop_at`` (a checkpoint's
@@ -131,18 +144,7 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
                 return jnp.take_along_axis(q, pol[..., None], -1)[..., 0]
         if not exact:
             return lax.fori_loop(0, settings.eval_sweeps, sweep, V)
-        # Policy iteration: evaluate until the evaluation residual is far below the stopping tolerance.
-        eval_tol = settings.tol * (1.0 - mdp.gamma)
-
-        def go(c):
-            return (c[2] > eval_tol) & (c[1] < _MAX_EVAL_SWEEPS)
-
-        def one(c):
-            v, n, _ = c
-            vn = sweep(n, v)
-            return vn, n + 1, jnp.abs(vn - v).max()
-
-        return lax.while_loop(go, one, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))[0]
+        return _evaluated(sweep, V, settings.tol * (1.0 - mdp.gamma))
 
     def body(carry):
         V, _, _, it, hist, occ, model = carry
@@ -165,6 +167,34 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
         return V, pol, r, it, hist
 
     return run
+
+
+def _start(mdp: GridMDP, settings: SolverSettings, method: str, jdt, checkpoint, resume: bool) -> tuple:
+    """The loop's first state: ``V = 0``, or the one ``checkpoint`` holds (checked against the solve)."""
+    state = (jnp.zeros((mdp.steps, mdp.n_states), jdt), jnp.zeros((mdp.steps, mdp.n_states), jnp.int32),
+             jnp.asarray(jnp.inf, jdt), jnp.int32(0), jnp.full((settings.max_iter,), jnp.nan, jdt))
+    if not resume:
+        return state
+    if checkpoint is None:
+        raise ValueError("resume needs the checkpoint file to continue from")
+    from gpi_jax.io import mdp_tables
+
+    saved = mdp_tables.read_mdp_checkpoint(checkpoint, mdp, method, settings)
+    return tuple(jnp.asarray(a, b.dtype) for a, b in zip(saved, state, strict=True))
+
+
+def _run_blocks(compiled, state, occ, model, mdp, settings, method, checkpoint, every: int):
+    """Runs the compiled loop to the end, in blocks of ``every`` iterations with a checkpoint after each."""
+    while True:
+        it = int(state[3])
+        stop = settings.max_iter if checkpoint is None else min(it + every, settings.max_iter)
+        state = jax.block_until_ready(compiled(*state, jnp.int32(stop), occ, model))
+        if checkpoint is not None:
+            from gpi_jax.io import mdp_tables
+
+            mdp_tables.write_mdp_checkpoint(checkpoint, mdp, method, settings, state)
+        if float(state[2]) <= settings.tol or int(state[3]) >= settings.max_iter:
+            return state
 
 
 def _sharded(model, devices: int | None):
@@ -226,29 +256,13 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
     occ = occupied_nodes(mdp, jdt)
     run = _solver(mdp, settings, path, jdt, min(chunk, mdp.n_states), bool(policy_iteration))
     method = "policy_iteration" if policy_iteration else settings.method
-    state = (jnp.zeros((mdp.steps, mdp.n_states), jdt), jnp.zeros((mdp.steps, mdp.n_states), jnp.int32),
-             jnp.asarray(jnp.inf, jdt), jnp.int32(0), jnp.full((settings.max_iter,), jnp.nan, jdt))
-    if checkpoint is not None:
-        from gpi_jax.io import mdp_tables
-
-        if resume:
-            state = tuple(jnp.asarray(a, b.dtype) for a, b in
-                          zip(mdp_tables.read_mdp_checkpoint(checkpoint, mdp, method, settings), state, strict=True))
-    elif resume:
-        raise ValueError("resume needs the checkpoint file to continue from")
+    state = _start(mdp, settings, method, jdt, checkpoint if resume else None, resume)
     integer("checkpoint_every", checkpoint_every, 1)
     model = _sharded(model, devices)
     t0 = time.perf_counter()
     compiled = run.lower(*state, jnp.int32(0), occ, model).compile()
     t1 = time.perf_counter()
-    while True:
-        it = int(state[3])
-        stop = settings.max_iter if checkpoint is None else min(it + checkpoint_every, settings.max_iter)
-        state = jax.block_until_ready(compiled(*state, jnp.int32(stop), occ, model))
-        if checkpoint is not None:
-            mdp_tables.write_mdp_checkpoint(checkpoint, mdp, method, settings, state)
-        if float(state[2]) <= settings.tol or int(state[3]) >= settings.max_iter:
-            break
+    state = _run_blocks(compiled, state, occ, model, mdp, settings, method, checkpoint, checkpoint_every)
     t2 = time.perf_counter()
     V, pol, r, it, hist = state
     residual, iterations = float(r), int(it)
@@ -258,5 +272,4 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
                      converged=residual <= settings.tol, residual=residual,
                      error_bound=residual / (1 - mdp.gamma), iterations=iterations,
                      residual_history=tuple(float(h) for h in np.asarray(hist)[:iterations]), path=path,
-                     method=method,
-                     compile_seconds=t1 - t0, solve_seconds=t2 - t1)
+                     method=method, compile_seconds=t1 - t0, solve_seconds=t2 - t1)
