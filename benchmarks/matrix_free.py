@@ -5,7 +5,8 @@
 The pendulum of ``benchmarks/pendulum.py`` on an ``n x n`` grid (default 1000 x 1000 = 10^6 states),
 11 torques, 3-point Gauss-Hermite quadrature on the noisy velocity axis (12 successor entries per
 pair), ``--iterations`` value-iteration sweeps on the matrix-free path; throughput is
-``iterations x states x controls / solve seconds`` (compilation apart). Peak RSS is the process's.
+``iterations x states x controls / solve seconds`` (compilation apart). Peak RSS is the process's,
+against :func:`gpi_jax.dp.solve_mdp.peak_bytes`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def main(argv=None) -> None:
     from pendulum import pendulum
 
     from gpi_jax import SolverSettings, solve_mdp
+    from gpi_jax.dp.solve_mdp import peak_bytes
 
     mdp = pendulum(n=args.n)
     t0 = time.perf_counter()
@@ -39,7 +41,8 @@ def main(argv=None) -> None:
     out = dict(states=mdp.n_states, controls=mdp.n_controls, successors_per_pair=mdp.n_successors,
                iterations=res.iterations, chunk=args.chunk, compile_s=res.compile_seconds, solve_s=res.solve_seconds,
                wall_s=wall, backups_per_s=backups / res.solve_seconds,
-               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
+               peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+               estimate_gib=peak_bytes(mdp, "matrix-free", chunk=args.chunk) / 2**30)
     print(json.dumps(out, indent=1))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

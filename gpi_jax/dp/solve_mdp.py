@@ -35,7 +35,7 @@ from gpi_jax.dp.grid_mdp import GridMDP, StoredModel, node_states, occupied_node
 from gpi_jax.dp.settings import SolverSettings
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["MDPResult", "choose_path", "solve_mdp"]
+__all__ = ["MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
 
 PATHS = ("stored", "matrix-free")
 _MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
@@ -75,6 +75,21 @@ def stored_bytes(mdp: GridMDP, itemsize: int = 4) -> int:
     """Bytes the stored successor entries take (indices and probabilities, plus the costs)."""
     pairs = mdp.steps * mdp.n_states * mdp.n_controls
     return pairs * (mdp.n_successors * (4 + itemsize) + itemsize)
+
+
+def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 4096) -> int:
+    """Upper estimate of a solve's peak memory [bytes]: the JAX runtime, the value tables, the state-action
+    values of one iteration and either the stored entries or one matrix-free chunk's temporaries."""
+    from gpi_jax.dp.memory import _RUNTIME_BYTES
+
+    T, S, A, K, N = mdp.steps, mdp.n_states, mdp.n_controls, mdp.n_successors, len(mdp.axes)
+    P = K // 2 ** N  # quadrature points per pair
+    tables = T * S * (5 * itemsize + 8) + T * S * A * 2 * itemsize  # V, TV, occ, cont, history; q and argmin
+    if path == "stored":
+        return _RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 2  # built in chunks, then stacked
+    B = min(chunk, S)
+    per_chunk = B * A * (P * N * 3 * itemsize + K * (8 + 3 * itemsize) + 4 * itemsize)  # points, corners, gathers
+    return _RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize
 
 
 def choose_path(mdp: GridMDP, *, memory_fraction: float = 0.25, itemsize: int = 4) -> str:
