@@ -86,7 +86,8 @@ def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 4096)
     P = K // 2 ** N  # quadrature points per pair
     tables = T * S * (5 * itemsize + 8) + T * S * A * 2 * itemsize  # V, TV, occ, cont, history; q and argmin
     if path == "stored":
-        return _RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 2  # built in chunks, then stacked
+        # built in chunks, concatenated per step, then stacked: three copies at the peak
+        return _RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 3
     B = min(chunk, S)
     per_chunk = B * A * (P * N * 3 * itemsize + K * (8 + 3 * itemsize) + 4 * itemsize)  # points, corners, gathers
     return _RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize

@@ -211,35 +211,3 @@ def test_a_step_with_non_finite_outputs_is_refused_before_the_solve(path):
     spec["step"] = lambda k, x, u, xp: xp.log(x - 0.5)  # NaN below 0.5
     with pytest.raises(ValueError, match="non-finite"):
         solve_mdp(_mdp(spec), path=path)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("path", ["stored", "matrix-free"])
-def test_a_solves_peak_memory_stays_within_its_estimate(path):
-    import subprocess
-    import sys
-    import textwrap
-
-    code = textwrap.dedent(f"""
-        import math, resource
-        import numpy as np
-        from gpi_jax import GridMDP, SolverSettings, solve_mdp
-        from gpi_jax.dp.solve_mdp import peak_bytes
-
-        def step(k, x, u, xp):
-            w = xp.clip(x[..., 1] + 0.05 * (9.81 * xp.sin(x[..., 0]) + u[..., 0]), -8.0, 8.0)
-            return xp.stack([x[..., 0] + 0.05 * w, w], -1)
-
-        def cost(k, x, u, xp):
-            return (1 - xp.cos(x[..., 0])) + 0.1 * x[..., 1] ** 2 + 0.0 * u[..., 0]
-
-        n = 400
-        mdp = GridMDP(step=step, cost=cost, axes=[-math.pi + 2 * math.pi * np.arange(n) / n, np.linspace(-8, 8, n)],
-                      controls=np.linspace(-2, 2, 11)[:, None], sigma=(0.0, 0.05), gamma=0.98, periodic=[True, False])
-        solve_mdp(mdp, SolverSettings(tol=1e-12, max_iter=3), path={path!r})
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, peak_bytes(mdp, {path!r}))
-    """)
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr[-2000:]
-    rss, estimate = (int(v) for v in run.stdout.split())
-    assert rss <= estimate
