@@ -100,10 +100,21 @@ def choose_path(mdp: GridMDP, *, memory_fraction: float = 0.25, itemsize: int = 
     return "stored" if stored_bytes(mdp, itemsize) <= memory_fraction * available_bytes() else "matrix-free"
 
 
+def _gather(c, succ):
+    """``c[t, succ[t, ...]]`` for every step ``t``: one flat gather (``c [T, S]``, ``succ [T, ...]`` in range).
+
+    Flat, with in-range indices promised, XLA's CPU gather runs several times faster than the batched,
+    bounds-checked one that plain indexing under ``vmap`` gives.
+    """
+    T, S = c.shape
+    offset = (jnp.arange(T, dtype=succ.dtype) * S).reshape((T,) + (1,) * (succ.ndim - 1))
+    return c.reshape(-1).at[succ + offset].get(mode="promise_in_bounds")
+
+
 def _q_stored(model, cont, k_next):
     """``[T, S, A]`` state-action values from the stored entries and ``cont [T, S]``."""
     c = cont[k_next]  # [T, S]: the continuation of each step's successor step
-    return model.cost + jnp.einsum("tsak,tsak->tsa", model.prob, jax.vmap(lambda ct, idx: ct[idx])(c, model.succ))
+    return model.cost + jnp.einsum("tsak,tsak->tsa", model.prob, _gather(c, model.succ))
 
 
 def _q_free(mdp: GridMDP, x_chunks, cont, k_next, dtype):
@@ -153,7 +164,7 @@ def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int
             succ, prob, cost = pick(model.succ), pick(model.prob), pick(model.cost)  # [T, S, K] / [T, S]
             def sweep(_, v):
                 cont = mdp.collision_cost * occ + mdp.gamma * v
-                return cost + (prob * jax.vmap(lambda ct, idx: ct[idx])(cont[k_next], succ)).sum(-1)
+                return cost + jnp.einsum("tsk,tsk->ts", prob, _gather(cont[k_next], succ))
         else:
             def sweep(_, v):
                 q = q_values(v, occ, model)
