@@ -122,7 +122,7 @@ def _q_free(mdp: GridMDP, x_chunks, cont, k_next, dtype):
     def per_k(k):
         def per_chunk(xc):
             succ, prob, cost = successors(mdp, k, xc, dtype)
-            return cost + jnp.einsum("bak,bak->ba", prob, cont[k_next[k]][succ])
+            return cost + jnp.einsum("bak,bak->ba", prob, cont[k_next[k]].at[succ].get(mode="promise_in_bounds"))
         q = lax.map(per_chunk, x_chunks)  # [C, B, A]
         return q.reshape(-1, q.shape[-1])[: mdp.n_states]
     return jnp.stack([per_k(k) for k in range(mdp.steps)])
