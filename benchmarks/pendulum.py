@@ -50,6 +50,27 @@ def ours(tol: float) -> tuple[dict, object]:
                 compile_s=res.compile_seconds, path=res.path), res
 
 
+def _methods(mdp, ddp, tol: float) -> dict:
+    """Warm wall time and iterations of each method, QuantEcon's and ours (second call of each, same process)."""
+    from gpi_jax import SolverSettings, solve_mdp
+
+    out = {}
+    for name, qe_method in (("value_iteration", "value_iteration"), ("policy_iteration", "policy_iteration"),
+                            ("modified_policy_iteration", "modified_policy_iteration")):
+        t0 = time.perf_counter()
+        qe = ddp.solve(method=qe_method, epsilon=tol, max_iter=100_000)
+        out[f"quantecon_{name}"] = dict(wall_s=time.perf_counter() - t0, iterations=int(qe.num_iter))
+    for name, kw, sweeps in (("value_iteration", {}, 0), ("policy_iteration", {"policy_iteration": True}, 0),
+                             ("modified_policy_iteration_m20", {}, 20)):
+        settings = SolverSettings(tol=tol, max_iter=10_000, eval_sweeps=sweeps)
+        solve_mdp(mdp, settings, path="stored", **kw)
+        t0 = time.perf_counter()
+        res = solve_mdp(mdp, settings, path="stored", **kw)
+        out[f"ours_{name}"] = dict(wall_s=time.perf_counter() - t0, solve_s=res.solve_seconds,
+                                   compile_s=res.compile_seconds, iterations=res.iterations)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tol", type=float, default=1e-4)
@@ -86,7 +107,8 @@ def main() -> None:
                ours_warm=warm, quantecon=dict(method="value_iteration", wall_s=qe_s, iterations=int(qe.num_iter)),
                max_rel_dV=float(np.abs(v - v_qe).max() / np.abs(v_qe).max()),
                policy_differs=int(differ.sum()), policy_ties=int((gap <= 1e-3).sum()),
-               speedup_warm=qe_s / warm["wall_s"], speedup_fresh=qe_s / fresh["process_wall_s"])
+               speedup_warm=qe_s / warm["wall_s"], speedup_fresh=qe_s / fresh["process_wall_s"],
+               methods=_methods(mdp, ddp, args.tol))
     print(json.dumps(out, indent=1))
     if args.out:
         args.out.write_text(json.dumps(out, indent=1) + "\n")
