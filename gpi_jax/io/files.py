@@ -7,6 +7,7 @@ leftover from a live writer's file, even on a folder shared between hosts or con
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import socket
@@ -17,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from gpi_jax.dp.grid import Grid
-from gpi_jax.io.seal import is_sealed
+from gpi_jax.io.seal import USERBLOCK, is_sealed, seal
 
 __all__ = ["check_free_space", "check_target", "owner_tag", "policy_index_dtype", "remove_stale_temporaries",
-           "table_bytes", "temporary_file", "temporary_name"]
+           "sealed_hdf5", "table_bytes", "temporary_file", "temporary_name"]
 
 
 def policy_index_dtype(n_controls: int) -> np.dtype:
@@ -61,6 +62,33 @@ def temporary_file(path: Path) -> tuple[int, str]:
     """``(fd, name)`` of a new temporary beside ``path`` (:func:`tempfile.mkstemp`), after removing stale ones."""
     remove_stale_temporaries(path)  # a writer killed mid-write (SIGKILL) leaves its temporary
     return tempfile.mkstemp(prefix=_prefix(path), suffix=".tmp", dir=path.parent)
+
+
+@contextlib.contextmanager
+def sealed_hdf5(path: Path, *, shared: bool = True):
+    """An HDF5 file open for writing on a temporary beside ``path``; sealed and renamed into place on success.
+
+    The file has the seal's user block (:mod:`gpi_jax.io.seal`). On any failure, the temporary is removed
+    and the target left as it was. ``shared`` gives the file the umask's permissions (a table others
+    read); else it keeps the temporary's 0600 (a checkpoint).
+    """
+    import h5py
+
+    fd, tmp = temporary_file(path)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
+            yield f
+        seal(Path(tmp))
+        if shared:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every table private
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 def check_target(path: Path, *, force: bool = False) -> None:

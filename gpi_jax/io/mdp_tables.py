@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from gpi_jax.dp.grid_mdp import GridMDP, node_states
-from gpi_jax.io.files import check_target, policy_index_dtype, temporary_file
-from gpi_jax.io.seal import USERBLOCK, check_seal, seal
+from gpi_jax.io.files import check_target, policy_index_dtype, sealed_hdf5
+from gpi_jax.io.seal import check_seal
 from gpi_jax.io.tables import TableError
 
 __all__ = ["MDP_FORMAT", "MDPTable", "load_mdp_policy", "load_mdp_table", "mdp_record", "read_mdp_checkpoint",
@@ -75,8 +75,6 @@ def mdp_record(mdp: GridMDP) -> dict[str, Any]:
 
 def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool = False) -> Path:
     """Writes ``result`` (a :class:`gpi_jax.MDPResult`) of ``mdp`` atomically, sealed; returns the path."""
-    import h5py
-
     path = Path(path)
     value, policy = np.asarray(result.value), np.asarray(result.policy_index)
     if value.shape != mdp.shape or policy.shape != mdp.shape:
@@ -85,30 +83,25 @@ def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool
         raise ValueError("result value holds non-finite entries; nothing written")
     check_target(path, force=force)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = temporary_file(path)
-    os.close(fd)
     solver = {"method": result.method, "residual": result.residual, "converged": result.converged,
               "error_bound": result.error_bound, "iterations": result.iterations, "path": result.path}
-    try:
-        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
-            f.attrs["format"] = MDP_FORMAT
-            for name, rec in (("mdp", mdp_record(mdp)), ("solver", solver)):
-                group = f.create_group(name)
-                for key, val in rec.items():
-                    group.attrs[key] = val
-            f.create_dataset("value", data=value.astype(np.float32))
-            f.create_dataset("policy_index", data=policy.astype(policy_index_dtype(mdp.n_controls)))
-            f.create_dataset("controls", data=mdp.controls)
-            f.create_dataset("residual_history", data=np.asarray(result.residual_history, dtype=np.float64))
-            for i, ax in enumerate(mdp.axes):
-                f.create_dataset(f"axes/{i}", data=np.asarray(ax))
-        seal(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with sealed_hdf5(path) as f:
+        f.attrs["format"] = MDP_FORMAT
+        _write_record(f, "mdp", mdp_record(mdp))
+        _write_record(f, "solver", solver)
+        f.create_dataset("value", data=value.astype(np.float32))
+        f.create_dataset("policy_index", data=policy.astype(policy_index_dtype(mdp.n_controls)))
+        f.create_dataset("controls", data=mdp.controls)
+        f.create_dataset("residual_history", data=np.asarray(result.residual_history, dtype=np.float64))
+        for i, ax in enumerate(mdp.axes):
+            f.create_dataset(f"axes/{i}", data=np.asarray(ax))
     return path
+
+
+def _write_record(f, name: str, record: dict[str, Any]) -> None:
+    group = f.create_group(name)
+    for key, val in record.items():
+        group.attrs[key] = val
 
 
 def _plain(attrs) -> dict[str, Any]:
@@ -180,28 +173,15 @@ def load_mdp_policy(path: str | os.PathLike, mdp: GridMDP, mode: str = "lookup")
 
 def write_mdp_checkpoint(path: str | os.PathLike, mdp: GridMDP, method: str, settings, state) -> None:
     """Writes a :func:`gpi_jax.solve_mdp` state ``(V, policy, residual, iterations, history)`` atomically, sealed."""
-    import h5py
-
     path = Path(path)
     check_target(path, force=False)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = temporary_file(path)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
-            f.attrs["format"] = MDP_FORMAT + "/checkpoint"
-            f.attrs["method"], f.attrs["tol"], f.attrs["max_iter"] = method, settings.tol, settings.max_iter
-            group = f.create_group("mdp")
-            for key, val in mdp_record(mdp).items():
-                group.attrs[key] = val
-            for name, arr in zip(("value", "policy_index", "residual", "iterations", "history"), state, strict=True):
-                f.create_dataset(name, data=np.asarray(arr))
-        seal(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with sealed_hdf5(path, shared=False) as f:
+        f.attrs["format"] = MDP_FORMAT + "/checkpoint"
+        f.attrs["method"], f.attrs["tol"], f.attrs["max_iter"] = method, settings.tol, settings.max_iter
+        _write_record(f, "mdp", mdp_record(mdp))
+        for name, arr in zip(("value", "policy_index", "residual", "iterations", "history"), state, strict=True):
+            f.create_dataset(name, data=np.asarray(arr))
 
 
 def read_mdp_checkpoint(path: str | os.PathLike, mdp: GridMDP, method: str, settings) -> tuple[np.ndarray, ...]:

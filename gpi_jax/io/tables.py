@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gpi_jax.dp.grid import Grid
-from gpi_jax.io.files import check_free_space, check_target, policy_index_dtype, table_bytes, temporary_file
+from gpi_jax.io.files import check_free_space, check_target, policy_index_dtype, sealed_hdf5, table_bytes
 from gpi_jax.io.records import (
     FORMAT_VERSION,
     MODEL_ATTRS,
@@ -33,7 +33,7 @@ from gpi_jax.io.records import (
     read_records,
     write_records,
 )
-from gpi_jax.io.seal import USERBLOCK, check_seal, seal
+from gpi_jax.io.seal import check_seal
 from gpi_jax.problem import Problem, RecordedCost, RecordedFunction
 from gpi_jax.problem.obstacles import from_record
 
@@ -127,8 +127,6 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     """
     if compression not in (None, "gzip", "lzf"):
         raise ValueError(f"compression must be None, 'gzip' or 'lzf', got {compression!r}")
-    import h5py
-
     path = Path(path)
     value, policy = np.asarray(result.value), np.asarray(result.policy)
     if value.shape != grid.shape or policy.shape != grid.shape:
@@ -142,30 +140,18 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     path.parent.mkdir(parents=True, exist_ok=True)
     check_free_space(path, grid)
     controls = grid.controls(problem)
-    fd, tmp = temporary_file(path)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
-            write_records(f, problem, grid, result, extra_solver_attrs)
-            for name, arr, dtype in (("value", value, np.float32),
-                                     ("policy_index", policy, policy_index_dtype(len(controls)))):
-                ds = f.create_dataset(name, shape=grid.shape, dtype=dtype, chunks=(1,) + grid.shape[1:],
-                                      compression=compression)
-                for k in range(grid.nt):  # one step's slab at a time: no full converted copy
-                    ds[k] = arr[k].astype(dtype, copy=False)
-            f.create_dataset("controls", data=controls)
-            f.create_dataset("residual_history", data=np.asarray(result.residual_history, dtype=np.float64))
-            for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True):
-                f.create_dataset(f"axes/{name}", data=ax)
-        seal(Path(tmp))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make every table private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with sealed_hdf5(path) as f:
+        write_records(f, problem, grid, result, extra_solver_attrs)
+        for name, arr, dtype in (("value", value, np.float32),
+                                 ("policy_index", policy, policy_index_dtype(len(controls)))):
+            ds = f.create_dataset(name, shape=grid.shape, dtype=dtype, chunks=(1,) + grid.shape[1:],
+                                  compression=compression)
+            for k in range(grid.nt):  # one step's slab at a time: no full converted copy
+                ds[k] = arr[k].astype(dtype, copy=False)
+        f.create_dataset("controls", data=controls)
+        f.create_dataset("residual_history", data=np.asarray(result.residual_history, dtype=np.float64))
+        for name, ax in zip(("t", "x", "y", "theta"), grid.axes(), strict=True):
+            f.create_dataset(f"axes/{name}", data=ax)
     return path
 
 
