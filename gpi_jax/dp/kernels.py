@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MAX_QUAD_NODES", "QUAD_NODES", "gauss_hermite", "kernel_width", "kernel_1d", "interp_kernel"]
+__all__ = ["MAX_QUAD_NODES", "QUAD_NODES", "gauss_hermite", "kernel_width", "kernel_1d", "interp_kernel",
+           "quadrature_points"]
 
 #: Gauss-Hermite nodes per noise dimension (the default of :func:`gpi_jax.dp.transitions.build_model`).
 QUAD_NODES = 3
@@ -27,6 +28,19 @@ def gauss_hermite(s: float, quad_nodes: int) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(1), np.ones(1)
     z, wq = np.polynomial.hermite_e.hermegauss(quad_nodes)
     return z, wq / wq.sum()
+
+
+def quadrature_points(mu, s, quad_nodes: int):
+    """``(mu + s z [..., n], probabilities [n])`` at the Gauss-Hermite nodes ``z`` of a standard normal.
+
+    ``s`` is one deviation (one node at 0 when it is 0), or a numpy array broadcasting against ``mu``
+    (a deviation per row: a noise of the control).
+    """
+    if np.ndim(s) == 0:
+        z, wq = gauss_hermite(float(s), quad_nodes)
+        return mu[..., None] + float(s) * z, wq
+    z, wq = gauss_hermite(1.0 if np.any(s) else 0.0, quad_nodes)
+    return mu[..., None] + np.asarray(s)[..., None] * z, wq
 
 
 def kernel_width(s: float, quad_nodes: int) -> int:
@@ -53,8 +67,7 @@ def kernel_1d(mu, s: float, quad_nodes: int, max_width: int | None = None, *, xp
         ``(base [...] int, weights [..., W] float, truncated [...] float)``: the
         probability of node ``base + a`` is ``weights[..., a]``; rows sum to 1.
     """
-    z, wq = gauss_hermite(s, quad_nodes)
-    return interp_kernel(mu[..., None] + s * z, wq, max_width, xp=xp, width=width)
+    return interp_kernel(*quadrature_points(mu, s, quad_nodes), max_width, xp=xp, width=width)
 
 
 def interp_kernel(pos, wq, max_width: int | None = None, *, xp=np, width: int | None = None):

@@ -32,12 +32,12 @@ import numpy as np
 
 from gpi_jax import problem as pb
 from gpi_jax.dp.grid import Grid, periodic_index
-from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel, kernel_1d
+from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, interp_kernel, quadrature_points
 from gpi_jax.problem import Problem
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["TransitionModel", "build_model", "heading_kernel", "displacements", "control_noise", "is_coupled",
-           "occupancy", "edge_padded", "QUAD_NODES"]
+__all__ = ["TransitionModel", "build_model", "heading_kernel", "displacements", "control_noise", "occupancy",
+           "edge_padded", "QUAD_NODES"]
 
 
 def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: int, max_width: int | None = None,
@@ -60,12 +60,7 @@ def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: in
     th = grid.theta_axis()
     dth = dth[:, None, :] if np.ndim(dth) == 2 else dth
     s = problem.sigma_bound[2] if sigma_th is None else sigma_th
-    if np.ndim(s) == 0:
-        z, wq = gauss_hermite(float(s), quad_nodes)
-        pos = th[None, :, None, None] + dth[..., None] + float(s) * z  # [T, H, C, n] rad
-    else:
-        z, wq = gauss_hermite(1.0 if np.any(s) else 0.0, quad_nodes)
-        pos = th[None, :, None, None] + dth[..., None] + s[:, None] * z
+    pos, wq = quadrature_points(th[None, :, None] + dth, s, quad_nodes)  # [T, H, C, n] rad
     base, weights, truncated = interp_kernel(periodic_index(pos, th), wq, max_width)
     return base - np.arange(grid.nth)[None, :, None], weights, truncated
 
@@ -148,15 +143,6 @@ def _varies(a: np.ndarray, axis: int) -> bool:
     return bool(np.any(np.ptp(a, axis=axis) > 0))
 
 
-def is_coupled(problem: Problem, grid: Grid, moves=None) -> bool:
-    """Whether the x/y kernels depend on the second control or the heading kernel on the first.
-
-    Args:
-        moves: :func:`displacements` when the caller has them.
-    """
-    return any(_dependence(displacements(problem, grid) if moves is None else moves, control_noise(problem, grid)))
-
-
 def _dependence(moves, sig: np.ndarray) -> tuple[bool, bool]:
     """``(x/y kernels depend on w, heading kernel on v)`` from the moves ``[T, H, V, W]`` and noise ``[V, W, 3]``."""
     dx, dy, dth = moves
@@ -194,10 +180,7 @@ def _pairs(kernel, dep: str, V: int, W: int):
 
 def _axis_kernel(mu: np.ndarray, s, quad_nodes: int, max_width: int | None):
     """:func:`gpi_jax.dp.kernels.kernel_1d` for a scalar ``s``, or per row for ``s`` broadcasting against ``mu``."""
-    if np.ndim(s) == 0:
-        return kernel_1d(mu, float(s), quad_nodes, max_width)
-    z, wq = gauss_hermite(1.0 if np.any(s) else 0.0, quad_nodes)
-    return interp_kernel(mu[..., None] + np.asarray(s)[..., None] * z, wq, max_width)
+    return interp_kernel(*quadrature_points(mu, s, quad_nodes), max_width)
 
 
 def edge_padded(edge_rule: str, occupancy, value=None, pad: tuple[int, int] = (1, 1), xp=jnp):
@@ -264,7 +247,7 @@ def _compute_kernels(problem: Problem, grid: Grid, quad_nodes: int, max_width: i
     _check_moves(moves)
     dx, dy, dth = moves
     sig = control_noise(problem, grid)  # [V, W, 3]
-    # A constant noise keeps kernel_1d's scalar path (and its float64 values, bit for bit).
+    # A constant noise keeps the scalar path of kernel_1d's points (and its float64 values, bit for bit).
     one = lambda s: float(s.flat[0]) if np.ptp(s) == 0 else s  # noqa: E731
     # Each kernel is computed on the controls it depends on: x and y per v (or per pair where they
     # depend on w too), the heading per w (or per pair); a coupled model then spreads them to pairs.
