@@ -83,6 +83,22 @@ def random_tables(model, seed: int, *, with_src: bool):
     return value, policy, src
 
 
+def monte_carlo_error_successor(problem: Problem, k: int, e, u, rng, n: int = 200_000):
+    """``n`` draws of the true (world) successor of error ``e = (ex, ey, eth)`` under ``u = (v, w)`` at step ``k``:
+    the world motion from ``e + r_k`` with the noise, re-expressed against ``r_{k+1}``.
+
+    Returns:
+        ``(ex [n], ey [n], deth [n])``, ``deth`` the heading error's change, wrapped.
+    """
+    from gpi_jax import problem as pb
+
+    noise = rng.normal(0.0, 1.0, (3, n)) * np.asarray(problem.sigma)[:, None]
+    rx0, ry0, a0 = pb.reference(problem, k)
+    rx1, ry1, a1 = pb.reference(problem, k + 1)
+    px, py, th = pb.motion(problem, e[0] + rx0, e[1] + ry0, e[2] + a0, u[0], u[1], noise=tuple(noise))
+    return px - rx1, py - ry1, pb.wrap_angle(pb.wrap_angle(th - a1) - e[2])
+
+
 def outside_free_space(problem: Problem, px: float, py: float, margin: float = 0.0) -> bool:
     """Written out from docs/problem.md: outside the map or strictly inside a disc (both grown by ``margin``)."""
     xmin, xmax, ymin, ymax = problem.map_bounds

@@ -9,6 +9,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import monte_carlo_error_successor
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax import problem as pb
@@ -72,12 +73,7 @@ def test_successor_moments_match_monte_carlo_for_each_motion(motion_model, case)
     mt, vt = (kt * dn).sum(), (kt * (dn - (kt * dn).sum()) ** 2).sum()
 
     N = 200_000
-    noise = rng.normal(0.0, 1.0, (3, N)) * np.asarray(p.sigma)[:, None]
-    rx0, ry0, a0 = pb.reference(p, k)
-    rx1, ry1, a1 = pb.reference(p, k + 1)
-    px, py, th = pb.motion(p, xs[i] + rx0, ys[j] + ry0, ths[l] + a0, vs[iv], ws[iw], noise=tuple(noise))
-    ex, ey = px - rx1, py - ry1
-    et = pb.wrap_angle(pb.wrap_angle(th - a1) - ths[l])
+    ex, ey, et = monte_carlo_error_successor(p, k, (xs[i], ys[j], ths[l]), (vs[iv], ws[iw]), rng, N)
     se = lambda a: a.std() / math.sqrt(N)  # noqa: E731
     assert abs(mx - ex.mean()) <= 4 * se(ex) + 1e-6
     assert abs(my - ey.mean()) <= 4 * se(ey) + 1e-6

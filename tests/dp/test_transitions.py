@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_GRID_KW, brute_force_mdp, outside_free_space
+from conftest import TINY_GRID_KW, brute_force_mdp, monte_carlo_error_successor, outside_free_space
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -172,12 +172,7 @@ def test_successor_moments_match_monte_carlo(mc_model, case):
 
     # Monte Carlo of the true dynamics: world motion from x = e + r_k, re-expressed against r_{k+1}
     N = 200_000
-    noise = rng.normal(0.0, 1.0, (3, N)) * np.asarray(p.sigma)[:, None]
-    rx0, ry0, a0 = pb.reference(p, k)
-    rx1, ry1, a1 = pb.reference(p, k + 1)
-    px, py, th = pb.motion(p, xs[i] + rx0, ys[j] + ry0, ths[l] + a0, vs[iv], ws[iw], noise=tuple(noise))
-    ex, ey = px - rx1, py - ry1
-    eth_rel = pb.wrap_angle(pb.wrap_angle(th - a1) - ths[l])
+    ex, ey, eth_rel = monte_carlo_error_successor(p, k, (xs[i], ys[j], ths[l]), (vs[iv], ws[iw]), rng, N)
 
     se = lambda a: a.std() / math.sqrt(N)  # noqa: E731
     assert abs(mx - ex.mean()) <= 4 * se(ex) + 1e-6
