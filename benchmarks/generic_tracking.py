@@ -12,11 +12,14 @@ Q-values (float64, from the structured model and its own value) relative to ``ma
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from report import write_report  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -64,10 +67,7 @@ def main(argv=None) -> None:
                max_abs_V=scale, max_rel_diff=float(np.abs(va - vb).max() / scale),
                policy_differs=int(len(differ)), states=int(va.size),
                largest_q_gap_rel=float(gaps.max()) if gaps.size else 0.0)
-    print(json.dumps(out, indent=1))
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=1) + "\n")
+    write_report(out, args.out)
 
 
 if __name__ == "__main__":

@@ -12,13 +12,13 @@ against :func:`gpi_jax.dp.solve_mdp.peak_bytes`.
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+from report import write_report  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -43,10 +43,7 @@ def main(argv=None) -> None:
                wall_s=wall, backups_per_s=backups / res.solve_seconds,
                peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
                estimate_gib=peak_bytes(mdp, "matrix-free", chunk=args.chunk) / 2**30)
-    print(json.dumps(out, indent=1))
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=1) + "\n")
+    write_report(out, args.out)
 
 
 if __name__ == "__main__":

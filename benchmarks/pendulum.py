@@ -20,6 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).parent))
+from report import write_report  # noqa: E402
+
 G, DT, W_MAX = 9.81, 0.05, 8.0
 
 
@@ -109,9 +112,7 @@ def main() -> None:
                policy_differs=int(differ.sum()), policy_ties=int((gap <= 1e-3).sum()),
                speedup_warm=qe_s / warm["wall_s"], speedup_fresh=qe_s / fresh["process_wall_s"],
                methods=_methods(mdp, ddp, args.tol))
-    print(json.dumps(out, indent=1))
-    if args.out:
-        args.out.write_text(json.dumps(out, indent=1) + "\n")
+    write_report(out, args.out)
 
 
 if __name__ == "__main__":

@@ -11,10 +11,13 @@ difference is called a tie when the two Q-values are within ``--tie`` of each ot
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from report import write_report  # noqa: E402
 
 
 def main() -> None:
@@ -64,10 +67,7 @@ def main() -> None:
                max_abs_diff=float(dv.max()), max_rel_diff=float(dv.max() / scale),
                policy_differs=int(len(diff)), policy_ties=int((gaps <= args.tie).sum()),
                largest_q_gap_rel=float(gaps.max()) if gaps.size else 0.0, tie_rel=args.tie)
-    print(json.dumps(out, indent=1))
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=1) + "\n")
+    write_report(out, args.out)
 
 
 if __name__ == "__main__":

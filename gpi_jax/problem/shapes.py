@@ -1,16 +1,8 @@
-"""The geometric obstacle shapes (discs, rectangles, convex polygons); :mod:`gpi_jax.problem.obstacles` is their face.
+"""The geometric obstacle shapes: :class:`Disc`, :class:`Rectangle`, :class:`RotatedRectangle`, convex :class:`Polygon`.
 
-Shapes: :class:`Disc`, :class:`Rectangle` (axis-aligned), :class:`RotatedRectangle`, convex :class:`Polygon`
-and :class:`OccupancyGrid` (a bool image over a world extent), frozen hashable dataclasses sharing methods:
-``inside(px, py, margin=0.0, xp=numpy)`` (vectorised bool test "signed distance < margin", numpy or jax.numpy;
-a disc keeps ``(px - cx)**2 + (py - cy)**2 < (radius + margin)**2`` bit for bit), ``signed_distance(px, py)``
-(float64 [m], negative inside; exact but for the grid), ``casadi_clearance(px, py)`` (a smooth CasADi
-expression, conservative for the geometric shapes: ``clearance >= m`` implies a true distance >= m),
-``bounds()``, ``outline()`` and ``record()`` (a JSON-able dict, inverted by :func:`from_record`).
-
-Conventions: x right, y up, [m]; angles [rad] counter-clockwise from +x; polygon vertices are stored
-counter-clockwise. A grid's row 0 is the TOP of the image (largest y) and columns grow with x: cell ``(r, c)``
-covers ``x in [xmin + c dx, xmin + (c+1) dx)``, ``y in (ymax - (r+1) dy, ymax - r dy]``; outside the extent is free.
+:mod:`gpi_jax.problem.obstacles` is their face: it states the methods every shape shares and the
+conventions (x right, y up, [m]; angles [rad] counter-clockwise from +x; polygon vertices stored
+counter-clockwise).
 """
 
 from __future__ import annotations
