@@ -253,25 +253,24 @@ class Problem:
             return Motion(self.motion_record, self.motion)
         return builtin_motion(self.motion, wheelbase=self.wheelbase, speed=self.speed)
 
-    @property
+    @functools.cached_property
     def motion_record(self) -> str:
         """How a table records the motion: its name, or ``"user:<name>#<fingerprint>"``."""
-        if isinstance(self.motion, RecordedFunction):
-            return self.motion.record
-        if callable(self.motion):
-            return _function_record(self.motion, motion_fingerprint(self.motion, self.dt, self.v_bounds,
-                                                                    self.w_bounds))
-        return self.motion
+        return self._record(self.motion, self.motion)
 
-    @property
+    @functools.cached_property
     def sigma_record(self) -> Any:
         """How a table records the noise: the three deviations, or ``"user:<name>#<fingerprint>"``."""
-        if isinstance(self.sigma, RecordedFunction):
-            return self.sigma.record
-        if callable(self.sigma):
-            return _function_record(self.sigma, motion_fingerprint(_as_motion(self.sigma), self.dt, self.v_bounds,
-                                                                   self.w_bounds))
-        return self.sigma
+        return self._record(self.sigma, _as_motion(self.sigma) if callable(self.sigma) else None)
+
+    def _record(self, value: Any, as_motion: Any) -> Any:
+        """``value`` as a table records it: a recorded function's record, a user function's name and
+        fingerprint (of ``as_motion``, its motion-signature form, on the control box's samples), else itself."""
+        if isinstance(value, RecordedFunction):
+            return value.record
+        if callable(value):
+            return _function_record(value, motion_fingerprint(as_motion, self.dt, self.v_bounds, self.w_bounds))
+        return value
 
     @functools.cached_property
     def sigma_bound(self) -> tuple[float, float, float]:
@@ -289,7 +288,7 @@ class Problem:
     @property
     def n_controls(self) -> int:
         """Controls the motion reads: 2, or 1 for ``"dubins"`` (whose first control is unused)."""
-        return 2 if callable(self.motion) else self.motion_model.n_controls
+        return self.motion_model.n_controls
 
     @property
     def step_reach(self) -> float:
