@@ -186,13 +186,18 @@ class _Builder:
         px, py = e[0] + r[0], e[1] + r[1]
         g, lb, ub = [], [], []
         for i, ob in enumerate(self.problem.obstacles):
-            d = (px - ob.cx) ** 2 + (py - ob.cy) ** 2 if ob.kind == "disc" else ob.casadi_clearance(px, py)
+            d = _constraint(ob, px, py)
             g.append(d if s is None else d + s[i])
             lb.append(_bound(ob, m))
             ub.append(math.inf)
         xmin, xmax, ymin, ymax = self.problem.map_bounds
         hm = st.hard_margin if st.soft else m
         self.add_g(g + [px, py], stage, "path", lb + [xmin + hm, ymin + hm], ub + [xmax - hm, ymax - hm], False)
+
+
+def _constraint(ob: Any, px: Any, py: Any) -> Any:
+    """Obstacle ``ob``'s constraint expression at ``(px, py)``: ``|p - c|^2`` for a disc, else its smooth clearance."""
+    return (px - ob.cx) ** 2 + (py - ob.cy) ** 2 if ob.kind == "disc" else ob.casadi_clearance(px, py)
 
 
 def _bound(ob: Any, m: float) -> float:
