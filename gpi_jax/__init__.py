@@ -27,7 +27,8 @@ _EXPORTS = {
     "TablePolicy": "control.policy", "load_policy": "control.policy",
     "p_controller": "control.simulate", "run_course": "control.simulate", "run_seeds": "control.simulate",
     "Controller": "control.controller",
-    "GridMDP": "dp.grid_mdp", "MDPResult": "dp.solve_mdp", "solve_mdp": "dp.solve_mdp",
+    "GridMDP": "dp.grid_mdp", "ExplicitMDP": "dp.explicit_mdp", "MDPResult": "dp.solve_mdp",
+    "solve_mdp": "dp.solve_mdp",
     "tracking_mdp": "dp.tracking_mdp", "save_mdp_table": "io.mdp_tables", "load_mdp_table": "io.mdp_tables",
     "load_mdp_policy": "io.mdp_tables", "MDPPolicy": "control.mdp_policy", "simulate_mdp": "control.simulate_mdp",
 }

@@ -21,6 +21,7 @@ With the free-space test ``free(k, x, xp)``, a successor node outside the free s
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -28,11 +29,14 @@ from collections.abc import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
+from jax.experimental import sparse
 
-from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite
+from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["GridMDP", "StoredModel", "node_states", "stored_model", "successors", "to_sa_pairs"]
+__all__ = ["GridMDP", "StoredModel", "chunked_states", "entries", "expected", "node_states", "stored_model",
+           "successors", "to_sa_pairs"]
 
 
 def _axis(a, i: int) -> tuple[float, ...]:
@@ -130,8 +134,10 @@ class GridMDP:
 
     @property
     def n_successors(self) -> int:
-        """``K``: successor entries per state-action pair."""
-        return self.quad_nodes ** len(self.noisy_axes()) * 2 ** len(self.axes)
+        """``K``: successor entries per state-action pair (per axis: 2 corners, times the quadrature
+        points on a noisy axis, or its window of :func:`_window` nodes)."""
+        noisy = self.noisy_axes()
+        return math.prod((_window(self, i) or 2 * self.quad_nodes) if i in noisy else 2 for i in range(len(self.axes)))
 
 
 def node_states(mdp: GridMDP, xp=np):
@@ -140,53 +146,112 @@ def node_states(mdp: GridMDP, xp=np):
     return xp.stack([m.reshape(-1) for m in mesh], axis=-1)
 
 
-def _quadrature(mdp: GridMDP) -> tuple[np.ndarray, np.ndarray]:
-    """``(z [P, N], w [P])``: the product Gauss-Hermite rule over the noisy axes (zeros elsewhere)."""
-    noisy = mdp.noisy_axes()
-    z1, w1 = gauss_hermite(1.0, mdp.quad_nodes)
-    pts, wts = [], []
-    for combo in itertools.product(range(len(z1)), repeat=len(noisy)):
-        z = np.zeros(len(mdp.axes))
-        for axis, j in zip(noisy, combo, strict=True):
-            z[axis] = z1[j]
-        pts.append(z)
-        wts.append(float(np.prod([w1[j] for j in combo])))
-    return np.array(pts), np.array(wts)
+def _strides(mdp: GridMDP) -> tuple[int, ...]:
+    """Flat-index stride of each axis (C order)."""
+    sizes = tuple(len(a) for a in mdp.axes)
+    return tuple(int(math.prod(sizes[i + 1:])) for i in range(len(sizes)))
+
+
+def _axis_corners(mdp: GridMDP, i: int, p) -> list:
+    """The two nodes around positions ``p [...]`` on axis ``i``: ``[(flat offset, weight)] * 2``, the
+    offset being the node index times the axis' stride (clamped at the box's edges, wrapped if periodic)."""
+    ax, per, stride = mdp.axes[i], mdp.periodic[i], _strides(mdp)[i]
+    n, lo, h = len(ax), ax[0], (ax[-1] - ax[0]) / (len(ax) - 1)
+    if per:
+        f = (p - lo) / h
+        i0 = jnp.floor(f)
+        t = f - i0
+        i0 = jnp.mod(i0.astype(jnp.int32), n)
+        i1 = jnp.mod(i0 + 1, n)
+    elif np.allclose(np.diff(ax), h, rtol=1e-9, atol=0):  # uniform: arithmetic, no search
+        f = jnp.clip((p - lo) / h, 0, n - 1)
+        i0 = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
+        t = f - i0
+        i1 = i0 + 1
+    else:
+        nodes = jnp.asarray(ax, dtype=p.dtype)
+        pc = jnp.clip(p, ax[0], ax[-1])
+        i0 = jnp.clip(jnp.searchsorted(nodes, pc, side="right") - 1, 0, n - 2).astype(jnp.int32)
+        t = (pc - nodes[i0]) / (nodes[i0 + 1] - nodes[i0])
+        i1 = i0 + 1
+    return [(i0 * stride, 1 - t), (i1 * stride, t)]
+
+
+def _product(per_axis: list) -> list:
+    """Tensor product of per-axis ``(offset, weight)`` lists: ``[(flat index, weight)]``, the last axis fastest."""
+    return [(sum(ix for ix, _ in combo), math.prod(wt for _, wt in combo)) for combo in itertools.product(*per_axis)]
 
 
 def _corners(mdp: GridMDP, pos):
     """Multilinear corners of points ``pos [..., N]``: ``(flat node index [..., 2^N], weight [..., 2^N])``."""
-    idx_axes, w_axes = [], []
-    for i, (ax, per) in enumerate(zip(mdp.axes, mdp.periodic, strict=True)):
-        n, lo, h = len(ax), ax[0], (ax[-1] - ax[0]) / (len(ax) - 1)
-        p = pos[..., i]
-        if per:
-            f = (p - lo) / h
-            i0 = jnp.floor(f)
-            t = f - i0
-            i0 = jnp.mod(i0.astype(jnp.int32), n)
-            i1 = jnp.mod(i0 + 1, n)
-        elif np.allclose(np.diff(ax), h, rtol=1e-9, atol=0):  # uniform: arithmetic, no search
-            f = jnp.clip((p - lo) / h, 0, n - 1)
-            i0 = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
-            t = f - i0
-            i1 = i0 + 1
-        else:
-            nodes = jnp.asarray(ax, dtype=pos.dtype)
-            pc = jnp.clip(p, ax[0], ax[-1])
-            i0 = jnp.clip(jnp.searchsorted(nodes, pc, side="right") - 1, 0, n - 2).astype(jnp.int32)
-            t = (pc - nodes[i0]) / (nodes[i0 + 1] - nodes[i0])
-            i1 = i0 + 1
-        idx_axes.append((i0, i1))
-        w_axes.append((1 - t, t))
-    strides = np.cumprod((1,) + tuple(len(a) for a in mdp.axes[::-1]))[:-1][::-1]
-    idx, wts = [], []
-    for corner in itertools.product((0, 1), repeat=len(mdp.axes)):
-        flat = sum(int(strides[i]) * idx_axes[i][c] for i, c in enumerate(corner))
-        wt = math.prod(w_axes[i][c] for i, c in enumerate(corner))
-        idx.append(flat)
-        wts.append(wt)
-    return jnp.stack(idx, -1), jnp.stack(wts, -1)
+    entries = _product([_axis_corners(mdp, i, pos[..., i]) for i in range(len(mdp.axes))])
+    return jnp.stack([e[0] for e in entries], -1), jnp.stack([e[1] for e in entries], -1)
+
+
+def _window(mdp: GridMDP, i: int) -> int:
+    """Nodes a constant-noise axis' points can reach together (0: the axis takes the per-point form).
+
+    With a constant deviation on a uniform axis, the ``quad_nodes`` points of a pair span a fixed
+    ``s (z_max - z_min)`` node units, so their hat weights land on ``W = ceil(span) + 2`` consecutive
+    nodes; where ``W < 2 quad_nodes`` (noise under about a node spacing) the window has fewer entries
+    than two corners per point. A thousandth of a node is added to the span against rounding.
+    """
+    ax = mdp.axes[i]
+    if callable(mdp.sigma) or mdp.sigma[i] == 0:
+        return 0
+    h = (ax[-1] - ax[0]) / (len(ax) - 1)
+    if not np.allclose(np.diff(ax), h, rtol=1e-9, atol=0):
+        return 0
+    z, _ = gauss_hermite(1.0, mdp.quad_nodes)
+    width = int(np.ceil(mdp.sigma[i] / h * (z.max() - z.min()) + 1e-3)) + 2
+    return width if width < 2 * len(z) else 0
+
+
+def _axis_entries(mdp: GridMDP, i: int, mean, sig) -> list:
+    """Axis ``i``'s ``[(flat offset, probability)]`` of the points ``mean + sig z`` (``[...]`` each)."""
+    z, w = gauss_hermite(1.0, mdp.quad_nodes)
+    if i not in mdp.noisy_axes():
+        return _axis_corners(mdp, i, mean)
+    width = _window(mdp, i)
+    if not width:
+        return [(ix, float(wj) * wc) for zj, wj in zip(z, w, strict=True)
+                for ix, wc in _axis_corners(mdp, i, mean + sig * float(zj))]
+    ax, n, stride = mdp.axes[i], len(mdp.axes[i]), _strides(mdp)[i]
+    h = (ax[-1] - ax[0]) / (n - 1)
+    pos = ((mean - ax[0]) / h)[..., None] + (sig / h)[..., None] * jnp.asarray(z, mean.dtype)  # [..., P] node units
+    pos = pos if mdp.periodic[i] else jnp.clip(pos, 0, n - 1)
+    base, wts, _ = interp_kernel(pos, jnp.asarray(w, mean.dtype), xp=jnp, width=width)
+    node = base.astype(jnp.int32)[..., None] + jnp.arange(width, dtype=jnp.int32)
+    node = jnp.mod(node, n) if mdp.periodic[i] else jnp.minimum(node, n - 1)  # beyond the edge: no mass
+    return [(node[..., j] * stride, wts[..., j]) for j in range(width)]
+
+
+def entries(mdp: GridMDP, k, x, u, dtype=jnp.float32) -> tuple[list, jax.Array]:
+    """Successor entries of the pairs ``(x [..., N], u [..., m])`` (one leading shape) at step ``k`` (JAX).
+
+    The product rule factors over the axes: each axis takes its Gauss-Hermite points (one point, the
+    mean, on a noise-free axis) times the two nodes around each, summed onto a window of consecutive
+    nodes where the noise is constant and narrow (:func:`_window`), and the ``K`` entries are the
+    tensor product of those per-axis lists (:attr:`GridMDP.n_successors` of them).
+
+    Returns:
+        ``(entries, cost [...])``: ``K`` pairs ``(node index [...] int32, probability [...])``.
+    """
+    mean = jnp.broadcast_to(jnp.asarray(mdp.step(k, x, u, jnp), dtype), x.shape)
+    sig = jnp.broadcast_to(jnp.asarray(mdp.sigma(k, x, u, jnp) if callable(mdp.sigma) else mdp.sigma, dtype),
+                           x.shape)
+    per_axis = [_axis_entries(mdp, i, mean[..., i], sig[..., i]) for i in range(len(mdp.axes))]
+    cost = jnp.broadcast_to(jnp.asarray(mdp.cost(k, x, u, jnp), dtype), x.shape[:-1])
+    return _product(per_axis), cost
+
+
+def expected(pairs: list, c: jax.Array) -> jax.Array:
+    """``sum_j p_j c[index_j]`` over the entries of :func:`entries` (``c [S]``), accumulated entry by
+    entry: XLA fuses it into one loop, with no ``[..., K]`` temporaries."""
+    out = 0.0
+    for idx, p in pairs:
+        out = out + p * c.at[idx].get(mode="promise_in_bounds")
+    return out
 
 
 def successors(mdp: GridMDP, k, x, dtype=jnp.float32):
@@ -200,44 +265,75 @@ def successors(mdp: GridMDP, k, x, dtype=jnp.float32):
     # Every pair laid out whole, so that the user's functions need not broadcast.
     xb = jnp.broadcast_to(x[:, None, :], (B, A, N))
     ub = jnp.broadcast_to(u[None, :, :], (B, A, u.shape[1]))
-    mean = jnp.broadcast_to(jnp.asarray(mdp.step(k, xb, ub, jnp), dtype), (B, A, N))
-    sig = jnp.asarray(mdp.sigma(k, xb, ub, jnp) if callable(mdp.sigma) else mdp.sigma, dtype)
-    z, wq = (jnp.asarray(a, dtype) for a in _quadrature(mdp))  # [P, N], [P]
-    pos = mean[:, :, None, :] + jnp.broadcast_to(sig, mean.shape)[:, :, None, :] * z  # [B, A, P, N]
-    idx, wc = _corners(mdp, pos)  # [B, A, P, 2^N]
-    succ = idx.reshape(B, A, -1)
-    prob = (wq[:, None] * wc).reshape(B, A, -1)
-    cost = jnp.broadcast_to(jnp.asarray(mdp.cost(k, xb, ub, jnp), dtype), (B, A))
-    return succ, prob, cost
+    pairs, cost = entries(mdp, k, xb, ub, dtype)
+    return jnp.stack([e[0] for e in pairs], -1), jnp.stack([e[1] for e in pairs], -1), cost
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class StoredModel:
-    """The successor entries of every step, state and control, kept (the stored path)."""
+    """The successor entries of every step, state and control, kept (the stored path).
 
-    succ: jax.Array  # [T, S, A, K] int32
-    prob: jax.Array  # [T, S, A, K]
+    Entry-major: entry ``j`` of every pair is one contiguous ``[S, A]`` slab, so that a backup
+    gathers and accumulates slab by slab in one fused loop (:func:`expected`), the same arithmetic
+    as the matrix-free path. :meth:`as_bcoo` gives the same entries as JAX's sparse matrix.
+    """
+
+    succ: jax.Array  # [T, K, S, A] int32 successor nodes
+    prob: jax.Array  # [T, K, S, A] their probabilities (summing to 1 over K)
     cost: jax.Array  # [T, S, A]
     occupied: jax.Array  # [T, S]: 1 where the node is outside the free space
+
+    def as_bcoo(self) -> sparse.BCOO:
+        """``P [T, S A, S]`` as a BCOO matrix, its steps and state-action rows batch dimensions (each
+        row ``K`` entries, duplicates not summed): ``jax.vmap(lambda p, v: p @ v)(P, V)`` is the
+        expected next value of every pair."""
+        T, K, S, A = self.succ.shape
+        rows = lambda a: jnp.moveaxis(a, 1, -1).reshape(T, S * A, K)  # noqa: E731
+        return sparse.BCOO((rows(self.prob), rows(self.succ)[..., None]), shape=(T, S * A, S))
 
 
 def occupied_nodes(mdp: GridMDP, dtype=jnp.float32) -> jax.Array:
     """``[T, S]``: 1.0 where node ``s`` at step ``k`` is outside the free space (0 everywhere without ``free``)."""
-    x = node_states(mdp, jnp)
     if mdp.free is None:
         return jnp.zeros((mdp.steps, mdp.n_states), dtype)
+    x = node_states(mdp, jnp)
     return jnp.stack([1.0 - jnp.asarray(mdp.free(k, x, jnp), dtype) for k in range(mdp.steps)])
 
 
-def stored_model(mdp: GridMDP, dtype=jnp.float32, chunk: int = 65536) -> StoredModel:
-    """Every successor entry computed once, in state chunks of ``chunk``; refuses non-finite ones."""
-    x = node_states(mdp, jnp).astype(dtype)
-    fn = jax.jit(successors, static_argnums=(0, 1, 3))
-    per_k = []
-    for k in range(mdp.steps):
-        parts = [fn(mdp, k, x[i:i + chunk], dtype) for i in range(0, mdp.n_states, chunk)]
-        per_k.append(tuple(jnp.concatenate(p) for p in zip(*parts, strict=True)))
+def chunked_states(mdp: GridMDP, chunk: int, dtype=jnp.float32, *, multiple: int = 1) -> jax.Array:
+    """``[C, chunk, N]``: the nodes' coordinates in ``C`` batches (``ceil(S / chunk)`` rounded up to a
+    multiple of ``multiple``), padded with copies of the last node (their results are cut off)."""
+    x = node_states(mdp, np)  # numpy: built at once, not op by op on the device
+    n = -(-mdp.n_states // chunk)
+    n = -(-n // multiple) * multiple
+    x = np.concatenate([x, np.repeat(x[-1:], n * chunk - mdp.n_states, 0)]).reshape(n, chunk, -1)
+    return jnp.asarray(x, dtype)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 3))
+def _stored_step(mdp: GridMDP, k: int, x_chunks, dtype):
+    """Step ``k``'s ``(succ [K, S, A], prob [K, S, A], cost [S, A])``, built chunk by chunk on the device."""
+    u = jnp.asarray(mdp.controls, dtype)
+
+    def per_chunk(xc):
+        B, (A, m), N = xc.shape[0], u.shape, xc.shape[1]
+        pairs, cost = entries(mdp, k, jnp.broadcast_to(xc[:, None], (B, A, N)), jnp.broadcast_to(u[None], (B, A, m)),
+                              dtype)
+        return jnp.stack([e[0] for e in pairs]), jnp.stack([e[1] for e in pairs]), cost
+
+    succ, prob, cost = lax.map(per_chunk, x_chunks)  # [C, K, B, A] / [C, B, A]
+    slabs = lambda a: jnp.moveaxis(a, 0, 1).reshape(a.shape[1], -1, a.shape[-1])[:, : mdp.n_states]  # noqa: E731
+    return slabs(succ), slabs(prob), cost.reshape(-1, cost.shape[-1])[: mdp.n_states]
+
+
+def stored_model(mdp: GridMDP, dtype=jnp.float32, chunk: int = 16384) -> StoredModel:
+    """Every successor entry computed once, in state chunks of ``chunk``; refuses non-finite ones.
+
+    The build is compiled once per ``mdp`` object (JAX's cache), so solving the same MDP again reuses it.
+    """
+    x_chunks = chunked_states(mdp, min(chunk, mdp.n_states), dtype)
+    per_k = [_stored_step(mdp, k, x_chunks, jnp.dtype(dtype)) for k in range(mdp.steps)]
     succ, prob, cost = (jnp.stack(a) for a in zip(*per_k, strict=True))
     if not (bool(jnp.all(jnp.isfinite(prob))) and bool(jnp.all(jnp.isfinite(cost)))):
         raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
@@ -257,7 +353,8 @@ def to_sa_pairs(mdp: GridMDP):
         raise ValueError(f"the state-action-pair form is for stationary MDPs (steps == 1), got steps={mdp.steps}")
     m = stored_model(mdp, jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32)
     S, A = mdp.n_states, mdp.n_controls
-    succ, prob = np.asarray(m.succ[0]).reshape(S * A, -1), np.asarray(m.prob[0], dtype=float).reshape(S * A, -1)
+    P = m.as_bcoo()
+    succ, prob = np.asarray(P.indices[0, ..., 0]), np.asarray(P.data[0], dtype=float)  # [S A, K]
     rows = np.repeat(np.arange(S * A), succ.shape[1])
     Q = sp.csr_matrix((prob.ravel(), (rows, succ.ravel())), shape=(S * A, S))
     R = np.asarray(m.cost[0], dtype=float).reshape(-1) + mdp.collision_cost * (Q @ np.asarray(m.occupied[0], float))

@@ -1,4 +1,4 @@
-r"""Value iteration and modified policy iteration for a :class:`gpi_jax.dp.grid_mdp.GridMDP`.
+r"""Value, modified policy and policy iteration for a :class:`gpi_jax.dp.grid_mdp.GridMDP` (or an explicit MDP).
 
 Operators (``C_k = \lambda\, occ_k + \gamma V_k`` the continuation, successors per
 :mod:`gpi_jax.dp.grid_mdp`):
@@ -15,29 +15,40 @@ residual ``r = ||T V - V||_inf`` is at most ``tol``; the returned ``V`` is the o
 measured at, the returned policy is greedy with respect to it, and ``||V - V*||_inf <= r / (1 - gamma)``.
 At most ``max_iter`` iterations, honoured exactly.
 
-Two ways to apply the operator, with the same arithmetic: **stored** (every successor entry computed
-once, :func:`gpi_jax.dp.grid_mdp.stored_model`) where it fits ``memory_fraction`` of the memory
-available, else **matrix-free** (recomputed in every backup, in state chunks: no memory for ``P``).
-The whole loop runs on the device (``lax.while_loop``).
+Two ways to apply the operator, with the same arithmetic, bit for bit (each accumulates the same
+successor entries in the same order, :func:`gpi_jax.dp.grid_mdp.expected`): **stored** (every
+entry computed once, :func:`gpi_jax.dp.grid_mdp.stored_model`) where it fits ``memory_fraction`` of
+the memory available, else **matrix-free** (recomputed in every backup, in state chunks: no memory
+for ``P``). An :class:`gpi_jax.dp.explicit_mdp.ExplicitMDP` (QuantEcon's ``(R, Q)``) takes the
+stored path. The whole loop runs on the device (``lax.while_loop``), compiled once per MDP object
+and settings (JAX's cache).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from gpi_jax.dp.grid_mdp import GridMDP, StoredModel, node_states, occupied_nodes, stored_model, successors
+from gpi_jax.dp import grid_mdp
+from gpi_jax.dp.explicit_mdp import ExplicitMDP
+from gpi_jax.dp.grid_mdp import GridMDP, StoredModel, entries, expected, occupied_nodes, stored_model
 from gpi_jax.dp.settings import SolverSettings
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
+__all__ = ["DEFAULT_SETTINGS", "MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
 
 PATHS = ("stored", "matrix-free")
+#: What :func:`solve_mdp` uses when given no settings: modified policy iteration (20 evaluation sweeps per
+#: improvement) to a residual of 1e-3, at most 10,000 improvements. (``SolverSettings()``'s own
+#: defaults suit the tracking solver's Gauss-Seidel passes, not synchronous iterations.)
+DEFAULT_SETTINGS = SolverSettings(tol=1e-3, max_iter=10_000, eval_sweeps=20)
 _MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
 
 
@@ -77,13 +88,13 @@ def stored_bytes(mdp: GridMDP, itemsize: int = 4) -> int:
     return pairs * (mdp.n_successors * (4 + itemsize) + itemsize)
 
 
-def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 4096) -> int:
+def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384) -> int:
     """Upper estimate of a solve's peak memory [bytes]: the JAX runtime, the value tables, the state-action
     values of one iteration and either the stored entries or one matrix-free chunk's temporaries."""
     from gpi_jax.dp.memory import _RUNTIME_BYTES
 
     T, S, A, K, N = mdp.steps, mdp.n_states, mdp.n_controls, mdp.n_successors, len(mdp.axes)
-    P = K // 2 ** N  # quadrature points per pair
+    P = mdp.quad_nodes ** len(mdp.noisy_axes())  # quadrature points per pair
     tables = T * S * (5 * itemsize + 8) + T * S * A * 2 * itemsize  # V, TV, occ, cont, history; q and argmin
     if path == "stored":
         # built in chunks, concatenated per step, then stacked: three copies at the peak
@@ -100,32 +111,67 @@ def choose_path(mdp: GridMDP, *, memory_fraction: float = 0.25, itemsize: int = 
     return "stored" if stored_bytes(mdp, itemsize) <= memory_fraction * available_bytes() else "matrix-free"
 
 
-def _gather(c, succ):
-    """``c[t, succ[t, ...]]`` for every step ``t``: one flat gather (``c [T, S]``, ``succ [T, ...]`` in range).
+def _stored_expected(c, succ, prob):
+    """``sum_j prob[t, j] c[t, succ[t, j]]`` for every step ``t`` (``c [T, S]``; ``succ, prob [T, K, ...]``).
 
-    Flat, with in-range indices promised, XLA's CPU gather runs several times faster than the batched,
-    bounds-checked one that plain indexing under ``vmap`` gives.
+    One flat gather per entry slab with in-range indices promised (XLA's CPU gather is several times
+    faster so than batched and bounds-checked), accumulated as :func:`gpi_jax.dp.grid_mdp.expected`
+    does for the matrix-free path: the two paths share the arithmetic, bit for bit.
     """
     T, S = c.shape
-    offset = (jnp.arange(T, dtype=succ.dtype) * S).reshape((T,) + (1,) * (succ.ndim - 1))
-    return c.reshape(-1).at[succ + offset].get(mode="promise_in_bounds")
+    offset = (jnp.arange(T, dtype=succ.dtype) * S).reshape((T,) + (1,) * (succ.ndim - 2))
+    return expected([(succ[:, j] + offset, prob[:, j]) for j in range(succ.shape[1])], c.reshape(-1))
 
 
-def _q_stored(model, cont, k_next):
-    """``[T, S, A]`` state-action values from the stored entries and ``cont [T, S]``."""
-    c = cont[k_next]  # [T, S]: the continuation of each step's successor step
-    return model.cost + jnp.einsum("tsak,tsak->tsa", model.prob, _gather(c, model.succ))
+@dataclasses.dataclass(frozen=True)
+class _Loop:
+    """What the compiled loop is specialised on: static, hashed by the MDP's identity and the settings'
+    values, so that JAX's cache serves a second solve of the same MDP without compiling again."""
+
+    mdp: GridMDP
+    settings: SolverSettings
+    path: str
+    dtype: jnp.dtype
+    exact: bool  # policy iteration: each evaluation iterated to tol (1 - gamma)
+    mesh: Mesh | None  # matrix-free: the devices the state chunks are split over
+
+    @property
+    def k_next(self) -> np.ndarray:
+        return (np.arange(self.mdp.steps) + 1) % self.mdp.steps
 
 
-def _q_free(mdp: GridMDP, x_chunks, cont, k_next, dtype):
-    """The same, recomputing the entries chunk by chunk (``x_chunks [C, B, N]``)."""
-    def per_k(k):
-        def per_chunk(xc):
-            succ, prob, cost = successors(mdp, k, xc, dtype)
-            return cost + jnp.einsum("bak,bak->ba", prob, cont[k_next[k]].at[succ].get(mode="promise_in_bounds"))
-        q = lax.map(per_chunk, x_chunks)  # [C, B, A]
-        return q.reshape(-1, q.shape[-1])[: mdp.n_states]
-    return jnp.stack([per_k(k) for k in range(mdp.steps)])
+def _free(loop: _Loop, k: int, c, x_chunks, pol_chunks=None):
+    """Matrix-free backups at step ``k`` against the continuation ``c [S]``: ``[S, A]`` for every
+    control, or ``[S]`` for the policy's (``pol_chunks [C, B]``), recomputed chunk by chunk."""
+    mdp, dt = loop.mdp, loop.dtype
+    u = jnp.asarray(mdp.controls, dt)
+
+    def per_chunk(c, xc, pc):
+        if pc is None:  # every pair laid out whole, so that the user's functions need not broadcast
+            B, (A, m), N = xc.shape[0], u.shape, xc.shape[1]
+            xb, ub = jnp.broadcast_to(xc[:, None], (B, A, N)), jnp.broadcast_to(u[None], (B, A, m))
+        else:
+            xb, ub = xc, u[pc]
+        pairs, cost = entries(mdp, k, xb, ub, dt)
+        return cost + expected(pairs, c)
+
+    def local(c, xs, ps):
+        return lax.map(lambda a: per_chunk(c, *a), (xs, ps))
+
+    if loop.mesh is not None:
+        split = PartitionSpec("states")
+        local = jax.shard_map(local, mesh=loop.mesh, in_specs=(PartitionSpec(), split, split), out_specs=split)
+    q = local(c, x_chunks, pol_chunks)
+    return q.reshape((-1,) + q.shape[2:])[: mdp.n_states]
+
+
+def _q_values(loop: _Loop, V, occ, model, x_chunks):
+    """``[T, S, A]`` state-action values against ``V [T, S]``."""
+    mdp = loop.mdp
+    cont = (mdp.collision_cost * occ + mdp.gamma * V)[loop.k_next]  # [T, S]: each step's successor step
+    if loop.path == "stored":
+        return model.cost + _stored_expected(cont, model.succ, model.prob)
+    return jnp.stack([_free(loop, k, cont[k], x_chunks) for k in range(mdp.steps)])
 
 
 def _evaluated(sweep, V, eval_tol: float):
@@ -141,59 +187,53 @@ def _evaluated(sweep, V, eval_tol: float):
     return lax.while_loop(go, one, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))[0]
 
 
-def _solver(mdp: GridMDP, settings: SolverSettings, path: str, dtype, chunk: int, exact: bool):
-    """The loop ``(V, policy, residual, iterations, history, stop_at, occ, model) -> (V, policy, residual,
-    iterations, history)``: iterations continue from the given state until ``stop_at`` (a checkpoint's
-    boundary, or ``max_iter``) or convergence."""
-    T, S = mdp.steps, mdp.n_states
-    k_next = jnp.asarray((np.arange(T) + 1) % T)
-    x = node_states(mdp, jnp).astype(dtype)
-    n_chunks = -(-S // chunk)
-    x_chunks = jnp.concatenate([x, jnp.repeat(x[-1:], n_chunks * chunk - S, 0)]).reshape(n_chunks, chunk, -1)
+def _evaluations(loop: _Loop, V, pol, occ, model, x_chunks):
+    """``eval_sweeps`` applications of ``T_pi`` to ``V`` (to ``tol (1 - gamma)`` for policy iteration)."""
+    mdp = loop.mdp
+    if loop.path == "stored":  # the policy's entries picked once: a sweep costs 1 / A of an improvement
+        def pick(a):  # [T, (K,) S, A] -> [T, (K,) S]
+            idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
+            return jnp.take_along_axis(a, idx, -1)[..., 0]
 
-    def q_values(V, occ, model):
-        cont = mdp.collision_cost * occ + mdp.gamma * V  # [T, S]
-        return _q_stored(model, cont, k_next) if path == "stored" else _q_free(mdp, x_chunks, cont, k_next, dtype)
+        succ, prob, cost = pick(model.succ), pick(model.prob), pick(model.cost)  # [T, K, S] / [T, S]
 
-    def evaluations(V, pol, occ, model):
-        """``eval_sweeps`` applications of ``T_pi`` to ``V``."""
-        if path == "stored":  # the policy's entries picked once: a sweep costs 1 / A of an improvement
-            def pick(a):
-                return jnp.take_along_axis(a, pol.reshape(pol.shape + (1,) * (a.ndim - 2)), 2)[:, :, 0]
+        def sweep(_, v):
+            cont = (mdp.collision_cost * occ + mdp.gamma * v)[loop.k_next]
+            return cost + _stored_expected(cont, succ, prob)
+    else:  # the policy's control only: a sweep recomputes 1 / A of an improvement's entries
+        C, B = x_chunks.shape[:2]
+        pol_chunks = jnp.pad(pol, ((0, 0), (0, C * B - mdp.n_states)), mode="edge").reshape(mdp.steps, C, B)
 
-            succ, prob, cost = pick(model.succ), pick(model.prob), pick(model.cost)  # [T, S, K] / [T, S]
-            def sweep(_, v):
-                cont = mdp.collision_cost * occ + mdp.gamma * v
-                return cost + jnp.einsum("tsk,tsk->ts", prob, _gather(cont[k_next], succ))
-        else:
-            def sweep(_, v):
-                q = q_values(v, occ, model)
-                return jnp.take_along_axis(q, pol[..., None], -1)[..., 0]
-        if not exact:
-            return lax.fori_loop(0, settings.eval_sweeps, sweep, V)
-        return _evaluated(sweep, V, settings.tol * (1.0 - mdp.gamma))
+        def sweep(_, v):
+            cont = (mdp.collision_cost * occ + mdp.gamma * v)[loop.k_next]
+            return jnp.stack([_free(loop, k, cont[k], x_chunks, pol_chunks[k]) for k in range(mdp.steps)])
+    if not loop.exact:
+        return lax.fori_loop(0, loop.settings.eval_sweeps, sweep, V)
+    return _evaluated(sweep, V, loop.settings.tol * (1.0 - mdp.gamma))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _run(loop: _Loop, V, pol, r, it, hist, stop_at, occ, model, x_chunks):
+    """The loop: iterations continue from ``(V, pol, r, it, hist)`` until ``stop_at`` (a checkpoint's
+    boundary, or ``max_iter``) or convergence; returns the same five."""
+    settings = loop.settings
 
     def body(carry):
-        V, _, _, it, hist, occ, model = carry
-        q = q_values(V, occ, model)
+        V, _, _, it, hist = carry
+        q = _q_values(loop, V, occ, model, x_chunks)
         TV, pol = q.min(-1), q.argmin(-1).astype(jnp.int32)
         r = jnp.abs(TV - V).max()
         done = r <= settings.tol
-        Vn = evaluations(TV, pol, occ, model) if settings.eval_sweeps or exact else TV
+        Vn = _evaluations(loop, TV, pol, occ, model, x_chunks) if settings.eval_sweeps or loop.exact else TV
         # The value the last iteration returns (converged, or at max_iter) is the one its residual
         # was measured at, so that the bound holds for it and the policy is greedy with respect to it.
         V_out = jnp.where(done | (it + 1 >= settings.max_iter), V, Vn)
-        return V_out, pol, r, it + 1, hist.at[it].set(r), occ, model
+        return V_out, pol, r, it + 1, hist.at[it].set(r)
 
-    @jax.jit
-    def run(V, pol, r, it, hist, stop_at, occ, model):
-        def cond(carry):
-            return (carry[3] < stop_at) & (carry[2] > settings.tol)
+    def cond(carry):
+        return (carry[3] < stop_at) & (carry[2] > settings.tol)
 
-        V, pol, r, it, hist, _, _ = lax.while_loop(cond, body, (V, pol, r, it, hist, occ, model))
-        return V, pol, r, it, hist
-
-    return run
+    return lax.while_loop(cond, body, (V, pol, r, it, hist))
 
 
 def _start(mdp: GridMDP, settings: SolverSettings, method: str, jdt, checkpoint, resume: bool) -> tuple:
@@ -210,12 +250,13 @@ def _start(mdp: GridMDP, settings: SolverSettings, method: str, jdt, checkpoint,
     return tuple(jnp.asarray(a, b.dtype) for a, b in zip(saved, state, strict=True))
 
 
-def _run_blocks(compiled, state, occ, model, mdp, settings, method, checkpoint, every: int):
+def _run_blocks(loop: _Loop, state, args, method, checkpoint, every: int):
     """Runs the compiled loop to the end, in blocks of ``every`` iterations with a checkpoint after each."""
+    mdp, settings = loop.mdp, loop.settings
     while True:
         it = int(state[3])
         stop = settings.max_iter if checkpoint is None else min(it + every, settings.max_iter)
-        state = jax.block_until_ready(compiled(*state, jnp.int32(stop), occ, model))
+        state = jax.block_until_ready(_run(loop, *state, jnp.int32(stop), *args))
         if checkpoint is not None:
             from gpi_jax.io import mdp_tables
 
@@ -224,40 +265,75 @@ def _run_blocks(compiled, state, occ, model, mdp, settings, method, checkpoint, 
             return state
 
 
-def _sharded(model, devices: int | None):
-    """The stored entries split along the states over ``devices`` local devices (as is for one)."""
+def _mesh(devices: int | None) -> Mesh | None:
+    """A one-axis mesh over ``devices`` local devices (``None``: all); ``None`` for one device."""
     n = jax.local_device_count() if devices is None else integer("devices", devices, 1)
     if n > jax.local_device_count():
         raise ValueError(f"devices={n} but this process has {jax.local_device_count()} local devices")
-    if model is None or n == 1:
-        return model
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    mesh = Mesh(np.array(jax.local_devices()[:n]), ("states",))
-    S = model.cost.shape[1]
-    if S % n:
-        raise ValueError(f"{S} states do not split evenly over {n} devices; choose a divisor of the state count")
-    split = NamedSharding(mesh, PartitionSpec(None, "states"))
-    return jax.device_put(model, StoredModel(succ=split, prob=split, cost=split,
-                                             occupied=NamedSharding(mesh, PartitionSpec())))
+    return None if n == 1 else Mesh(np.array(jax.local_devices()[:n]), ("states",))
 
 
-def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str | None = None,
-              dtype: str = "float32", chunk: int = 4096, policy_iteration: bool = False,
+def _placed(mdp: GridMDP, path: str, jdt, chunk: int, mesh: Mesh | None):
+    """``(model, x_chunks)``: the stored entries split along the states over the mesh (XLA partitions the
+    loop), or the matrix-free path's state chunks, their count a multiple of the mesh's devices."""
+    if path == "matrix-free":
+        n = 1 if mesh is None else mesh.size
+        x_chunks = grid_mdp.chunked_states(mdp, min(chunk, -(-mdp.n_states // n)), jdt, multiple=n)
+        pairs = grid_mdp.successors(mdp, 0, x_chunks[0], jdt)  # the user's functions checked on a first chunk
+        if not all(bool(jnp.all(jnp.isfinite(a))) for a in pairs[1:]):
+            raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
+        return None, x_chunks
+    model = mdp.stored_model(jdt) if isinstance(mdp, ExplicitMDP) else stored_model(mdp, jdt)
+    if mesh is None:
+        return model, None
+    if mdp.n_states % mesh.size:
+        raise ValueError(f"{mdp.n_states} states do not split evenly over {mesh.size} devices; "
+                         "choose a divisor of the state count")
+    split, entry_split = (NamedSharding(mesh, PartitionSpec(*lead, "states")) for lead in ((None,), (None, None)))
+    return jax.device_put(model, StoredModel(succ=entry_split, prob=entry_split, cost=split,
+                                             occupied=NamedSharding(mesh, PartitionSpec()))), None
+
+
+def _checked_path(mdp, path: str | None, dtype: str, checkpoint) -> str:
+    """The path the solve takes (by memory when ``None``), after refusing what cannot be solved so."""
+    if not isinstance(mdp, (GridMDP, ExplicitMDP)):
+        raise TypeError(f"mdp must be a GridMDP or an ExplicitMDP, got {type(mdp).__name__}")
+    explicit = isinstance(mdp, ExplicitMDP)
+    path = path or ("stored" if explicit else choose_path(mdp, itemsize=np.dtype(dtype).itemsize))
+    if path not in PATHS:
+        raise ValueError(f"path must be one of {PATHS} or None, got {path!r}")
+    if explicit and (path != "stored" or checkpoint is not None):
+        raise ValueError("an ExplicitMDP is solved on the stored path without checkpoints (it has no step to "
+                         f"recompute, nor the functions a checkpoint records), got path={path!r}, "
+                         f"checkpoint={checkpoint!r}")
+    if dtype == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ValueError("dtype='float64' needs JAX's x64 mode (jax.config.update('jax_enable_x64', True))")
+    return path
+
+
+def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None, *, path: str | None = None,
+              dtype: str = "float32", chunk: int = 16384, policy_iteration: bool = False,
               checkpoint=None, checkpoint_every: int = 50, resume: bool = False,
               devices: int | None = 1) -> MDPResult:
     """Solves ``mdp`` by value iteration (``settings.eval_sweeps == 0``), modified policy iteration, or
     policy iteration (``policy_iteration=True``; ``eval_sweeps`` is then unused).
 
+    ``mdp`` is a :class:`~gpi_jax.dp.grid_mdp.GridMDP`, or an :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP`
+    (QuantEcon's ``(R, Q)``; stored path, no checkpoints; its value in its own sense, rewards by default).
+
+    The loop is compiled once per MDP object and settings: a second solve of the same ``mdp`` in the
+    process reuses the compiled code and the stored entries' build (JAX's caches).
+
     Args:
-        settings: ``tol``, ``max_iter`` and ``eval_sweeps`` are used (default ``SolverSettings()``).
+        settings: ``tol``, ``max_iter`` and ``eval_sweeps`` are used (default :data:`DEFAULT_SETTINGS`).
         policy_iteration: evaluate each greedy policy to ``tol (1 - gamma)`` before the next improvement.
         checkpoint: a file the solve state is written to every ``checkpoint_every`` iterations
             (:func:`gpi_jax.io.mdp_tables.write_mdp_checkpoint`, sealed and atomic).
         resume: continue from ``checkpoint`` (refused when it belongs to another MDP or method); the
             result is the one an uninterrupted solve gives.
-        devices: the stored successor entries are split over this many local devices along the
-            states (``None``: all); XLA partitions the loop, and the table is the same bit for bit.
+        devices: local devices the states are split over (``None``: all). Stored: the entries, and XLA
+            partitions the loop; matrix-free: the state chunks, each device backing up its own
+            (``jax.shard_map``). The table is the same bit for bit.
         path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory).
         dtype: ``"float32"`` or ``"float64"`` (x64 mode needed).
         chunk: states per matrix-free batch (bounds its peak memory).
@@ -266,36 +342,29 @@ def solve_mdp(mdp: GridMDP, settings: SolverSettings | None = None, *, path: str
         ValueError: an unknown path, or non-finite step, sigma or cost values on the nodes.
         FloatingPointError: the value became non-finite.
     """
-    settings = settings or SolverSettings()
-    if not isinstance(mdp, GridMDP):
-        raise TypeError(f"mdp must be a GridMDP, got {type(mdp).__name__}")
-    path = path or choose_path(mdp, itemsize=np.dtype(dtype).itemsize)
-    if path not in PATHS:
-        raise ValueError(f"path must be one of {PATHS} or None, got {path!r}")
-    if dtype == "float64" and not jax.config.read("jax_enable_x64"):
-        raise ValueError("dtype='float64' needs JAX's x64 mode (jax.config.update('jax_enable_x64', True))")
+    settings = settings or DEFAULT_SETTINGS
+    path = _checked_path(mdp, path, dtype, checkpoint)
     jdt = jnp.dtype(dtype)
-    model = stored_model(mdp, jdt) if path == "stored" else None
-    if model is None:  # the matrix-free path checks the user's functions on a first chunk
-        probe = successors(mdp, 0, node_states(mdp, jnp)[:chunk].astype(jdt), jdt)
-        if not all(bool(jnp.all(jnp.isfinite(a))) for a in probe[1:]):
-            raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
-    occ = occupied_nodes(mdp, jdt)
-    run = _solver(mdp, settings, path, jdt, min(chunk, mdp.n_states), bool(policy_iteration))
+    integer("chunk", chunk, 1)
+    integer("checkpoint_every", checkpoint_every, 1)
+    mesh = _mesh(devices)
+    model, x_chunks = _placed(mdp, path, jdt, chunk, mesh)
+    args = (occupied_nodes(mdp, jdt), model, x_chunks)
     method = "policy_iteration" if policy_iteration else settings.method
     state = _start(mdp, settings, method, jdt, checkpoint if resume else None, resume)
-    integer("checkpoint_every", checkpoint_every, 1)
-    model = _sharded(model, devices)
+    loop = _Loop(mdp=mdp, settings=settings, path=path, dtype=jdt, exact=bool(policy_iteration),
+                 mesh=mesh if path == "matrix-free" else None)
     t0 = time.perf_counter()
-    compiled = run.lower(*state, jnp.int32(0), occ, model).compile()
+    _run.lower(loop, *state, jnp.int32(0), *args).compile()  # JAX's cache: a no-op for a compiled loop
     t1 = time.perf_counter()
-    state = _run_blocks(compiled, state, occ, model, mdp, settings, method, checkpoint, checkpoint_every)
+    V, pol, r, it, hist = _run_blocks(loop, state, args, method, checkpoint, checkpoint_every)
     t2 = time.perf_counter()
-    V, pol, r, it, hist = state
     residual, iterations = float(r), int(it)
     if not np.isfinite(residual):
         raise FloatingPointError(f"the value became non-finite (residual {residual}); the costs overflow {dtype}")
-    return MDPResult(value=np.asarray(V).reshape(mdp.shape), policy_index=np.asarray(pol).reshape(mdp.shape),
+    value = np.asarray(V).reshape(mdp.shape)
+    return MDPResult(value=-value if isinstance(mdp, ExplicitMDP) and mdp.maximize else value,
+                     policy_index=np.asarray(pol).reshape(mdp.shape),
                      converged=residual <= settings.tol, residual=residual,
                      error_bound=residual / (1 - mdp.gamma), iterations=iterations,
                      residual_history=tuple(float(h) for h in np.asarray(hist)[:iterations]), path=path,

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from gpi_jax import GridMDP, SolverSettings, solve_mdp
+from gpi_jax.dp.grid_mdp import _window as grid_mdp_window
 from gpi_jax.dp.grid_mdp import node_states, stored_model, to_sa_pairs
 
 TIGHT = SolverSettings(tol=1e-7, max_iter=5000)
@@ -62,7 +63,15 @@ def _brute_force(axes, periodic, step, cost, sigma, controls, gamma, q=3, free=N
         if np.abs(Vn - V).max() < 1e-11:
             break
         V = Vn
-    return V, Q.argmin(-1), P
+    return V, Q, P
+
+
+def _assert_greedy_up_to_ties(policy, Q, tol=1e-9):
+    """``policy [T, S]`` picks, at every state, a control whose brute-force ``Q [T, S, A]`` is within
+    ``tol`` of the minimum: the brute force's own argmin, or one tied with it."""
+    picked = np.take_along_axis(Q, policy[..., None], -1)[..., 0]
+    assert np.all(picked <= Q.min(-1) + tol), "a greedy control is worse than the brute force's best"
+    assert (policy == Q.argmin(-1)).mean() > 0.9  # ties are few: most states agree outright
 
 
 def _one_d(**kw):
@@ -70,6 +79,10 @@ def _one_d(**kw):
     return dict(axes=[nodes], periodic=[False], step=lambda k, x, u, xp: 0.9 * x + 0.2 * u,
                 cost=lambda k, x, u, xp: x[..., 0] ** 2 + 0.1 * u[..., 0] ** 2, sigma=(0.15,),
                 controls=np.array([[-1.0], [0.0], [1.0]]), gamma=0.9, **kw)
+
+
+def _wide_noise():
+    return dict(_one_d(), sigma=(0.5,))
 
 
 def _two_d_periodic(**kw):
@@ -92,30 +105,30 @@ def _mdp(spec):
                    steps=spec.get("T", 1), free=spec.get("free"), collision_cost=spec.get("lam", 0.0))
 
 
-@pytest.mark.parametrize("make", [_one_d, _two_d_periodic])
+@pytest.mark.parametrize("make", [_one_d, _two_d_periodic, _wide_noise])
 @pytest.mark.parametrize("path", ["stored", "matrix-free"])
 def test_value_iteration_equals_brute_force(make, path):
     spec = make()
-    want, pol, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
+    want, Q, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
                                 spec["controls"], spec["gamma"])
     with jax.enable_x64(True):
         got = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64")
     assert got.converged and got.path == path
     np.testing.assert_allclose(got.value.reshape(1, -1), want, atol=1e-6)
-    np.testing.assert_array_equal(got.policy_index.reshape(1, -1), pol)
+    _assert_greedy_up_to_ties(got.policy_index.reshape(1, -1), Q)
     assert got.error_bound == pytest.approx(got.residual / (1 - spec["gamma"]))
 
 
 def test_a_time_periodic_mdp_with_a_free_space_equals_brute_force():
     spec = _one_d(T=3, lam=5.0, free=lambda k, x, xp: x[..., 0] < 0.6 - 0.2 * k)
     spec["step"] = lambda k, x, u, xp: 0.9 * x + 0.2 * u + 0.05 * k
-    want, pol, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
+    want, Q, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
                                 spec["controls"], spec["gamma"], free=spec["free"], lam=5.0, T=3)
     with jax.enable_x64(True):
         got = solve_mdp(_mdp(spec), TIGHT, dtype="float64")
     assert got.value.shape == (3, 9)
     np.testing.assert_allclose(got.value, want, atol=1e-6)
-    np.testing.assert_array_equal(got.policy_index, pol)
+    _assert_greedy_up_to_ties(got.policy_index, Q)
 
 
 def test_modified_policy_iteration_reaches_the_same_table_in_fewer_iterations():
@@ -129,7 +142,7 @@ def test_modified_policy_iteration_reaches_the_same_table_in_fewer_iterations():
 @pytest.mark.parametrize("path", ["stored", "matrix-free"])
 def test_policy_iteration_equals_brute_force_in_a_few_improvements(path):
     spec = _two_d_periodic()
-    want, pol, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
+    want, Q, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
                                 spec["controls"], spec["gamma"])
     with jax.enable_x64(True):
         got = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64", policy_iteration=True)
@@ -137,25 +150,60 @@ def test_policy_iteration_equals_brute_force_in_a_few_improvements(path):
     assert got.converged and got.method == "policy_iteration" and vi.method == "value_iteration"
     assert got.iterations <= 10 < vi.iterations  # Howard: a handful of improvements
     np.testing.assert_allclose(got.value.reshape(1, -1), want, atol=1e-6)
-    np.testing.assert_array_equal(got.policy_index.reshape(1, -1), pol)
+    _assert_greedy_up_to_ties(got.policy_index.reshape(1, -1), Q)
 
 
-def test_stored_and_matrix_free_paths_agree_to_float32_rounding():
-    mdp = _mdp(_two_d_periodic())
-    a, b = (solve_mdp(mdp, SolverSettings(tol=1e-5), path=p) for p in ("stored", "matrix-free"))
-    np.testing.assert_allclose(a.value, b.value, rtol=1e-5, atol=1e-5)
-    assert (a.policy_index == b.policy_index).mean() > 0.99
+_IN_TIME = _one_d(T=3, lam=5.0, free=lambda k, x, xp: x[..., 0] < 0.6 - 0.2 * k)
+
+
+@pytest.mark.parametrize("spec", [_two_d_periodic(), _IN_TIME, _wide_noise()],
+                         ids=["2d-periodic", "periodic-in-time", "wide-noise"])
+@pytest.mark.parametrize("sweeps", [0, 5])
+def test_stored_and_matrix_free_paths_agree_bit_for_bit(spec, sweeps):
+    # Both accumulate the same entries in the same order (grid_mdp.expected), so the tables are equal.
+    mdp = _mdp(spec)
+    a, b = (solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=3000, eval_sweeps=sweeps), path=p, chunk=16)
+            for p in ("stored", "matrix-free"))
+    np.testing.assert_array_equal(a.value, b.value)
+    np.testing.assert_array_equal(a.policy_index, b.policy_index)
+    assert a.iterations == b.iterations
+
+
+def test_a_second_solve_of_the_same_mdp_reuses_the_compiled_loop():
+    from gpi_jax.dp import grid_mdp
+    from gpi_jax.dp import solve_mdp as module
+
+    mdp, settings = _mdp(_two_d_periodic()), SolverSettings(tol=1e-5, max_iter=3000)
+    first = solve_mdp(mdp, settings)
+    sizes = module._run._cache_size(), grid_mdp._stored_step._cache_size()
+    again = solve_mdp(mdp, settings)
+    assert (module._run._cache_size(), grid_mdp._stored_step._cache_size()) == sizes
+    np.testing.assert_array_equal(first.value, again.value)
+    solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=3000))  # other settings: another compiled loop
+    assert module._run._cache_size() == sizes[0] + 1
+
+
+@pytest.mark.parametrize("make, window", [(_one_d, 5), (_wide_noise, 0)])
+def test_narrow_noise_takes_a_window_of_nodes_and_wide_noise_two_corners_per_point(make, window):
+    # sigma / h = 0.6 spans 2.1 nodes over the 3 points: 5 window nodes instead of 6 corners;
+    # sigma / h = 2 spans 6.9: the window would be 9, so each point keeps its two corners.
+    mdp = _mdp(make())
+    assert grid_mdp_window(mdp, 0) == window
+    assert mdp.n_successors == (window or 6)
+    m = stored_model(mdp, jnp.float32)
+    assert m.succ.shape == (1, mdp.n_successors, mdp.n_states, mdp.n_controls)
+    np.testing.assert_allclose(np.asarray(m.prob).sum(1), 1.0, atol=1e-6)
 
 
 def test_successor_probabilities_sum_to_one_and_keep_the_mean():
     spec = _two_d_periodic()
     mdp = _mdp(spec)
     m = stored_model(mdp, jnp.float32)
-    np.testing.assert_allclose(np.asarray(m.prob).sum(-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.prob).sum(1), 1.0, atol=1e-5)  # [T, K, S, A]
     # The mean of the discrete successor law is the noise-free step (interior, non-periodic axis).
     x = node_states(mdp)
     k = 2 * 5 + 2  # theta node 2, v node 2 (v = 0): the step stays inside the v box
-    succ, prob = np.asarray(m.succ[0, k, 1]), np.asarray(m.prob[0, k, 1])
+    succ, prob = np.asarray(m.succ[0, :, k, 1]), np.asarray(m.prob[0, :, k, 1])
     v_nodes = np.asarray(spec["axes"][1])
     mean_v = float((prob * v_nodes[succ % 5]).sum())
     assert mean_v == pytest.approx(float(spec["step"](0, x[k], np.array([0.0]), np)[1]), abs=1e-6)
@@ -169,7 +217,7 @@ def test_the_quadrature_matches_monte_carlo_moments():
     m = stored_model(mdp, jnp.float32)
     nodes = np.asarray(spec["axes"][0])
     s, a = 4, 2  # x = 0, u = 1: mean 0.2
-    succ, prob = np.asarray(m.succ[0, s, a]), np.asarray(m.prob[0, s, a])
+    succ, prob = np.asarray(m.succ[0, :, s, a]), np.asarray(m.prob[0, :, s, a])
     mean = float((prob * nodes[succ]).sum())
     var = float((prob * (nodes[succ] - mean) ** 2).sum())
     samples = 0.2 + 0.15 * np.random.default_rng(0).standard_normal(200_000)

@@ -112,7 +112,7 @@ def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monk
 
 
 @pytest.mark.slow
-def test_the_stored_solve_split_over_two_devices_is_the_same_bit_for_bit():
+def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
     import subprocess
     import sys
     import textwrap
@@ -127,10 +127,11 @@ def test_the_stored_solve_split_over_two_devices_is_the_same_bit_for_bit():
         from test_mdp_tables import _mdp
         from gpi_jax import SolverSettings, solve_mdp
         st = SolverSettings(tol=1e-5, max_iter=2000)
-        a, b = (solve_mdp(_mdp(), st, path="stored", devices=n) for n in (1, 2))
         assert jax.local_device_count() == 2
-        same = (np.array_equal(a.value, b.value), np.array_equal(a.policy_index, b.policy_index))
-        print(*same, a.iterations == b.iterations)
+        for path in ("stored", "matrix-free"):
+            a, b = (solve_mdp(_mdp(), st, path=path, devices=n, chunk=7) for n in (1, 2))
+            same = (np.array_equal(a.value, b.value), np.array_equal(a.policy_index, b.policy_index))
+            print(*same, a.iterations == b.iterations)
         try:
             solve_mdp(_mdp(), st, path="stored", devices=3)
         except ValueError as exc:
@@ -139,5 +140,5 @@ def test_the_stored_solve_split_over_two_devices_is_the_same_bit_for_bit():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     lines = run.stdout.splitlines()
-    assert lines[0] == "True True True"
-    assert "devices=3 but this process has 2 local devices" in lines[1]
+    assert lines[:2] == ["True True True"] * 2
+    assert "devices=3 but this process has 2 local devices" in lines[2]

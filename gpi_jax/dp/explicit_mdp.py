@@ -1,0 +1,149 @@
+"""A finite MDP given by its arrays, in QuantEcon's forms: for users who already have ``(P, R)``.
+
+Two forms, as ``quantecon.markov.DiscreteDP`` takes them:
+
+- **product**: ``R [S, A]`` and ``Q [S, A, S]`` (dense); a reward of ``-inf`` marks an infeasible
+  action (with ``maximize=True``; ``+inf`` cost with ``maximize=False``);
+- **state-action pairs**: ``R [L]``, ``Q [L, S]`` (dense or any scipy sparse matrix),
+  ``s_indices [L]`` and ``a_indices [L]``; pairs that are not listed are infeasible.
+
+:func:`gpi_jax.solve_mdp` solves it on the stored path with the same operators, stopping rule and
+guarantees as a :class:`gpi_jax.GridMDP` (it has no ``step`` to recompute, so no matrix-free path).
+The value it returns is in the form's own sense: rewards maximised by default, as QuantEcon does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from gpi_jax.dp.grid_mdp import StoredModel
+
+__all__ = ["ExplicitMDP"]
+
+_ROW_SUM_TOL = 1e-6
+
+
+def _pair_form(R, Q, s_indices, a_indices):
+    """``(R [L], Q [L, S] scipy CSR, s [L], a [L])`` from either form, infeasible product pairs dropped."""
+    import scipy.sparse as sp
+
+    R = np.asarray(R, dtype=float)
+    if R.ndim == 2:
+        if s_indices is not None or a_indices is not None:
+            raise ValueError("s_indices and a_indices belong to the state-action-pair form (R [L]), not R [S, A]")
+        S, A = R.shape
+        Q = np.asarray(Q, dtype=float)
+        if Q.shape != (S, A, S):
+            raise ValueError(f"Q must have shape (S, A, S) = {(S, A, S)} for R of shape {R.shape}, got {Q.shape}")
+        keep = ~np.isinf(R.ravel())  # QuantEcon's mark of an infeasible action
+        s, a = np.repeat(np.arange(S), A)[keep], np.tile(np.arange(A), S)[keep]
+        return R.ravel()[keep], sp.csr_matrix(Q.reshape(S * A, S)[keep]), s, a
+    if R.ndim != 1:
+        raise ValueError(f"R must be [S, A] (product form) or [L] (state-action pairs), got shape {R.shape}")
+    if s_indices is None or a_indices is None:
+        raise ValueError("the state-action-pair form (R [L]) needs s_indices and a_indices")
+    s, a = (np.asarray(v) for v in (s_indices, a_indices))
+    if s.shape != R.shape or a.shape != R.shape or not (np.issubdtype(s.dtype, np.integer)
+                                                        and np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"s_indices and a_indices must be integer arrays of R's length {R.size}, "
+                         f"got shapes {s.shape} and {a.shape}")
+    Q = sp.csr_matrix(Q, dtype=float)
+    if Q.shape[0] != R.size:
+        raise ValueError(f"Q must have one row per pair: {R.size} rows, got {Q.shape[0]}")
+    return R, Q, s, a
+
+
+def _check(R, Q, s, a, S: int) -> None:
+    """Refuses bad probabilities, rewards or indices, naming the first bad pair."""
+    if R.size == 0:
+        raise ValueError("the MDP has no state-action pair")
+    if (s < 0).any() or (s >= S).any() or (a < 0).any():
+        raise ValueError(f"s_indices must lie in [0, {S}) and a_indices be >= 0")
+    bad = np.flatnonzero(~np.isfinite(R))
+    if bad.size:
+        raise ValueError(f"R is not finite at pair {bad[0]} (state {s[bad[0]]}, action {a[bad[0]]}): {R[bad[0]]}")
+    if Q.nnz and (not np.all(np.isfinite(Q.data)) or Q.data.min() < 0):
+        raise ValueError("Q holds negative or non-finite probabilities")
+    sums = np.asarray(Q.sum(axis=1)).ravel()
+    bad = np.flatnonzero(np.abs(sums - 1.0) > _ROW_SUM_TOL)
+    if bad.size:
+        raise ValueError(f"Q's row for state {s[bad[0]]}, action {a[bad[0]]} sums to {sums[bad[0]]:.9g}, not 1")
+    flat = s * (int(a.max()) + 1) + a
+    if np.unique(flat).size != flat.size:
+        raise ValueError("a state-action pair is listed twice in s_indices / a_indices")
+    if np.unique(s).size != S:
+        raise ValueError(f"state {np.setdiff1d(np.arange(S), s)[0]} has no feasible action")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExplicitMDP:
+    """A stationary finite MDP from ``(R, Q)`` (compared and hashed by identity).
+
+    Attributes:
+        R: rewards (``maximize``) or costs: ``[S, A]``, or ``[L]`` with ``s_indices``/``a_indices``.
+        Q: transition probabilities: ``[S, A, S]``, or ``[L, S]`` dense or scipy sparse.
+        gamma: discount in ``(0, 1)`` (QuantEcon's ``beta``).
+        s_indices, a_indices: ``[L]`` state and action of each pair (the pair form only).
+        maximize: ``R`` is a reward to maximise (QuantEcon's convention), else a cost to minimise.
+    """
+
+    R: np.ndarray
+    Q: object
+    gamma: float
+    s_indices: np.ndarray | None = None
+    a_indices: np.ndarray | None = None
+    maximize: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 < float(self.gamma) < 1.0:
+            raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
+        if not isinstance(self.maximize, bool):
+            raise TypeError(f"maximize must be True or False, got {self.maximize!r}")
+        R, Q, s, a = _pair_form(self.R, self.Q, self.s_indices, self.a_indices)
+        _check(R, Q, s, a, Q.shape[1])
+        set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
+        set_("gamma", float(self.gamma))
+        set_("_pairs", (R, Q, s, a))
+
+    steps = 1
+    free = None
+    collision_cost = 0.0
+
+    @property
+    def n_states(self) -> int:
+        return int(self._pairs[1].shape[1])
+
+    @property
+    def n_controls(self) -> int:
+        """``A``: one more than the largest action index."""
+        return int(self._pairs[3].max()) + 1
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(1, S)``: the value table's shape."""
+        return (1, self.n_states)
+
+    @property
+    def n_successors(self) -> int:
+        """``K``: the most nonzero entries of one row of ``Q`` (every row is padded to it)."""
+        return max(int(np.diff(self._pairs[1].indptr).max()), 1)
+
+    def stored_model(self, dtype=jnp.float32) -> StoredModel:
+        """The entries in the solver's layout ``[1, K, S, A]``; infeasible pairs cost ``+inf``."""
+        R, Q, s, a = self._pairs
+        S, A, K = self.n_states, self.n_controls, self.n_successors
+        counts = np.diff(Q.indptr)
+        rows = np.repeat(np.arange(R.size), counts)
+        slot = np.arange(Q.nnz) - np.repeat(Q.indptr[:-1], counts)  # each entry's place in its row
+        succ = np.zeros((K, S, A), np.int32)
+        prob = np.zeros((K, S, A))
+        succ[slot, s[rows], a[rows]] = Q.indices
+        prob[slot, s[rows], a[rows]] = Q.data
+        cost = np.full((S, A), math.inf)
+        cost[s, a] = -R if self.maximize else R
+        return StoredModel(succ=jnp.asarray(succ[None]), prob=jnp.asarray(prob[None], dtype),
+                           cost=jnp.asarray(cost[None], dtype), occupied=jnp.zeros((1, S), dtype))

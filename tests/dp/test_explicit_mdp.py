@@ -1,0 +1,127 @@
+"""An explicit (R, Q) in QuantEcon's two forms: against value iteration written here, QuantEcon, refusals."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from gpi_jax import ExplicitMDP, SolverSettings, solve_mdp
+
+TIGHT = SolverSettings(tol=1e-9, max_iter=20_000)
+
+
+def _random_mdp(seed=0, S=7, A=3, infeasible=3):
+    """Rewards ``R [S, A]`` with ``infeasible`` pairs at ``-inf`` (never a whole state), sparse rows of ``Q``."""
+    rng = np.random.default_rng(seed)
+    R = rng.normal(size=(S, A))
+    Q = rng.random((S, A, S)) * (rng.random((S, A, S)) < 0.4)
+    Q[..., 0] += 0.05  # no empty row
+    Q /= Q.sum(-1, keepdims=True)
+    for s, a in zip(rng.choice(S, infeasible, replace=False), rng.integers(1, A, infeasible), strict=True):
+        R[s, a] = -np.inf
+    return R, Q
+
+
+def _brute_force(R, Q, gamma):
+    """Value iteration on the dense arrays to 1e-13 (rewards maximised), and its Q-values."""
+    V = np.zeros(R.shape[0])
+    for _ in range(100_000):
+        q = np.where(np.isinf(R), -np.inf, R + gamma * Q @ V)
+        Vn = q.max(-1)
+        if np.abs(Vn - V).max() < 1e-13:
+            return Vn, q
+        V = Vn
+    raise AssertionError("brute force did not converge")
+
+
+@pytest.mark.parametrize("kw", [{}, dict(eval_sweeps=5), "pi"], ids=["vi", "mpi", "pi"])
+def test_the_product_form_equals_brute_force(kw):
+    R, Q = _random_mdp()
+    want, q = _brute_force(R, Q, 0.9)
+    with jax.enable_x64(True):
+        settings = SolverSettings(tol=1e-9, max_iter=20_000, **(kw if isinstance(kw, dict) else {}))
+        got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), settings, dtype="float64", policy_iteration=kw == "pi")
+    assert got.converged and got.path == "stored" and got.value.shape == (1, 7)
+    np.testing.assert_allclose(got.value[0], want, atol=1e-7)
+    pol = got.policy_index[0]
+    assert np.all(np.isfinite(R[np.arange(7), pol])), "an infeasible action was chosen"
+    np.testing.assert_allclose(q[np.arange(7), pol], q.max(-1), atol=1e-7)
+
+
+def test_the_pair_form_with_a_sparse_q_gives_the_product_forms_table():
+    R, Q = _random_mdp(seed=1)
+    s, a = np.nonzero(np.isfinite(R))
+    pairs = ExplicitMDP(R=R[s, a], Q=sp.csr_matrix(Q[s, a]), gamma=0.95, s_indices=s, a_indices=a)
+    product = ExplicitMDP(R=R, Q=Q, gamma=0.95)
+    assert pairs.n_successors == product.n_successors == int((Q[s, a] > 0).sum(-1).max())
+    x, y = solve_mdp(pairs, TIGHT), solve_mdp(product, TIGHT)
+    np.testing.assert_array_equal(x.value, y.value)
+    np.testing.assert_array_equal(x.policy_index, y.policy_index)
+
+
+def test_costs_are_minimised_when_asked():
+    R, Q = _random_mdp(seed=2, infeasible=0)
+    with jax.enable_x64(True):
+        rewards = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), TIGHT, dtype="float64")
+        costs = solve_mdp(ExplicitMDP(R=-R, Q=Q, gamma=0.9, maximize=False), TIGHT, dtype="float64")
+    np.testing.assert_array_equal(costs.value, -rewards.value)
+    np.testing.assert_array_equal(costs.policy_index, rewards.policy_index)
+
+
+def test_quantecon_reads_the_same_mdp_and_finds_the_same_values():
+    quantecon = pytest.importorskip("quantecon")
+    R, Q = _random_mdp(seed=3, S=30, A=4, infeasible=6)
+    with jax.enable_x64(True):
+        ours = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.95), TIGHT, dtype="float64")
+    theirs = quantecon.markov.DiscreteDP(R, Q, 0.95).solve(method="policy_iteration")
+    np.testing.assert_allclose(ours.value[0], theirs.v, atol=1e-6)
+    np.testing.assert_array_equal(ours.policy_index[0], theirs.sigma)
+
+
+def _pair_kw():
+    R, Q = _random_mdp(infeasible=0)
+    s, a = np.repeat(np.arange(7), 3), np.tile(np.arange(3), 7)
+    return dict(R=R.ravel(), Q=Q.reshape(21, 7), s_indices=s, a_indices=a)
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda kw: dict(kw, Q=kw["Q"] * 1.01), "sums to"),
+    (lambda kw: dict(kw, Q=np.where(np.arange(7) == 0, -0.1, kw["Q"]) + np.where(np.arange(7) == 1, 0.1, 0)),
+     "negative"),
+    (lambda kw: dict(kw, R=np.where(np.arange(21) == 4, np.nan, kw["R"])), "not finite at pair 4"),
+    (lambda kw: dict(kw, s_indices=kw["s_indices"][:-1]), "integer arrays of R's length"),
+    (lambda kw: dict(kw, s_indices=kw["s_indices"] * 1.0), "integer arrays"),
+    (lambda kw: dict(kw, a_indices=np.zeros(21, int)), "listed twice"),
+    (lambda kw: dict(kw, s_indices=np.minimum(kw["s_indices"], 5)), "listed twice"),
+    (lambda kw: dict(kw, s_indices=kw["s_indices"] + 1), r"s_indices must lie in \[0, 7\)"),
+    (lambda kw: {k: kw[k] for k in ("R", "Q")}, "needs s_indices and a_indices"),
+    (lambda kw: dict(kw, gamma=1.0), "gamma"),
+    (lambda kw: dict(kw, Q=kw["Q"][:-1]), "one row per pair"),
+])
+def test_bad_explicit_mdps_are_refused(change, match):
+    kw = change(_pair_kw())
+    with pytest.raises(ValueError, match=match):
+        ExplicitMDP(**{"gamma": 0.9, **kw})
+
+
+def test_product_form_refusals():
+    R, Q = _random_mdp(infeasible=0)
+    with pytest.raises(ValueError, match=r"shape \(S, A, S\)"):
+        ExplicitMDP(R=R, Q=Q[:, :, :-1], gamma=0.9)
+    R[2] = -np.inf
+    with pytest.raises(ValueError, match="state 2 has no feasible action"):
+        ExplicitMDP(R=R, Q=Q, gamma=0.9)
+    with pytest.raises(TypeError, match="maximize"):
+        ExplicitMDP(R=np.ones((7, 3)), Q=Q, gamma=0.9, maximize="yes")
+
+
+def test_an_explicit_mdp_has_no_matrix_free_path_nor_checkpoints(tmp_path):
+    mdp = ExplicitMDP(R=np.ones((2, 1)), Q=np.full((2, 1, 2), 0.5), gamma=0.5)
+    with pytest.raises(ValueError, match="stored path without checkpoints"):
+        solve_mdp(mdp, path="matrix-free")
+    with pytest.raises(ValueError, match="stored path without checkpoints"):
+        solve_mdp(mdp, checkpoint=tmp_path / "c.h5")
+    with pytest.raises(TypeError, match="GridMDP or an ExplicitMDP"):
+        solve_mdp((np.ones(2), np.eye(2)))
