@@ -239,6 +239,7 @@ def test_the_state_action_pair_export_gives_quantecon_the_same_values():
 
 
 @pytest.mark.parametrize("change, match", [
+    (dict(axes=[np.array([])]), "got 0 nodes"),
     (dict(axes=[np.array([0.0])]), "at least 2"),
     (dict(axes=[np.array([0.0, 0.0, 1.0])]), "strictly increasing"),
     (dict(axes=[np.linspace(0, 1, 3)] * 5, sigma=(0.1,) * 5, periodic=None), "1 to 4 axes"),
