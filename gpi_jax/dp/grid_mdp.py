@@ -4,10 +4,12 @@ The successor of node ``x`` under control ``u`` at step ``k`` is ``step(k, x, u)
 ``z`` standard normal. Its law is replaced by a discrete one on the nodes, as for the tracking model
 (:mod:`gpi_jax.dp.kernels`): each noisy axis takes ``quad_nodes`` Gauss-Hermite points (mean and
 variance exact), and each point of the product rule spreads its probability multilinearly over the
-``2^N`` nodes around it (clamped at the box's edges, wrapped on periodic axes). So each state-action
-pair has ``K = quad_nodes^d 2^N`` successor entries (``d`` noisy axes): ``succ [.., K]`` node indices
-and ``prob [.., K]`` probabilities, computed in JAX by :func:`successors` (matrix-free) or once and
-stored (:func:`stored_model`).
+``2^N`` nodes around it (clamped at the box's edges, wrapped on periodic axes). The rule factors
+over the axes, and so do the entries: per axis, two nodes per point (or, where the noise is constant
+and under about a node spacing, a window of consecutive nodes holding the points' summed weights),
+and the ``K`` entries of a state-action pair are the tensor product of those per-axis lists
+(:func:`entries`). They are recomputed in every backup (matrix-free, :func:`expected`) or computed
+once and stored (:func:`stored_model`); both paths accumulate them in the same order.
 
 With the free-space test ``free(k, x, xp)``, a successor node outside the free space pays
 ``collision_cost`` (as the tracking model's occupancy does):

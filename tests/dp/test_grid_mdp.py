@@ -183,6 +183,23 @@ def test_a_second_solve_of_the_same_mdp_reuses_the_compiled_loop():
     assert module._run._cache_size() == sizes[0] + 1
 
 
+@pytest.mark.parametrize("periodic", [False, True])
+@pytest.mark.parametrize("sigma", [0.02, 0.1, 0.19])
+def test_the_window_of_nodes_is_the_per_point_law_with_duplicates_merged(monkeypatch, periodic, sigma):
+    # Same points, same hat weights: the dense rows of P must agree whichever form builds them,
+    # for means near both edges (clamped there, or wrapping) and inside.
+    from gpi_jax.dp import grid_mdp
+
+    spec = dict(_one_d(), sigma=(sigma,), periodic=[periodic], step=lambda k, x, u, xp: 1.1 * x + 0.45 * u,
+                axes=[np.linspace(-1.0, 1.0, 9)[:-1] if periodic else np.linspace(-1.0, 1.0, 9)])
+    assert grid_mdp._window(_mdp(spec), 0) > 0
+    with jax.enable_x64(True):
+        windowed = to_sa_pairs(_mdp(spec))[1].toarray()
+        monkeypatch.setattr(grid_mdp, "_window", lambda mdp, i: 0)
+        per_point = to_sa_pairs(_mdp(spec))[1].toarray()
+    np.testing.assert_allclose(windowed, per_point, atol=1e-12)
+
+
 @pytest.mark.parametrize("make, window", [(_one_d, 5), (_wide_noise, 0)])
 def test_narrow_noise_takes_a_window_of_nodes_and_wide_noise_two_corners_per_point(make, window):
     # sigma / h = 0.6 spans 2.1 nodes over the 3 points: 5 window nodes instead of 6 corners;
