@@ -2,8 +2,9 @@
 
 101 x 101 states (angle periodic, 0 upright; angular velocity in [-8, 8] rad/s), 11 torques in
 [-2, 2] (below gravity's 9.81: the policy must pump), noise on the velocity, gamma 0.98. QuantEcon
-gets our exported state-action-pair form (``gpi_jax.dp.grid_mdp.to_sa_pairs``); both solve to
-``tol``; V is compared (relative to max |V|) and the greedy controls (ties counted apart).
+gets our exported state-action-pair form (``gpi_jax.dp.grid_mdp.to_sa_pairs``); both stop at a
+Bellman residual of ``tol`` (QuantEcon's ``epsilon`` chosen to match, :func:`_epsilon`); V is
+compared (relative to max |V|) and the greedy controls (ties counted apart).
 
 Times, each tool by each method (VI, PI, MPI with 20 sweeps):
 
@@ -63,10 +64,21 @@ def _ours(mdp, method: str, tol: float):
                 iterations=res.iterations, residual=res.residual), res
 
 
+def _epsilon(method: str, tol: float, beta: float) -> float:
+    """QuantEcon's ``epsilon`` that makes it stop where ours does: at a Bellman residual of ``tol``.
+
+    Its value iteration stops when ``||v' - v|| < epsilon (1 - beta) / (2 beta)`` and its modified
+    policy iteration when the span of ``T v - v`` is below ``epsilon (1 - beta) / beta``; ours stops
+    when ``||T V - V|| <= tol``. Policy iteration stops when the policy repeats (``epsilon`` unused).
+    """
+    return tol * (2 * beta if method == "value_iteration" else beta) / (1 - beta)
+
+
 def _quantecon(ddp, method: str, tol: float) -> tuple[dict, object]:
+    eps = _epsilon(method, tol, ddp.beta)
     t0 = time.perf_counter()
-    res = ddp.solve(method=method, epsilon=tol, max_iter=100_000, **({"k": 20} if method.startswith("mod") else {}))
-    return dict(wall_s=time.perf_counter() - t0, iterations=int(res.num_iter)), res
+    res = ddp.solve(method=method, epsilon=eps, max_iter=100_000, **({"k": 20} if method.startswith("mod") else {}))
+    return dict(wall_s=time.perf_counter() - t0, iterations=int(res.num_iter), epsilon=eps), res
 
 
 def _worker(args) -> None:
