@@ -250,19 +250,26 @@ def _start(mdp: GridMDP, settings: SolverSettings, method: str, jdt, checkpoint,
     return tuple(jnp.asarray(a, b.dtype) for a, b in zip(saved, state, strict=True))
 
 
-def _run_blocks(loop: _Loop, state, args, method, checkpoint, every: int):
-    """Runs the compiled loop to the end, in blocks of ``every`` iterations with a checkpoint after each."""
-    mdp, settings = loop.mdp, loop.settings
-    while True:
-        it = int(state[3])
-        stop = settings.max_iter if checkpoint is None else min(it + every, settings.max_iter)
-        state = jax.block_until_ready(_run(loop, *state, jnp.int32(stop), *args))
-        if checkpoint is not None:
-            from gpi_jax.io import mdp_tables
+def _run_blocks(loop: _Loop, state, args, method, checkpoint, every: int, progress: bool):
+    """Runs the compiled loop to the end: in one call, or (with a checkpoint or a progress bar) in
+    blocks of ``every`` iterations, each followed by its checkpoint and the bar's update."""
+    from tqdm.auto import tqdm
 
-            mdp_tables.write_mdp_checkpoint(checkpoint, mdp, method, settings, state)
-        if float(state[2]) <= settings.tol or int(state[3]) >= settings.max_iter:
-            return state
+    mdp, settings = loop.mdp, loop.settings
+    with tqdm(total=settings.max_iter, initial=int(state[3]), unit="it", desc=f"{method}, {loop.path}",
+              disable=not progress, dynamic_ncols=True, leave=False) as bar:
+        while True:
+            it = int(state[3])
+            stop = min(it + every, settings.max_iter) if checkpoint is not None or progress else settings.max_iter
+            state = jax.block_until_ready(_run(loop, *state, jnp.int32(stop), *args))
+            if checkpoint is not None:
+                from gpi_jax.io import mdp_tables
+
+                mdp_tables.write_mdp_checkpoint(checkpoint, mdp, method, settings, state)
+            bar.update(int(state[3]) - it)
+            bar.set_postfix_str(f"residual {float(state[2]):.3g} (tol {settings.tol:g})")
+            if float(state[2]) <= settings.tol or int(state[3]) >= settings.max_iter:
+                return state
 
 
 def _mesh(devices: int | None) -> Mesh | None:
@@ -314,7 +321,7 @@ def _checked_path(mdp, path: str | None, dtype: str, checkpoint) -> str:
 def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None, *, path: str | None = None,
               dtype: str = "float32", chunk: int = 16384, policy_iteration: bool = False,
               checkpoint=None, checkpoint_every: int = 50, resume: bool = False,
-              devices: int | None = 1) -> MDPResult:
+              devices: int | None = 1, progress: bool = False) -> MDPResult:
     """Solves ``mdp`` by value iteration (``settings.eval_sweeps == 0``), modified policy iteration, or
     policy iteration (``policy_iteration=True``; ``eval_sweeps`` is then unused).
 
@@ -337,6 +344,8 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None
         path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory).
         dtype: ``"float32"`` or ``"float64"`` (x64 mode needed).
         chunk: states per matrix-free batch (bounds its peak memory).
+        progress: a progress bar on stderr (iterations and residual), updated every
+            ``checkpoint_every`` iterations; the table is the same bit for bit.
 
     Raises:
         ValueError: an unknown path, or non-finite step, sigma or cost values on the nodes.
@@ -357,7 +366,7 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None
     t0 = time.perf_counter()
     _run.lower(loop, *state, jnp.int32(0), *args).compile()  # JAX's cache: a no-op for a compiled loop
     t1 = time.perf_counter()
-    V, pol, r, it, hist = _run_blocks(loop, state, args, method, checkpoint, checkpoint_every)
+    V, pol, r, it, hist = _run_blocks(loop, state, args, method, checkpoint, checkpoint_every, progress)
     t2 = time.perf_counter()
     residual, iterations = float(r), int(it)
     if not np.isfinite(residual):

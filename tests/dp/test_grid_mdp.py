@@ -277,3 +277,14 @@ def test_a_step_with_non_finite_outputs_is_refused_before_the_solve(path):
     spec["step"] = lambda k, x, u, xp: xp.log(x - 0.5)  # NaN below 0.5
     with pytest.raises(ValueError, match="non-finite"):
         solve_mdp(_mdp(spec), path=path)
+
+
+def test_a_progress_bar_reports_the_residual_and_leaves_the_table_alone(capsys):
+    mdp, settings = _mdp(_two_d_periodic()), SolverSettings(tol=1e-6, max_iter=3000)
+    quiet = solve_mdp(mdp, settings)
+    assert capsys.readouterr().err == ""
+    shown = solve_mdp(mdp, settings, progress=True, checkpoint_every=7)
+    err = capsys.readouterr().err
+    assert "value_iteration, stored" in err and "residual" in err and f"{shown.iterations}/3000" in err
+    np.testing.assert_array_equal(quiet.value, shown.value)
+    assert quiet.iterations == shown.iterations
