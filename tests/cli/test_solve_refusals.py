@@ -162,8 +162,11 @@ def test_an_interrupted_solve_ends_at_once_and_leaves_nothing_behind(tmp_path, s
     import signal
 
     out = tmp_path / "t.h5"
+    # A tolerance float32 cannot reach: the solve is still running whenever the signal lands (at the
+    # default tolerance a fast pass could finish the solve between the bar's first line and the signal).
     proc = subprocess.Popen([sys.executable, "-m", "gpi_jax.solve", "--nx", "41", "--nth", "81", "--out", str(out),
-                             "--no-compile-cache"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--no-compile-cache", "--tol", "1e-12", "--max-iter", "1000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while "improve" not in (line := proc.stderr.read(200) or "") and time.time() < deadline:
         if proc.poll() is not None:
