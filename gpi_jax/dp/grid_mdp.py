@@ -37,8 +37,14 @@ from jax.experimental import sparse
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["GridMDP", "StoredModel", "chunked_states", "entries", "expected", "node_states", "stored_model",
-           "successors", "to_sa_pairs"]
+__all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
+           "stored_model", "successors", "to_sa_pairs"]
+
+
+def _spacing(ax) -> float | None:
+    """The node spacing of a uniform axis (to 1e-9 relative), or None for a non-uniform one."""
+    h = (ax[-1] - ax[0]) / (len(ax) - 1)
+    return h if np.allclose(np.diff(ax), h, rtol=1e-9, atol=0) else None
 
 
 def _axis(a, i: int) -> tuple[float, ...]:
@@ -98,7 +104,7 @@ class GridMDP:
         if len(periodic) != len(axes):
             raise ValueError(f"periodic holds {len(periodic)} flags for {len(axes)} axes")
         for i, (ax, per) in enumerate(zip(axes, periodic, strict=True)):
-            if per and not np.allclose(np.diff(ax), ax[1] - ax[0], rtol=1e-9, atol=0):
+            if per and _spacing(ax) is None:
                 raise ValueError(f"periodic axis {i} must have uniform nodes")
         set_("periodic", periodic)
         if not callable(self.sigma):
@@ -158,14 +164,14 @@ def _axis_corners(mdp: GridMDP, i: int, p) -> list:
     """The two nodes around positions ``p [...]`` on axis ``i``: ``[(flat offset, weight)] * 2``, the
     offset being the node index times the axis' stride (clamped at the box's edges, wrapped if periodic)."""
     ax, per, stride = mdp.axes[i], mdp.periodic[i], _strides(mdp)[i]
-    n, lo, h = len(ax), ax[0], (ax[-1] - ax[0]) / (len(ax) - 1)
+    n, lo, h = len(ax), ax[0], _spacing(ax)
     if per:
         f = (p - lo) / h
         i0 = jnp.floor(f)
         t = f - i0
         i0 = jnp.mod(i0.astype(jnp.int32), n)
         i1 = jnp.mod(i0 + 1, n)
-    elif np.allclose(np.diff(ax), h, rtol=1e-9, atol=0):  # uniform: arithmetic, no search
+    elif h is not None:  # uniform: arithmetic, no search
         f = jnp.clip((p - lo) / h, 0, n - 1)
         i0 = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
         t = f - i0
@@ -198,11 +204,8 @@ def _window(mdp: GridMDP, i: int) -> int:
     nodes; where ``W < 2 quad_nodes`` (noise under about a node spacing) the window has fewer entries
     than two corners per point. A thousandth of a node is added to the span against rounding.
     """
-    ax = mdp.axes[i]
-    if callable(mdp.sigma) or mdp.sigma[i] == 0:
-        return 0
-    h = (ax[-1] - ax[0]) / (len(ax) - 1)
-    if not np.allclose(np.diff(ax), h, rtol=1e-9, atol=0):
+    h = _spacing(mdp.axes[i])
+    if callable(mdp.sigma) or mdp.sigma[i] == 0 or h is None:
         return 0
     z, _ = gauss_hermite(1.0, mdp.quad_nodes)
     width = int(np.ceil(mdp.sigma[i] / h * (z.max() - z.min()) + 1e-3)) + 2
@@ -219,7 +222,7 @@ def _axis_entries(mdp: GridMDP, i: int, mean, sig) -> list:
         return [(ix, float(wj) * wc) for zj, wj in zip(z, w, strict=True)
                 for ix, wc in _axis_corners(mdp, i, mean + sig * float(zj))]
     ax, n, stride = mdp.axes[i], len(mdp.axes[i]), _strides(mdp)[i]
-    h = (ax[-1] - ax[0]) / (n - 1)
+    h = _spacing(ax)
     pos = ((mean - ax[0]) / h)[..., None] + (sig / h)[..., None] * jnp.asarray(z, mean.dtype)  # [..., P] node units
     pos = pos if mdp.periodic[i] else jnp.clip(pos, 0, n - 1)
     base, wts, _ = interp_kernel(pos, jnp.asarray(w, mean.dtype), xp=jnp, width=width)
@@ -256,18 +259,20 @@ def expected(pairs: list, c: jax.Array) -> jax.Array:
     return out
 
 
+def all_pairs(x, u, xp=jnp):
+    """Every state with every control, laid out whole (``x [B, N]``, ``u [A, m]`` -> ``[B, A, N]``,
+    ``[B, A, m]``), so that the user's functions need not broadcast."""
+    B, (A, m), N = x.shape[0], u.shape, x.shape[1]
+    return xp.broadcast_to(x[:, None, :], (B, A, N)), xp.broadcast_to(u[None, :, :], (B, A, m))
+
+
 def successors(mdp: GridMDP, k, x, dtype=jnp.float32):
     """Successor entries of states ``x [B, N]`` under every control, at step ``k`` (JAX, jit-able).
 
     Returns:
         ``(succ [B, A, K] int32, prob [B, A, K], cost [B, A])``; each row of ``prob`` sums to 1.
     """
-    u = jnp.asarray(mdp.controls, dtype)  # [A, m]
-    B, A, N = x.shape[0], u.shape[0], x.shape[1]
-    # Every pair laid out whole, so that the user's functions need not broadcast.
-    xb = jnp.broadcast_to(x[:, None, :], (B, A, N))
-    ub = jnp.broadcast_to(u[None, :, :], (B, A, u.shape[1]))
-    pairs, cost = entries(mdp, k, xb, ub, dtype)
+    pairs, cost = entries(mdp, k, *all_pairs(x, jnp.asarray(mdp.controls, dtype)), dtype)
     return jnp.stack([e[0] for e in pairs], -1), jnp.stack([e[1] for e in pairs], -1), cost
 
 
@@ -319,9 +324,7 @@ def _stored_step(mdp: GridMDP, k: int, x_chunks, dtype):
     u = jnp.asarray(mdp.controls, dtype)
 
     def per_chunk(xc):
-        B, (A, m), N = xc.shape[0], u.shape, xc.shape[1]
-        pairs, cost = entries(mdp, k, jnp.broadcast_to(xc[:, None], (B, A, N)), jnp.broadcast_to(u[None], (B, A, m)),
-                              dtype)
+        pairs, cost = entries(mdp, k, *all_pairs(xc, u), dtype)
         return jnp.stack([e[0] for e in pairs]), jnp.stack([e[1] for e in pairs]), cost
 
     succ, prob, cost = lax.map(per_chunk, x_chunks)  # [C, K, B, A] / [C, B, A]

@@ -97,7 +97,7 @@ def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384
     P = mdp.quad_nodes ** len(mdp.noisy_axes())  # quadrature points per pair
     tables = T * S * (5 * itemsize + 8) + T * S * A * 2 * itemsize  # V, TV, occ, cont, history; q and argmin
     if path == "stored":
-        # built in chunks, concatenated per step, then stacked: three copies at the peak
+        # built chunk by chunk on the device, laid out per step, then stacked: three copies at the peak
         return _RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 3
     B = min(chunk, S)
     per_chunk = B * A * (P * N * 3 * itemsize + K * (8 + 3 * itemsize) + 4 * itemsize)  # points, corners, gathers
@@ -147,12 +147,7 @@ def _free(loop: _Loop, k: int, c, x_chunks, pol_chunks=None):
     u = jnp.asarray(mdp.controls, dt)
 
     def per_chunk(c, xc, pc):
-        if pc is None:  # every pair laid out whole, so that the user's functions need not broadcast
-            B, (A, m), N = xc.shape[0], u.shape, xc.shape[1]
-            xb, ub = jnp.broadcast_to(xc[:, None], (B, A, N)), jnp.broadcast_to(u[None], (B, A, m))
-        else:
-            xb, ub = xc, u[pc]
-        pairs, cost = entries(mdp, k, xb, ub, dt)
+        pairs, cost = entries(mdp, k, *(grid_mdp.all_pairs(xc, u) if pc is None else (xc, u[pc])), dt)
         return cost + expected(pairs, c)
 
     def local(c, xs, ps):
@@ -165,10 +160,15 @@ def _free(loop: _Loop, k: int, c, x_chunks, pol_chunks=None):
     return q.reshape((-1,) + q.shape[2:])[: mdp.n_states]
 
 
+def _continuation(loop: _Loop, V, occ):
+    """``[T, S]``: ``lambda occ + gamma V`` of each step's successor step."""
+    return (loop.mdp.collision_cost * occ + loop.mdp.gamma * V)[loop.k_next]
+
+
 def _q_values(loop: _Loop, V, occ, model, x_chunks):
     """``[T, S, A]`` state-action values against ``V [T, S]``."""
     mdp = loop.mdp
-    cont = (mdp.collision_cost * occ + mdp.gamma * V)[loop.k_next]  # [T, S]: each step's successor step
+    cont = _continuation(loop, V, occ)
     if loop.path == "stored":
         return model.cost + _stored_expected(cont, model.succ, model.prob)
     return jnp.stack([_free(loop, k, cont[k], x_chunks) for k in range(mdp.steps)])
@@ -198,14 +198,14 @@ def _evaluations(loop: _Loop, V, pol, occ, model, x_chunks):
         succ, prob, cost = pick(model.succ), pick(model.prob), pick(model.cost)  # [T, K, S] / [T, S]
 
         def sweep(_, v):
-            cont = (mdp.collision_cost * occ + mdp.gamma * v)[loop.k_next]
+            cont = _continuation(loop, v, occ)
             return cost + _stored_expected(cont, succ, prob)
     else:  # the policy's control only: a sweep recomputes 1 / A of an improvement's entries
         C, B = x_chunks.shape[:2]
         pol_chunks = jnp.pad(pol, ((0, 0), (0, C * B - mdp.n_states)), mode="edge").reshape(mdp.steps, C, B)
 
         def sweep(_, v):
-            cont = (mdp.collision_cost * occ + mdp.gamma * v)[loop.k_next]
+            cont = _continuation(loop, v, occ)
             return jnp.stack([_free(loop, k, cont[k], x_chunks, pol_chunks[k]) for k in range(mdp.steps)])
     if not loop.exact:
         return lax.fori_loop(0, loop.settings.eval_sweeps, sweep, V)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from gpi_jax.dp.grid_mdp import GridMDP, node_states
+from gpi_jax.dp.grid_mdp import GridMDP, all_pairs, node_states
 from gpi_jax.io.files import check_target, policy_index_dtype, sealed_hdf5
 from gpi_jax.io.seal import check_seal
 from gpi_jax.io.tables import TableError
@@ -57,8 +57,7 @@ def mdp_record(mdp: GridMDP) -> dict[str, Any]:
     x = node_states(mdp)
     x = x[np.linspace(0, len(x) - 1, min(_SAMPLE, len(x))).astype(int)]  # [B, N]
     u = mdp.controls
-    xb = np.broadcast_to(x[:, None, :], (len(x), len(u), x.shape[1]))
-    ub = np.broadcast_to(u[None, :, :], (len(x), len(u), u.shape[1]))
+    xb, ub = all_pairs(x, u, np)
     steps, costs, frees, sigmas = [], [], [], []
     with np.errstate(all="ignore"):
         for k in range(mdp.steps):
