@@ -1,12 +1,12 @@
 """XLA's CPU compiler options for the solver's programs: compile time against step time.
 
-For each grid and dtype it compiles the solver's improvement program (the block of
-``--chunk`` steps, :func:`gpi_jax.dp.sweeps.compile_programs`' ``improve``) in a fresh process with
-XLA's defaults and with the small-step options (:data:`gpi_jax.dp.sweeps._QUICK_COMPILE`), taking
-turns, and reports per run: the lowering (JAX's tracing and MLIR), XLA's compile, the first block
-call and the median of the later ones (backward sweep from ``V = 0``, two passes). The solver uses
-the small-step options on a CPU for steps of fewer than ``QUICK_COMPILE_MAX_BACKUPS`` backups
-(:func:`gpi_jax.dp.sweeps.quick_compile`); this script shows the trade on both sides of that line.
+For each grid and dtype it compiles the one loop (:mod:`gpi_jax.dp.gpi`, the tracking backup with
+the windows step) in a fresh process with XLA's defaults and with the small-step options
+(:data:`gpi_jax.dp.backups.tracking.QUICK_COMPILE`), taking turns, and reports per run: the lowering
+(JAX's tracing and MLIR), XLA's compile, the first pass (a call of one iteration) and the median of the
+next two. The solver uses the small-step options on a CPU for steps of fewer than
+``QUICK_COMPILE_MAX_BACKUPS`` backups (:func:`gpi_jax.dp.backups.tracking.quick_compile`); this script
+shows the trade on both sides of that line.
 
     python benchmarks/compile_options.py                        # the default cases, 3 rounds
     python benchmarks/compile_options.py --cases 13:float64 21:float32 --rounds 5
@@ -35,40 +35,32 @@ def _worker(n: int, dtype: str, quick: bool, chunk: int) -> dict:
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    import numpy as np
 
-    from gpi_jax import Grid, Problem, build_model
-    from gpi_jax.dp import sweeps
+    from gpi_jax import Grid, Problem, SolverSettings, build_model
+    from gpi_jax.dp import loop
+    from gpi_jax.dp.backups.tracking import QUICK_COMPILE, TrackingBackup, step_backups
     from gpi_jax.dp.bellman import improve_step
 
     problem = Problem()
     grid = Grid.for_problem(problem, nx=n, ny=n, nth=n, nv=11, nw=21, extent=(1.5, 1.5))
     model = build_model(problem, grid, dtype=dtype)
-    T = model.occupancy.shape[0]
-    X, Y, H = model.state_cost.shape
-    length = sweeps.chunk_length(T, chunk)
-    value = jax.ShapeDtypeStruct((T, X, Y, H), model.state_cost.dtype)
-    policy = jax.ShapeDtypeStruct((T, X, Y, H), jnp.int32)
-    k0 = jax.ShapeDtypeStruct((), jnp.int32)
-    flag = jax.ShapeDtypeStruct((), jnp.bool_)
+    backup = TrackingBackup.of(model, SolverSettings(improve=improve_step))
+    settings = SolverSettings(chunk=chunk).resolved(backup.defaults, backup.steps)
+    cfg = loop.config(backup, settings)
+    state = loop.start_state(backup, cfg.max_iter)
     t0 = time.perf_counter()
-    lowered = sweeps._improve_chunk.lower(model, value, policy, None, k0, k0, flag, length=length, gauss_seidel=True,
-                                          improve=improve_step, mesh=None, batch=1)
+    lowered = jax.jit(loop._run_impl, static_argnums=0).lower(cfg, state, jnp.int32(1), model)
     t1 = time.perf_counter()
-    exe = lowered.compile(compiler_options=dict(sweeps._QUICK_COMPILE) if quick else None)
+    exe = lowered.compile(compiler_options=dict(QUICK_COMPILE) if quick else None)
     t2 = time.perf_counter()
-    v = jnp.asarray(np.zeros((T, X, Y, H), model.state_cost.dtype))
-    p = jnp.asarray(np.zeros((T, X, Y, H), np.int32))
     calls = []
-    for _ in range(2):
-        for hi in range(T - 1, -1, -length):
-            t = time.perf_counter()
-            v, p, d = exe(model, v, p, None, jnp.int32(hi), jnp.int32(length), np.bool_(True))
-            np.asarray(d)
-            calls.append(time.perf_counter() - t)
+    for stop in range(1, 4):  # the first pass, then two more (a block of one pass each)
+        t = time.perf_counter()
+        state = jax.block_until_ready(exe(state, jnp.int32(stop), model))
+        calls.append(time.perf_counter() - t)
     return dict(lower_s=t1 - t0, compile_s=t2 - t1, first_call_s=calls[0],
-                block_s=statistics.median(calls[1:]), steps_per_block=length,
-                backups_per_step=sweeps.step_backups(model))
+                block_s=statistics.median(calls[1:]), steps_per_block=backup.steps,
+                backups_per_step=step_backups(model))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), metavar="N:DTYPE",
                     help="grid n (n x n x n) and dtype (float32 or float64)")
     ap.add_argument("--rounds", type=int, default=3, help="fresh processes per case and option set")
-    ap.add_argument("--chunk", type=int, default=10, help="steps per block (the solver's default)")
+    ap.add_argument("--chunk", type=int, default=10, help="steps between early-end checks (the solver's default)")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out")
     ap.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)

@@ -51,14 +51,15 @@ def main(argv=None) -> None:
     t2 = time.perf_counter()
     va, vb = np.asarray(structured.value, float), np.asarray(generic.value, float)
     scale = float(np.abs(va).max())
-    differ = np.argwhere(np.asarray(structured.policy) != generic.policy_index)
+    differ = np.argwhere(np.asarray(structured.policy_index) != generic.policy_index)
     model64 = build_model(problem, grid, dtype="float64")
     gaps = []
     for k in np.unique(differ[:, 0]) if len(differ) else []:
         q = np.asarray(q_values_step(model64, jnp.asarray(va[(k + 1) % grid.nt]), jnp.int32(k)))
         q = q.reshape(q.shape[:3] + (-1,))
         for _, i, j, l in differ[differ[:, 0] == k]:
-            gaps.append(abs(q[i, j, l, structured.policy[k, i, j, l]] - q[i, j, l, generic.policy_index[k, i, j, l]]))
+            a, b = structured.policy_index[k, i, j, l], generic.policy_index[k, i, j, l]
+            gaps.append(abs(q[i, j, l, a] - q[i, j, l, b]))
     gaps = np.asarray(gaps) / scale
     out = dict(grid=[grid.nt, grid.nx, grid.ny, grid.nth], controls=grid.n_controls, tol=args.tol,
                structured=dict(converged=structured.converged, residual=structured.residual, seconds=t1 - t0),

@@ -34,18 +34,18 @@ DEFAULT_SIZES = ["11", "21", "31", "41", "61", "81", "21x81", "41x161", "81x161"
 def time_step(model, value, *, heading_batch: int, steps: int = 5, burst: int = 3) -> dict:
     """Median time of one jitted improvement step on ``value [X, Y, H]``: ``steps`` bursts of ``burst`` steps.
 
-    Compiled as the solver compiles its programs (:func:`gpi_jax.dp.sweeps.quick_compile`).
+    Compiled with the options the solver's loop gets (:func:`gpi_jax.dp.backups.tracking.quick_compile`).
     """
     import jax
     import jax.numpy as jnp
 
-    from gpi_jax.dp import sweeps
+    from gpi_jax.dp.backups.tracking import QUICK_COMPILE, quick_compile, step_backups
     from gpi_jax.dp.bellman import improve_step
 
     T = model.occupancy.shape[0]
     # Compiled with the XLA options the solver's own programs get on this grid.
-    quick = sweeps.quick_compile(model)
-    options = dict(sweeps._QUICK_COMPILE) if quick else None
+    quick = quick_compile(model)
+    options = dict(QUICK_COMPILE) if quick else None
     fn = jax.jit(lambda m, v, k: improve_step(m, v, k, heading_batch=heading_batch))
     fn = fn.lower(model, value, jnp.int32(0)).compile(compiler_options=options)
     jax.block_until_ready(fn(model, value, jnp.int32(0)))
@@ -57,7 +57,7 @@ def time_step(model, value, *, heading_batch: int, steps: int = 5, burst: int = 
             jax.block_until_ready(fn(model, value, k))
         times.append((time.perf_counter() - t) / burst)
     step = sorted(times)[len(times) // 2]
-    return dict(step_s=step, backups_per_s=sweeps.step_backups(model) / step, heading_batch=heading_batch,
+    return dict(step_s=step, backups_per_s=step_backups(model) / step, heading_batch=heading_batch,
                 quick_compile=quick)
 
 
@@ -83,16 +83,16 @@ def run_one(cfg: dict, queue) -> None:
     settings = SolverSettings(sweep=cfg["sweep"], max_iter=cfg["max_iter"], eval_sweeps=cfg.get("eval_sweeps", 0),
                               devices=cfg.get("devices", 1))
     res = solve_model(model, settings, progress=False)
-    passes_s = sum(res.pass_seconds)
-    cpu_over_wall = res.pass_cpu_seconds / passes_s if passes_s > 0 else float("nan")
+    passes_s = res.solve_seconds
+    cpu_over_wall = res.cpu_seconds / passes_s if passes_s > 0 else float("nan")
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         save_table(Path(tmp) / "t.h5", problem, grid, res)
     write_s = time.perf_counter() - t0
-    per_pass = sorted(res.pass_seconds)[len(res.pass_seconds) // 2]
+    per_pass = res.solve_seconds / max(res.iterations, 1)
     row = dict(
         cfg, states=grid.n_states, controls=grid.n_controls, build_s=build_s, compile_s=res.compile_seconds,
-        pass_s=list(res.pass_seconds), median_pass_s=per_pass, passes=res.passes, converged=res.converged,
+        mean_pass_s=per_pass, passes=res.iterations, converged=res.converged,
         improvement_steps=res.improvement_steps, residual=res.residual, residual_history=list(res.residual_history),
         write_s=write_s, total_s=time.perf_counter() - t_all, peak_gib=peak_rss_bytes() / 2**30,
         cpu_over_wall=cpu_over_wall, improve=res.improve,

@@ -234,11 +234,11 @@ def gpi_worker(cfg: dict, folder: str, queue) -> None:
         res = solve_model(model, settings, progress=False)
         warm = solve_model(model, settings, progress=False)
         np.asarray(res.value, np.float64).ravel().tofile(Path(folder) / "v_gpi.bin")
-        np.asarray(res.policy, np.int32).ravel().tofile(Path(folder) / "pi_gpi.bin")
-        queue.put(dict(ok=True, wall_s=res.wall_seconds, compile_s=res.compile_seconds,
-                       passes_s=float(sum(res.pass_seconds)), warm_wall_s=warm.wall_seconds,
+        np.asarray(res.policy_index, np.int32).ravel().tofile(Path(folder) / "pi_gpi.bin")
+        queue.put(dict(ok=True, wall_s=res.compile_seconds + res.solve_seconds, compile_s=res.compile_seconds,
+                       passes_s=res.solve_seconds, warm_wall_s=warm.compile_seconds + warm.solve_seconds,
                        warm_compile_s=warm.compile_seconds, warm_same_value=bool(np.array_equal(warm.value, res.value)),
-                       iterations=res.passes, converged=res.converged, dtype=str(res.value.dtype),
+                       iterations=res.iterations, converged=res.converged, dtype=str(res.value.dtype),
                        residual=res.residual, error_bound=res.error_bound, peak_gib=_peak_gib(),
                        settings=dict(tol=tol, sweep=res.settings.sweep, eval_sweeps=res.settings.eval_sweeps)))
     except BaseException as exc:  # noqa: BLE001

@@ -58,8 +58,8 @@ def _ours(mdp, method: str, tol: float):
 
     sweeps, pi = METHODS[method]
     t0 = time.perf_counter()
-    res = solve_mdp(mdp, SolverSettings(tol=tol, max_iter=10_000, eval_sweeps=sweeps), path="stored",
-                    policy_iteration=pi)
+    res = solve_mdp(mdp, SolverSettings(tol=tol, max_iter=10_000, eval_sweeps=sweeps, policy_iteration=pi),
+                    path="stored")
     return dict(wall_s=time.perf_counter() - t0, solve_s=res.solve_seconds, compile_s=res.compile_seconds,
                 iterations=res.iterations, residual=res.residual), res
 

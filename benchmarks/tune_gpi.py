@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                    gamma=gamma, collision_cost=lam, safety_margin=margin, mode=args.mode, C=course.C,
                    collisions=course.collisions, first_seed=args.first_seed, seeds=args.seeds,
                    seeds_C_mean=float(np.mean(seeds["C"])), seeds_C_per_seed=[float(c) for c in seeds["C"]],
-                   seeds_collision_steps=int(np.sum(seeds["collisions"])), solve_s=solve_s, passes=res.passes,
+                   seeds_collision_steps=int(np.sum(seeds["collisions"])), solve_s=solve_s, passes=res.iterations,
                    converged=res.converged)
         rows.append(row)
         print(f"nx={nx} nth={nth} conc={conc:g} ext={extent:g} {cost} w_head={w_head:g} R={R:g} eps={eps:g} "

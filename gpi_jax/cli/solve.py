@@ -80,15 +80,15 @@ def _problem_arguments(ap, p0) -> None:
 
 
 def _solver_arguments(ap, s0) -> None:
-    from gpi_jax.dp.settings import SWEEPS
+    from gpi_jax.dp.settings import SWEEPS, TRACKING_DEFAULTS
 
     s = ap.add_argument_group("solver")
     s.add_argument("--tol", type=number(lambda v: v > 0, "> 0"), default=s0.tol,
                    help="stop when the sup-norm Bellman residual is <= tol")
-    s.add_argument("--max-iter", type=count(1), default=s0.max_iter, help="most improvement passes")
-    s.add_argument("--eval-sweeps", type=count(0), default=s0.eval_sweeps,
+    s.add_argument("--max-iter", type=count(1), default=TRACKING_DEFAULTS["max_iter"], help="most improvement passes")
+    s.add_argument("--eval-sweeps", type=count(0), default=TRACKING_DEFAULTS["eval_sweeps"],
                    help="policy-evaluation sweeps between improvements (0: value iteration)")
-    s.add_argument("--sweep", choices=SWEEPS, default=s0.sweep, help="order of the k sweep")
+    s.add_argument("--sweep", choices=SWEEPS, default=TRACKING_DEFAULTS["sweep"], help="order of the k sweep")
     s.add_argument("--dtype", choices=("float32", "float64"), default="float32",
                    help="working precision (float64 turns on JAX's x64 mode; about half as fast; "
                         "tables are stored as float32 either way)")
@@ -269,17 +269,18 @@ def _report(args, grid, settings, result, n_devices, est, times, path) -> None:
     from gpi_jax.dp.memory import peak_rss_bytes
 
     build_s, write_s, total = times
+    settings = result.settings
     status = "converged" if result.converged else f"NOT converged after max_iter={settings.max_iter}"
     print(f"states      {grid.n_states:,} ({grid.nt} x {grid.nx} x {grid.ny} x {grid.nth})")
     print(f"controls    {grid.n_controls} ({grid.nv} x {grid.nw})")
-    print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.passes} improvement passes "
+    print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.iterations} improvement passes "
           f"({result.improvement_steps / grid.nt:.2f} periods of step backups), "
-          f"{result.eval_sweeps} evaluation sweeps, on {n_devices} "
+          f"{result.evaluation_sweeps} evaluation sweeps, on {n_devices} "
           f"device{'s' if n_devices > 1 else ''}: {status}")
-    rounding = "" if args.dtype == "float64" else " plus float32 rounding (about 1e-7 x max |V| per backup)"
-    print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}{rounding})")
+    print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}, "
+          f"{args.dtype} rounding included)")
     print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "
-          f"passes {sum(result.pass_seconds):.1f} s, write {write_s:.1f} s")
+          f"passes {result.solve_seconds:.1f} s, write {write_s:.1f} s")
     print(f"peak memory {peak_rss_bytes() / 2**30:.2f} GiB (estimate was {est.total_host / 2**30:.2f} GiB)")
     print(f"table       {path}" if path else "table       written by process 0")
 

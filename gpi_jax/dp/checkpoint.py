@@ -20,7 +20,7 @@ import numpy as np
 
 __all__ = ["CheckpointError", "load_checkpoint", "model_fingerprint", "save_checkpoint"]
 
-_VERSION = 1
+_VERSION = 2
 
 
 class CheckpointError(ValueError):
@@ -74,8 +74,7 @@ def save_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], coun
 
 
 #: The counters of a solve's state and the types they must have.
-_COUNTERS = {"it": int, "block": int, "delta": float, "history": list, "pass_seconds": list, "pass_cpu": float,
-             "n_steps": int, "n_eval": int, "ended_early": bool}
+_COUNTERS = {"iteration": int, "history": list, "ended_early": bool, "steps": int, "sweeps": int, "shifted": int}
 
 
 def _check_arrays(where: str, arrays: dict[str, np.ndarray], tables: dict[str, tuple], n_controls: int) -> None:

@@ -10,6 +10,11 @@ Two forms, as ``quantecon.markov.DiscreteDP`` takes them:
 :func:`gpi_jax.solve_mdp` solves it on the stored path with the same operators, stopping rule and
 guarantees as a :class:`gpi_jax.GridMDP` (it has no ``step`` to recompute, so no matrix-free path).
 The value it returns is in the form's own sense: rewards maximised by default, as QuantEcon does.
+
+The solver's layout is dense, ``[K, S, A]`` with ``A`` one more than the largest action index; its
+bytes are estimated before it is built, and it is refused where it exceeds the memory available, or
+where the action indices are labels so sparse that numbering each state's actions 0, 1, ... would
+make it 64 times smaller (``a_indices=[0, 10**9]``).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -25,6 +31,10 @@ from gpi_jax.dp.grid_mdp import StoredModel
 __all__ = ["ExplicitMDP"]
 
 _ROW_SUM_TOL = 1e-6
+# The dense layout [K, S, A] pads the pairs not listed. Past this many slots, it is refused when a per-state
+# numbering of the actions would make it this many times smaller (action labels, not indices).
+_PADDED_SLOTS = 2**24
+_MAX_PADDING = 64
 
 
 def _pair_form(R, Q, s_indices, a_indices):
@@ -72,8 +82,8 @@ def _check(R, Q, s, a, S: int) -> None:
     bad = np.flatnonzero(np.abs(sums - 1.0) > _ROW_SUM_TOL)
     if bad.size:
         raise ValueError(f"Q's row for state {s[bad[0]]}, action {a[bad[0]]} sums to {sums[bad[0]]:.9g}, not 1")
-    flat = s * (int(a.max()) + 1) + a
-    if np.unique(flat).size != flat.size:
+    order = np.lexsort((a, s))  # not s (max a + 1) + a: that overflows int64 for large action indices
+    if np.any((np.diff(s[order]) == 0) & (np.diff(a[order]) == 0)):
         raise ValueError("a state-action pair is listed twice in s_indices / a_indices")
     if np.unique(s).size != S:
         raise ValueError(f"state {np.setdiff1d(np.arange(S), s)[0]} has no feasible action")
@@ -108,6 +118,7 @@ class ExplicitMDP:
         set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
         set_("gamma", float(self.gamma))
         set_("_pairs", (R, Q, s, a))
+        self._check_layout()
 
     steps = 1
     free = None
@@ -132,18 +143,57 @@ class ExplicitMDP:
         """``K``: the most nonzero entries of one row of ``Q`` (every row is padded to it)."""
         return max(int(np.diff(self._pairs[1].indptr).max()), 1)
 
+    def model_bytes(self, itemsize: int = 4) -> int:
+        """Bytes of the dense entries ``[K, S, A]`` (int32 successors and probabilities), the costs
+        ``[S, A]`` and the occupancy ``[S]``, in ``itemsize``-byte floats."""
+        S, A, K = self.n_states, self.n_controls, self.n_successors
+        return K * S * A * (4 + itemsize) + S * A * itemsize + S * itemsize
+
+    def _check_layout(self, itemsize: int = 4, copies: int = 1) -> None:
+        """Refuses a dense layout that pads far more than it must, or whose ``copies`` exceed the memory available.
+
+        Raises:
+            ValueError: naming ``S``, ``A``, ``K``, the listed pairs and the bytes.
+        """
+        from gpi_jax.dp.memory import available_bytes
+
+        _, _, s, _ = self._pairs
+        S, A, K, L = self.n_states, self.n_controls, self.n_successors, s.size
+        most = int(np.bincount(s, minlength=S).max())  # A with each state's actions numbered 0, 1, ...
+        if S * A > _PADDED_SLOTS and A > _MAX_PADDING * most:
+            raise ValueError(f"a_indices reach {A - 1}: the dense layout [S, A] = [{S}, {A}] would hold {S * A} slots "
+                             f"for {L} listed pairs; number each state's actions 0, 1, ... (then A = {most}, the "
+                             "most actions of one state) and map the policy's indices back")
+        need, avail = copies * self.model_bytes(itemsize), available_bytes()
+        if need > avail:
+            raise ValueError(f"the dense entries [K, S, A] = [{K}, {S}, {A}] take {need / 2**30:.3g} GiB "
+                             f"({copies} cop{'y' if copies == 1 else 'ies'}, {itemsize}-byte floats), more than the "
+                             f"{avail / 2**30:.3g} GiB available")
+
     def stored_model(self, dtype=jnp.float32) -> StoredModel:
-        """The entries in the solver's layout ``[1, K, S, A]``; infeasible pairs cost ``+inf``."""
+        """The entries in the solver's layout ``[1, K, S, A]``; infeasible pairs cost ``+inf``.
+
+        Raises:
+            ValueError: the numpy build and the device copy would not fit the memory available
+                (checked before allocating), or ``R`` would overflow ``dtype`` once discounted.
+        """
+        dt = np.dtype(jax.dtypes.canonicalize_dtype(jnp.dtype(dtype)))  # what jnp.asarray(., dtype) makes
+        self._check_layout(dt.itemsize, copies=2)
         R, Q, s, a = self._pairs
+        big, limit = float(np.abs(R).max()), float(jnp.finfo(dt).max)
+        if not 2 * big / (1 - self.gamma) < limit:  # a value, and a residual (twice one), must stay finite
+            raise ValueError(f"R reaches |R| = {big:.3g}: with gamma={self.gamma} the values reach "
+                             f"{big / (1 - self.gamma):.3g} and their differences twice that, beyond {dt.name}'s "
+                             f"largest {limit:.3g}; scale R down or solve in float64")
         S, A, K = self.n_states, self.n_controls, self.n_successors
         counts = np.diff(Q.indptr)
         rows = np.repeat(np.arange(R.size), counts)
         slot = np.arange(Q.nnz) - np.repeat(Q.indptr[:-1], counts)  # each entry's place in its row
         succ = np.zeros((K, S, A), np.int32)
-        prob = np.zeros((K, S, A))
+        prob = np.zeros((K, S, A), dt)  # in the working dtype: no float64 copy at twice the size
         succ[slot, s[rows], a[rows]] = Q.indices
         prob[slot, s[rows], a[rows]] = Q.data
-        cost = np.full((S, A), math.inf)
+        cost = np.full((S, A), math.inf, dt)
         cost[s, a] = -R if self.maximize else R
         return StoredModel(succ=jnp.asarray(succ[None]), prob=jnp.asarray(prob[None], dtype),
                            cost=jnp.asarray(cost[None], dtype), occupied=jnp.zeros((1, S), dtype))

@@ -1,9 +1,12 @@
-"""Solver settings: a frozen, hashable record of the solver's knobs, readable without JAX.
+"""Solver settings: a frozen, hashable record of the one GPI loop's knobs, readable without JAX.
 
 The command line builds its parser from these defaults, so this module imports neither JAX nor
 the solver. Variants of the algorithm are values here: ``sweep`` is one of :data:`SWEEPS`, and
-``improve`` / ``evaluate`` are step functions (when ``None``, the improvement step
-:func:`gpi_jax.dp.box.cheaper_step` picks for the grid, and :func:`gpi_jax.dp.bellman.evaluate_step`).
+``improve`` / ``evaluate`` are the tracking backup's step functions (when ``None``, the improvement
+step :func:`gpi_jax.dp.box.cheaper_step` picks for the grid, and :func:`gpi_jax.dp.bellman.evaluate_step`).
+A field left ``None`` takes the default of the problem being solved (each backup brings its own:
+:data:`TRACKING_DEFAULTS`, :data:`MDP_DEFAULTS`), so a user who sets only ``tol`` gets a solve
+that is able to reach it.
 """
 
 from __future__ import annotations
@@ -14,10 +17,16 @@ from collections.abc import Callable
 
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["SWEEPS", "SolverSettings", "step_name"]
+__all__ = ["MDP_DEFAULTS", "SWEEPS", "TRACKING_DEFAULTS", "SolverSettings", "step_name"]
 
 #: Orders of the sweep over ``k``: ``"backward"`` (Gauss-Seidel, the default) or ``"synchronous"`` (Jacobi).
 SWEEPS = ("backward", "synchronous")
+
+#: The tracking problem's defaults: backward value iteration (its passes contract by ``gamma^T``).
+TRACKING_DEFAULTS = {"max_iter": 50, "eval_sweeps": 0, "sweep": "backward"}
+#: A generic MDP's defaults: modified policy iteration with 20 evaluation sweeps per improvement, at
+#: most 10,000 improvements; backward passes when it is time-periodic, synchronous when stationary.
+MDP_DEFAULTS = {"max_iter": 10_000, "eval_sweeps": 20}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,10 +35,15 @@ class SolverSettings:
 
     Attributes:
         tol: stop when the sup-norm Bellman residual is ``<= tol`` [cost units].
-        max_iter: most improvement passes (honoured exactly).
-        eval_sweeps: evaluation sweeps between improvement passes (0: value iteration).
-        sweep: one of :data:`SWEEPS`.
-        chunk: steps per compiled call (progress granularity); a divisor of T is used.
+        max_iter: most improvement passes (honoured exactly); ``None``: the problem's default.
+        eval_sweeps: evaluation sweeps between improvement passes (0: value iteration); ``None``: the
+            problem's default.
+        policy_iteration: evaluate each greedy policy to ``tol (1 - gamma)`` before the next
+            improvement (Howard's policy iteration; ``eval_sweeps`` is then unused).
+        sweep: one of :data:`SWEEPS`; ``None``: backward for a time-periodic problem (``T > 1``),
+            synchronous for a stationary one.
+        chunk: steps of a backward value-iteration pass between the checks that may end it early
+            (:mod:`gpi_jax.dp.gpi`); a divisor of T is used.
         devices: devices the source headings of each improvement step are split over
             (:mod:`gpi_jax.dp.sharding`; the table is the same bit for bit); ``None`` uses all.
         heading_batch: source headings evaluated at once per device (``None``: 1 on a CPU, 8 on
@@ -43,9 +57,10 @@ class SolverSettings:
     """
 
     tol: float = 1e-3
-    max_iter: int = 50
-    eval_sweeps: int = 0
-    sweep: str = "backward"
+    max_iter: int | None = None
+    eval_sweeps: int | None = None
+    policy_iteration: bool = False
+    sweep: str | None = None
     chunk: int = 10
     devices: int | None = 1
     heading_batch: int | None = None
@@ -55,22 +70,34 @@ class SolverSettings:
     def __post_init__(self) -> None:
         if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
             raise ValueError(f"tol must be a finite number > 0, got {self.tol!r}")
-        integer("max_iter", self.max_iter, 1)
+        integer("max_iter", self.max_iter, 1, none_ok=True)
         integer("chunk", self.chunk, 1)
-        integer("eval_sweeps", self.eval_sweeps, 0)
+        integer("eval_sweeps", self.eval_sweeps, 0, none_ok=True)
+        if not isinstance(self.policy_iteration, bool):
+            raise TypeError(f"policy_iteration must be True or False, got {self.policy_iteration!r}")
         integer("devices", self.devices, 1, none_ok=True)
         integer("heading_batch", self.heading_batch, 1, none_ok=True)
-        if self.sweep not in SWEEPS:
-            raise ValueError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
+        if self.sweep is not None and self.sweep not in SWEEPS:
+            raise ValueError(f"sweep must be one of {SWEEPS} or None, got {self.sweep!r}")
         for name in ("improve", "evaluate"):
             fn = getattr(self, name)
             if fn is not None and not callable(fn):
                 raise TypeError(f"{name} must be a step function or None, got {fn!r}")
 
+    def resolved(self, defaults: dict, steps: int) -> SolverSettings:
+        """These settings with every ``None`` filled from ``defaults`` (a backup's), the sweep by ``steps``."""
+        fill = {name: defaults[name] for name in ("max_iter", "eval_sweeps", "sweep")
+                if getattr(self, name) is None and name in defaults}
+        if self.sweep is None and "sweep" not in fill:
+            fill["sweep"] = "backward" if steps > 1 else "synchronous"
+        return dataclasses.replace(self, **fill)
+
     @property
     def method(self) -> str:
-        """``"value_iteration"`` or ``"gpi(m=N)"``, as tables record it."""
-        return "value_iteration" if self.eval_sweeps == 0 else f"gpi(m={self.eval_sweeps})"
+        """``"value_iteration"``, ``"gpi(m=N)"`` or ``"policy_iteration"``, as tables record it."""
+        if self.policy_iteration:
+            return "policy_iteration"
+        return "value_iteration" if not self.eval_sweeps else f"gpi(m={self.eval_sweeps})"
 
     def steps(self, model) -> tuple[Callable, Callable]:
         """``(improve, evaluate)`` for ``model``, the defaults filled in (imports the JAX operators)."""

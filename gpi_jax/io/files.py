@@ -111,15 +111,26 @@ def check_target(path: Path, *, force: bool = False) -> None:
                          f"{limit}-byte name limit")
 
 
-def check_free_space(path: Path, grid: Grid) -> None:
-    """Raises ``OSError`` (ENOSPC) unless the folder of ``path`` has room for a table of ``grid``."""
+def check_free_space(path: Path, need: int | Grid) -> None:
+    """Raises ``OSError`` (ENOSPC) unless the folder of ``path`` has room for ``need`` bytes.
+
+    Args:
+        path: the file to be written (its folder need not exist yet: the nearest existing one is asked).
+        need: a byte count, or a :class:`Grid`, whose table takes :func:`table_bytes`.
+    """
+    if isinstance(need, Grid):
+        what, need = f"a table of {need.shape}", table_bytes(need)
+    elif isinstance(need, (int, np.integer)) and not isinstance(need, bool) and need >= 0:
+        what, need = f"{path.name!r}", int(need)
+    else:
+        raise TypeError(f"need must be a byte count >= 0 or a Grid, got {need!r}")
     folder = path.parent
     while not folder.exists():
         folder = folder.parent
-    need, free = table_bytes(grid), shutil.disk_usage(folder).free
+    free = shutil.disk_usage(folder).free
     if free < need:
-        raise OSError(28, f"not enough free space in {folder}: a table of {grid.shape} needs about "
-                          f"{need / 2**20:.1f} MiB, {free / 2**20:.1f} MiB are free")
+        raise OSError(28, f"not enough free space in {folder}: {what} needs about {need / 2**20:.1f} MiB, "
+                          f"{free / 2**20:.1f} MiB are free")
 
 
 _STALE_AFTER_S = 7 * 24 * 3600  # a temporary of another host or boot is removed only once this old

@@ -22,7 +22,7 @@ from gpi_jax.dp.kernels import MAX_QUAD_NODES
 from gpi_jax.problem import Problem, state_cost
 
 if TYPE_CHECKING:
-    from gpi_jax.dp.solver import SolveResult
+    from gpi_jax.dp.gpi import SolveResult
 
 __all__ = ["FORMAT_VERSION", "GROUPS", "MODEL_ATTRS", "RecordError", "check_records", "cost_record",
            "problem_digest", "read_records", "write_records"]
@@ -108,14 +108,14 @@ def write_records(f, problem: Problem, grid: Grid, result: SolveResult, extra: d
             val = np.asarray(val if val is not None else [], dtype=float)
         grid_rec[fld.name] = val if isinstance(val, str) else np.asarray(val)
     s = result.settings
-    solver = {"method": s.method, "sweep": s.sweep, "eval_sweeps": s.eval_sweeps, "passes": result.passes,
+    solver = {"method": s.method, "sweep": s.sweep, "eval_sweeps": s.eval_sweeps, "passes": result.iterations,
               "residual": result.residual, "converged": result.converged, "tol": s.tol,
               "max_iter": s.max_iter, "error_bound": result.error_bound,
-              "wall_seconds": result.wall_seconds, "compile_seconds": result.compile_seconds,
-              "improve": result.improve, **(extra or {})}
+              "solve_seconds": result.solve_seconds, "compile_seconds": result.compile_seconds,
+              "improve": result.record["improve"], **(extra or {})}
     records = {"problem": problem.as_attrs(),
                "cost": {k: v if isinstance(v, str) else np.asarray(v, dtype=float) for k, v in cost.items()},
-               "grid": grid_rec, "model": result.model, "solver": solver, "versions": _versions()}
+               "grid": grid_rec, "model": result.record["model"], "solver": solver, "versions": _versions()}
     for name in GROUPS:
         group = f.create_group(name)
         for key, val in records[name].items():

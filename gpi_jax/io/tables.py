@@ -40,9 +40,9 @@ from gpi_jax.problem.obstacles import from_record
 if TYPE_CHECKING:
     from gpi_jax.dp.solver import SolveResult
 
-__all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_table",
-           "cost_record", "default_table_path", "policy_index_dtype", "MODEL_ATTRS", "problem_digest", "stored_digest",
-           "table_bytes"]
+__all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_storage",
+           "check_table", "cost_record", "default_table_path", "policy_index_dtype", "MODEL_ATTRS", "problem_digest",
+           "stored_digest", "table_bytes"]
 
 _DATASETS = ("value", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
@@ -128,7 +128,7 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     if compression not in (None, "gzip", "lzf"):
         raise ValueError(f"compression must be None, 'gzip' or 'lzf', got {compression!r}")
     path = Path(path)
-    value, policy = np.asarray(result.value), np.asarray(result.policy)
+    value, policy = np.asarray(result.value), np.asarray(result.policy_index)
     if value.shape != grid.shape or policy.shape != grid.shape:
         raise ValueError(f"result value {value.shape} and policy {policy.shape} must both have the grid's shape "
                          f"{grid.shape}")
@@ -189,21 +189,27 @@ def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> T
                          f"{type(exc).__name__}: {exc}") from None
 
 
-def _check_storage(f, where: str) -> None:
-    """Refuses links (soft, external) and datasets stored outside the file (external or virtual)."""
+def check_storage(f, where: str, error: type[Exception] = TableError) -> None:
+    """Raises ``error`` unless every object of the open HDF5 file ``f`` is stored in the file itself.
+
+    Links (soft, external) are refused before they are followed, so that one to a FIFO or a device
+    cannot block the reader; so are datasets stored elsewhere (external raw storage, virtual) and
+    objects that are neither groups nor datasets (committed datatypes).
+    """
     import h5py
 
     def visit(group, prefix):
         for name in group:
             link = group.get(name, getlink=True)
             if not isinstance(link, h5py.HardLink):
-                raise TableError(f"{where}: {prefix}{name} is a {type(link).__name__}; tables hold their data "
-                                 "themselves")
+                raise error(f"{where}: {prefix}{name} is a {type(link).__name__}; tables hold their data themselves")
             obj = group[name]
             if isinstance(obj, h5py.Group):
                 visit(obj, f"{prefix}{name}/")
+            elif not isinstance(obj, h5py.Dataset):
+                raise error(f"{where}: {prefix}{name} is a {type(obj).__name__}, expected a group or a dataset")
             elif obj.external or obj.is_virtual:
-                raise TableError(f"{where}: dataset {prefix}{name} is stored outside the file")
+                raise error(f"{where}: dataset {prefix}{name} is stored outside the file")
 
     visit(f, "")
 
@@ -216,7 +222,7 @@ def _load_open(f, path: Path, allow_unconverged: bool) -> Table:
     if not (np.ndim(version) == 0 and float(version) == FORMAT_VERSION):
         raise TableError(f"{where} has format version {version}; this gpi_jax reads version {FORMAT_VERSION} "
                          "(solve again)")
-    _check_storage(f, where)
+    check_storage(f, where)
     missing = [name for name in _DATASETS if name not in f]
     if missing:
         raise TableError(f"{where} lacks dataset(s) {', '.join(missing)}")

@@ -86,8 +86,8 @@ def test_help_texts_read_well():
     assert "--gif" in compare
 
 
-def test_the_progress_bar_reads_pass_of_at_most(tmp_path):
+def test_the_progress_bar_names_the_method_and_counts_passes_of_at_most_max_iter(tmp_path):
     run = run_cli("--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--max-iter", "7",
                   "--out", str(tmp_path / "t.h5"), "--no-compile-cache")
     assert run.returncode == 0, run.stderr
-    assert "pass 1 (of at most 7) improve: " in run.stderr and ": :" not in run.stderr
+    assert "value_iteration, tracking" in run.stderr and "/7 " in run.stderr and ": :" not in run.stderr

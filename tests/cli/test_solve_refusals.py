@@ -129,9 +129,12 @@ def _crafted(ckpt, tmp_path, *, arrays=None, meta=None):
     (dict(arrays=lambda d: d["value"].__setitem__((0, 0, 0, 0), np.nan)), "non-finite"),
     (dict(arrays=lambda d: d["policy"].__setitem__((0, 0, 0, 0), 99)), "control indices"),
     (dict(arrays=lambda d: d.pop("policy")), "lacks the policy"),
-    (dict(meta=lambda m: m["counters"].update(it="x")), "counter it"),
-    (dict(meta=lambda m: m["counters"].update(block=-1)), "counter block"),
-    (dict(meta=lambda m: m["counters"].pop("delta")), "counters"),
+    (dict(meta=lambda m: m["counters"].update(iteration="x")), "counter iteration"),
+    (dict(meta=lambda m: m["counters"].update(iteration=-7)), "counter iteration"),
+    (dict(meta=lambda m: m["counters"].update(iteration=5)), "disagrees with its 1 residuals"),
+    (dict(meta=lambda m: m["counters"].update(steps=-1)), "counter steps"),
+    (dict(meta=lambda m: m["counters"]["history"].__setitem__(0, float("nan"))), "counter history"),
+    (dict(meta=lambda m: m["counters"].pop("sweeps")), "counters"),
     (dict(meta=lambda m: m.update(identity=[1])), "identity"),
 ])
 def test_crafted_checkpoints_are_refused_on_resume(checkpointed, tmp_path, how, match):

@@ -9,7 +9,7 @@ import scipy.sparse as sp
 
 from gpi_jax import ExplicitMDP, SolverSettings, solve_mdp
 
-TIGHT = SolverSettings(tol=1e-9, max_iter=20_000)
+TIGHT = SolverSettings(tol=1e-9, max_iter=20_000, eval_sweeps=0)
 
 
 def _random_mdp(seed=0, S=7, A=3, infeasible=3):
@@ -36,14 +36,15 @@ def _brute_force(R, Q, gamma):
     raise AssertionError("brute force did not converge")
 
 
-@pytest.mark.parametrize("kw", [{}, dict(eval_sweeps=5), "pi"], ids=["vi", "mpi", "pi"])
+@pytest.mark.parametrize("kw", [dict(eval_sweeps=0), dict(eval_sweeps=5), dict(policy_iteration=True)],
+                         ids=["vi", "mpi", "pi"])
 def test_the_product_form_equals_brute_force(kw):
     R, Q = _random_mdp()
     want, q = _brute_force(R, Q, 0.9)
     with jax.enable_x64(True):
-        settings = SolverSettings(tol=1e-9, max_iter=20_000, **(kw if isinstance(kw, dict) else {}))
-        got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), settings, dtype="float64", policy_iteration=kw == "pi")
-    assert got.converged and got.path == "stored" and got.value.shape == (1, 7)
+        settings = SolverSettings(tol=1e-9, max_iter=20_000, **kw)
+        got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), settings, dtype="float64")
+    assert got.converged and got.backup == "explicit" and got.value.shape == (1, 7)
     np.testing.assert_allclose(got.value[0], want, atol=1e-7)
     pol = got.policy_index[0]
     assert np.all(np.isfinite(R[np.arange(7), pol])), "an infeasible action was chosen"
@@ -125,3 +126,76 @@ def test_an_explicit_mdp_has_no_matrix_free_path_nor_checkpoints(tmp_path):
         solve_mdp(mdp, checkpoint=tmp_path / "c.h5")
     with pytest.raises(TypeError, match="GridMDP or an ExplicitMDP"):
         solve_mdp((np.ones(2), np.eye(2)))
+
+
+def test_absurd_action_indices_are_refused_before_the_dense_layout_is_built():
+    import tracemalloc
+
+    Q = sp.csr_matrix(np.eye(2))
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match=r"a_indices reach 1000000000: the dense layout \[S, A\] = "
+                                             r"\[2, 1000000001\] .*for 2 listed pairs; number each state's "
+                                             r"actions 0, 1, ... \(then A = 1"):
+            ExplicitMDP(R=np.ones(2), Q=Q, gamma=0.9, s_indices=np.array([0, 1]), a_indices=np.array([0, 10**9]))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2**20, f"{peak} bytes allocated before the refusal"
+
+
+def test_large_action_indices_that_overflowed_the_duplicate_test_are_refused_for_their_layout():
+    # s (max a + 1) + a wrapped in int64: (4, 0) and (0, 0) both gave 4 * 2^62 = 0, "listed twice"
+    s, a = np.array([0, 1, 2, 3, 4, 0]), np.array([0, 0, 0, 0, 0, 2**62 - 1])
+    with pytest.raises(ValueError, match="number each state's actions"):
+        ExplicitMDP(R=np.ones(6), Q=sp.csr_matrix(np.eye(5)[s]), gamma=0.9, s_indices=s, a_indices=a)
+
+
+def test_sparse_but_plausible_action_indices_are_solved_as_their_compact_numbering():
+    R, Q = _random_mdp(seed=4, infeasible=0)
+    s, a = np.repeat(np.arange(7), 3), np.tile(np.arange(3), 7)
+    labels = np.array([0, 400, 999])  # A = 1000 with 3 actions used: the dense layout is 7000 slots, it fits
+    sparse_ = ExplicitMDP(R=R.ravel(), Q=Q.reshape(21, 7), gamma=0.9, s_indices=s, a_indices=labels[a])
+    compact = ExplicitMDP(R=R.ravel(), Q=Q.reshape(21, 7), gamma=0.9, s_indices=s, a_indices=a)
+    assert sparse_.n_controls == 1000
+    x, y = solve_mdp(sparse_, TIGHT), solve_mdp(compact, TIGHT)
+    np.testing.assert_array_equal(x.value, y.value)
+    np.testing.assert_array_equal(x.policy_index, labels[y.policy_index])
+
+
+class _NoDenseNumpy:
+    """numpy, but for the dense allocations of ``stored_model``, which fail the test."""
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    def zeros(self, shape, *args, **kwargs):
+        raise AssertionError(f"np.zeros{shape} allocated before the memory check")
+
+    full = zeros
+
+
+def test_a_dense_layout_beyond_the_memory_available_is_refused_before_allocating(monkeypatch):
+    from gpi_jax.dp import explicit_mdp, memory
+
+    R, Q = _random_mdp(infeasible=0)
+    mdp = ExplicitMDP(R=R, Q=Q, gamma=0.9)
+    one = mdp.model_bytes(4)
+    assert one == mdp.n_successors * 7 * 3 * 8 + 7 * 3 * 4 + 7 * 4
+    monkeypatch.setattr(memory, "available_bytes", lambda: one)  # one copy fits, the build's two do not
+    monkeypatch.setattr(explicit_mdp, "np", _NoDenseNumpy())
+    with pytest.raises(ValueError, match=r"the dense entries \[K, S, A\] = \[\d+, 7, 3\] take .* GiB \(2 copies, "
+                                         r"4-byte floats\), more than the"):
+        mdp.stored_model()
+    monkeypatch.setattr(memory, "available_bytes", lambda: one - 1)
+    with pytest.raises(ValueError, match=r"\(1 copy, 4-byte floats\), more than the"):
+        ExplicitMDP(R=R, Q=Q, gamma=0.9)
+
+
+def test_rewards_that_overflow_float32_once_discounted_are_refused():
+    R, Q = _random_mdp(infeasible=0)
+    R[3, 1] = 1e38  # finite in float64 and in float32; its value 1e39 is not
+    with pytest.raises(ValueError, match=r"R reaches \|R\| = 1e\+38: .*beyond float32's largest"):
+        ExplicitMDP(R=R, Q=Q, gamma=0.9).stored_model()
+    with jax.enable_x64(True):
+        assert np.isfinite(ExplicitMDP(R=R, Q=Q, gamma=0.9).stored_model(np.float64).cost).all()

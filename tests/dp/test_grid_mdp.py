@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax
@@ -13,7 +14,7 @@ from gpi_jax import GridMDP, SolverSettings, solve_mdp
 from gpi_jax.dp.grid_mdp import _window as grid_mdp_window
 from gpi_jax.dp.grid_mdp import node_states, stored_model, to_sa_pairs
 
-TIGHT = SolverSettings(tol=1e-7, max_iter=5000)
+TIGHT = SolverSettings(tol=1e-7, max_iter=5000, eval_sweeps=0)
 
 
 def _interp_row(p: float, nodes: np.ndarray, periodic: bool) -> dict[int, float]:
@@ -113,10 +114,11 @@ def test_value_iteration_equals_brute_force(make, path):
                                 spec["controls"], spec["gamma"])
     with jax.enable_x64(True):
         got = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64")
-    assert got.converged and got.path == path
+    assert got.converged and got.backup == f"grid/{path}"
     np.testing.assert_allclose(got.value.reshape(1, -1), want, atol=1e-6)
     _assert_greedy_up_to_ties(got.policy_index.reshape(1, -1), Q)
-    assert got.error_bound == pytest.approx(got.residual / (1 - spec["gamma"]))
+    # the residual's bound plus float64 rounding, far below it here
+    assert got.residual / (1 - spec["gamma"]) < got.error_bound <= got.residual / (1 - spec["gamma"]) + 1e-10
 
 
 def test_a_time_periodic_mdp_with_a_free_space_equals_brute_force():
@@ -133,7 +135,7 @@ def test_a_time_periodic_mdp_with_a_free_space_equals_brute_force():
 
 def test_modified_policy_iteration_reaches_the_same_table_in_fewer_iterations():
     mdp = _mdp(_two_d_periodic())
-    vi = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=5000))
+    vi = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=5000, eval_sweeps=0))
     mpi = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=5000, eval_sweeps=10))
     assert mpi.iterations < vi.iterations
     np.testing.assert_allclose(mpi.value, vi.value, atol=2 * (vi.error_bound + mpi.error_bound))
@@ -145,7 +147,7 @@ def test_policy_iteration_equals_brute_force_in_a_few_improvements(path):
     want, Q, _ = _brute_force(spec["axes"], spec["periodic"], spec["step"], spec["cost"], spec["sigma"],
                                 spec["controls"], spec["gamma"])
     with jax.enable_x64(True):
-        got = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64", policy_iteration=True)
+        got = solve_mdp(_mdp(spec), dataclasses.replace(TIGHT, policy_iteration=True), path=path, dtype="float64")
         vi = solve_mdp(_mdp(spec), TIGHT, path=path, dtype="float64")
     assert got.converged and got.method == "policy_iteration" and vi.method == "value_iteration"
     assert got.iterations <= 10 < vi.iterations  # Howard: a handful of improvements
@@ -170,17 +172,16 @@ def test_stored_and_matrix_free_paths_agree_bit_for_bit(spec, sweeps):
 
 
 def test_a_second_solve_of_the_same_mdp_reuses_the_compiled_loop():
-    from gpi_jax.dp import grid_mdp
-    from gpi_jax.dp import solve_mdp as module
+    from gpi_jax.dp import grid_mdp, loop
 
     mdp, settings = _mdp(_two_d_periodic()), SolverSettings(tol=1e-5, max_iter=3000)
     first = solve_mdp(mdp, settings)
-    sizes = module._run._cache_size(), grid_mdp._stored_step._cache_size()
+    sizes = loop.runner(())._cache_size(), grid_mdp._stored_step._cache_size()
     again = solve_mdp(mdp, settings)
-    assert (module._run._cache_size(), grid_mdp._stored_step._cache_size()) == sizes
+    assert (loop.runner(())._cache_size(), grid_mdp._stored_step._cache_size()) == sizes
     np.testing.assert_array_equal(first.value, again.value)
     solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=3000))  # other settings: another compiled loop
-    assert module._run._cache_size() == sizes[0] + 1
+    assert loop.runner(())._cache_size() == sizes[0] + 1
 
 
 @pytest.mark.parametrize("periodic", [False, True])
@@ -285,6 +286,6 @@ def test_a_progress_bar_reports_the_residual_and_leaves_the_table_alone(capsys):
     assert capsys.readouterr().err == ""
     shown = solve_mdp(mdp, settings, progress=True, checkpoint_every=7)
     err = capsys.readouterr().err
-    assert "value_iteration, stored" in err and "residual" in err and f"{shown.iterations}/3000" in err
+    assert "gpi(m=20), grid/stored" in err and "residual" in err and f"{shown.iterations}/3000" in err
     np.testing.assert_array_equal(quiet.value, shown.value)
     assert quiet.iterations == shown.iterations

@@ -69,47 +69,46 @@ def test_resume_after_every_pass_equals_an_uninterrupted_solve(small, tmp_path):
     _, _, model = small
     settings = SolverSettings(tol=1e-4, max_iter=40, chunk=2)
     full = solve_model(model, settings, progress=False)
-    assert full.converged and full.passes >= 3
+    assert full.converged and full.iterations >= 3
     ckpt = tmp_path / "c.npz"
     # One pass at a time: each solve stops after max_iter passes, the next resumes from the checkpoint.
     part = solve_model(model, SolverSettings(tol=1e-4, max_iter=1, chunk=2), progress=False, checkpoint=ckpt)
     assert not part.converged and ckpt.exists()
-    for n in range(2, full.passes + 1):
+    for n in range(2, full.iterations + 1):
         part = solve_model(model, SolverSettings(tol=1e-4, max_iter=n, chunk=2), progress=False, checkpoint=ckpt,
                            resume=True)
-    assert part.converged and part.passes == full.passes
+    assert part.converged and part.iterations == full.iterations
     np.testing.assert_array_equal(part.value, full.value)
-    np.testing.assert_array_equal(part.policy, full.policy)
+    np.testing.assert_array_equal(part.policy_index, full.policy_index)
     assert part.residual_history == full.residual_history
 
 
 @pytest.mark.parametrize("sweep", ["backward", "synchronous"])
-def test_resume_from_the_middle_of_a_pass(small, tmp_path, monkeypatch, sweep):
-    # checkpoint_every=0 writes after every block; each snapshot taken inside a pass resumes to
-    # the uninterrupted table.
+def test_resume_from_any_checkpoint_equals_an_uninterrupted_solve(small, tmp_path, monkeypatch, sweep):
+    # checkpoint_every=0 writes after every block (one iteration, then blocks that double); each
+    # snapshot resumes to the uninterrupted table.
     import shutil
 
     from gpi_jax.dp import checkpoint as ck
-    from gpi_jax.dp import solver
 
     _, _, model = small
-    settings = SolverSettings(tol=1e-4, max_iter=40, chunk=2, sweep=sweep)
+    settings = SolverSettings(tol=1e-4, max_iter=400, chunk=2, sweep=sweep, eval_sweeps=1)
     full = solve_model(model, settings, progress=False)
     ckpt, snaps = tmp_path / "c.npz", []
+    save = ck.save_checkpoint
 
     def keep(path, arrays, counters, identity):
-        ck.save_checkpoint(path, arrays, counters, identity)
-        if 0 < counters["block"] < 3:  # T = 6 in blocks of 2: inside a pass
-            snaps.append(shutil.copy(path, tmp_path / f"snap{len(snaps)}.npz"))
+        save(path, arrays, counters, identity)
+        snaps.append(shutil.copy(path, tmp_path / f"snap{len(snaps)}.npz"))
 
-    monkeypatch.setattr(solver, "save_checkpoint", keep)
+    monkeypatch.setattr(ck, "save_checkpoint", keep)
     solve_model(model, settings, progress=False, checkpoint=ckpt, checkpoint_every=0.0)
     monkeypatch.undo()
-    assert len(snaps) >= 4
-    for snap in snaps[:: max(1, len(snaps) // 4)]:
+    assert len(snaps) >= 2
+    for snap in snaps:
         got = solve_model(model, settings, progress=False, checkpoint=snap, resume=True)
         np.testing.assert_array_equal(got.value, full.value)
-        np.testing.assert_array_equal(got.policy, full.policy)
+        np.testing.assert_array_equal(got.policy_index, full.policy_index)
         assert got.residual_history == full.residual_history
 
 
@@ -193,7 +192,7 @@ def test_batched_headings_give_the_same_table(small, order):
     one = solve_model(model, SolverSettings(heading_batch=1, improve=step), progress=False)
     four = solve_model(model, SolverSettings(heading_batch=4, improve=step), progress=False)
     np.testing.assert_allclose(four.value, one.value, rtol=1e-6, atol=1e-5)
-    np.testing.assert_array_equal(four.policy, one.policy)
+    np.testing.assert_array_equal(four.policy_index, one.policy_index)
     with pytest.raises(ValueError, match="heading_batch"):
         SolverSettings(heading_batch=0)
 

@@ -9,16 +9,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_GRID_KW, brute_force_mdp, dense_value_iteration, random_tables
+from conftest import TINY_GRID_KW, brute_force_mdp, dense_value_iteration
 from hypothesis import given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
 from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_model
+from gpi_jax.dp.backups.tracking import QUICK_COMPILE_MAX_BACKUPS, TrackingBackup, quick_compile
 from gpi_jax.dp.bellman import evaluate_step, improve_step, improve_step_direct, q_values_step
 from gpi_jax.dp.box import cheaper_step, improve_step_box, work_per_heading
 from gpi_jax.dp.settings import step_name
-from gpi_jax.dp.sweeps import QUICK_COMPILE_MAX_BACKUPS, _shift, _shift_copy, compile_programs, quick_compile
 
 _improve = jax.jit(improve_step)
 _STEPS = {"windows": jax.jit(improve_step), "box": jax.jit(improve_step_box)}
@@ -74,10 +74,10 @@ def test_solve_matches_brute_force_value_iteration(brute_case):
     # over ~1/(1-gamma) backups), so an absolute 1e-5 is impossible; compare relative to the scale.
     assert err <= 1e-5 * scale
     # Greedy policy: if ||V - V*|| <= eps then the solver's action is 2 gamma eps-optimal for Q*.
-    gap = _greedy_gap(bf["Q"], res.policy)
+    gap = _greedy_gap(bf["Q"], res.policy_index)
     assert gap.max() <= 2 * problem.gamma * err + 1e-4
-    assert res.value.shape == res.policy.shape == (4, 5, 5, 6)
-    assert res.policy.min() >= 0 and res.policy.max() < 9
+    assert res.value.shape == res.policy_index.shape == (4, 5, 5, 6)
+    assert res.policy_index.min() >= 0 and res.policy_index.max() < 9
 
 
 @pytest.mark.parametrize("sweep", ["backward", "synchronous"])
@@ -85,16 +85,19 @@ def test_solve_matches_brute_force_value_iteration(brute_case):
 def test_error_bound_and_residual(tiny_problem, tiny_brute, solved, sweep, n):
     res = solved(tol=1e-6, max_iter=n, sweep=sweep)
     gamma, T = tiny_problem.gamma, 4
-    assert res.passes == n == len(res.residual_history) == len(res.pass_seconds)
+    assert res.iterations == n == len(res.residual_history)
     assert res.residual == res.residual_history[-1]
     assert not res.converged
-    if sweep == "backward":
-        assert res.error_bound == pytest.approx(res.residual / (1 - gamma**T), rel=1e-6)
-    else:
-        assert res.error_bound == pytest.approx(res.residual / (1 - gamma), rel=1e-6)
+    # The residual's bound plus float32 rounding: (terms + 2) eps (max|V| + 2 (lambda + gamma max|V|)) per backup.
+    terms = int(sum(res.record["model"]["widths"])) + 1
+    scale = float(np.abs(res.value).max())
+    delta = (terms + 2) * float(np.finfo(np.float32).eps) * (scale + 2 * (tiny_problem.collision_cost + gamma * scale))
+    want = res.residual / (1 - gamma**T) + delta / (1 - gamma) if sweep == "backward" else \
+        (res.residual + delta) / (1 - gamma)
+    assert res.error_bound == pytest.approx(want, rel=1e-6)
     V = res.value.reshape(-1).astype(np.float64)
     err = np.abs(V - tiny_brute["V"]).max()
-    assert err <= res.error_bound * (1 + 1e-5) + 1e-3
+    assert err <= res.error_bound
     # the residual is the exact sup-norm Bellman residual ||T V - V|| of the returned V (both sweeps)
     Q = (tiny_brute["cost"] + gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
     bellman_residual = np.abs(Q.min(1) - V).max()
@@ -108,23 +111,23 @@ def test_policy_greedy_for_returned_value(tiny_problem, tiny_brute, solved, swee
         res = solved(tol=1e-6, max_iter=n, sweep=sweep)
         V = res.value.reshape(-1).astype(np.float64)
         Q = (tiny_brute["cost"] + tiny_problem.gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
-        assert _greedy_gap(Q, res.policy).max() <= 1e-5 * np.abs(V).max()
+        assert _greedy_gap(Q, res.policy_index).max() <= 1e-5 * np.abs(V).max()
 
 
 def test_max_iter_one(solved):
     for kw in (dict(), dict(eval_sweeps=3), dict(sweep="synchronous")):
         res = solved(tol=1e-6, max_iter=1, **kw)
-        assert res.passes == 1
+        assert res.iterations == 1
         assert len(res.residual_history) == 1
         assert res.converged is False
-        assert res.eval_sweeps == 0  # no evaluation after the last improvement pass
+        assert res.evaluation_sweeps == 0  # no evaluation after the last improvement pass
         assert res.residual > 1.0
         assert res.settings.max_iter == 1
 
 
 def test_max_iter_large_tol_converges_in_one_pass(solved):
     res = solved(tol=1e6, max_iter=50)
-    assert res.passes == 1 and res.converged is True and res.residual <= 1e6
+    assert res.iterations == 1 and res.converged is True and res.residual <= 1e6
 
 
 def test_backward_and_synchronous_agree(solved, tiny_brute):
@@ -139,7 +142,7 @@ def test_backward_and_synchronous_agree(solved, tiny_brute):
     for r in (b, s):
         assert np.abs(r.value.reshape(-1) - tiny_brute["V"]).max() <= r.error_bound + 1e-5 * scale
     # backward contracts by gamma^T = 0.66 per pass, synchronous by gamma = 0.9
-    assert 2 * b.passes <= s.passes
+    assert 2 * b.iterations <= s.iterations
 
 
 @pytest.mark.parametrize("sweep", ["backward", "synchronous"])
@@ -147,8 +150,8 @@ def test_value_iteration_and_gpi_agree(tiny_problem, tiny_brute, solved, sweep):
     vi = solved(tol=1e-3, max_iter=500, sweep=sweep)
     gpi = solved(tol=1e-3, max_iter=500, sweep=sweep, eval_sweeps=3)
     assert vi.converged and gpi.converged
-    assert gpi.eval_sweeps == 3 * (gpi.passes - 1)
-    assert gpi.passes <= vi.passes
+    assert gpi.evaluation_sweeps == 3 * (gpi.iterations - 1)
+    assert gpi.iterations <= vi.iterations
     scale = np.abs(tiny_brute["V"]).max()
     diff = np.abs(vi.value.astype(np.float64) - gpi.value).max()
     assert diff <= vi.error_bound + gpi.error_bound + 1e-5 * scale
@@ -157,13 +160,13 @@ def test_value_iteration_and_gpi_agree(tiny_problem, tiny_brute, solved, sweep):
         eps = np.abs(r.value.reshape(-1) - tiny_brute["V"]).max()
         assert eps <= r.error_bound + 1e-5 * scale
         if sweep == "backward":
-            gap = _greedy_gap(tiny_brute["Q"], r.policy)
+            gap = _greedy_gap(tiny_brute["Q"], r.policy_index)
             assert gap.max() <= 2 * tiny_problem.gamma * eps + 1e-4
     if sweep == "backward":
-        differ = vi.policy != gpi.policy
-        Q = tiny_brute["Q"].reshape(*vi.policy.shape, -1)
-        tie = np.abs(np.take_along_axis(Q, vi.policy[..., None], -1)
-                     - np.take_along_axis(Q, gpi.policy[..., None], -1))[..., 0]
+        differ = vi.policy_index != gpi.policy_index
+        Q = tiny_brute["Q"].reshape(*vi.policy_index.shape, -1)
+        tie = np.abs(np.take_along_axis(Q, vi.policy_index[..., None], -1)
+                     - np.take_along_axis(Q, gpi.policy_index[..., None], -1))[..., 0]
         assert np.all(tie[differ] <= 2 * tiny_problem.gamma * (vi.error_bound + gpi.error_bound) + 1e-3)
 
 
@@ -175,7 +178,7 @@ def test_chunking_does_not_change_results(tiny_model):
                         progress=False)
             np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-3)
             assert got.residual_history == pytest.approx(ref.residual_history, rel=1e-5, abs=1e-3)
-            np.testing.assert_array_equal(got.policy, ref.policy)
+            np.testing.assert_array_equal(got.policy_index, ref.policy_index)
 
 
 # --------------------------------------------------------------------------- #
@@ -324,82 +327,49 @@ def test_early_stopped_last_pass_keeps_the_exact_residual(tiny_problem, tiny_bru
 
     res = solve_model(tiny_model, SolverSettings(tol=0.5, chunk=1), progress=False)
     T = tiny_model.occupancy.shape[0]
-    assert res.converged and res.passes >= 2
-    assert res.improvement_steps < res.passes * T  # the last pass did not go round
+    assert res.converged and res.iterations >= 2
+    assert res.improvement_steps < res.iterations * T  # the last pass did not go round
     V = res.value.reshape(-1).astype(np.float64)
     Q = (tiny_brute["cost"] + tiny_problem.gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
     assert res.residual == pytest.approx(np.abs(Q.min(1) - V).max(), rel=1e-4, abs=1e-3)
     assert res.residual <= 0.5
-    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound + 1e-5 * np.abs(tiny_brute["V"]).max()
-    assert _greedy_gap(Q, res.policy).max() <= 1e-5 * np.abs(V).max()  # greedy for the returned V
+    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound
+    assert _greedy_gap(Q, res.policy_index).max() <= 1e-5 * np.abs(V).max()  # greedy for the returned V
 
 
-def test_a_pass_ended_by_a_constant_shift_keeps_the_exact_residual_and_bound(tiny_problem, tiny_brute, tiny_model,
-                                                                             monkeypatch):
-    """Once a pass's change is nearly the same everywhere, the solver shifts the table and stops.
+def test_a_pass_ended_by_a_constant_shift_keeps_the_exact_residual_and_bound(tiny_problem, tiny_brute, tiny_model):
+    """Once a pass's change is nearly the same everywhere, the loop shifts the table and stops.
 
     The shift path must be taken here (counted), and the table it leaves must be what the stopping
     rule says: the reported residual is the exact sup-norm residual over every state (brute force),
     and the value is within the error bound of the brute-force fixed point.
     """
-    import dataclasses as dc
-
-    from gpi_jax.dp import solver as sv
-
-    calls = []
-    compile_programs = sv.compile_programs
-
-    def counted(*args, **kwargs):
-        prog = compile_programs(*args, **kwargs)
-        shift = prog.shift
-
-        def spy(value, shifts):
-            calls.append(np.asarray(shifts))
-            return shift(value, shifts)
-
-        return dc.replace(prog, shift=spy)
-
-    monkeypatch.setattr(sv, "compile_programs", counted)
-    res = sv.solve_model(tiny_model, SolverSettings(tol=1e-3, chunk=1), progress=False)
-    assert res.converged and calls, "the shift path was not taken"
+    res = solve_model(tiny_model, SolverSettings(tol=1e-3, chunk=1), progress=False)
+    assert res.converged and res.shifted_passes >= 1, "the shift path was not taken"
     g = tiny_problem.gamma
     T = tiny_model.occupancy.shape[0]
-    s = calls[-1]
-    # s_k = gamma s_{k+1} (k + 1 mod T) at every step but the seam, so that those stay consistent.
-    assert np.isclose(s, g * np.roll(s, -1), rtol=1e-5).sum() == T - 1
     V = res.value.reshape(-1).astype(np.float64)
     Q = (tiny_brute["cost"] + g * tiny_brute["P"] @ V).reshape(V.size, -1)
     assert res.residual == pytest.approx(np.abs(Q.min(1) - V).max(), rel=1e-3, abs=2e-4)
-    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound + 1e-5 * np.abs(tiny_brute["V"]).max()
-    assert res.improvement_steps < res.passes * T
+    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound
+    assert res.improvement_steps < res.iterations * T
 
 
-def test_a_pass_that_ended_early_above_tol_is_followed_by_a_full_pass(tiny_problem, tiny_brute, tiny_model,
-                                                                      monkeypatch):
-    """If an early end leaves a seam residual above tol (rounding can), the next pass must not end early too.
+def test_a_pass_after_one_that_ended_early_runs_in_full(tiny_model):
+    """If an early end left a seam below ``T - 1``, the next pass must not end early too: it starts at
+    ``T - 1``, above that seam, where its first changes say nothing about the residual there."""
+    from gpi_jax.dp import loop
 
-    Here the first chance to end pass 2 is taken regardless (residual far above tol): pass 3 starts
-    at T - 1, above that seam, where its changes are 0; ending it there would report a residual
-    that misses the seam. The solver runs it in full instead, and the result keeps its bound.
-    """
-    from gpi_jax.dp import solver as sv
-
-    taken = []
-    original = sv._end_pass_early
-
-    def end_once(model, prog, st, seam, change, tol):
-        if not taken:
-            taken.append(st.it)
-            return True
-        return original(model, prog, st, seam, change, tol)
-
-    monkeypatch.setattr(sv, "_end_pass_early", end_once)
-    res = sv.solve_model(tiny_model, SolverSettings(tol=1e-3, chunk=1), progress=False)
-    assert taken == [1] and res.converged
-    V = res.value.reshape(-1).astype(np.float64)
-    Q = (tiny_brute["cost"] + tiny_problem.gamma * tiny_brute["P"] @ V).reshape(V.size, -1)
-    assert res.residual == pytest.approx(np.abs(Q.min(1) - V).max(), rel=1e-3, abs=2e-4)
-    assert np.abs(V - tiny_brute["V"]).max() <= res.error_bound + 1e-5 * np.abs(tiny_brute["V"]).max()
+    settings = SolverSettings(tol=1e3, chunk=1).resolved(TrackingBackup.of(tiny_model, SolverSettings()).defaults, 2)
+    backup = TrackingBackup.of(tiny_model, settings)
+    cfg = loop.config(backup, settings)
+    T = backup.steps
+    for ended, full in ((False, False), (True, True)):
+        st = loop.start_state(backup, cfg.max_iter)._replace(iteration=jnp.int32(1), ended_early=jnp.bool_(ended),
+                                                            history=jnp.zeros((cfg.max_iter,), jnp.float32))
+        out = loop.runner(())(cfg, st, jnp.int32(2), tiny_model)
+        assert int(out.iteration) == 2
+        assert (int(out.steps) == T) is full  # the huge tol ends every pass it may at its first check
 
 
 def test_float64_solve_matches_brute_force_to_1e5_absolute(tiny_problem, tiny_grid):
@@ -508,9 +478,10 @@ def test_a_solve_with_the_direct_sum_step_gives_the_same_table(tiny_model):
     # convolutions, solve to the same table, and the result names the step it used.
     ref = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100), progress=False)
     got = solve_model(tiny_model, SolverSettings(tol=1e-5, max_iter=100, improve=improve_step_direct), progress=False)
-    assert ref.improve == step_name(cheaper_step(tiny_model)) and got.improve == step_name(improve_step_direct)
+    assert ref.record["improve"] == step_name(cheaper_step(tiny_model))
+    assert got.record["improve"] == step_name(improve_step_direct)
     np.testing.assert_allclose(got.value, ref.value, rtol=1e-6, atol=1e-5)
-    np.testing.assert_array_equal(got.policy, ref.policy)
+    np.testing.assert_array_equal(got.policy_index, ref.policy_index)
 
 
 def test_the_default_step_is_the_order_that_counts_less_work():
@@ -535,42 +506,6 @@ def test_settings_refuse_a_step_that_is_not_callable():
         SolverSettings(max_iter=2.5)
 
 
-# --------------------------------------------------------------------------- #
-# The compiled block of steps
-# --------------------------------------------------------------------------- #
-
-@pytest.mark.parametrize("gauss_seidel", [True, False])
-@pytest.mark.parametrize("n, write", [(4, True), (3, True), (1, False), (2, False)])
-def test_compiled_block_is_its_steps_one_at_a_time(tiny_model, gauss_seidel, n, write):
-    # The solver's block program against its steps taken one at a time: the reading rule (Gauss-Seidel
-    # reads what it just computed), the rows written and left, the change per step, wrapping past k = 0.
-    T = tiny_model.occupancy.shape[0]
-    value, policy, src = random_tables(tiny_model, 3, with_src=not gauss_seidel)
-    settings = SolverSettings(chunk=T, sweep="backward" if gauss_seidel else "synchronous")
-    prog = compile_programs(tiny_model, settings, None)
-    assert prog.length == T >= 4 and quick_compile(tiny_model)
-    k_hi = 1
-    got = prog.improve(tiny_model, jnp.asarray(value), jnp.asarray(policy), None if src is None else jnp.asarray(src),
-                       jnp.int32(k_hi), jnp.int32(n), np.bool_(write))
-    want_v, want_p, want_d = value.copy(), policy.copy(), np.zeros((T, 2), np.float32)
-    v_next = value[(k_hi + 1) % T]
-    for i in range(n):
-        k = (k_hi - i) % T
-        if not gauss_seidel:
-            v_next = src[(k + 1) % T]
-        vk, pk = (np.asarray(a) for a in _improve(tiny_model, jnp.asarray(v_next), jnp.int32(k)))
-        d = vk - (value if gauss_seidel else src)[k]
-        want_d[i] = d.min(), d.max()
-        want_v[k] = vk if write else value[k]
-        want_p[k] = pk
-        v_next = vk
-    np.testing.assert_allclose(np.asarray(got[0]), want_v, rtol=1e-6, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(got[1]), want_p)
-    np.testing.assert_allclose(np.asarray(got[2]), want_d, rtol=1e-5, atol=1e-4)
-    if not write:
-        np.testing.assert_array_equal(np.asarray(got[0]), value)
-
-
 def test_quick_compile_options_below_the_threshold(tiny_model):
     # Small steps (a solve that is mostly compilation) compile with the quick options.
     def shaped(n_controls):
@@ -579,13 +514,3 @@ def test_quick_compile_options_below_the_threshold(tiny_model):
     assert quick_compile(tiny_model)
     assert quick_compile(shaped(QUICK_COMPILE_MAX_BACKUPS // 10_000 - 1))
     assert not quick_compile(shaped(QUICK_COMPILE_MAX_BACKUPS // 10_000))
-
-
-def test_host_shift_equals_the_compiled_shift():
-    rng = np.random.default_rng(4)
-    value = rng.uniform(-50, 50, (6, 3, 4, 5)).astype(np.float32)
-    shifts = rng.uniform(-1, 1, 6).astype(np.float32)
-    want = np.asarray(_shift(jnp.asarray(value), jnp.asarray(shifts), mesh=None))
-    got = _shift_copy(jnp.asarray(value), shifts)
-    assert isinstance(got, jax.Array) and got.dtype == want.dtype
-    np.testing.assert_array_equal(np.asarray(got), want)

@@ -20,7 +20,7 @@ def test_the_generic_tracking_table_agrees_with_the_structured_one():
     assert structured.converged and generic.converged
     scale = np.abs(structured.value).max()
     assert np.abs(np.asarray(structured.value) - generic.value).max() <= 1e-4 * scale
-    assert np.mean(np.asarray(structured.policy) != generic.policy_index) < 0.01  # ties at most
+    assert np.mean(np.asarray(structured.policy_index) != generic.policy_index) < 0.01  # ties at most
 
 
 def test_only_a_uniform_heading_axis_and_clamped_edges_have_a_generic_counterpart():

@@ -28,7 +28,7 @@ def _mdp(**changes) -> GridMDP:
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory):
     mdp = _mdp()
-    res = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=2000))
+    res = solve_mdp(mdp, SolverSettings(tol=1e-5, max_iter=2000, eval_sweeps=0))
     path = save_mdp_table(tmp_path_factory.mktemp("mdp") / "three_d.h5", mdp, res)
     return mdp, res, path
 
@@ -66,7 +66,8 @@ def test_a_tampered_unconverged_or_foreign_file_is_refused(saved, tmp_path):
     bad.write_bytes(bytes(data))
     with pytest.raises(TableError, match="seal|digest"):
         load_mdp_table(bad)
-    loose = save_mdp_table(tmp_path / "loose.h5", mdp, dataclasses.replace(res, converged=False))
+    # unconverged: a residual above tol, as converged=False with a recorded tol must have
+    loose = save_mdp_table(tmp_path / "loose.h5", mdp, dataclasses.replace(res, converged=False, residual=1.0))
     with pytest.raises(TableError, match="did not converge"):
         load_mdp_table(loose)
     assert load_mdp_table(loose, allow_unconverged=True).solver["converged"] is False
@@ -77,37 +78,38 @@ def test_a_tampered_unconverged_or_foreign_file_is_refused(saved, tmp_path):
 
 
 def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
-    from gpi_jax.io import mdp_tables
+    from gpi_jax.dp import checkpoint as ck
+    from gpi_jax.dp.checkpoint import CheckpointError
 
     mdp = _mdp()
-    settings = SolverSettings(tol=1e-5, max_iter=2000)
+    settings = SolverSettings(tol=1e-5, max_iter=2000, eval_sweeps=0)
     whole = solve_mdp(mdp, settings)
     ckpt = tmp_path / "solve.ckpt"
-    np.testing.assert_array_equal(solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=7).value, whole.value)
+    np.testing.assert_array_equal(solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=0.0).value, whole.value)
 
-    # killed after its third checkpoint (21 iterations), then resumed
-    write, writes = mdp_tables.write_mdp_checkpoint, []
+    # killed after its third checkpoint (blocks of 1, 2 and 4 iterations), then resumed
+    save, writes = ck.save_checkpoint, []
 
-    def dies_after_three(*args):
-        write(*args)
-        writes.append(int(args[-1][3]))
+    def dies_after_three(path, arrays, counters, identity):
+        save(path, arrays, counters, identity)
+        writes.append(counters["iteration"])
         if len(writes) == 3:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(mdp_tables, "write_mdp_checkpoint", dies_after_three)
+    monkeypatch.setattr(ck, "save_checkpoint", dies_after_three)
     with pytest.raises(KeyboardInterrupt):
-        solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=7)
+        solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=0.0)
     monkeypatch.undo()
-    assert writes == [7, 14, 21]
-    resumed = solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=7, resume=True)
+    assert writes == [1, 3, 7]
+    resumed = solve_mdp(mdp, settings, checkpoint=ckpt, resume=True)
     np.testing.assert_array_equal(resumed.value, whole.value)
     np.testing.assert_array_equal(resumed.policy_index, whole.policy_index)
     assert resumed.iterations == whole.iterations and resumed.residual == whole.residual
-    with pytest.raises(TableError, match="another MDP: gamma"):
+    with pytest.raises(CheckpointError, match="gamma: checkpoint 0.9 vs 0.8"):
         solve_mdp(_mdp(gamma=0.8), settings, checkpoint=ckpt, resume=True)
-    with pytest.raises(TableError, match="another solve: method"):
-        solve_mdp(mdp, settings, checkpoint=ckpt, resume=True, policy_iteration=True)
-    with pytest.raises(ValueError, match="resume needs"):
+    with pytest.raises(CheckpointError, match="method: checkpoint 'value_iteration' vs 'policy_iteration'"):
+        solve_mdp(mdp, dataclasses.replace(settings, policy_iteration=True), checkpoint=ckpt, resume=True)
+    with pytest.raises(ValueError, match="resume=True needs"):
         solve_mdp(mdp, settings, resume=True)
 
 
@@ -119,6 +121,7 @@ def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
     from pathlib import Path
 
     code = textwrap.dedent(f"""
+        import dataclasses
         import jax
         jax.config.update("jax_num_cpu_devices", 2)
         import sys
@@ -129,11 +132,11 @@ def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
         st = SolverSettings(tol=1e-5, max_iter=2000)
         assert jax.local_device_count() == 2
         for path in ("stored", "matrix-free"):
-            a, b = (solve_mdp(_mdp(), st, path=path, devices=n, chunk=7) for n in (1, 2))
+            a, b = (solve_mdp(_mdp(), dataclasses.replace(st, devices=n), path=path, chunk=7) for n in (1, 2))
             same = (np.array_equal(a.value, b.value), np.array_equal(a.policy_index, b.policy_index))
             print(*same, a.iterations == b.iterations)
         try:
-            solve_mdp(_mdp(), st, path="stored", devices=3)
+            solve_mdp(_mdp(), dataclasses.replace(st, devices=3), path="stored")
         except ValueError as exc:
             print("refused:", exc)
     """)

@@ -27,13 +27,13 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
     assert table.problem == problem and hash(table.problem) == hash(problem)
     assert table.grid == grid
     np.testing.assert_array_equal(table.value, result.value)
-    np.testing.assert_array_equal(table.policy_index, result.policy)
+    np.testing.assert_array_equal(table.policy_index, result.policy_index)
     np.testing.assert_array_equal(table.controls, grid.controls(problem))
-    np.testing.assert_array_equal(table.policy, grid.controls(problem)[result.policy].astype(np.float32))
+    np.testing.assert_array_equal(table.policy, grid.controls(problem)[result.policy_index].astype(np.float32))
     np.testing.assert_array_equal(table.residual_history, np.asarray(result.residual_history))
     for got, want in zip(table.axes, grid.axes(), strict=True):
         np.testing.assert_array_equal(got, want)
-    assert table.solver["passes"] == result.passes
+    assert table.solver["passes"] == result.iterations
     assert table.solver["converged"] == result.converged
     assert table.solver["residual"] == pytest.approx(result.residual)
     assert table.solver["method"] == "value_iteration"

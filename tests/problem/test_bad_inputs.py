@@ -227,7 +227,7 @@ def test_model_building_refuses_bad_widths_and_quadrature_orders():
 
 def test_save_table_refuses_policy_indices_out_of_range(small, tmp_path):
     problem, grid, res, _ = small
-    bad = dataclasses.replace(res, policy=np.full(grid.shape, -1, np.int32))
+    bad = dataclasses.replace(res, policy_index=np.full(grid.shape, -1, np.int32))
     with pytest.raises(ValueError, match="policy holds indices outside"):
         save_table(tmp_path / "t.h5", problem, grid, bad)
     assert not (tmp_path / "t.h5").exists()

@@ -1,0 +1,202 @@
+r"""The backup of a :class:`~gpi_jax.dp.grid_mdp.GridMDP` (stored or matrix-free) or an explicit ``(R, Q)``.
+
+Step ``k``'s state-action values against the continuation ``C = lambda occ_{k+1} + gamma V_{k+1}``
+are ``Q_k = cost_k + sum_j p_j C[x_j]`` over the successor entries of :mod:`gpi_jax.dp.grid_mdp`,
+accumulated entry by entry (:func:`gpi_jax.dp.grid_mdp.expected`) on both paths, so that they agree
+bit for bit: **stored** (every entry computed once, :func:`gpi_jax.dp.grid_mdp.stored_model`; the
+loop's ``data`` is the :class:`~gpi_jax.dp.grid_mdp.StoredModel`) or **matrix-free** (recomputed in
+every backup, in state chunks; ``data`` is the chunked node coordinates and the occupancy). An
+:class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP` is a stored model given whole.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from gpi_jax.dp import grid_mdp
+from gpi_jax.dp.grid_mdp import StoredModel, entries, expected
+from gpi_jax.dp.settings import MDP_DEFAULTS
+
+__all__ = ["GridBackup", "mdp_record", "stored_sharding"]
+
+_SAMPLE = 512  # nodes the fingerprints evaluate the user's functions on (evenly spread)
+
+
+def _row(a, k):
+    """``a[k]`` for a static (int) or traced step index."""
+    return a[k] if isinstance(k, int) else lax.dynamic_index_in_dim(a, k, 0, keepdims=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class GridBackup:
+    """A grid or explicit MDP's backup (static part; hashed by the MDP's identity and the settings).
+
+    Attributes:
+        mdp: the :class:`~gpi_jax.dp.grid_mdp.GridMDP` or :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP`.
+        path: ``"stored"`` or ``"matrix-free"``.
+        dtype_name: ``"float32"`` or ``"float64"``.
+        mesh: matrix-free: the devices the state chunks are split over (``None``: one device).
+    """
+
+    mdp: Any
+    path: str
+    dtype_name: str
+    mesh: Mesh | None = None
+    explicit: bool = False
+
+    @property
+    def name(self) -> str:
+        return "explicit" if self.explicit else f"grid/{self.path}"
+
+    @property
+    def steps(self) -> int:
+        return int(self.mdp.steps)
+
+    @property
+    def gamma(self) -> float:
+        return float(self.mdp.gamma)
+
+    @property
+    def state_shape(self) -> tuple[int, ...]:
+        return tuple(self.mdp.shape[1:])
+
+    @property
+    def n_controls(self) -> int:
+        return int(self.mdp.n_controls)
+
+    @property
+    def terms(self) -> int:
+        return int(self.mdp.n_successors) + 1
+
+    @property
+    def collision_cost(self) -> float:
+        return float(self.mdp.collision_cost)
+
+    @property
+    def dtype(self):
+        return self.dtype_name
+
+    @property
+    def defaults(self) -> dict[str, Any]:
+        return MDP_DEFAULTS
+
+    def place(self, tree):
+        return tree
+
+    def _continuation(self, occ, v_next, k):
+        """``[S]``: ``lambda occ_{k+1} + gamma V_{k+1}``."""
+        k1 = (k + 1) % self.steps
+        return self.collision_cost * _row(occ, k1) + self.gamma * v_next.reshape(-1)
+
+    def _out(self, a):
+        return a.reshape(self.state_shape)
+
+    # -- the stored path: data is a StoredModel -------------------------------------------------------
+    def _stored_q(self, m: StoredModel, v_next, k):
+        c = self._continuation(m.occupied, v_next, k)
+        succ, prob = _row(m.succ, k), _row(m.prob, k)  # [K, S, A]
+        return _row(m.cost, k) + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
+
+    # -- the matrix-free path: data is (x_chunks [C, B, N], occupied [T, S]) --------------------------
+    def _free_q(self, data, v_next, k, pol_chunks=None):
+        """``[S, A]`` (every control) or ``[S]`` (the policy's, ``pol_chunks [C, B]``) at step ``k``."""
+        x_chunks, occ = data
+        c = self._continuation(occ, v_next, k)
+        if isinstance(k, int) or self.steps == 1:
+            return self._free_at(0 if self.steps == 1 else k, c, x_chunks, pol_chunks)
+        # The user's functions see a plain int step: one branch per step.
+        branches = [functools.partial(self._free_at, kk) for kk in range(self.steps)]
+        return lax.switch(k, branches, c, x_chunks, pol_chunks)
+
+    def _free_at(self, k: int, c, x_chunks, pol_chunks):
+        mdp, dt = self.mdp, jnp.dtype(self.dtype_name)
+        u = jnp.asarray(mdp.controls, dt)
+
+        def per_chunk(c, xc, pc):
+            pairs, cost = entries(mdp, k, *(grid_mdp.all_pairs(xc, u) if pc is None else (xc, u[pc])), dt)
+            return cost + expected(pairs, c)
+
+        def local(c, xs, ps):
+            return lax.map(lambda a: per_chunk(c, *a), (xs, ps))
+
+        if self.mesh is not None:
+            split = PartitionSpec("states")
+            local = jax.shard_map(local, mesh=self.mesh, in_specs=(PartitionSpec(), split, split), out_specs=split)
+        q = local(c, x_chunks, pol_chunks)
+        return q.reshape((-1,) + q.shape[2:])[: mdp.n_states]
+
+    # -- the protocol ---------------------------------------------------------------------------------
+    def improve(self, data, v_next, k):
+        q = self._stored_q(data, v_next, k) if self.path == "stored" else self._free_q(data, v_next, k)
+        return self._out(q.min(-1)), self._out(q.argmin(-1).astype(jnp.int32))
+
+    def policy_data(self, data, policy):
+        """Stored: the policy's entries picked once (a sweep then costs ``1 / A`` of an improvement);
+        matrix-free: the policy laid out in the state chunks."""
+        pol = policy.reshape(self.steps, -1)  # [T, S]
+        if self.path == "stored":
+            def pick(a):  # [T, (K,) S, A] -> [T, (K,) S]
+                idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
+                return jnp.take_along_axis(a, idx, -1)[..., 0]
+
+            return StoredModel(succ=pick(data.succ), prob=pick(data.prob), cost=pick(data.cost),
+                               occupied=data.occupied)
+        C, B = data[0].shape[:2]
+        return jnp.pad(pol, ((0, 0), (0, C * B - pol.shape[1])), mode="edge").reshape(self.steps, C, B)
+
+    def evaluate(self, data, pdata, v_next, k):
+        if self.path == "stored":
+            c = self._continuation(pdata.occupied, v_next, k)
+            succ, prob = _row(pdata.succ, k), _row(pdata.prob, k)  # [K, S]
+            v = _row(pdata.cost, k) + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
+        else:
+            v = self._free_q(data, v_next, k, _row(pdata, k))
+        return self._out(v)
+
+    def record(self) -> dict[str, Any]:
+        if self.explicit:
+            return {"explicit": f"{self.mdp.n_states} states, {self.n_controls} actions"}
+        return mdp_record(self.mdp)
+
+
+def stored_sharding(mesh: Mesh) -> StoredModel:
+    """The stored entries split along the states over ``mesh`` (XLA partitions the loop)."""
+    split, entry_split = (NamedSharding(mesh, PartitionSpec(*lead, "states")) for lead in ((None,), (None, None)))
+    return StoredModel(succ=entry_split, prob=entry_split, cost=split, occupied=NamedSharding(mesh, PartitionSpec()))
+
+
+def _digest(*arrays) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def mdp_record(mdp: grid_mdp.GridMDP) -> dict[str, Any]:
+    """What a table and a checkpoint record of ``mdp``: its parameters, and fingerprints of its functions
+    (numpy evaluations on a fixed sample of nodes and every control)."""
+    x = grid_mdp.node_states(mdp)
+    x = x[np.linspace(0, len(x) - 1, min(_SAMPLE, len(x))).astype(int)]  # [B, N]
+    u = mdp.controls
+    xb, ub = grid_mdp.all_pairs(x, u, np)
+    steps, costs, frees, sigmas = [], [], [], []
+    with np.errstate(all="ignore"):
+        for k in range(mdp.steps):
+            steps.append(np.broadcast_to(mdp.step(k, xb, ub, np), xb.shape))
+            costs.append(np.broadcast_to(mdp.cost(k, xb, ub, np), xb.shape[:2]))
+            frees.append(np.zeros(len(x)) if mdp.free is None else mdp.free(k, x, np))
+            if callable(mdp.sigma):
+                sigmas.append(np.broadcast_to(mdp.sigma(k, xb, ub, np), xb.shape))
+    return {"gamma": mdp.gamma, "steps": mdp.steps, "periodic": np.asarray(mdp.periodic, dtype=np.int8),
+            "quad_nodes": mdp.quad_nodes, "collision_cost": float(mdp.collision_cost),
+            "sigma": f"function#{_digest(*sigmas)}" if callable(mdp.sigma) else np.asarray(mdp.sigma),
+            "step": _digest(*steps), "cost": _digest(*costs), "free": "none" if mdp.free is None else _digest(*frees)}

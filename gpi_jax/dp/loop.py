@@ -1,0 +1,205 @@
+"""The compiled part of the one GPI loop: one iteration, and the ``lax.while_loop`` over iterations.
+
+What it computes, its sweep orders, its early end of a backward pass and its stopping rule are stated
+in :mod:`gpi_jax.dp.gpi`; this module holds the pure, jitted functions, specialised on a static
+:class:`Config` (the backup and the settings that change the program).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+__all__ = ["Config", "LoopState", "chunk_length", "config", "error_bound", "runner", "start_state"]
+
+_MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
+
+
+class LoopState(NamedTuple):
+    """The loop's carry: what a checkpoint holds."""
+
+    value: jax.Array  # [T, *S]
+    policy: jax.Array  # [T, *S] int32
+    residual: jax.Array  # [] the last iteration's
+    iteration: jax.Array  # [] int32, iterations run
+    history: jax.Array  # [max_iter] residual per iteration (NaN beyond)
+    ended_early: jax.Array  # [] bool: the last pass ended early (the next runs in full)
+    steps: jax.Array  # [] int32 improvement step backups
+    sweeps: jax.Array  # [] int32 evaluation sweeps
+    shifted: jax.Array  # [] int32 passes ended early by a constant shift
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """What the compiled loop is specialised on (static and hashable)."""
+
+    backup: Any
+    tol: float
+    max_iter: int
+    eval_sweeps: int
+    exact: bool  # policy iteration
+    backward: bool
+    chunk: int  # steps between early-end checks of a backward value-iteration pass
+
+
+def _at(V, k):
+    return lax.dynamic_index_in_dim(V, k, 0, keepdims=False)
+
+
+def _put(V, v, k):
+    return lax.dynamic_update_index_in_dim(V, v.astype(V.dtype), k, 0)
+
+
+def _backward_pass(cfg: Config, data, V, pol, may_end):
+    """``k = T-1 .. 0`` (or fewer, ended early); returns ``(V, pol, seam, steps done)``."""
+    b = cfg.backup
+    T, g, tol = b.steps, b.gamma, cfg.tol
+
+    def body(c):
+        i, V, pol, seam, shift = c
+        k = T - 1 - i
+        vk, pk = b.improve(data, _at(V, (k + 1) % T), k)
+        d = vk - _at(V, k)
+        lo, hi = d.min(), d.max()
+        V, pol = _put(V, vk, k), _put(pol, pk, k)
+        check = may_end & ((i + 1) % cfg.chunk == 0) & (k >= 1)
+        small = g * jnp.maximum(jnp.abs(lo), jnp.abs(hi)) <= tol
+        end = check & (small | (g * (hi - lo) / 2 <= tol))
+        shift = jnp.where(end & ~small, g * (lo + hi) / 2 / (1 - g**T), shift)
+        return i + 1, V, pol, jnp.where(end, k - 1, seam), shift
+
+    def cond(c):
+        return (c[0] < T) & (c[3] == T - 1)
+
+    zero = jnp.zeros((), V.dtype)
+    i, V, pol, seam, shift = lax.while_loop(cond, body, (jnp.int32(0), V, pol, jnp.int32(T - 1), zero))
+    powers = jnp.asarray(g, V.dtype) ** ((seam - jnp.arange(T)) % T).astype(V.dtype)
+    shifts = (shift * powers).reshape((T,) + (1,) * (V.ndim - 1))
+    V = lax.cond(shift != 0, lambda v: v + shifts, lambda v: v, V)
+    return V, pol, seam, i, shift != 0
+
+
+def _synchronous(b, fn, V):
+    """``fn(v_next, k)`` of every step from the value ``V`` as it is: ``[T, ...]`` per output."""
+    T = b.steps
+    if T == 1:
+        return jax.tree_util.tree_map(lambda a: a[None], fn(V[0], 0))
+    return lax.map(lambda k: fn(_at(V, (k + 1) % T), k), jnp.arange(T, dtype=jnp.int32))
+
+
+def _evaluation_sweep(cfg: Config, data, pdata, V):
+    b = cfg.backup
+    if not cfg.backward:
+        return _synchronous(b, lambda v, k: b.evaluate(data, pdata, v, k), V).astype(V.dtype)
+    T = b.steps
+
+    def step(i, V):
+        k = T - 1 - i
+        return _put(V, b.evaluate(data, pdata, _at(V, (k + 1) % T), k), k)
+
+    return lax.fori_loop(0, T, step, V)
+
+
+def _evaluations(cfg: Config, data, V, pol):
+    """``eval_sweeps`` sweeps of ``T_pi`` (until a sweep moves ``V`` by ``<= tol (1 - gamma)`` for
+    policy iteration); returns ``(V, sweeps run)``."""
+    pdata = cfg.backup.policy_data(data, pol)
+    if not cfg.exact:
+        return lax.fori_loop(0, cfg.eval_sweeps, lambda _, v: _evaluation_sweep(cfg, data, pdata, v), V), \
+            jnp.int32(cfg.eval_sweeps)
+    eval_tol = cfg.tol * (1.0 - cfg.backup.gamma)
+
+    def one(c):
+        v, n, _ = c
+        vn = _evaluation_sweep(cfg, data, pdata, v)
+        return vn, n + 1, jnp.abs(vn - v).max()
+
+    def go(c):
+        return (c[2] > eval_tol) & (c[1] < _MAX_EVAL_SWEEPS)
+
+    v, n, _ = lax.while_loop(go, one, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))
+    return v, n
+
+
+def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
+    """One improvement pass, its exact residual, then the evaluations (skipped once it stops)."""
+    b = cfg.backup
+    T = b.steps
+    V = st.value
+    if cfg.backward:
+        may_end = (st.iteration > 0) & ~st.ended_early & (cfg.eval_sweeps == 0) & (not cfg.exact)
+        V, pol, seam, steps, shifted = _backward_pass(cfg, data, V, st.policy, may_end)
+        v_seam, p_seam = b.improve(data, _at(V, (seam + 1) % T), seam)
+        r = jnp.abs(v_seam - _at(V, seam)).max().astype(V.dtype)
+        pol = _put(pol, p_seam, seam)
+        measured, nxt, ended = V, V, seam != T - 1
+    else:
+        TV, pol = _synchronous(b, lambda v, k: b.improve(data, v, k), V)
+        TV = TV.astype(V.dtype)
+        r = jnp.abs(TV - V).max()
+        measured, nxt, ended, steps, shifted = V, TV, jnp.bool_(False), jnp.int32(T), jnp.bool_(False)
+    stop = (r <= cfg.tol) | (st.iteration + 1 >= cfg.max_iter) | ~jnp.isfinite(r)
+    work = cfg.eval_sweeps > 0 or cfg.exact
+    V_next, n = lax.cond(stop, lambda: (measured, jnp.int32(0)),
+                         lambda: _evaluations(cfg, data, nxt, pol) if work else (nxt, jnp.int32(0)))
+    return LoopState(value=V_next, policy=pol.astype(jnp.int32), residual=r, iteration=st.iteration + 1,
+                     history=st.history.at[st.iteration].set(r), ended_early=ended,
+                     steps=st.steps + steps, sweeps=st.sweeps + n, shifted=st.shifted + shifted.astype(jnp.int32))
+
+
+def _run_impl(cfg: Config, st: LoopState, stop_at, data) -> LoopState:
+    """Iterations from ``st`` until ``stop_at`` (a block's end, or ``max_iter``), convergence or a
+    non-finite residual."""
+    def cond(s):
+        last = s.history[jnp.maximum(s.iteration - 1, 0)]
+        bad = (s.iteration > 0) & ~jnp.isfinite(last)
+        return (s.iteration < stop_at) & (s.residual > cfg.tol) & ~bad
+
+    return lax.while_loop(cond, functools.partial(_iteration, cfg, data), st)
+
+
+@functools.cache
+def runner(options: tuple):
+    """The compiled loop for XLA compiler ``options`` (``(name, value)`` pairs, a backup's choice)."""
+    return jax.jit(_run_impl, static_argnums=0, donate_argnums=1, compiler_options=dict(options) or None)
+
+
+def start_state(backup, max_iter: int) -> LoopState:
+    """The state before the first iteration: ``V = 0``."""
+    shape = (backup.steps, *backup.state_shape)
+    return LoopState(value=jnp.zeros(shape, backup.dtype), policy=jnp.zeros(shape, jnp.int32),
+                     residual=jnp.asarray(jnp.inf, backup.dtype), iteration=jnp.int32(0),
+                     history=jnp.full((max_iter,), jnp.nan, backup.dtype), ended_early=jnp.bool_(False),
+                     steps=jnp.int32(0), sweeps=jnp.int32(0), shifted=jnp.int32(0))
+
+
+def error_bound(residual: float, *, gamma: float, steps: int, backward: bool, terms: int, dtype,
+                scale: float, collision_cost: float = 0.0) -> float:
+    """The bound on ``||V - V*||_inf`` the residual implies, the dtype's rounding included (module docstring).
+
+    Args:
+        scale: ``max |V|`` of the returned value.
+    """
+    eps = float(np.finfo(np.dtype(dtype)).eps)
+    delta = (terms + 2) * eps * (scale + 2 * (collision_cost + gamma * scale))
+    if backward:
+        return residual / (1 - gamma**steps) + delta / (1 - gamma)
+    return (residual + delta) / (1 - gamma)
+
+
+def chunk_length(T: int, chunk: int) -> int:
+    """The largest divisor of ``T`` that is at most ``chunk``."""
+    return max(d for d in range(1, min(T, chunk) + 1) if T % d == 0)
+
+
+def config(backup, settings) -> Config:
+    """The static part of a solve of ``backup`` with resolved ``settings``."""
+    return Config(backup=backup, tol=float(settings.tol), max_iter=int(settings.max_iter),
+                   eval_sweeps=int(settings.eval_sweeps or 0), exact=settings.policy_iteration,
+                   backward=settings.sweep == "backward", chunk=chunk_length(backup.steps, settings.chunk))
