@@ -129,13 +129,13 @@ def main() -> None:
         caches = {k: tempfile.mkdtemp() for k in roots}
         folder = tempfile.mkdtemp()
         cli = {}
-        for grid in args.grids:
+        for g, grid in enumerate(args.grids):
             runs = {k: [] for k in roots}
             for k in roots:  # a first run of each fills its compile cache
-                _cli(roots[k], grid, caches[k], f"{folder}/{k}.h5")
+                _cli(roots[k], grid, caches[k], f"{folder}/{k}{g}.h5")
             for _ in range(args.rounds):
                 for k in roots:
-                    runs[k].append(_cli(roots[k], grid, caches[k], f"{folder}/{k}.h5"))
+                    runs[k].append(_cli(roots[k], grid, caches[k], f"{folder}/{k}{g}.h5"))
             best = {k: min(r["wall_s"] for r in v) for k, v in runs.items()}
             cli[grid] = dict(runs=runs, wall_ratio_new_over_old=best["new"] / best["old"])
         report["cli"] = cli

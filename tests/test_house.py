@@ -94,3 +94,43 @@ def test_the_package_ships_its_license_types_marker_and_console_scripts():
         assert f'{script} = "{target}"' in pyproject
         module, func = target.split(":")
         assert callable(getattr(importlib.import_module(module), func))
+
+
+def _module_name(path: pathlib.Path) -> str:
+    return ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+
+
+def test_the_dp_core_imports_neither_io_nor_control():
+    # The engine is the ground the others stand on: tables, policies and simulators import it, never the reverse.
+    offenders = {_module_name(p): sorted(m for m in _imports(p) if m.startswith(("gpi_jax.io", "gpi_jax.control")))
+                 for p in _modules("gpi_jax/dp")}
+    assert not {k: v for k, v in offenders.items() if v}
+
+
+def test_no_circle_among_the_dp_modules():
+    graph = {_module_name(p): {m for m in _imports(p) if m.startswith("gpi_jax.dp.")} for p in _modules("gpi_jax/dp")}
+    state: dict[str, int] = {}
+
+    def visit(node, path):
+        state[node] = 1
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                raise AssertionError(" -> ".join([*path, node, nxt]))
+            if nxt in graph and not state.get(nxt):
+                visit(nxt, [*path, node])
+        state[node] = 2
+
+    for node in sorted(graph):
+        if not state.get(node):
+            visit(node, [])
+
+
+def test_no_private_name_crosses_modules():
+    hits = []
+    for pkg in ("gpi_jax", "cec"):
+        for path in _modules(pkg):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith(("gpi_jax", "cec")):
+                    hits += [f"{_module_name(path)}: {node.module}.{a.name}" for a in node.names
+                             if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not hits

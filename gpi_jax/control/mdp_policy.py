@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpi_jax.dp.grid_mdp import GridMDP, _corners
+from gpi_jax.dp.grid_mdp import GridMDP, corners
 
 __all__ = ["MDP_POLICY_MODES", "MDPPolicy"]
 
@@ -53,7 +53,7 @@ class MDPPolicy:
         """Pure JAX: ``(k [], x [N]) -> u [m]`` (vmap it for batches)."""
         table = self._controls[jnp.mod(k, self.mdp.steps)]  # [S, m]
         x = jnp.asarray(x, jnp.float32)
-        idx, wts = _corners(self.mdp, x[None, :])  # [1, 2^N]
+        idx, wts = corners(self.mdp, x[None, :])  # [1, 2^N]
         if self.mode == "nearest":
             return table[idx[0, jnp.argmax(wts[0])]]
         return (wts[0][:, None] * table[idx[0]]).sum(0)

@@ -44,25 +44,10 @@ from jax.sharding import Mesh
 
 from gpi_jax.dp.pairs import evaluate_pairs_one_heading, q_pairs, q_values_pairs
 from gpi_jax.dp.sharding import map_headings
-from gpi_jax.dp.transitions import TransitionModel, edge_padded
+from gpi_jax.dp.transitions import TransitionModel, continuation
 
-__all__ = ["continuation", "evaluate_step", "improve_step", "improve_step_direct", "improve_with", "q_values_step"]
-
-
-def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
-    """Padded continuation ``lambda * occupancy + gamma * V_{k+1}``.
-
-    Args:
-        v_next: ``[X, Y, H]`` value at step ``k + 1``.
-        k_next: scalar int, the step ``k + 1`` (mod T).
-
-    Returns:
-        ``[X + 2 Px, Y + 2 Py, H + 2 Pt]``: padded in x, y by the edge rule
-        (:func:`gpi_jax.dp.transitions.edge_padded`), periodically in eth.
-    """
-    occ, val = edge_padded(model.edge_rule, model.occupancy[k_next], v_next, model.pad[:2])
-    cont = model.gamma * val + model.collision_cost * occ[:, :, None]
-    return jnp.pad(cont, ((0, 0), (0, 0), (model.pad[2], model.pad[2])), mode="wrap")
+__all__ = ["HIGHEST", "box_start", "evaluate_step", "improve_step", "improve_step_direct",
+           "improve_with", "q_values_step"]
 
 
 def _theta_filtered(model: TransitionModel, cont: jax.Array, k: jax.Array, l) -> jax.Array:
@@ -117,7 +102,7 @@ def _q_per_heading(model: TransitionModel, z: jax.Array, k: jax.Array) -> jax.Ar
     return lax.map(per_l, jnp.arange(H, dtype=jnp.int32))
 
 
-_HI = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
+HIGHEST = lax.Precision.HIGHEST  # no reduced-precision products on accelerators
 
 
 def _heading_kernels(model: TransitionModel, k, l) -> tuple:
@@ -137,7 +122,7 @@ def _heading_kernels(model: TransitionModel, k, l) -> tuple:
     return tuple(at(t) for t in (model.sx, model.kx, model.sy, model.ky, model.st, model.kt))
 
 
-def _box_start(model: TransitionModel, shape, l, kern):
+def box_start(model: TransitionModel, shape, l, kern):
     """Start ``(x0, t0, y0)`` of the box of destinations source heading ``l`` reaches.
 
     ``shape`` is the padded continuation's ``(Xp, Hp, Yp)``, ``kern`` the heading's kernels
@@ -163,7 +148,7 @@ def _q_windows(model: TransitionModel, cont: jax.Array, l, kern) -> jax.Array:
     Wx, Wy, Wt = model.widths
     rx, ry = X + Wx - 1 + model.span[0], Y + Wy - 1 + model.span[1]
     sx, kx, sy, ky, st, kt = kern
-    x0, _, y0 = _box_start(model, (cont.shape[1], cont.shape[0], cont.shape[2]), l, kern)
+    x0, _, y0 = box_start(model, (cont.shape[1], cont.shape[0], cont.shape[2]), l, kern)
     # Each w's Wt consecutive destination planes, cut to the box in x and y (one block per w is
     # faster than one slice per plane), mixed by its heading kernel.
     planes = jax.vmap(lambda t: lax.dynamic_slice(cont, (t, x0, y0), (Wt, rx, ry)))(pt + l + st)  # [W, Wt, rx, ry]
@@ -172,9 +157,9 @@ def _q_windows(model: TransitionModel, cont: jax.Array, l, kern) -> jax.Array:
     cut = lambda a, b: lax.dynamic_slice(z, (jnp.int32(0), a, b), (nw, X + Wx - 1, Y + Wy - 1))  # noqa: E731
     win = jax.vmap(cut, out_axes=1)(px + sx - x0, py + sy - y0)  # [W, V, X+Wx-1, Y+Wy-1]
     e1 = lax.conv_general_dilated(win, kx[:, None, :, None], (1, 1), "VALID",
-                                  feature_group_count=nv, precision=_HI)  # [W, V, X, Y + Wy - 1]
+                                  feature_group_count=nv, precision=HIGHEST)  # [W, V, X, Y + Wy - 1]
     return lax.conv_general_dilated(e1, ky[:, None, None, :], (1, 1), "VALID",
-                                    feature_group_count=nv, precision=_HI)  # [W, V, X, Y]
+                                    feature_group_count=nv, precision=HIGHEST)  # [W, V, X, Y]
 
 
 def _min_per_heading(model: TransitionModel, v_next: jax.Array, k: jax.Array, mesh, batch: int, q_fn, axes):
@@ -297,5 +282,5 @@ def _evaluate_one_heading(l, model: TransitionModel, cont: jax.Array, k, policy:
     xa = (jnp.arange(X)[:, None] + px + sx)[..., None, None] + jnp.arange(Wx)[:, None]  # [X, Y, Wx, 1]
     yb = (jnp.arange(Y)[None, :] + py + sy)[..., None, None] + jnp.arange(Wy)[None, :]  # [X, Y, 1, Wy]
     vals = z[iw[..., None, None], xa, yb]  # [X, Y, Wx, Wy]
-    expect = jnp.einsum("xyab,xya,xyb->xy", vals, kx, ky, precision=_HI)
+    expect = jnp.einsum("xyab,xya,xyb->xy", vals, kx, ky, precision=HIGHEST)
     return model.state_cost[:, :, l] + model.control_cost[iv, iw] + expect

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.sharding import Mesh
 
-from gpi_jax.dp.bellman import _HI, _box_start, improve_step, improve_with
+from gpi_jax.dp.bellman import HIGHEST, box_start, improve_step, improve_with
 from gpi_jax.dp.transitions import TransitionModel
 
 __all__ = ["cheaper_step", "improve_step_box", "work_per_heading"]
@@ -70,17 +70,17 @@ def _q_box(model: TransitionModel, cont: jax.Array, l, kern) -> jax.Array:
     fx_w, fy_w, nt = Wx + model.span[0], Wy + model.span[1], Wt + model.span[2]
     rx, ry = X + fx_w - 1, Y + fy_w - 1
     sx, kx, sy, ky, st, kt = kern
-    x0, t0, y0 = _box_start(model, cont.shape, l, kern)
+    x0, t0, y0 = box_start(model, cont.shape, l, kern)
     win = lax.dynamic_slice(cont, (x0, t0, y0), (rx, nt, ry))
     fx = _placed(kx, px + sx - x0, fx_w)  # [V, fx_w]
     fy = _placed(ky, py + sy - y0, fy_w)  # [V, fy_w]
     ft = _placed(kt, pt + l + st - t0, nt)  # [W, nt]
     e1 = lax.conv_general_dilated(win.reshape(1, 1, rx, nt * ry), fx[:, None, :, None], (1, 1), "VALID",
-                                  precision=_HI)  # [1, V, X, nt * ry]
+                                  precision=HIGHEST)  # [1, V, X, nt * ry]
     e2 = lax.conv_general_dilated(e1.reshape(1, nv, X * nt, ry), fy[:, None, None, :], (1, 1), "VALID",
-                                  feature_group_count=nv, precision=_HI)  # [1, V, X * nt, Y]
+                                  feature_group_count=nv, precision=HIGHEST)  # [1, V, X * nt, Y]
     q = lax.conv_general_dilated(e2.reshape(nv * X, nt, Y), ft[:, :, None], (1,), "VALID",
-                                 precision=_HI)  # [V * X, W, Y]
+                                 precision=HIGHEST)  # [V * X, W, Y]
     return jnp.transpose(q.reshape(nv, X, nw, Y), (2, 0, 1, 3))
 
 

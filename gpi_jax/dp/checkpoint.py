@@ -54,7 +54,7 @@ def _jsonable(val: Any) -> Any:
 def save_checkpoint(path: str | os.PathLike, arrays: dict[str, np.ndarray], counters: dict[str, Any],
                     identity: dict[str, Any]) -> None:
     """Writes a checkpoint atomically (a temporary file in the same folder, then a rename)."""
-    from gpi_jax.io.files import temporary_file
+    from gpi_jax.tempfiles import temporary_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -37,7 +37,7 @@ from jax.experimental import sparse
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
+__all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "corners", "entries", "expected", "node_states",
            "stored_model", "successors", "to_sa_pairs"]
 
 
@@ -190,7 +190,7 @@ def _product(per_axis: list) -> list:
     return [(sum(ix for ix, _ in combo), math.prod(wt for _, wt in combo)) for combo in itertools.product(*per_axis)]
 
 
-def _corners(mdp: GridMDP, pos):
+def corners(mdp: GridMDP, pos):
     """Multilinear corners of points ``pos [..., N]``: ``(flat node index [..., 2^N], weight [..., 2^N])``."""
     entries = _product([_axis_corners(mdp, i, pos[..., i]) for i in range(len(mdp.axes))])
     return jnp.stack([e[0] for e in entries], -1), jnp.stack([e[1] for e in entries], -1)

@@ -57,28 +57,37 @@ def _put(V, v, k):
 
 
 def _backward_pass(cfg: Config, data, V, pol, may_end):
-    """``k = T-1 .. 0`` (or fewer, ended early); returns ``(V, pol, seam, steps done)``."""
+    """``k = T-1 .. 0`` (or fewer, ended early); returns ``(V, pol, seam, steps done, shifted)``.
+
+    Each step reads the value it has just computed from the carry, and the early-end check compares
+    with rows gathered before the loop: a read of the table the loop writes into would make XLA copy
+    it whole at every step.
+    """
     b = cfg.backup
-    T, g, tol = b.steps, b.gamma, cfg.tol
+    T, g, tol, n = b.steps, b.gamma, cfg.tol, cfg.chunk
+    checked = np.arange(n - 1, T, n)  # the pass's i at which it may end, k = T - 1 - i
+    old = V[T - 1 - checked]  # [T / chunk, *S]
 
     def body(c):
-        i, V, pol, seam, shift = c
+        i, v_next, V, pol, seam, shift = c
         k = T - 1 - i
-        vk, pk = b.improve(data, _at(V, (k + 1) % T), k)
-        d = vk - _at(V, k)
-        lo, hi = d.min(), d.max()
+        vk, pk = b.improve(data, v_next, k)
+        vk = vk.astype(V.dtype)
         V, pol = _put(V, vk, k), _put(pol, pk, k)
-        check = may_end & ((i + 1) % cfg.chunk == 0) & (k >= 1)
+        d = vk - _at(old, jnp.minimum(i // n, len(checked) - 1))
+        lo, hi = d.min(), d.max()
+        check = may_end & ((i + 1) % n == 0) & (k >= 1)
         small = g * jnp.maximum(jnp.abs(lo), jnp.abs(hi)) <= tol
         end = check & (small | (g * (hi - lo) / 2 <= tol))
         shift = jnp.where(end & ~small, g * (lo + hi) / 2 / (1 - g**T), shift)
-        return i + 1, V, pol, jnp.where(end, k - 1, seam), shift
+        return i + 1, vk, V, pol, jnp.where(end, k - 1, seam), shift
 
     def cond(c):
-        return (c[0] < T) & (c[3] == T - 1)
+        return (c[0] < T) & (c[4] == T - 1)
 
     zero = jnp.zeros((), V.dtype)
-    i, V, pol, seam, shift = lax.while_loop(cond, body, (jnp.int32(0), V, pol, jnp.int32(T - 1), zero))
+    init = (jnp.int32(0), V[0], V, pol, jnp.int32(T - 1), zero)  # step T - 1 reads step 0
+    i, _, V, pol, seam, shift = lax.while_loop(cond, body, init)
     powers = jnp.asarray(g, V.dtype) ** ((seam - jnp.arange(T)) % T).astype(V.dtype)
     shifts = (shift * powers).reshape((T,) + (1,) * (V.ndim - 1))
     V = lax.cond(shift != 0, lambda v: v + shifts, lambda v: v, V)
@@ -99,11 +108,13 @@ def _evaluation_sweep(cfg: Config, data, pdata, V):
         return _synchronous(b, lambda v, k: b.evaluate(data, pdata, v, k), V).astype(V.dtype)
     T = b.steps
 
-    def step(i, V):
+    def step(i, c):  # the value just computed comes from the carry (see _backward_pass)
+        v_next, V = c
         k = T - 1 - i
-        return _put(V, b.evaluate(data, pdata, _at(V, (k + 1) % T), k), k)
+        vk = b.evaluate(data, pdata, v_next, k).astype(V.dtype)
+        return vk, _put(V, vk, k)
 
-    return lax.fori_loop(0, T, step, V)
+    return lax.fori_loop(0, T, step, (V[0], V))[1]
 
 
 def _evaluations(cfg: Config, data, V, pol):

@@ -14,10 +14,10 @@ from gpi_jax.dp.grid import Grid
 from gpi_jax.dp.kernels import QUAD_NODES, kernel_width
 from gpi_jax.problem import Problem
 
-__all__ = ["MemoryEstimate", "available_bytes", "device_memory_bytes", "estimate_memory", "estimate_solve_bytes",
-           "padding_bound", "peak_rss_bytes"]
+__all__ = ["MemoryEstimate", "RUNTIME_BYTES", "available_bytes", "device_memory_bytes", "estimate_memory",
+           "estimate_solve_bytes", "padding_bound", "peak_rss_bytes"]
 
-_RUNTIME_BYTES = 480 * 2**20  # the JAX/XLA runtime, compiled code, Python
+RUNTIME_BYTES = 480 * 2**20  # the JAX/XLA runtime, compiled code, Python
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +71,7 @@ def estimate_memory(problem: Problem, grid: Grid, *, eval_sweeps: int = 0, sweep
     evaluate = f * X * Y * H * 25 * 3 + f * xp * yp * H * grid.nw * 4 if eval_sweeps else 0
     host_copies = S * (f + 4) * 2  # the result as numpy arrays, and the stored dtypes written to HDF5
     per_device = tables + step + per_heading + evaluate + model
-    return MemoryEstimate(host=int(host_copies + max(model, build) + _RUNTIME_BYTES), per_device=int(per_device),
+    return MemoryEstimate(host=int(host_copies + max(model, build) + RUNTIME_BYTES), per_device=int(per_device),
                           devices=int(devices), on_host=bool(on_host))
 
 

@@ -47,7 +47,7 @@ def _gathered(model: TransitionModel, cont: jax.Array, l, k, pair: jax.Array) ->
     """``[X, Y]`` expected continuations of the control pairs ``pair [X, Y]`` from source heading ``l``
     (one pair per position), by gathering every successor node.
 
-    ``cont`` is ``[Xp, Yp, Hp]`` (:func:`gpi_jax.dp.bellman.continuation`).
+    ``cont`` is ``[Xp, Yp, Hp]`` (:func:`gpi_jax.dp.transitions.continuation`).
     """
     X, Y = pair.shape
     px, py, pt = model.pad
@@ -72,7 +72,7 @@ def evaluate_pairs_one_heading(l, model: TransitionModel, cont: jax.Array, k, po
 
 def q_values_pairs(model: TransitionModel, v_next: jax.Array, k: jax.Array) -> jax.Array:
     """All state-action values at step ``k``, ``[X, Y, H, V, W]``, by gathering each pair's successors (small grids)."""
-    from gpi_jax.dp.bellman import continuation
+    from gpi_jax.dp.transitions import continuation
 
     T = model.occupancy.shape[0]
     X, Y, H = model.state_cost.shape

@@ -12,6 +12,7 @@ state chunks: no memory for ``P``). An :class:`~gpi_jax.dp.explicit_mdp.Explicit
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +25,7 @@ from gpi_jax.dp.explicit_mdp import ExplicitMDP
 from gpi_jax.dp.gpi import SolveResult, solve
 from gpi_jax.dp.grid_mdp import GridMDP, occupied_nodes, stored_model
 from gpi_jax.dp.settings import SolverSettings
+from gpi_jax.dp.user_checks import check_functions
 from gpi_jax.problem.inputs import integer
 
 __all__ = ["MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
@@ -44,17 +46,17 @@ def stored_bytes(mdp: GridMDP, itemsize: int = 4) -> int:
 def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384) -> int:
     """Upper estimate of a solve's peak memory [bytes]: the JAX runtime, the value tables, the state-action
     values of one iteration and either the stored entries or one matrix-free chunk's temporaries."""
-    from gpi_jax.dp.memory import _RUNTIME_BYTES
+    from gpi_jax.dp.memory import RUNTIME_BYTES
 
     T, S, A, K, N = mdp.steps, mdp.n_states, mdp.n_controls, mdp.n_successors, len(mdp.axes)
     P = mdp.quad_nodes ** len(mdp.noisy_axes())  # quadrature points per pair
     tables = T * S * (5 * itemsize + 8) + T * S * A * 2 * itemsize  # V, TV, occ, cont, history; q and argmin
     if path == "stored":
         # built chunk by chunk on the device, laid out per step, then stacked: three copies at the peak
-        return _RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 3
+        return RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 3
     B = min(chunk, S)
     per_chunk = B * A * (P * N * 3 * itemsize + K * (8 + 3 * itemsize) + 4 * itemsize)  # points, corners, gathers
-    return _RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize
+    return RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize
 
 
 def choose_path(mdp: GridMDP, *, memory_fraction: float = 0.25, itemsize: int = 4) -> str:
@@ -80,9 +82,6 @@ def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
     if path == "matrix-free":
         n = 1 if mesh is None else mesh.size
         x_chunks = grid_mdp.chunked_states(mdp, min(chunk, -(-mdp.n_states // n)), jdt, multiple=n)
-        pairs = grid_mdp.successors(mdp, 0, x_chunks[0], jdt)  # the user's functions checked on a first chunk
-        if not all(bool(jnp.all(jnp.isfinite(a))) for a in pairs[1:]):
-            raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
         return x_chunks, occ
     model = mdp.stored_model(jdt) if isinstance(mdp, ExplicitMDP) else stored_model(mdp, jdt)
     if mesh is None:
@@ -91,6 +90,13 @@ def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
         raise ValueError(f"{mdp.n_states} states do not split evenly over {mesh.size} devices; "
                          "choose a divisor of the state count")
     return jax.device_put(model, stored_sharding(mesh))
+
+
+@functools.lru_cache(maxsize=32)
+def _checked_functions(mdp: GridMDP, dtype: str) -> None:
+    """The user's functions checked on every node once per MDP object and dtype (a second solve of the same
+    MDP, as a warm benchmark or a sweep over ``tol`` runs it, does not pay for the check again)."""
+    check_functions(mdp, jnp.dtype(dtype))
 
 
 def _checked_path(mdp, path: str | None, dtype: str, checkpoint) -> str:
@@ -139,7 +145,8 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None
         progress: a progress bar on stderr (iterations and residual); the table is the same bit for bit.
 
     Raises:
-        ValueError: an unknown path, or non-finite step, sigma or cost values on the nodes.
+        ValueError, TypeError: an unknown path, or user functions that fail
+            :func:`gpi_jax.dp.user_checks.check_functions` on the nodes (checked once per MDP object).
         FloatingPointError: the value became non-finite.
     """
     settings = settings or SolverSettings()
@@ -148,6 +155,8 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None
     integer("chunk", chunk, 1)
     mesh = _mesh(settings.devices)
     explicit = isinstance(mdp, ExplicitMDP)
+    if not explicit:
+        _checked_functions(mdp, jdt.name)
     data = _placed(mdp, path, jdt, chunk, mesh)
     backup = GridBackup(mdp=mdp, path=path, dtype_name=jdt.name, mesh=mesh if path == "matrix-free" else None,
                         explicit=explicit)

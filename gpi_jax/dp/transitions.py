@@ -36,8 +36,8 @@ from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, interp_kernel, quadra
 from gpi_jax.problem import Problem
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["TransitionModel", "build_model", "heading_kernel", "displacements", "control_noise", "occupancy",
-           "edge_padded", "QUAD_NODES"]
+__all__ = ["QUAD_NODES", "TransitionModel", "build_model", "control_noise", "displacements", "edge_padded",
+           "heading_kernel", "occupancy", "widths_and_padding"]
 
 
 def heading_kernel(problem: Problem, grid: Grid, dth: np.ndarray, quad_nodes: int, max_width: int | None = None,
@@ -115,6 +115,22 @@ class TransitionModel:
         """The model's parameters as a table stores them (``solver/<name>``)."""
         return {"quad_nodes": self.quad_nodes, "dtype": self.dtype, "truncated_mass": self.truncated_mass,
                 "widths": np.asarray(self.widths), "pad": np.asarray(self.pad), "coupled": self.coupled}
+
+
+def continuation(model: TransitionModel, v_next: jax.Array, k_next: jax.Array) -> jax.Array:
+    """Padded continuation ``lambda * occupancy + gamma * V_{k+1}``.
+
+    Args:
+        v_next: ``[X, Y, H]`` value at step ``k + 1``.
+        k_next: scalar int, the step ``k + 1`` (mod T).
+
+    Returns:
+        ``[X + 2 Px, Y + 2 Py, H + 2 Pt]``: padded in x, y by the edge rule
+        (:func:`edge_padded`), periodically in eth.
+    """
+    occ, val = edge_padded(model.edge_rule, model.occupancy[k_next], v_next, model.pad[:2])
+    cont = model.gamma * val + model.collision_cost * occ[:, :, None]
+    return jnp.pad(cont, ((0, 0), (0, 0), (model.pad[2], model.pad[2])), mode="wrap")
 
 
 def displacements(problem: Problem, grid: Grid):
@@ -275,6 +291,13 @@ _last_kernels = functools.lru_cache(maxsize=1)(_compute_kernels)
 def _padding(kernels) -> tuple[int, int, int]:
     """Nodes the continuation is padded by on each side: every offset plus its kernel's width."""
     return tuple(max(0, -int(base.min()), int(base.max()) + weights.shape[-1] - 1) for base, weights, _ in kernels)
+
+
+def widths_and_padding(problem: Problem, grid: Grid, quad_nodes: int) -> tuple[list[int], tuple[int, int, int]]:
+    """``([Wx, Wy, Wt], (Px, Py, Pt))``: the kernel widths and padding a model of ``quad_nodes`` has (what a
+    table's model record must say)."""
+    kernels = _kernels(problem, grid, quad_nodes, None)
+    return [int(w.shape[-1]) for _, w, _ in kernels], _padding(kernels)
 
 
 def padding(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,

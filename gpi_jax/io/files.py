@@ -10,15 +10,13 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import socket
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from gpi_jax.dp.grid import Grid
 from gpi_jax.io.seal import USERBLOCK, is_sealed, seal
+from gpi_jax.tempfiles import owner_tag, remove_stale_temporaries, temporary_file, temporary_name
 
 __all__ = ["check_free_space", "check_target", "owner_tag", "policy_index_dtype", "remove_stale_temporaries",
            "sealed_hdf5", "table_bytes", "temporary_file", "temporary_name"]
@@ -33,35 +31,6 @@ def table_bytes(grid: Grid) -> int:
     """Bytes a table of ``grid`` takes on disk, uncompressed (values, policy index, axes, attributes)."""
     index = policy_index_dtype(grid.n_controls).itemsize
     return grid.n_states * (4 + index) + 16 * grid.n_controls + 8 * (grid.nt + grid.nx + grid.ny + grid.nth) + 2**16
-
-
-def _boot_id() -> str:
-    """This host's boot identity (Linux), so that a temporary's owner is known across PID namespaces."""
-    try:
-        with open("/proc/sys/kernel/random/boot_id") as fh:
-            return fh.read().strip()[:8]
-    except OSError:
-        return "noboot"
-
-
-def owner_tag() -> str:
-    """``host-boot-pid`` of this writer (dots in the host name become ``_``: a dot ends the tag in a name)."""
-    return f"{socket.gethostname()[:32].replace('.', '_')}-{_boot_id()}-{os.getpid()}"
-
-
-def _prefix(path: Path) -> str:
-    return f".{path.name}.{owner_tag()}."
-
-
-def temporary_name(path: Path) -> str:
-    """The name a write of ``path`` uses until it is renamed into place (the folder's name limit applies)."""
-    return f"{_prefix(path)}XXXXXXXX.tmp"
-
-
-def temporary_file(path: Path) -> tuple[int, str]:
-    """``(fd, name)`` of a new temporary beside ``path`` (:func:`tempfile.mkstemp`), after removing stale ones."""
-    remove_stale_temporaries(path)  # a writer killed mid-write (SIGKILL) leaves its temporary
-    return tempfile.mkstemp(prefix=_prefix(path), suffix=".tmp", dir=path.parent)
 
 
 @contextlib.contextmanager
@@ -131,33 +100,3 @@ def check_free_space(path: Path, need: int | Grid) -> None:
     if free < need:
         raise OSError(28, f"not enough free space in {folder}: {what} needs about {need / 2**20:.1f} MiB, "
                           f"{free / 2**20:.1f} MiB are free")
-
-
-_STALE_AFTER_S = 7 * 24 * 3600  # a temporary of another host or boot is removed only once this old
-
-
-def remove_stale_temporaries(path: Path) -> None:
-    """Deletes temporaries of earlier writes of ``path`` whose writer is surely gone.
-
-    A temporary is named with its writer's host, boot and PID. One of this host and boot whose PID
-    no longer runs is removed; one of another host or boot (a shared folder) only once it is a week
-    old, since its writer's PID means nothing here.
-    """
-    host_boot = owner_tag().rsplit("-", 1)[0]
-    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
-        owner = tmp.name[len(path.name) + 2:].split(".", 1)[0]
-        tag, _, pid = owner.rpartition("-")
-        try:
-            if tag == host_boot and pid.isdigit():
-                try:
-                    os.kill(int(pid), 0)  # still running: its write may be in progress
-                    continue
-                except ProcessLookupError:
-                    pass
-                except PermissionError:
-                    continue
-            elif time.time() - tmp.stat().st_mtime < _STALE_AFTER_S:
-                continue
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            continue

@@ -172,13 +172,13 @@ def check_records(problem: Problem, grid: Grid, records: dict[str, dict[str, Any
         raise RecordError(f"model/quad_nodes is {model['quad_nodes']!r}, expected an integer in [1, {MAX_QUAD_NODES}]")
     if model["dtype"] not in ("float32", "float64"):
         raise RecordError(f"model/dtype is {model['dtype']!r}, expected 'float32' or 'float64'")
-    from gpi_jax.dp.transitions import _kernels, _padding
+    from gpi_jax.dp.transitions import widths_and_padding
     from gpi_jax.problem import RecordedFunction
 
     if isinstance(problem.motion, RecordedFunction) or isinstance(problem.sigma, RecordedFunction):
         return _check_cost_and_solver(problem, records)  # the user's functions are not here to rebuild the kernels
-    kernels = _kernels(problem, grid, int(model["quad_nodes"]), None)
-    want = {"widths": [int(w.shape[-1]) for _, w, _ in kernels], "pad": list(_padding(kernels))}
+    widths, pad = widths_and_padding(problem, grid, int(model["quad_nodes"]))
+    want = {"widths": widths, "pad": list(pad)}
     for key, val in want.items():
         if list(np.ravel(model[key])) != val:
             raise RecordError(f"model/{key} is {model[key]}, but quad_nodes = {model['quad_nodes']} on this "

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gpi_jax.problem.shapes import _FAR, _extent, _finite, _Shape
+from gpi_jax.problem.shapes import FAR, Shape, check_extent, finite_number
 
 __all__ = ["OccupancyGrid"]
 
@@ -41,7 +41,7 @@ def _bool_image(value: Any) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True)
-class OccupancyGrid(_Shape):
+class OccupancyGrid(Shape):
     """Occupied cells of a bool image over the world rectangle ``extent`` (row 0 = top = largest y).
 
     ``occupied`` is given as any array-like and stored as bytes: equality and hash are by content.
@@ -55,7 +55,7 @@ class OccupancyGrid(_Shape):
 
     def __post_init__(self):
         arr = _bool_image(self.occupied)
-        object.__setattr__(self, "extent", _extent("OccupancyGrid", self.extent))
+        object.__setattr__(self, "extent", check_extent("OccupancyGrid", self.extent))
         object.__setattr__(self, "occupied", arr.tobytes())
         object.__setattr__(self, "shape", (int(arr.shape[0]), int(arr.shape[1])))
 
@@ -87,7 +87,7 @@ class OccupancyGrid(_Shape):
         RGB(A) becomes grey as ``0.299 R + 0.587 G + 0.114 B`` (alpha ignored); integer images are scaled to 0..1.
         """
         import matplotlib.image
-        threshold = _finite("OccupancyGrid", "threshold", threshold)
+        threshold = finite_number("OccupancyGrid", "threshold", threshold)
         if not os.path.isfile(path):
             raise ValueError(f"occupancy image {str(path)!r} does not exist")
         try:
@@ -107,8 +107,8 @@ class OccupancyGrid(_Shape):
 
         ``resolution`` [m] is the largest cell side: ``cols = ceil((xmax - xmin) / resolution)``, same for rows.
         """
-        xmin, xmax, ymin, ymax = _extent("OccupancyGrid", extent)
-        res = _finite("OccupancyGrid", "resolution", resolution, positive=True)
+        xmin, xmax, ymin, ymax = check_extent("OccupancyGrid", extent)
+        res = finite_number("OccupancyGrid", "resolution", resolution, positive=True)
         cols, rows = (max(1, math.ceil(length / res - 1e-9)) for length in (xmax - xmin, ymax - ymin))
         xs = xmin + (np.arange(cols) + 0.5) * (xmax - xmin) / cols
         ys = ymax - (np.arange(rows) + 0.5) * (ymax - ymin) / rows  # row 0 at the top
@@ -204,7 +204,7 @@ def _fields(grid: OccupancyGrid) -> tuple[np.ndarray, np.ndarray, bool]:
     from scipy import ndimage
     occ, (dx, dy) = grid.array, grid.cell
     nearest = np.zeros((2, *occ.shape), dtype=np.int32)
-    to_occ = np.full(occ.shape, _FAR)
+    to_occ = np.full(occ.shape, FAR)
     if occ.any():
         to_occ, nearest = ndimage.distance_transform_edt(~occ, sampling=(dy, dx), return_indices=True)
     to_free = ndimage.distance_transform_edt(np.pad(occ, 1), sampling=(dy, dx))[1:-1, 1:-1]  # outside is free

@@ -15,7 +15,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["KAPPA", "Disc", "Rectangle", "RotatedRectangle", "Polygon"]
+__all__ = ["Disc", "FAR", "KAPPA", "Polygon", "Rectangle", "RotatedRectangle", "Shape", "check_extent",
+           "finite_number"]
 
 #: Sharpness [1/m] of the log-sum-exp smooth max in the polygons' ``casadi_clearance``: the clearance is at
 #: most ``log(n_edges) / KAPPA`` below the largest half-plane distance (2.8 cm for a rectangle, about the
@@ -23,10 +24,10 @@ __all__ = ["KAPPA", "Disc", "Rectangle", "RotatedRectangle", "Polygon"]
 #: handles on a map measured in metres.
 KAPPA = 50.0
 _DISC_EPS = 1e-6  # [m] smoothing of the disc's clearance at its centre; the clearance is at most this low
-_FAR = 1e6  # [m] signed distance of a grid with no occupied cell
+FAR = 1e6  # [m] signed distance of a grid with no occupied cell
 
 
-def _finite(owner: str, name: str, value: Any, positive: bool = False) -> float:
+def finite_number(owner: str, name: str, value: Any, positive: bool = False) -> float:
     """``value`` as a float; ValueError naming ``owner name`` unless a finite (positive) real number."""
     ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
     if not ok or (positive and value <= 0):
@@ -37,10 +38,11 @@ def _finite(owner: str, name: str, value: Any, positive: bool = False) -> float:
 def _check_fields(obj: Any, positive: tuple[str, ...] = ()) -> None:
     """Replaces each field of a frozen dataclass by its value as a finite float (ValueError naming it)."""
     for f in dataclasses.fields(obj):
-        object.__setattr__(obj, f.name, _finite(type(obj).__name__, f.name, getattr(obj, f.name), f.name in positive))
+        value = finite_number(type(obj).__name__, f.name, getattr(obj, f.name), f.name in positive)
+        object.__setattr__(obj, f.name, value)
 
 
-def _extent(owner: str, extent: Any) -> tuple[float, float, float, float]:
+def check_extent(owner: str, extent: Any) -> tuple[float, float, float, float]:
     vals = tuple(extent) if isinstance(extent, (tuple, list, np.ndarray)) else ()
     ok = len(vals) == 4 and all(isinstance(v, numbers.Real) and math.isfinite(v) for v in vals)
     if not (ok and vals[0] < vals[1] and vals[2] < vals[3]):
@@ -54,7 +56,7 @@ def _box_sd(dx: Any, dy: Any, xp: Any) -> Any:
     return xp.sqrt(xp.maximum(dx, 0.0) ** 2 + xp.maximum(dy, 0.0) ** 2) + xp.minimum(xp.maximum(dx, dy), 0.0)
 
 
-class _Shape:
+class Shape:
     """Base of every shape: a dataclass's ``record()`` is its kind and fields."""
 
     kind: ClassVar[str]
@@ -64,7 +66,7 @@ class _Shape:
         return {"kind": self.kind, **dataclasses.asdict(self)}
 
 
-class _Convex(_Shape):
+class _Convex(Shape):
     """Methods shared by the convex shapes; each defines ``_sd(px, py, xp)`` and ``polygon()``."""
 
     def inside(self, px: Any, py: Any, margin: float = 0.0, xp: Any = np) -> Any:
@@ -101,7 +103,7 @@ class _Convex(_Shape):
 
 
 @dataclasses.dataclass(frozen=True)
-class Disc(_Shape):
+class Disc(Shape):
     """A disc of centre ``(cx, cy)`` [m] and ``radius`` [m] > 0."""
 
     cx: float  # [m]

@@ -171,6 +171,27 @@ def test_stored_and_matrix_free_paths_agree_bit_for_bit(spec, sweeps):
     assert a.iterations == b.iterations
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("sweeps", [0, 20])
+def test_the_paths_stay_equal_on_a_grid_where_xla_rounded_them_apart(sweeps):
+    # The 301 x 301 pendulum: the matrix-free entries, fused into their sum, rounded otherwise than the
+    # stored ones from the third iteration on, and its modified policy iteration stalled above tol.
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "control"))
+    from test_mdp_policy import pendulum
+
+    mdp = pendulum(301)
+    settings = SolverSettings(tol=1e-4, max_iter=6 if sweeps == 0 else 100, eval_sweeps=sweeps)
+    a, b = (solve_mdp(mdp, settings, path=p) for p in ("stored", "matrix-free"))
+    np.testing.assert_array_equal(a.value, b.value)
+    np.testing.assert_array_equal(a.policy_index, b.policy_index)
+    assert a.residual_history == b.residual_history
+    if sweeps:
+        assert a.converged and b.converged
+
+
 def test_a_second_solve_of_the_same_mdp_reuses_the_compiled_loop():
     from gpi_jax.dp import grid_mdp, loop
 

@@ -107,32 +107,66 @@ class GridBackup:
         return _row(m.cost, k) + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
 
     # -- the matrix-free path: data is (x_chunks [C, B, N], occupied [T, S]) --------------------------
-    def _free_q(self, data, v_next, k, pol_chunks=None):
-        """``[S, A]`` (every control) or ``[S]`` (the policy's, ``pol_chunks [C, B]``) at step ``k``."""
-        x_chunks, occ = data
-        c = self._continuation(occ, v_next, k)
-        if isinstance(k, int) or self.steps == 1:
-            return self._free_at(0 if self.steps == 1 else k, c, x_chunks, pol_chunks)
-        # The user's functions see a plain int step: one branch per step.
-        branches = [functools.partial(self._free_at, kk) for kk in range(self.steps)]
-        return lax.switch(k, branches, c, x_chunks, pol_chunks)
+    def _chunk_entries(self, k: int, xc):
+        """``(succ [K, B, A], prob [K, B, A], cost [B, A])`` of the states ``xc [B, N]`` under every control.
 
-    def _free_at(self, k: int, c, x_chunks, pol_chunks):
-        mdp, dt = self.mdp, jnp.dtype(self.dtype_name)
-        u = jnp.asarray(mdp.controls, dt)
+        The probabilities and costs are laid out whole (``[K, B, A]``, as the stored build lays them)
+        before anything sums them: computed inside the sum (or for one control per state), XLA rounds
+        some of them otherwise (it contracts products into sums as its fusion allows), and the paths
+        would part. That costs the matrix-free improvement about 2.7x its fused time
+        (``docs/mdp.md``); the indices are integers, exact in any fusion.
+        """
+        dt = jnp.dtype(self.dtype_name)
+        pairs, cost = entries(self.mdp, k, *grid_mdp.all_pairs(xc, jnp.asarray(self.mdp.controls, dt)), dt)
+        prob, cost = lax.optimization_barrier((jnp.stack([p for _, p in pairs]), cost))
+        return jnp.stack([i for i, _ in pairs]), prob, cost
 
-        def per_chunk(c, xc, pc):
-            pairs, cost = entries(mdp, k, *(grid_mdp.all_pairs(xc, u) if pc is None else (xc, u[pc])), dt)
-            return cost + expected(pairs, c)
-
-        def local(c, xs, ps):
-            return lax.map(lambda a: per_chunk(c, *a), (xs, ps))
+    def _chunked(self, per_chunk, x_chunks, mapped=None, shared=None):
+        """``per_chunk(xc, mapped_c, shared)`` over the state chunks (each device of the mesh its share of
+        them; ``shared`` whole on each), cut to the ``S`` states."""
+        def local(xs, ms, sh):
+            return lax.map(lambda a: per_chunk(*a, sh), (xs, ms))
 
         if self.mesh is not None:
             split = PartitionSpec("states")
-            local = jax.shard_map(local, mesh=self.mesh, in_specs=(PartitionSpec(), split, split), out_specs=split)
-        q = local(c, x_chunks, pol_chunks)
-        return q.reshape((-1,) + q.shape[2:])[: mdp.n_states]
+            local = jax.shard_map(local, mesh=self.mesh, in_specs=(split, split, PartitionSpec()), out_specs=split)
+        out = local(x_chunks, mapped, shared)
+        return jax.tree_util.tree_map(lambda q: q.reshape((-1,) + q.shape[2:])[: self.mdp.n_states], out)
+
+    def _free_q(self, data, v_next, k):
+        """``[S, A]``: step ``k``'s state-action values, the entries recomputed chunk by chunk."""
+        x_chunks, occ = data
+        c = self._continuation(occ, v_next, k)
+
+        def at(kk: int, c):
+            def per_chunk(xc, _, c):
+                succ, prob, cost = self._chunk_entries(kk, xc)
+                return cost + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
+
+            return self._chunked(per_chunk, x_chunks, shared=c)
+
+        if isinstance(k, int) or self.steps == 1:
+            return at(0 if self.steps == 1 else k, c)
+        # The user's functions see a plain int step: one branch per step.
+        return lax.switch(k, [functools.partial(at, kk) for kk in range(self.steps)], c)
+
+    def _free_policy(self, data, pol) -> StoredModel:
+        """The policy's entries ``[T, K, S]`` (and costs ``[T, S]``), computed as an improvement computes them."""
+        x_chunks, occ = data
+        C, B = x_chunks.shape[:2]
+        pol_chunks = jnp.pad(pol, ((0, 0), (0, C * B - pol.shape[1])), mode="edge").reshape(self.steps, C, B)
+
+        parts = [self._chunked(lambda xc, pc, _, kk=kk: self._picked(kk, xc, pc), x_chunks, pol_chunks[kk])
+                 for kk in range(self.steps)]
+        succ, prob, cost = (jnp.stack(a) for a in zip(*parts, strict=True))
+        return StoredModel(succ=jnp.moveaxis(succ, 1, 2), prob=jnp.moveaxis(prob, 1, 2), cost=cost, occupied=occ)
+
+    def _picked(self, k: int, xc, pc):
+        """``(succ [B, K], prob [B, K], cost [B])`` of the states ``xc`` under their controls ``pc [B]``."""
+        succ, prob, cost = self._chunk_entries(k, xc)
+        idx = pc[None, :, None]
+        return (jnp.take_along_axis(succ, idx, -1)[..., 0].T, jnp.take_along_axis(prob, idx, -1)[..., 0].T,
+                jnp.take_along_axis(cost, pc[:, None], -1)[:, 0])
 
     # -- the protocol ---------------------------------------------------------------------------------
     def improve(self, data, v_next, k):
@@ -140,27 +174,23 @@ class GridBackup:
         return self._out(q.min(-1)), self._out(q.argmin(-1).astype(jnp.int32))
 
     def policy_data(self, data, policy):
-        """Stored: the policy's entries picked once (a sweep then costs ``1 / A`` of an improvement);
-        matrix-free: the policy laid out in the state chunks."""
+        """The policy's entries picked once per improvement (a sweep then costs ``1 / A`` of an
+        improvement): from the stored ones, or (matrix-free) computed as an improvement computes them,
+        so that both paths evaluate the same numbers; ``[T, K, S]`` fits where ``[T, K, S, A]`` did not."""
         pol = policy.reshape(self.steps, -1)  # [T, S]
-        if self.path == "stored":
-            def pick(a):  # [T, (K,) S, A] -> [T, (K,) S]
-                idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
-                return jnp.take_along_axis(a, idx, -1)[..., 0]
+        if self.path != "stored":
+            return self._free_policy(data, pol)
 
-            return StoredModel(succ=pick(data.succ), prob=pick(data.prob), cost=pick(data.cost),
-                               occupied=data.occupied)
-        C, B = data[0].shape[:2]
-        return jnp.pad(pol, ((0, 0), (0, C * B - pol.shape[1])), mode="edge").reshape(self.steps, C, B)
+        def pick(a):  # [T, (K,) S, A] -> [T, (K,) S]
+            idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
+            return jnp.take_along_axis(a, idx, -1)[..., 0]
 
-    def evaluate(self, data, pdata, v_next, k):
-        if self.path == "stored":
-            c = self._continuation(pdata.occupied, v_next, k)
-            succ, prob = _row(pdata.succ, k), _row(pdata.prob, k)  # [K, S]
-            v = _row(pdata.cost, k) + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
-        else:
-            v = self._free_q(data, v_next, k, _row(pdata, k))
-        return self._out(v)
+        return StoredModel(succ=pick(data.succ), prob=pick(data.prob), cost=pick(data.cost), occupied=data.occupied)
+
+    def evaluate(self, data, pdata, v_next, k):  # noqa: ARG002 - the protocol's signature
+        c = self._continuation(pdata.occupied, v_next, k)
+        succ, prob = _row(pdata.succ, k), _row(pdata.prob, k)  # [K, S]
+        return self._out(_row(pdata.cost, k) + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c))
 
     def record(self) -> dict[str, Any]:
         if self.explicit:
