@@ -4,7 +4,8 @@
 
 A 20-pose circle track with two discs, a 13 x 13 x 13 error grid (uniform headings, clamped edges),
 5 x 5 controls: :func:`gpi_jax.solve_model` on the structured model and :func:`gpi_jax.solve_mdp` on
-:func:`gpi_jax.dp.tracking_mdp.tracking_mdp`, both to ``--tol``. Reports the largest value difference
+:func:`gpi_jax.dp.tracking_mdp.tracking_mdp`, both to ``--tol`` in ``--dtype``: the same loop with two
+backups (each with its own default method). Reports the largest value difference
 relative to ``max |V|`` and the greedy controls that differ, each with the gap of the two controls'
 Q-values (float64, from the structured model and its own value) relative to ``max |V|``.
 """
@@ -26,6 +27,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=13)
     ap.add_argument("--tol", type=float, default=1e-5)
+    ap.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="both solves' dtype")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -44,10 +46,10 @@ def main(argv=None) -> None:
     grid = Grid.for_problem(problem, nx=args.n, nth=args.n, nv=5, nw=5, theta_concentration=0.0)
     settings = SolverSettings(tol=args.tol, max_iter=5000)
     t0 = time.perf_counter()
-    model = build_model(problem, grid)
+    model = build_model(problem, grid, dtype=args.dtype)
     structured = solve_model(model, settings, progress=False)
     t1 = time.perf_counter()
-    generic = solve_mdp(tracking_mdp(problem, grid), settings)
+    generic = solve_mdp(tracking_mdp(problem, grid), settings, dtype=args.dtype)
     t2 = time.perf_counter()
     va, vb = np.asarray(structured.value, float), np.asarray(generic.value, float)
     scale = float(np.abs(va).max())
@@ -61,10 +63,11 @@ def main(argv=None) -> None:
             a, b = structured.policy_index[k, i, j, l], generic.policy_index[k, i, j, l]
             gaps.append(abs(q[i, j, l, a] - q[i, j, l, b]))
     gaps = np.asarray(gaps) / scale
-    out = dict(grid=[grid.nt, grid.nx, grid.ny, grid.nth], controls=grid.n_controls, tol=args.tol,
-               structured=dict(converged=structured.converged, residual=structured.residual, seconds=t1 - t0),
-               generic=dict(converged=generic.converged, residual=generic.residual, path=generic.path,
-                            iterations=generic.iterations, seconds=t2 - t1),
+    out = dict(grid=[grid.nt, grid.nx, grid.ny, grid.nth], controls=grid.n_controls, tol=args.tol, dtype=args.dtype,
+               structured=dict(converged=structured.converged, residual=structured.residual, method=structured.method,
+                               iterations=structured.iterations, seconds=t1 - t0),
+               generic=dict(converged=generic.converged, residual=generic.residual, backup=generic.backup,
+                            method=generic.method, iterations=generic.iterations, seconds=t2 - t1),
                max_abs_V=scale, max_rel_diff=float(np.abs(va - vb).max() / scale),
                policy_differs=int(len(differ)), states=int(va.size),
                largest_q_gap_rel=float(gaps.max()) if gaps.size else 0.0)

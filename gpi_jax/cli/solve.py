@@ -110,9 +110,10 @@ def _scale_arguments(ap) -> None:
     s.add_argument("--num-processes", type=count(1), default=None, help="with --coordinator")
     s.add_argument("--process-id", type=count(0), default=None, help="with --coordinator")
     s.add_argument("--checkpoint", type=path, default=None,
-                   help="write the solve state here after every pass (and within passes, see --checkpoint-every)")
+                   help="write the solve state here after the first pass, then every --checkpoint-every "
+                        "seconds, and when the solve ends unconverged")
     s.add_argument("--checkpoint-every", type=number(lambda v: v >= 0, ">= 0"), default=600.0,
-                   help="seconds between checkpoints within a pass")
+                   help="seconds between checkpoints (written between passes)")
     s.add_argument("--resume", action="store_true", help="continue the solve saved in --checkpoint")
     s.add_argument("--max-memory-gb", type=number(lambda v: v > 0, "> 0"), default=None,
                    help="refuse grids whose estimated peak memory exceeds this (default: memory available now)")

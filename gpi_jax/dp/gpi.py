@@ -216,7 +216,7 @@ def _resumed(path, ident: dict, backup, cfg: Config) -> LoopState:
     if it >= cfg.max_iter:
         raise ValueError(f"checkpoint {str(path)!r} has run {it} iterations already; give max_iter > {it} "
                          "to continue it")
-    history = np.full((cfg.max_iter,), np.nan, np.dtype(backup.dtype))
+    history = np.zeros((cfg.max_iter,), np.dtype(backup.dtype))
     history[:it] = c["history"]
     return LoopState(value=jnp.asarray(arrays["value"]), policy=jnp.asarray(arrays["policy"]),
                      residual=jnp.asarray(jnp.inf, backup.dtype), iteration=jnp.int32(it),

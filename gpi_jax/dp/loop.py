@@ -28,7 +28,7 @@ class LoopState(NamedTuple):
     policy: jax.Array  # [T, *S] int32
     residual: jax.Array  # [] the last iteration's
     iteration: jax.Array  # [] int32, iterations run
-    history: jax.Array  # [max_iter] residual per iteration (NaN beyond)
+    history: jax.Array  # [max_iter] residual per iteration (0 beyond; NaN would differ between processes)
     ended_early: jax.Array  # [] bool: the last pass ended early (the next runs in full)
     steps: jax.Array  # [] int32 improvement step backups
     sweeps: jax.Array  # [] int32 evaluation sweeps
@@ -186,7 +186,7 @@ def start_state(backup, max_iter: int) -> LoopState:
     shape = (backup.steps, *backup.state_shape)
     return LoopState(value=jnp.zeros(shape, backup.dtype), policy=jnp.zeros(shape, jnp.int32),
                      residual=jnp.asarray(jnp.inf, backup.dtype), iteration=jnp.int32(0),
-                     history=jnp.full((max_iter,), jnp.nan, backup.dtype), ended_early=jnp.bool_(False),
+                     history=jnp.zeros((max_iter,), backup.dtype), ended_early=jnp.bool_(False),
                      steps=jnp.int32(0), sweeps=jnp.int32(0), shifted=jnp.int32(0))
 
 

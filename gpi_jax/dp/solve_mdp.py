@@ -45,7 +45,8 @@ def stored_bytes(mdp: GridMDP, itemsize: int = 4) -> int:
 
 def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384) -> int:
     """Upper estimate of a solve's peak memory [bytes]: the JAX runtime, the value tables, the state-action
-    values of one iteration and either the stored entries or one matrix-free chunk's temporaries."""
+    values of one iteration and either the stored entries or one matrix-free chunk's temporaries and the
+    policy's entries (``[T, K, S]``, what its evaluation sweeps read)."""
     from gpi_jax.dp.memory import RUNTIME_BYTES
 
     T, S, A, K, N = mdp.steps, mdp.n_states, mdp.n_controls, mdp.n_successors, len(mdp.axes)
@@ -56,7 +57,8 @@ def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384
         return RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 3
     B = min(chunk, S)
     per_chunk = B * A * (P * N * 3 * itemsize + K * (8 + 3 * itemsize) + 4 * itemsize)  # points, corners, gathers
-    return RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize
+    policy_entries = T * S * (K * (4 + itemsize) + itemsize)
+    return RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize + policy_entries
 
 
 def choose_path(mdp: GridMDP, *, memory_fraction: float = 0.25, itemsize: int = 4) -> str:

@@ -171,11 +171,11 @@ def test_an_interrupted_solve_ends_at_once_and_leaves_nothing_behind(tmp_path, s
                              "--no-compile-cache", "--tol", "1e-12", "--max-iter", "1000"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while "improve" not in (line := proc.stderr.read(200) or "") and time.time() < deadline:
+    while "value_iteration, tracking" not in (line := proc.stderr.read(200) or "") and time.time() < deadline:
         if proc.poll() is not None:
             break
     assert proc.poll() is None, "the solve ended before it could be interrupted"
-    time.sleep(0.5)  # inside a pass
+    time.sleep(0.5)  # inside the first pass (the bar appears once the loop is compiled)
     t0 = time.perf_counter()
     proc.send_signal(getattr(signal, sig))
     proc.wait(timeout=30)
