@@ -5,7 +5,7 @@
 A 20-pose circle track with two discs, a 13 x 13 x 13 error grid (uniform headings, clamped edges),
 5 x 5 controls: :func:`gpi_jax.solve_model` on the structured model and :func:`gpi_jax.solve_mdp` on
 :func:`gpi_jax.dp.tracking_mdp.tracking_mdp`, both to ``--tol`` in ``--dtype``: the same loop with two
-backups (each with its own default method). Reports the largest value difference
+backups, value iteration on both. Reports the largest value difference
 relative to ``max |V|`` and the greedy controls that differ, each with the gap of the two controls'
 Q-values (float64, from the structured model and its own value) relative to ``max |V|``.
 """
@@ -44,7 +44,7 @@ def main(argv=None) -> None:
     track = np.stack([0.8 * np.cos(angle), 0.8 * np.sin(angle), angle + np.pi / 2], axis=-1)
     problem = Problem(track=track, obstacles=((0.0, 0.0, 0.35), (1.3, 0.6, 0.25)))
     grid = Grid.for_problem(problem, nx=args.n, nth=args.n, nv=5, nw=5, theta_concentration=0.0)
-    settings = SolverSettings(tol=args.tol, max_iter=5000)
+    settings = SolverSettings(tol=args.tol, max_iter=5000, eval_sweeps=0)  # value iteration on both
     t0 = time.perf_counter()
     model = build_model(problem, grid, dtype=args.dtype)
     structured = solve_model(model, settings, progress=False)

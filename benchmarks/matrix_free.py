@@ -41,13 +41,13 @@ def main(argv=None) -> None:
     from gpi_jax.dp.solve_mdp import peak_bytes
 
     if args.no_gather:
-        from gpi_jax.dp import solve_mdp as core
+        from gpi_jax.dp.backups import grid as core
 
         core.expected = lambda pairs, c: sum(p * idx.astype(c.dtype) for idx, p in pairs)
     mdp = pendulum(n=args.n)
     t0 = time.perf_counter()
-    res = solve_mdp(mdp, SolverSettings(tol=1e-12, max_iter=args.iterations), path="matrix-free", chunk=args.chunk,
-                    devices=args.devices)
+    res = solve_mdp(mdp, SolverSettings(tol=1e-12, max_iter=args.iterations, eval_sweeps=0, devices=args.devices),
+                    path="matrix-free", chunk=args.chunk)
     wall = time.perf_counter() - t0
     backups = res.iterations * mdp.n_states * mdp.n_controls
     out = dict(states=mdp.n_states, controls=mdp.n_controls, successors_per_pair=mdp.n_successors,
