@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,7 @@ from gpi_jax.dp.backups.grid import mdp_record
 from gpi_jax.dp.grid_mdp import GridMDP
 from gpi_jax.io.files import check_free_space, check_target, policy_index_dtype, sealed_hdf5
 from gpi_jax.io.seal import check_seal
-from gpi_jax.io.tables import TableError, check_storage
+from gpi_jax.io.tables import TableError, check_storage, read_hdf5
 
 __all__ = ["MDP_FORMAT", "MDPTable", "load_mdp_policy", "load_mdp_table", "save_mdp_table"]
 
@@ -116,25 +115,6 @@ def _write_record(f, name: str, record: dict[str, Any]) -> None:
 def _plain(attrs) -> dict[str, Any]:
     return {k: (v.decode() if isinstance(v, bytes) else v.tolist() if isinstance(v, np.ndarray) else
                 v.item() if isinstance(v, np.generic) else v) for k, v in attrs.items()}
-
-
-def _read_hdf5(path: Path, where: str, read: Callable):
-    """``read(f)`` on ``path`` open in HDF5; any failure of a damaged file becomes a one-line :class:`TableError`."""
-    import h5py
-
-    try:
-        f = h5py.File(path, "r")
-    except Exception as exc:  # noqa: BLE001 - h5py raises several kinds on a damaged file
-        raise TableError(f"{where} is not a readable HDF5 file (truncated or corrupt?): "
-                         f"{' '.join(str(exc).split())}") from None
-    try:
-        with f:
-            return read(f)
-    except TableError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - a damaged file fails in many places; all are the file's fault
-        raise TableError(f"{where} could not be read (corrupt?): {type(exc).__name__}: "
-                         f"{' '.join(str(exc).split())}") from None
 
 
 def _record(f, name: str, where: str) -> dict[str, Any]:
@@ -252,7 +232,7 @@ def load_mdp_table(path: str | os.PathLike, mdp: GridMDP | None = None, *,
     if not path.is_file():
         raise TableError(f"{where} does not exist or is not a regular file")
     check_seal(path, TableError)
-    table = _read_hdf5(path, where, lambda f: _read_table(f, where, path))
+    table = read_hdf5(path, where, lambda f: _read_table(f, where, path))
     _check_solver(table.solver, where, allow_unconverged)
     if mdp is not None:
         diff = _mismatch(table.axes, table.controls, table.mdp, mdp)

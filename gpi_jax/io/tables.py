@@ -42,7 +42,7 @@ if TYPE_CHECKING:
 
 __all__ = ["Table", "save_table", "load_table", "TableError", "FORMAT_VERSION", "table_mismatch", "check_storage",
            "check_table", "cost_record", "default_table_path", "policy_index_dtype", "MODEL_ATTRS", "problem_digest",
-           "stored_digest", "table_bytes"]
+           "read_hdf5", "stored_digest", "table_bytes"]
 
 _DATASETS = ("value", "policy_index", "controls", "residual_history",
              "axes/t", "axes/x", "axes/y", "axes/theta")
@@ -164,29 +164,39 @@ def load_table(path: str | os.PathLike, *, allow_unconverged: bool = False) -> T
     then the axes against the grid, finite values, policy indices in range, and that the solve
     converged (``allow_unconverged=True`` reads a table that did not).
     """
-    import h5py
-
     path = Path(path)
     if path.exists() and not path.is_file():
         raise TableError(f"table file {str(path)!r} is not a regular file")
     if not path.is_file():
         raise TableError(f"table file {str(path)!r} does not exist")
     check_seal(path, TableError)
+
+    def read(f):
+        try:
+            return _load_open(f, path, allow_unconverged)
+        except RecordError as exc:
+            raise TableError(f"table file {str(path)!r} {exc}") from None
+
+    return read_hdf5(path, f"table file {str(path)!r}", read)
+
+
+def read_hdf5(path: Path, where: str, read):
+    """``read(f)`` on ``path`` open in HDF5; any failure of a damaged file becomes a one-line :class:`TableError`."""
+    import h5py
+
     try:
         f = h5py.File(path, "r")
     except Exception as exc:  # noqa: BLE001 - h5py raises several kinds on a damaged file
-        raise TableError(f"table file {str(path)!r} is not a readable HDF5 file "
-                         f"(truncated or corrupt?): {exc}") from None
+        raise TableError(f"{where} is not a readable HDF5 file (truncated or corrupt?): "
+                         f"{' '.join(str(exc).split())}") from None
     try:
         with f:
-            return _load_open(f, path, allow_unconverged)
+            return read(f)
     except TableError:
         raise
-    except RecordError as exc:
-        raise TableError(f"table file {str(path)!r} {exc}") from None
     except Exception as exc:  # noqa: BLE001 - a damaged file fails in many places; all are the file's fault
-        raise TableError(f"table file {str(path)!r} could not be read (corrupt?): "
-                         f"{type(exc).__name__}: {exc}") from None
+        raise TableError(f"{where} could not be read (corrupt?): {type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())}") from None
 
 
 def check_storage(f, where: str, error: type[Exception] = TableError) -> None:
