@@ -112,10 +112,10 @@ def _host(x) -> np.ndarray:
     return np.asarray(x if x.is_fully_addressable else x.addressable_data(0))
 
 
-def _identity(backup, settings: SolverSettings, cfg: Config, extra: dict | None) -> dict[str, Any]:
+def _identity(record: dict, settings: SolverSettings, cfg: Config, extra: dict | None) -> dict[str, Any]:
     """What a checkpoint of this solve must match: the problem's record, the caller's fields and the
     settings that change the result (not ``tol`` or ``max_iter``: a resumed solve may change them)."""
-    return {**backup.record(), **(extra or {}), "method": settings.method, "sweep": settings.sweep,
+    return {**record, **(extra or {}), "method": settings.method, "sweep": settings.sweep,
             "eval_sweeps": cfg.eval_sweeps, "chunk": cfg.chunk}
 
 
@@ -148,7 +148,8 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     cfg = config(backup, settings)
     if resume and checkpoint is None:
         raise ValueError("resume=True needs the checkpoint path")
-    ident = _identity(backup, settings, cfg, identity)
+    record = backup.record()  # a grid MDP's evaluates its functions on sample nodes: once per solve
+    ident = _identity(record, settings, cfg, identity)
     st = _resumed(checkpoint, ident, backup, cfg) if resume else start_state(backup, cfg.max_iter)
     st = backup.place(st)
     run = runner(tuple(getattr(backup, "compiler_options", ())))
@@ -157,11 +158,10 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     t1, c1 = time.perf_counter(), time.process_time()
     blocks = progress or checkpoint is not None
     with tqdm(total=cfg.max_iter, initial=int(st.iteration), unit="it", desc=f"{settings.method}, {backup.name}",
-              disable=not progress,
-              dynamic_ncols=True, leave=False) as bar:
+              disable=not progress, dynamic_ncols=True, leave=False) as bar:
         st = _run_blocks(run, cfg, st, data, bar, blocks, block_seconds, checkpoint, checkpoint_every, ident)
     t2, c2 = time.perf_counter(), time.process_time()
-    return _result(backup, cfg, settings, st, t1 - t0, t2 - t1, c2 - c1)
+    return _result(backup, record, cfg, settings, st, t1 - t0, t2 - t1, c2 - c1)
 
 
 def _run_blocks(run, cfg: Config, st: LoopState, data, bar, blocks: bool, block_seconds: float, checkpoint,
@@ -224,8 +224,8 @@ def _resumed(path, ident: dict, backup, cfg: Config) -> LoopState:
                      steps=jnp.int32(c["steps"]), sweeps=jnp.int32(c["sweeps"]), shifted=jnp.int32(c["shifted"]))
 
 
-def _result(backup, cfg: Config, settings: SolverSettings, st: LoopState, compile_s: float, solve_s: float,
-            cpu_s: float) -> SolveResult:
+def _result(backup, record: dict, cfg: Config, settings: SolverSettings, st: LoopState, compile_s: float,
+            solve_s: float, cpu_s: float) -> SolveResult:
     it = int(st.iteration)
     history = tuple(float(h) for h in _host(st.history)[:it])
     residual = history[-1] if history else math.inf
@@ -239,4 +239,4 @@ def _result(backup, cfg: Config, settings: SolverSettings, st: LoopState, compil
                        improvement_steps=int(st.steps), evaluation_sweeps=int(st.sweeps),
                        shifted_passes=int(st.shifted),
                        compile_seconds=compile_s, solve_seconds=solve_s, cpu_seconds=cpu_s, settings=settings,
-                       record=backup.record())
+                       record=record)

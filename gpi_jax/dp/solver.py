@@ -47,7 +47,8 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
     """
     settings = settings or SolverSettings()
     backup = TrackingBackup.of(model, settings)
-    ident = dict(identity or {}, model=model_fingerprint(model))
+    # The model's fingerprint hashes every kernel array: only a checkpoint needs it.
+    ident = dict(identity or {}, model=model_fingerprint(model)) if checkpoint is not None else identity
     result = solve(backup, backup.place(model), settings, progress=progress, checkpoint=checkpoint,
                    checkpoint_every=checkpoint_every, resume=resume, identity=ident)
     return dataclasses.replace(result, record={**result.record, "model": model.attrs()})

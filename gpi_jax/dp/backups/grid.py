@@ -36,6 +36,12 @@ def _row(a, k):
     return a[k] if isinstance(k, int) else lax.dynamic_index_in_dim(a, k, 0, keepdims=False)
 
 
+def _q(succ, prob, cost, c):
+    """``cost + sum_j prob[j] c[succ[j]]`` over the leading entry axis (``succ, prob [K, ...]``): the one
+    sum every backup of both paths makes, so that they round alike."""
+    return cost + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
+
+
 @dataclasses.dataclass(frozen=True)
 class GridBackup:
     """A grid or explicit MDP's backup (static part; hashed by the MDP's identity and the settings).
@@ -103,8 +109,7 @@ class GridBackup:
     # -- the stored path: data is a StoredModel -------------------------------------------------------
     def _stored_q(self, m: StoredModel, v_next, k):
         c = self._continuation(m.occupied, v_next, k)
-        succ, prob = _row(m.succ, k), _row(m.prob, k)  # [K, S, A]
-        return _row(m.cost, k) + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
+        return _q(_row(m.succ, k), _row(m.prob, k), _row(m.cost, k), c)  # [K, S, A] entries
 
     # -- the matrix-free path: data is (x_chunks [C, B, N], occupied [T, S]) --------------------------
     def _chunk_entries(self, k: int, xc):
@@ -113,8 +118,8 @@ class GridBackup:
         The probabilities and costs are laid out whole (``[K, B, A]``, as the stored build lays them)
         before anything sums them: computed inside the sum (or for one control per state), XLA rounds
         some of them otherwise (it contracts products into sums as its fusion allows), and the paths
-        would part. That costs the matrix-free improvement about 2.7x its fused time
-        (``docs/mdp.md``); the indices are integers, exact in any fusion.
+        would part. That costs the matrix-free path about half its fused throughput
+        (``docs/performance.md``); the indices are integers, exact in any fusion.
         """
         dt = jnp.dtype(self.dtype_name)
         pairs, cost = entries(self.mdp, k, *grid_mdp.all_pairs(xc, jnp.asarray(self.mdp.controls, dt)), dt)
@@ -140,8 +145,7 @@ class GridBackup:
 
         def at(kk: int, c):
             def per_chunk(xc, _, c):
-                succ, prob, cost = self._chunk_entries(kk, xc)
-                return cost + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
+                return _q(*self._chunk_entries(kk, xc), c)
 
             return self._chunked(per_chunk, x_chunks, shared=c)
 
@@ -189,8 +193,7 @@ class GridBackup:
 
     def evaluate(self, data, pdata, v_next, k):  # noqa: ARG002 - the protocol's signature
         c = self._continuation(pdata.occupied, v_next, k)
-        succ, prob = _row(pdata.succ, k), _row(pdata.prob, k)  # [K, S]
-        return self._out(_row(pdata.cost, k) + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c))
+        return self._out(_q(_row(pdata.succ, k), _row(pdata.prob, k), _row(pdata.cost, k), c))  # [K, S] entries
 
     def record(self) -> dict[str, Any]:
         if self.explicit:
