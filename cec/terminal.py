@@ -20,7 +20,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from gpi_jax.dp.grid import multilinear, periodic_index
+from gpi_jax.dp.interp import multilinear, periodic_index
 
 __all__ = ["QuadraticTableTerminal"]
 
@@ -110,8 +110,7 @@ class QuadraticTableTerminal:
         vk = self.value[int(k) % self.value.shape[0]]
         if self.box is not None:
             pts = np.asarray(e_guess[:3], dtype=float) + self._stencil
-            fx, fy = ((pts[:, i] - ax[0]) / (ax[1] - ax[0]) for i, ax in enumerate((x_ax, y_ax)))
-            return pts, multilinear(vk, fx, fy, periodic_index(pts[:, 2], th_ax))
+            return pts, multilinear(vk, self.axes, (False, False, True), pts, periods=(None, None, 2 * np.pi))
         r = self.radius
         i0 = int(np.clip(np.rint((e_guess[0] - x_ax[0]) / (x_ax[1] - x_ax[0])), r, X - 1 - r))
         j0 = int(np.clip(np.rint((e_guess[1] - y_ax[0]) / (y_ax[1] - y_ax[0])), r, Y - 1 - r))

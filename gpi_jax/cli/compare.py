@@ -116,7 +116,7 @@ def _problem_and_table(ap, args, names):
         from gpi_jax.io.tables import TableError, load_table
 
         try:
-            table = load_table(args.table)
+            table = load_table(args.table, kind="tracking")
         except TableError as exc:
             ap.fail(str(exc))
         if table.problem.cost_name.startswith("user:"):

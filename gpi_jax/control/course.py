@@ -33,13 +33,10 @@ def course_noise(problem: Problem, seed: int = COURSE_SEED, steps: int = COURSE_
     With a noise function (``Problem.sigma`` callable) these are the standard normal draws, which the
     simulator scales by the deviations of each step's control (:func:`scaled_noise`).
     """
-    rs = np.random.RandomState(seed)
-    sx, sy, sth = (1.0, 1.0, 1.0) if callable(problem.sigma) else problem.sigma
-    out = np.empty((steps, 3))
-    for k in range(steps):
-        out[k, :2] = rs.normal(0.0, 1.0, 2) * (sx, sy)
-        out[k, 2] = rs.normal(0.0, 1.0, 1)[0] * sth
-    return out
+    from gpi_jax.control.rollout import noise_draws
+
+    scale = (1.0, 1.0, 1.0) if callable(problem.sigma) else problem.sigma
+    return noise_draws([seed], steps, 3)[0] * np.asarray(scale, dtype=float)
 
 
 def scaled_noise(problem: Problem, draw, v, w, xp=np) -> tuple:

@@ -20,15 +20,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax import problem as pb
-from gpi_jax.control.controller import BatchController, Controller, ReportsFallback, TableController
+from gpi_jax.control.controller import Controller, TableController
 from gpi_jax.control.course import (
     COURSE_SEED,
     COURSE_START,
@@ -37,6 +35,7 @@ from gpi_jax.control.course import (
     course_start,
     scaled_noise,
 )
+from gpi_jax.control.rollout import host_rollout, is_batched, scan_rollout, timing
 from gpi_jax.problem import Problem
 
 __all__ = ["Rollout", "SeedRuns", "run_course", "run_seeds", "course_noise", "score", "p_controller",
@@ -95,14 +94,6 @@ class Rollout:
         return self.metrics["collisions"]
 
 
-def _timing(step_seconds: np.ndarray) -> dict[str, float]:
-    if step_seconds.size == 0:
-        return dict(step_ms_median=math.nan, step_ms_p95=math.nan, step_ms_p99=math.nan, step_ms_max=math.nan)
-    ms = 1e3 * step_seconds
-    return dict(step_ms_median=float(np.median(ms)), step_ms_p95=float(np.percentile(ms, 95)),
-                step_ms_p99=float(np.percentile(ms, 99)), step_ms_max=float(ms.max()))
-
-
 def _check_controller(problem: Problem, controller: Controller) -> None:
     """A table controller must have been solved for the simulated problem (TableError naming the fields)."""
     if isinstance(controller, TableController) and controller.table is not None:
@@ -129,35 +120,18 @@ def run_course(problem: Problem, controller: Controller, *, steps: int = COURSE_
     w = course_noise(problem, seed, steps)
     if not noise:
         w = np.zeros_like(w)
-    x = np.array(start, dtype=float)
-    states, controls, times, falls = [x.copy()], [], [], []
-    error = None
-    for k in range(steps):
-        t0 = time.perf_counter()
-        try:
-            u = controller(k, x.copy())
-            v, om = float(u[0]), float(u[1])
-        except Exception as exc:  # noqa: BLE001 - any controller failure ends this run only
-            error = f"controller raised {type(exc).__name__} at step {k}: {exc}"
-            break
-        times.append(time.perf_counter() - t0)
-        if not (math.isfinite(v) and math.isfinite(om)):
-            error = f"controller returned a non-finite control ({v}, {om}) at step {k}"
-            times.pop()
-            break
-        falls.append(isinstance(controller, ReportsFallback) and bool(controller.last_fallback))
-        v = float(np.clip(v, *problem.v_bounds))
-        om = float(np.clip(om, *problem.w_bounds))
-        x = np.array(pb.motion(problem, x[0], x[1], x[2], v, om, np, scaled_noise(problem, w[k], v, om)), dtype=float)
-        states.append(x.copy())
-        controls.append((v, om))
-    states = np.array(states)
-    controls = np.array(controls).reshape(-1, 2)
-    times, falls = np.array(times), np.array(falls, bool)
+
+    def step(_k, x, u, z):
+        v, om = float(np.clip(u[0], *problem.v_bounds)), float(np.clip(u[1], *problem.w_bounds))
+        return pb.motion(problem, x[0], x[1], x[2], v, om, np, scaled_noise(problem, z, v, om)), (v, om)
+
+    run = host_rollout(step, controller, start, w, m=2)
+    states, controls, times, falls, error = run.states, run.controls.reshape(-1, 2), run.step_seconds, \
+        run.fallback, run.error
     refs = np.stack(pb.reference(problem, np.arange(len(states))), axis=-1)
     metrics = {key: float(val) for key, val in score(problem, states, controls).items()} if len(controls) else {}
     metrics["collisions"] = int(metrics.get("collisions", 0))
-    metrics.update(_timing(times), fallbacks=int(falls.sum()), steps=len(controls))
+    metrics.update(timing(times), fallbacks=int(falls.sum()), steps=len(controls))
     return Rollout(states=states, references=refs, controls=controls, step_seconds=times, fallback=falls,
                    metrics=metrics, error=error)
 
@@ -181,28 +155,14 @@ class SeedRuns:
     errors: tuple
 
 
-def _batched_table_states(problem: Problem, policy, noise: np.ndarray, start) -> tuple[np.ndarray, np.ndarray]:
-    """Runs a pure-JAX policy over ``noise [S, N, 3]`` at once (vmap over seeds, scan over steps)."""
-    f = jax.vmap(policy.batch, in_axes=(None, 0))
+def _batched_states(problem: Problem, policy, noise: np.ndarray, start) -> tuple[np.ndarray, np.ndarray]:
+    """Runs a pure-JAX policy over ``noise [S, N, 3]`` at once (:func:`gpi_jax.control.rollout.scan_rollout`)."""
+    def step(_k, x, u, z):
+        v, om = jnp.clip(u[0], *problem.v_bounds), jnp.clip(u[1], *problem.w_bounds)
+        x1 = jnp.stack(pb.motion(problem, x[0], x[1], x[2], v, om, jnp, scaled_noise(problem, z, v, om, jnp)))
+        return x1, jnp.stack([v, om])
 
-    @jax.jit
-    def run(noise_t):
-        x0 = jnp.broadcast_to(jnp.asarray(start, jnp.float32), (noise_t.shape[1], 3))
-
-        def step(x, inp):
-            k, n = inp
-            u = f(k, x)
-            x1 = jnp.stack(pb.motion(problem, x[:, 0], x[:, 1], x[:, 2], u[:, 0], u[:, 1], jnp,
-                                     scaled_noise(problem, n, u[:, 0], u[:, 1], jnp)), -1)
-            return x1, (x1, u)
-
-        _, (xs, us) = jax.lax.scan(step, x0, (jnp.arange(noise_t.shape[0]), noise_t))
-        return xs, us
-
-    xs, us = run(jnp.asarray(np.swapaxes(noise, 0, 1), jnp.float32))
-    states = np.concatenate([np.broadcast_to(np.asarray(start, float), (noise.shape[0], 1, 3)),
-                             np.swapaxes(np.asarray(xs, float), 0, 1)], axis=1)
-    return states, np.swapaxes(np.asarray(us, float), 0, 1)
+    return scan_rollout(step, policy.batch, start, noise)
 
 
 def run_seeds(problem: Problem, controller: Controller, seeds: Sequence[int], *, steps: int = COURSE_STEPS,
@@ -219,8 +179,8 @@ def run_seeds(problem: Problem, controller: Controller, seeds: Sequence[int], *,
         _check_controller(problem, controller)
     start = course_start(problem) if start is None else start
     noise = np.stack([course_noise(problem, int(s), steps) for s in seeds])
-    if isinstance(controller, BatchController):
-        states, controls = _batched_table_states(problem, controller, noise, start)
+    if is_batched(controller):
+        states, controls = _batched_states(problem, controller, noise, start)
         errors = tuple(None for _ in seeds)
     else:
         runs = [run_course(problem, controller, steps=steps, seed=int(s), start=start, check=False) for s in seeds]

@@ -1,21 +1,24 @@
 """Closed loops of any :class:`gpi_jax.GridMDP`: its own ``step`` with Gaussian noise, scored by the user's metric.
 
-``x_{t+1} = step(t mod T, x_t, u_t) + diag(sigma) z_t`` with ``z_t`` standard normal, drawn per seed
-from numpy's ``RandomState(seed)`` (so every controller sees the same noise on a seed); periodic axes
-are wrapped back into their period. Controllers with a pure-JAX ``batch(k, x)`` (an
-:class:`gpi_jax.control.mdp_policy.MDPPolicy`) run all seeds at once (``vmap`` over seeds, ``scan``
-over steps).
+``x_{t+1} = step(t mod T, x_t, u_t) + diag(sigma) z_t`` with ``z_t`` the rollout core's draws
+(:mod:`gpi_jax.control.rollout`: per seed, numpy's ``RandomState(seed)``, so every controller sees
+the same noise on a seed); periodic axes are wrapped back into their period. The core's batch rule
+decides how it runs: a controller with a pure-JAX ``batch(t, x)`` (a table policy) runs all seeds at
+once, any other seed by seed, and a run whose controller raises or returns a non-finite control
+ends there, its reason in ``errors`` (its states and controls NaN from there on).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gpi_jax.control.rollout import host_rollout, is_batched, noise_draws, scan_rollout
 from gpi_jax.dp.grid_mdp import GridMDP
 
 __all__ = ["MDPRuns", "simulate_mdp"]
@@ -29,13 +32,15 @@ class MDPRuns:
         seeds: ``[S]``.
         states: ``[S, steps + 1, N]``.
         controls: ``[S, steps, m]``.
-        metric: ``[S]`` the user's metric of each run (``None`` without one).
+        metric: ``[S]`` the user's metric of each run (``None`` without one; NaN for a run cut short).
+        errors: per seed, why the run ended early, else None.
     """
 
     seeds: np.ndarray  # [S]
     states: np.ndarray  # [S, steps + 1, N]
     controls: np.ndarray  # [S, steps, m]
     metric: np.ndarray | None  # [S]
+    errors: tuple = ()
 
 
 def _wrap(mdp: GridMDP, x):
@@ -59,49 +64,35 @@ def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[in
             callable ``controller(k, x) -> u`` (seed by seed, in numpy).
         metric: ``metric(states [steps + 1, N], controls [steps, m]) -> float``, per run.
     """
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
+    N, m = len(mdp.axes), mdp.controls.shape[1]
     seeds = np.asarray(list(seeds), dtype=int)
-    if seeds.size == 0:
-        raise ValueError("seeds must not be empty")
-    N = len(mdp.axes)
+    z = noise_draws(seeds, steps, N)  # [S, steps, N]; checks steps and seeds
     x0 = np.asarray(x0, dtype=float)
     if x0.shape != (N,):
         raise ValueError(f"x0 must have shape ({N},), got {x0.shape}")
-    z = np.stack([np.random.RandomState(int(s)).standard_normal((steps, N)) for s in seeds])  # [S, steps, N]
 
-    def noise_scale(k, x, u):
-        sig = mdp.sigma(k, x, u, jnp) if callable(mdp.sigma) else jnp.asarray(mdp.sigma)
-        return jnp.broadcast_to(jnp.asarray(sig, jnp.float32), x.shape)
-
-    def one_step(k, x, u, zk):
+    def one_step(t, x, u, zt):
+        k = t % mdp.steps
+        sig = mdp.sigma(k, x[None], u[None], jnp)[0] if callable(mdp.sigma) else jnp.asarray(mdp.sigma)
         mean = jnp.asarray(mdp.step(k, x[None], u[None], jnp), jnp.float32)[0]
-        return _wrap(mdp, mean + noise_scale(k, x[None], u[None])[0] * zk)
+        return _wrap(mdp, mean + jnp.broadcast_to(jnp.asarray(sig, jnp.float32), x.shape) * zt), u
 
-    if hasattr(controller, "batch"):
-        def run(z_seed):
-            def body(x, inp):
-                t, zk = inp
-                u = controller.batch(t % mdp.steps, x)
-                return one_step(t % mdp.steps, x, u, zk), (x, u)
-
-            xl, (xs, us) = jax.lax.scan(body, jnp.asarray(x0, jnp.float32), (jnp.arange(steps), z_seed))
-            return jnp.concatenate([xs, xl[None]]), us
-
-        xs, us = jax.jit(jax.vmap(run))(jnp.asarray(z, jnp.float32))
-        states, controls = np.asarray(xs, float), np.asarray(us, float)
+    errors = tuple(None for _ in seeds)
+    if is_batched(controller):
+        states, controls = scan_rollout(one_step, controller.batch, x0, z)
     else:
-        step_fn = jax.jit(one_step, static_argnums=0) if mdp.steps == 1 else jax.jit(one_step)
-        states, controls = [], []
-        for zs in z:
-            x, xs, us = x0.astype(np.float32), [x0], []
-            for t in range(steps):
-                u = np.atleast_1d(np.asarray(controller(t, np.asarray(x, float)), dtype=np.float32))
-                x = np.asarray(step_fn(t % mdp.steps, jnp.asarray(x), jnp.asarray(u), jnp.asarray(zs[t])))
-                xs.append(x)
-                us.append(u)
-            states.append(np.array(xs, float))
-            controls.append(np.array(us, float))
-        states, controls = np.stack(states), np.stack(controls)
-    scores = None if metric is None else np.array([float(metric(s, c)) for s, c in zip(states, controls, strict=True)])
-    return MDPRuns(seeds=seeds, states=states, controls=controls, metric=scores)
+        jitted = jax.jit(one_step)
+
+        def host_step(t, x, u, zt):
+            x1, _ = jitted(np.int32(t), *(np.asarray(a, np.float32) for a in (x, u, zt)))
+            return np.asarray(x1, float), u
+
+        runs = [host_rollout(host_step, controller, x0, zs, m=m) for zs in z]
+        errors = tuple(r.error for r in runs)
+        states = np.full((len(seeds), steps + 1, N), np.nan)
+        controls = np.full((len(seeds), steps, m), np.nan)
+        for i, r in enumerate(runs):
+            states[i, :len(r.states)], controls[i, :len(r.controls)] = r.states, r.controls
+    scores = None if metric is None else np.array([float(metric(s, c)) if e is None else math.nan
+                                                   for s, c, e in zip(states, controls, errors, strict=True)])
+    return MDPRuns(seeds=seeds, states=states, controls=controls, metric=scores, errors=errors)

@@ -24,58 +24,13 @@ import numpy as np
 from gpi_jax.problem import Problem
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["Grid", "EDGE_RULES", "periodic_index", "multilinear"]
+__all__ = ["Grid", "EDGE_RULES"]
 
 #: What happens to successor mass beyond the ``(ex, ey)`` extent:
 #: ``"clamp"`` moves it to the nearest edge node (value and occupancy of that node);
 #: ``"penalty"`` does the same and also charges the collision cost, as if the
 #: robot had left the free space.
 EDGE_RULES = ("clamp", "penalty")
-
-
-def periodic_index(angle, nodes, xp=np):
-    """Fractional node index of ``angle`` [rad] on the periodic axis ``nodes [H]`` (increasing in ``[-pi, pi)``).
-
-    The map is piecewise linear between nodes, so linear interpolation in index space is linear
-    interpolation in angle. It is continuous across the seam: ``angle + 2 pi`` maps to index ``+ H``,
-    so a row of nearby points keeps nearby indices (take them modulo ``H`` to address nodes).
-    """
-    H = nodes.shape[0]
-    two_pi = 2.0 * np.pi
-    turns = xp.floor((angle - nodes[0]) / two_pi)
-    a = angle - two_pi * turns  # in [nodes[0], nodes[0] + 2 pi)
-    ext = xp.concatenate([nodes, nodes[:1] + two_pi])
-    return xp.interp(a, ext, xp.arange(H + 1, dtype=ext.dtype)) + H * turns
-
-
-def _corners(f, n: int, periodic: bool, xp):
-    """Lower/upper node indices and weights of fractional index ``f`` (clamped unless periodic)."""
-    i0 = xp.floor(f)
-    a = f - i0
-    i0 = i0.astype(int)
-    i1 = i0 + 1
-    if periodic:
-        return (i0 % n, i1 % n), (1 - a, a)
-    return (xp.clip(i0, 0, n - 1), xp.clip(i1, 0, n - 1)), (1 - a, a)
-
-
-def multilinear(values, fx, fy, ft, xp=np):
-    """Multilinear interpolation of ``values [X, Y, H, ...]`` at fractional node indices ``fx, fy, ft [...]``.
-
-    Corners beyond the x/y extent are clamped to the edge node; ``H`` is periodic (``ft`` from
-    :func:`periodic_index`, so any heading spacing). ``xp``: numpy or jax.numpy.
-    """
-    X, Y, H = values.shape[:3]
-    (ix, wx), (iy, wy), (it, wt) = (_corners(fx, X, False, xp), _corners(fy, Y, False, xp),
-                                    _corners(ft, H, True, xp))
-    out = 0.0
-    for cx in (0, 1):
-        for cy in (0, 1):
-            for ct in (0, 1):
-                w = wx[cx] * wy[cy] * wt[ct]
-                val = values[ix[cx], iy[cy], it[ct]]
-                out = out + w.reshape(w.shape + (1,) * (val.ndim - w.ndim)) * val
-    return out
 
 
 @dataclasses.dataclass(frozen=True)

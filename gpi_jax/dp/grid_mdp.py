@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 import math
 from collections.abc import Callable, Sequence
 
@@ -34,17 +33,12 @@ import numpy as np
 from jax import lax
 from jax.experimental import sparse
 
+from gpi_jax.dp import interp
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "corners", "entries", "expected", "node_states",
+__all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
            "stored_model", "successors", "to_sa_pairs"]
-
-
-def _spacing(ax) -> float | None:
-    """The node spacing of a uniform axis (to 1e-9 relative), or None for a non-uniform one."""
-    h = (ax[-1] - ax[0]) / (len(ax) - 1)
-    return h if np.allclose(np.diff(ax), h, rtol=1e-9, atol=0) else None
 
 
 def _axis(a, i: int) -> tuple[float, ...]:
@@ -73,6 +67,8 @@ class GridMDP:
         free: optional ``free(k, x [..., N], xp) -> bool [...]``, True where ``x`` is in the free space.
         collision_cost: paid per unit probability of a successor outside the free space.
         quad_nodes: Gauss-Hermite points per noisy axis.
+        safe_control: ``[m]`` what a table policy answers to a non-finite state (default: the control
+            of least norm, the first on a tie).
     """
 
     step: Callable
@@ -86,6 +82,7 @@ class GridMDP:
     free: Callable | None = None
     collision_cost: float = 0.0
     quad_nodes: int = QUAD_NODES
+    safe_control: Sequence[float] | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
@@ -100,11 +97,16 @@ class GridMDP:
         if controls.ndim != 2 or controls.shape[0] < 1 or not np.all(np.isfinite(controls)):
             raise ValueError(f"controls must be [A >= 1, m] finite values, got shape {controls.shape}")
         set_("controls", controls)
+        safe = controls[int(np.argmin(np.linalg.norm(controls, axis=1)))] if self.safe_control is None else \
+            np.ravel(np.asarray(self.safe_control, dtype=float))
+        if safe.shape != (controls.shape[1],) or not np.all(np.isfinite(safe)):
+            raise ValueError(f"safe_control must hold {controls.shape[1]} finite values, got {self.safe_control!r}")
+        set_("safe_control", tuple(float(v) for v in safe))
         periodic = tuple(bool(p) for p in (self.periodic or (False,) * len(axes)))
         if len(periodic) != len(axes):
             raise ValueError(f"periodic holds {len(periodic)} flags for {len(axes)} axes")
         for i, (ax, per) in enumerate(zip(axes, periodic, strict=True)):
-            if per and _spacing(ax) is None:
+            if per and interp.uniform_spacing(ax) is None:
                 raise ValueError(f"periodic axis {i} must have uniform nodes")
         set_("periodic", periodic)
         if not callable(self.sigma):
@@ -161,39 +163,11 @@ def _strides(mdp: GridMDP) -> tuple[int, ...]:
 
 
 def _axis_corners(mdp: GridMDP, i: int, p) -> list:
-    """The two nodes around positions ``p [...]`` on axis ``i``: ``[(flat offset, weight)] * 2``, the
-    offset being the node index times the axis' stride (clamped at the box's edges, wrapped if periodic)."""
-    ax, per, stride = mdp.axes[i], mdp.periodic[i], _strides(mdp)[i]
-    n, lo, h = len(ax), ax[0], _spacing(ax)
-    if per:
-        f = (p - lo) / h
-        i0 = jnp.floor(f)
-        t = f - i0
-        i0 = jnp.mod(i0.astype(jnp.int32), n)
-        i1 = jnp.mod(i0 + 1, n)
-    elif h is not None:  # uniform: arithmetic, no search
-        f = jnp.clip((p - lo) / h, 0, n - 1)
-        i0 = jnp.clip(jnp.floor(f), 0, n - 2).astype(jnp.int32)
-        t = f - i0
-        i1 = i0 + 1
-    else:
-        nodes = jnp.asarray(ax, dtype=p.dtype)
-        pc = jnp.clip(p, ax[0], ax[-1])
-        i0 = jnp.clip(jnp.searchsorted(nodes, pc, side="right") - 1, 0, n - 2).astype(jnp.int32)
-        t = (pc - nodes[i0]) / (nodes[i0 + 1] - nodes[i0])
-        i1 = i0 + 1
-    return [(i0 * stride, 1 - t), (i1 * stride, t)]
-
-
-def _product(per_axis: list) -> list:
-    """Tensor product of per-axis ``(offset, weight)`` lists: ``[(flat index, weight)]``, the last axis fastest."""
-    return [(sum(ix for ix, _ in combo), math.prod(wt for _, wt in combo)) for combo in itertools.product(*per_axis)]
-
-
-def corners(mdp: GridMDP, pos):
-    """Multilinear corners of points ``pos [..., N]``: ``(flat node index [..., 2^N], weight [..., 2^N])``."""
-    entries = _product([_axis_corners(mdp, i, pos[..., i]) for i in range(len(mdp.axes))])
-    return jnp.stack([e[0] for e in entries], -1), jnp.stack([e[1] for e in entries], -1)
+    """The two nodes around positions ``p [...]`` on axis ``i`` (:func:`gpi_jax.dp.interp.axis_corners`):
+    ``[(flat offset, weight)] * 2``, the offset being the node index times the axis' stride."""
+    (i0, i1), (w0, w1) = interp.axis_corners(mdp.axes[i], p, mdp.periodic[i], jnp)
+    stride = _strides(mdp)[i]
+    return [(i0 * stride, w0), (i1 * stride, w1)]
 
 
 def _window(mdp: GridMDP, i: int) -> int:
@@ -204,7 +178,7 @@ def _window(mdp: GridMDP, i: int) -> int:
     nodes; where ``W < 2 quad_nodes`` (noise under about a node spacing) the window has fewer entries
     than two corners per point. A thousandth of a node is added to the span against rounding.
     """
-    h = _spacing(mdp.axes[i])
+    h = interp.uniform_spacing(mdp.axes[i])
     if callable(mdp.sigma) or mdp.sigma[i] == 0 or h is None:
         return 0
     z, _ = gauss_hermite(1.0, mdp.quad_nodes)
@@ -222,7 +196,7 @@ def _axis_entries(mdp: GridMDP, i: int, mean, sig) -> list:
         return [(ix, float(wj) * wc) for zj, wj in zip(z, w, strict=True)
                 for ix, wc in _axis_corners(mdp, i, mean + sig * float(zj))]
     ax, n, stride = mdp.axes[i], len(mdp.axes[i]), _strides(mdp)[i]
-    h = _spacing(ax)
+    h = interp.uniform_spacing(ax)
     pos = ((mean - ax[0]) / h)[..., None] + (sig / h)[..., None] * jnp.asarray(z, mean.dtype)  # [..., P] node units
     pos = pos if mdp.periodic[i] else jnp.clip(pos, 0, n - 1)
     base, wts, _ = interp_kernel(pos, jnp.asarray(w, mean.dtype), xp=jnp, width=width)
@@ -247,7 +221,7 @@ def entries(mdp: GridMDP, k, x, u, dtype=jnp.float32) -> tuple[list, jax.Array]:
                            x.shape)
     per_axis = [_axis_entries(mdp, i, mean[..., i], sig[..., i]) for i in range(len(mdp.axes))]
     cost = jnp.broadcast_to(jnp.asarray(mdp.cost(k, x, u, jnp), dtype), x.shape[:-1])
-    return _product(per_axis), cost
+    return interp.tensor_product(per_axis), cost
 
 
 def expected(pairs: list, c: jax.Array) -> jax.Array:

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax import problem as pb
-from gpi_jax.dp.grid import Grid, periodic_index
+from gpi_jax.dp.grid import Grid
+from gpi_jax.dp.interp import periodic_index
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, interp_kernel, quadrature_points
 from gpi_jax.problem import Problem
 from gpi_jax.problem.inputs import integer
@@ -298,13 +299,6 @@ def widths_and_padding(problem: Problem, grid: Grid, quad_nodes: int) -> tuple[l
     table's model record must say)."""
     kernels = _kernels(problem, grid, quad_nodes, None)
     return [int(w.shape[-1]) for _, w, _ in kernels], _padding(kernels)
-
-
-def padding(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,
-            max_width: int | None = None) -> tuple[int, int, int]:
-    """``(Px, Py, Pt)``: the padding :func:`build_model` gives the model (without building the rest)."""
-    grid.check(problem)
-    return _padding(_kernels(problem, grid, quad_nodes, max_width))
 
 
 def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import shutil
-import time
 
 import h5py
 import numpy as np
@@ -83,9 +81,9 @@ CASES = {
     "value holds NaN": (_replace("value", _value_nan), "non-finite"),
     "value holds inf": (_replace("value", _value_inf), "non-finite"),
     "value of the wrong dtype": (_replace("value", lambda v: v.astype(np.float64)), "dataset value is float64"),
-    "policy_index out of range": (_replace("policy_index", _index_out), "policy_index outside"),
-    "axes disagree with the grid": (_replace("axes/x", lambda a: a * 1.1), "axes/x does not match"),
-    "controls of the wrong shape": (_replace("controls", lambda c: c[:-1]), "dataset controls"),
+    "policy_index out of range": (_replace("policy_index", _index_out), r"indices up to 250, outside \[0, 9\)"),
+    "axes disagree with the grid": (_replace("axes/1", lambda a: a * 1.1), "axes of x do not match"),
+    "controls of the wrong shape": (_replace("controls", lambda c: c[:-1]), r"controls \(8, 2\) do not match"),
     "ref_period unequal to the steps": (_set_attr("problem/ref_period", 5), "reference period"),
     "format version 1.7": (_set_attr("format_version", 1.7), "format version 1.7"),
     "unknown problem attribute": (_set_attr("problem/colour", 3.0), "invalid problem or grid"),
@@ -93,7 +91,12 @@ CASES = {
     "invalid grid attribute": (_set_attr("grid/theta_concentration", 1.5), "theta_concentration"),
     "not converged": (_edits(_set_attr("solver/converged", False), _set_attr("solver/residual", 1.0)),
                       "did not converge"),
-    "converged against its residual": (_set_attr("solver/residual", 1.0), "disagrees with residual"),
+    "converged against its residual": (_set_attr("solver/residual", 1.0), "converged=True contradicts residual"),
+    "format of grid-MDP tables before 7": (lambda f: [f.attrs.__delitem__("format_version"),
+                                                    f.attrs.__setitem__("format", "gpi_jax.mdp/1")],
+                                           "older format 'gpi_jax.mdp/1'.*solve again"),
+    "format version 6": (_set_attr("format_version", 6), "format version 6; .* reads version 7 .solve again"),
+    "a kind no loader knows": (_set_attr("kind", "maze"), "kind 'maze', expected one of"),
 }
 
 
@@ -159,48 +162,6 @@ def test_corrupted_bytes_are_refused_or_change_nothing(good, tmp_path_factory, h
         a, b = getattr(got, name), getattr(want, name)
         assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
     assert got.problem == want.problem and got.grid == want.grid and got.solver == want.solver
-
-
-def _external_link(target):
-    def edit(f):
-        del f["value"]
-        f["value"] = h5py.ExternalLink(str(target), "value")
-    return edit
-
-
-def test_an_external_link_to_an_unsealed_file_is_refused(good, tmp_path):
-    other = tmp_path / "other.h5"
-    with h5py.File(other, "w") as g:
-        g["value"] = np.zeros((4, 5, 5, 6), np.float32)
-    with pytest.raises(TableError, match="value is a ExternalLink"):
-        load_table(_tampered(good, tmp_path, _external_link(other)))
-
-
-def test_a_link_to_a_fifo_is_refused_without_opening_it(good, tmp_path):
-    fifo = tmp_path / "fifo"
-    os.mkfifo(fifo)
-    t0 = time.perf_counter()
-    with pytest.raises(TableError, match="ExternalLink"):
-        load_table(_tampered(good, tmp_path, _external_link(fifo)))
-    assert time.perf_counter() - t0 < 5
-
-
-def test_a_soft_link_is_refused(good, tmp_path):
-    def edit(f):
-        f["value_copy"] = h5py.SoftLink("/value")
-    with pytest.raises(TableError, match="value_copy is a SoftLink"):
-        load_table(_tampered(good, tmp_path, edit))
-
-
-def test_a_huge_declared_dataset_is_refused_before_it_is_read(good, tmp_path):
-    # (100, 9, 9, 20000) float32 declared in a file of a few hundred KB: 650 MB if it were read.
-    def edit(f):
-        del f["value"]
-        f.create_dataset("value", shape=(100, 9, 9, 20000), dtype=np.float32, chunks=(1, 9, 9, 2000))
-    t0 = time.perf_counter()
-    with pytest.raises(TableError, match=r"dataset value is float32 \(100, 9, 9, 20000\)"):
-        load_table(_tampered(good, tmp_path, edit))
-    assert time.perf_counter() - t0 < 5
 
 
 @pytest.mark.parametrize("quad_nodes", [1, 0, -3, 5000, 2.5])

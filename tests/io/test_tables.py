@@ -33,7 +33,7 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
     np.testing.assert_array_equal(table.residual_history, np.asarray(result.residual_history))
     for got, want in zip(table.axes, grid.axes(), strict=True):
         np.testing.assert_array_equal(got, want)
-    assert table.solver["passes"] == result.iterations
+    assert table.solver["iterations"] == result.iterations and table.kind == "tracking"
     assert table.solver["converged"] == result.converged
     assert table.solver["residual"] == pytest.approx(result.residual)
     assert table.solver["method"] == "value_iteration"
@@ -74,13 +74,14 @@ def test_other_format_version_is_refused(solved, tmp_path):
         load_table(path)
 
 
-@pytest.mark.parametrize("drop", ["value", "axes/theta", "policy_index"])
-def test_missing_dataset_is_refused(solved, tmp_path, drop):
+@pytest.mark.parametrize("drop, match", [("value", "value is missing"), ("policy_index", "policy_index is missing"),
+                                         ("axes/3", r"value has shape \(4, 5, 6, 7\), expected \(4, 5, 6\)")])
+def test_missing_dataset_is_refused(solved, tmp_path, drop, match):
     path = save_table(tmp_path / "t.h5", *solved)
     with h5py.File(path, "a") as f:
         del f[drop]
     _seal(path)
-    with pytest.raises(TableError, match=drop):
+    with pytest.raises(TableError, match=match):
         load_table(path)
 
 

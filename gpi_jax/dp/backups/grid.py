@@ -231,5 +231,6 @@ def mdp_record(mdp: grid_mdp.GridMDP) -> dict[str, Any]:
                 sigmas.append(np.broadcast_to(mdp.sigma(k, xb, ub, np), xb.shape))
     return {"gamma": mdp.gamma, "steps": mdp.steps, "periodic": np.asarray(mdp.periodic, dtype=np.int8),
             "quad_nodes": mdp.quad_nodes, "collision_cost": float(mdp.collision_cost),
+            "safe_control": np.asarray(mdp.safe_control),
             "sigma": f"function#{_digest(*sigmas)}" if callable(mdp.sigma) else np.asarray(mdp.sigma),
             "step": _digest(*steps), "cost": _digest(*costs), "free": "none" if mdp.free is None else _digest(*frees)}
