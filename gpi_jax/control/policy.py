@@ -135,7 +135,7 @@ class TablePolicy:
         self.n_clamped = 0  # calls with a state outside the table's box (clamped to it)
         self._single = jax.jit(self._flagged)
         # Compile now, not in the loop, with the argument types __call__ passes (jnp ones trace again).
-        self._single(np.int32(0), np.zeros(self._kind.n_state, np.float32))[0].block_until_ready()
+        self._single(np.int32(0), np.zeros(self._kind.n_state, np.float32)).block_until_ready()
 
     @property
     def safe_control(self) -> tuple[float, ...]:
@@ -151,19 +151,24 @@ class TablePolicy:
     def batch(self, k: jax.Array, state: jax.Array) -> jax.Array:
         """Pure JAX policy: ``(k [], state [n]) -> u [m]`` (vmap it for batches)."""
         t = k % self._T
+        return self._control(t, state, None if self.mode == "lookahead" else self._kind.observe(t, state))
+
+    def _control(self, t, state, x):
+        """The control at stage ``t`` of ``state``, whose table coordinates are ``x [N]`` (lookup and nearest)."""
         if self.mode == "lookahead":
             return self._kind.clip(self._controls[jnp.argmin(self.q_values(t, state))])
-        x = self._kind.observe(t, state)
         idx, wts = corners(self._axes, self._kind.periodic, x[None], jnp, self._kind.periods)  # [1, 2^N]
         table = self._policy[t]  # [S, m]
         if self.mode == "nearest":
             return self._kind.clip(table[idx[0, jnp.argmax(wts[0])]])
         return self._kind.clip((wts[0][:, None] * table[idx[0]]).sum(0))
 
-    def _flagged(self, k, state):
-        x = self._kind.observe(k % self._T, state)
+    def _flagged(self, t, state):
+        """``[m + 1]``: the control, then 1.0 where the state lies outside the box (one array: one transfer)."""
+        x = self._kind.observe(t, state)
         outside = jnp.any(self._open & ((x < self._lo) | (x > self._hi)))
-        return self.batch(k, state), outside
+        u = self._control(t, state, x)
+        return jnp.concatenate([u, outside[None].astype(u.dtype)])
 
     def __call__(self, k: int, state) -> tuple[float, ...]:
         """The control at step ``k`` (any integer) and ``state`` (module docstring for the contract)."""
@@ -172,9 +177,9 @@ class TablePolicy:
             self.n_bad_states += 1
             return self.safe_control
         # numpy arguments take jit's C++ dispatch path: a jnp.asarray per call cost 0.1-0.15 ms.
-        u, outside = self._single(np.int32(int(k) % self._T), x.astype(np.float32))
-        self.n_clamped += bool(outside)
-        return tuple(float(v) for v in np.asarray(u))
+        out = np.asarray(self._single(np.int32(int(k) % self._T), x.astype(np.float32))).tolist()
+        self.n_clamped += out[-1] > 0
+        return tuple(out[:-1])
 
 
 def load_policy(path, mode: str = DEFAULT_POLICY_MODE, *, problem=None) -> TablePolicy:
