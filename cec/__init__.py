@@ -19,7 +19,7 @@ _EXPORTS = {
     "CECController": "controller", "Plan": "controller",
     "HYBRID_HORIZON": "hybrid", "hybrid_controller": "hybrid",
     "error_step_function": "nlp",
-    "SOLVERS": "settings", "CECSettings": "settings",
+    "SOLVERS": "settings", "CECSettings": "settings", "TIME_LIMIT": "settings",
     "QuadraticTableTerminal": "terminal",
 }
 

@@ -34,7 +34,8 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
     """The CEC of ``problem`` with ``table``'s value as terminal cost and its lookup policy as fallback.
 
     Args:
-        table: a loaded :class:`gpi_jax.io.tables.Table`.
+        table: a loaded tracking :class:`gpi_jax.io.format.Table`, or the path of its file (loaded with
+            :func:`gpi_jax.load_table`).
         problem: the problem to control; the table must have been solved for it (checked, naming the
             fields that differ). ``None`` takes the table's own (not possible for a user cost).
         settings: the CEC's settings (default: ``CECSettings(horizon=HYBRID_HORIZON,
@@ -45,8 +46,18 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
         cec_options: further :class:`cec.CECController` arguments: ``solver_options`` and
             :class:`cec.settings.CECSettings` fields (``horizon``, ``solver``, margins, ...).
     """
-    from gpi_jax.control.policy import TablePolicy
+    import os
 
+    from gpi_jax.control.policy import TablePolicy
+    from gpi_jax.io.format import Table
+    from gpi_jax.io.tables import TableError, load_table
+
+    if isinstance(table, (str, os.PathLike)):
+        table = load_table(table, kind="tracking")
+    elif not isinstance(table, Table):
+        raise TypeError(f"table must be a loaded Table or the path of a table file, got {type(table).__name__}")
+    elif table.kind != "tracking":
+        raise TableError(f"table {table.path!r} is of kind {table.kind!r}; the hybrid needs a tracking table")
     if problem is None:
         problem = table.problem
     if settings is None:

@@ -8,7 +8,11 @@ from typing import Any
 
 from gpi_jax.problem.inputs import finite_number
 
-__all__ = ["CECSettings", "SOLVERS", "nlpsol_options"]
+__all__ = ["CECSettings", "SOLVERS", "TIME_LIMIT", "nlpsol_options"]
+
+#: The default wall-clock limit of one CEC call [s]: far above a normal solve (milliseconds), far
+#: below a stuck one.
+TIME_LIMIT = 0.25
 
 SOLVERS = ("ipopt", "fatrop", "sqpmethod")
 
@@ -46,10 +50,11 @@ class CECSettings:
             ``k`` does not follow the previous call's (a new run) starts cold.
         max_iter: solver iteration limit (``None``: 100 for ipopt and fatrop, 30 for sqpmethod).
         default_control: control applied when everything else fails.
-        time_limit: wall-clock limit per call [s] (the solve and its retries). A solve still running
-            then is left to finish in the background (:mod:`cec.deadline`) and the call falls back;
-            later calls fall back at once until it has finished. ``None``: no limit (each solver's
-            iteration cap still bounds a solve).
+        time_limit: wall-clock limit per call [s] (the solve and its retries), default
+            :data:`TIME_LIMIT`. A solve still running then is left to finish in the background
+            (:mod:`cec.deadline`) and the call falls back; later calls fall back at once until it has
+            finished. ``None``: no limit (each solver's iteration cap still bounds a solve, which near
+            an obstacle on the track took minutes).
     """
 
     horizon: int = 10
@@ -62,7 +67,7 @@ class CECSettings:
     warm_start: bool = True
     max_iter: int | None = None
     default_control: tuple[float, float] = (0.0, 0.0)
-    time_limit: float | None = None
+    time_limit: float | None = TIME_LIMIT
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__

@@ -63,6 +63,7 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
     errors = [out for cell in nb.cells if cell.cell_type == "code" for out in cell.outputs
               if out.get("output_type") == "error"]
     assert not errors, errors
+    assert not list(tmp_path.glob("*.png")), "the notebook left a picture in its working folder"
     nbformat.write(nb, tmp_path / f"{name}.executed.ipynb")
     figs = save_figures(nb, tmp_path / "figures", name)
     assert figs, f"{name} produced no figure"

@@ -47,8 +47,8 @@ def build_parser() -> Parser:
                          "cec.HYBRID_HORIZON)")
     ap.add_argument("--solver", default=None, help="CEC NLP solver (default: the controller's)")
     ap.add_argument("--time-limit", type=number(lambda v: v > 0, "> 0"), default=None,
-                    help="wall-clock limit per cec and hybrid call [s], with their fallback (default: none; "
-                         "the limit's worker thread adds about 0.5 ms per call)")
+                    help="wall-clock limit per cec and hybrid call [s], with their fallback (default: "
+                         "cec.TIME_LIMIT, 0.25 s; the limit's worker thread adds about 0.5 ms per call)")
     ap.add_argument("--track", type=path, default=None,
                     help="reference as a CSV file of 'x,y,theta' per step (default: docs/problem.md's Lissajous curve)")
     ap.add_argument("--obstacles", default=None,
@@ -87,8 +87,9 @@ def make_controller(name: str, problem, table, args):
         kwargs["solver"] = args.solver
     if args.time_limit is not None:
         kwargs["time_limit"] = args.time_limit
-    if name == "cec":
-        return cec.CECController(problem, **kwargs)
+    if name == "cec":  # where a table is given, its policy is the CEC's fallback (the hybrid's too)
+        fallback = TablePolicy(table, "lookup", problem=checked) if table is not None else None
+        return cec.CECController(problem, fallback=fallback, **kwargs)
     # Hybrid: the CEC with the table's value as terminal cost, in the same cost as its stages.
     return cec.hybrid_controller(table, checked, **kwargs)
 
@@ -180,6 +181,9 @@ def _run_all(args, names, problem, table, seed_list):
             if errs:
                 failures[name] = f"{len(errs)} of {args.seeds} seed runs failed, first: {errs[0]}"
         bar.update(1)
+        if hasattr(ctrl, "n_fallbacks"):  # every call, the course's and the seeds'
+            course[name].metrics["fallbacks_all"] = int(ctrl.n_fallbacks)
+            course[name].metrics["calls_all"] = args.steps * (1 + (args.seeds if name in seeds else 0))
     bar.close()
     return course, seeds, failures
 
@@ -228,6 +232,12 @@ def _print_rows(args, rows, failures) -> None:
                       f"{row[f'paired_vs_{other}_C_mean']:+.3f} [{row[f'paired_vs_{other}_C_lo']:+.3f}, "
                       f"{row[f'paired_vs_{other}_C_hi']:+.3f}] (95% CI), "
                       f"lower on {row[f'seeds_better_than_{other}']} of {args.seeds} seeds")
+    for row in rows:
+        if "fallbacks_all" in row:
+            share = row["fallbacks_all"] / max(row["calls_all"], 1)
+            print(f"{row['controller']} fell back on {row['fallbacks_all']} of {row['calls_all']} calls"
+                  + (": MOST of them (time limit, failed solves); its C is mostly its fallback's" if share > 0.5
+                     else ""))
     for name, msg in failures.items():
         print(f"{name}: FAILED: {msg}")
 

@@ -263,6 +263,10 @@ def _solve(ap, args, problem, grid, settings):
         ap.fail(f"{exc}; nothing was written")
     except CheckpointError as exc:
         ap.fail(f"--resume: {exc}")
+    except OSError as exc:  # a checkpoint write failed during the solve (the disk filled up, say)
+        if args.checkpoint is None:
+            raise
+        ap.fail(f"--checkpoint {args.checkpoint}: could not be written: {exc.strerror or exc}; nothing was written")
     return model, result, build_s
 
 
@@ -309,6 +313,12 @@ def _output_path(ap, args, problem, grid) -> Path:
         ap.fail(f"--out {out}: {exc.strerror if isinstance(exc, OSError) and exc.strerror else exc}")
     if out.is_file() and not args.force and stored_digest(out) not in (None, digest):
         ap.fail(f"--out {out} holds a table of another problem or grid; pass --force to replace it")
+    if args.checkpoint is not None:  # the value in the working dtype and the int32 policy, and the counters
+        need = grid.n_states * ((8 if args.dtype == "float64" else 4) + 4) + 8 * args.max_iter + 2**20
+        try:
+            check_free_space(Path(args.checkpoint), need)
+        except OSError as exc:
+            ap.fail(f"--checkpoint {args.checkpoint}: {exc.strerror or exc}")
     return out
 
 

@@ -154,6 +154,17 @@ class SeedRuns:
     metrics: dict
     errors: tuple
 
+    def summary(self) -> dict[str, float]:
+        """Each metric's mean over the seeds that ran to the end, with ``runs`` and ``failed`` counts."""
+        out = {key: float(np.mean(val)) if np.size(val) else math.nan for key, val in self.metrics.items()}
+        return {"runs": int(len(self.seeds)), "failed": sum(e is not None for e in self.errors), **out}
+
+    def __repr__(self) -> str:
+        s = self.summary()
+        return (f"SeedRuns({s['runs']} seeds, {self.controls.shape[1]} steps, mean C {s.get('C', math.nan):.2f}, "
+                f"collision steps {int(np.sum(self.metrics.get('collisions', 0)))}, failed {s['failed']}; "
+                "per seed: .metrics['C'], .summary())")
+
 
 def _batched_states(problem: Problem, policy, noise: np.ndarray, start) -> tuple[np.ndarray, np.ndarray]:
     """Runs a pure-JAX policy over ``noise [S, N, 3]`` at once (:func:`gpi_jax.control.rollout.scan_rollout`)."""

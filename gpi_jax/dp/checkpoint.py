@@ -114,6 +114,34 @@ def _check_counters(where: str, counters: Any) -> dict[str, Any]:
     return counters
 
 
+_MAX_META = 2**28  # bytes of the counters and identity (a residual history of millions of iterations)
+
+
+def _check_members(path: Path, where: str, tables: dict[str, tuple] | None) -> None:
+    """Each member's declared size against what this solve's array takes, before any member is read."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(f"{where} could not be read (damaged?): {exc}") from None
+    for info in infos:
+        name = info.filename.removesuffix(".npy")
+        if name == "__meta__":
+            limit = _MAX_META
+        elif tables is None:
+            continue
+        elif name in tables:
+            shape, dtype, _ = tables[name]
+            limit = math.prod(shape) * 8 + 2**12  # any dtype up to 8 bytes (its check names it), a header
+        else:
+            raise CheckpointError(f"{where} holds unknown arrays {[name]}")
+        if info.file_size > limit:
+            raise CheckpointError(f"{where}: {name} declares {info.file_size} bytes, more than the {limit} "
+                                  "this solve's state takes (refused before reading)")
+
+
 def load_checkpoint(path: str | os.PathLike, identity: dict[str, Any], tables: dict[str, tuple] | None = None,
                     n_controls: int = 2**31 - 1) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Reads a checkpoint written for ``identity``; returns ``(arrays, counters)``.
@@ -130,6 +158,7 @@ def load_checkpoint(path: str | os.PathLike, identity: dict[str, Any], tables: d
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist (nothing to resume)")
+    _check_members(path, f"checkpoint {str(path)!r}", tables)
     try:
         with np.load(path, allow_pickle=False) as npz:
             meta = json.loads(bytes(npz["__meta__"]).decode())

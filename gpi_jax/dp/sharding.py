@@ -41,8 +41,11 @@ def heading_mesh(devices: int | Sequence[jax.Device] | None = None) -> Mesh | No
         chosen = list(avail)
     elif isinstance(devices, int) and not isinstance(devices, bool):
         if not 1 <= devices <= len(avail):
+            more = (" (on a CPU, more devices come from the solve CLI's --cpu-devices N, or from "
+                    "XLA_FLAGS=--xla_force_host_platform_device_count=N set before JAX starts)"
+                    if avail[0].platform == "cpu" else "")
             raise ValueError(f"devices must be between 1 and the {len(avail)} available "
-                             f"({avail[0].platform}), got {devices}")
+                             f"({avail[0].platform}), got {devices}{more}")
         chosen = list(avail[:devices])
     else:
         chosen = list(devices)

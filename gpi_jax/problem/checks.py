@@ -39,12 +39,31 @@ def check_track(problem, raw_headings) -> None:
         warnings.warn(f"the track moves faster than v_max = {problem.v_bounds[1]:g} m/s at {fast} of {len(track)} "
                       f"steps (up to {dist.max() / problem.dt:.3g} m/s): no controller can keep up there",
                       UserWarning, stacklevel=4)
+    _check_turns(problem, track, dist)
     from gpi_jax.problem.spec import collides  # the spec imports this module
 
     inside = int(np.sum(collides(problem, track[:, 0], track[:, 1])))
     if inside:
         warnings.warn(f"{inside} of the track's {len(track)} poses lie inside an obstacle or outside the map: "
                       "a safe tracker must leave the track there", UserWarning, stacklevel=4)
+
+
+def _check_turns(problem, track: np.ndarray, dist: np.ndarray) -> None:
+    """Warns where the track turns more in a step than the vehicle can at the track's speed (its motion model,
+    the extreme second controls)."""
+    need = np.abs(_wrap(np.roll(track[:, 2], -1) - track[:, 2]))  # [T] heading change per step [rad]
+    v = np.clip(dist / problem.dt, *problem.v_bounds)
+    with np.errstate(all="ignore"):
+        can = np.max([np.abs(np.broadcast_to(np.asarray(problem.motion_model(0.0 * v, v, w + 0.0 * v, problem.dt,
+                                                                             np)[2], dtype=float), v.shape))
+                      for w in problem.w_bounds], axis=0)
+    tight = np.isfinite(can) & (need > can * (1 + 1e-6) + 1e-9)
+    if tight.any():
+        radius = dist[tight] / np.maximum(need[tight], 1e-12)
+        warnings.warn(f"the track turns tighter than the vehicle can at {int(tight.sum())} of {len(track)} steps "
+                      f"(down to a {radius.min():.3g} m radius; at most {can[tight].min():.3g} of the "
+                      f"{need[tight].max():.3g} rad a step needs): every controller swings wide there",
+                      UserWarning, stacklevel=5)
 
 
 def check_scales(problem, size: float) -> None:

@@ -66,6 +66,9 @@ def checked_track(track: Any) -> tuple[tuple[float, float, float], ...]:
     return tuple((float(x), float(y), float(t)) for x, y, t in arr)
 
 
+_MAX_TRACK_BYTES = 2**26  # a million poses of 60 characters
+
+
 def read_track(path: str | os.PathLike) -> np.ndarray:
     """Reads a track from a CSV file: one ``x, y, theta`` row per step ([m], [m], [rad]).
 
@@ -75,6 +78,11 @@ def read_track(path: str | os.PathLike) -> np.ndarray:
         ValueError: the file is missing, or a row is not three numbers (naming the line), or the
             poses are fewer than 2 or not finite.
     """
+    if os.path.exists(path) and not os.path.isfile(path):  # a FIFO or a device would block the reader
+        raise ValueError(f"track file {str(path)!r} is not a regular file")
+    if os.path.isfile(path) and os.path.getsize(path) > _MAX_TRACK_BYTES:
+        raise ValueError(f"track file {str(path)!r} has {os.path.getsize(path)} bytes, more than the "
+                         f"{_MAX_TRACK_BYTES} a track of poses takes")
     try:
         with open(path, newline="") as f:
             rows = [(i, r) for i, r in enumerate(csv.reader(f), start=1) if r and any(c.strip() for c in r)]

@@ -18,7 +18,10 @@ import numpy as np
 
 from gpi_jax.problem.shapes import FAR, Shape, check_extent, finite_number
 
-__all__ = ["OccupancyGrid"]
+__all__ = ["MAX_MAP_PIXELS", "OccupancyGrid"]
+
+#: The most pixels a map image may declare (4096 x 4096): checked from its header before decoding.
+MAX_MAP_PIXELS = 2**24
 
 
 def _as_shape(obj: Any) -> Any:
@@ -87,9 +90,22 @@ class OccupancyGrid(Shape):
         RGB(A) becomes grey as ``0.299 R + 0.587 G + 0.114 B`` (alpha ignored); integer images are scaled to 0..1.
         """
         import matplotlib.image
+        from PIL import Image
+
         threshold = finite_number("OccupancyGrid", "threshold", threshold)
         if not os.path.isfile(path):
-            raise ValueError(f"occupancy image {str(path)!r} does not exist")
+            raise ValueError(f"occupancy image {str(path)!r} does not exist or is not a regular file")
+        try:  # the header alone: a small file may declare billions of pixels
+            with Image.open(path) as im:
+                cols, rows = im.size
+        except Image.DecompressionBombError:
+            cols = rows = math.inf
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise ValueError(f"occupancy image {str(path)!r} cannot be read as an image: {exc}") from None
+        if cols * rows > MAX_MAP_PIXELS:
+            raise ValueError(f"occupancy image {str(path)!r} declares {cols} x {rows} pixels, more than the "
+                             f"{MAX_MAP_PIXELS} a map may have (decoded it would take about "
+                             f"{16 * cols * rows / 2**30:.1f} GiB): downscale it")
         try:
             img = np.asarray(matplotlib.image.imread(path))
         except (OSError, SyntaxError, ValueError) as exc:

@@ -439,22 +439,37 @@ def test_split_box_fit_adds_the_exact_norm_cost_to_a_fitted_smooth_rest(problem)
         assert float(f(e, tp)) - base == pytest.approx(exact(e), abs=0.02)  # the kink interpolated at h = 0.05
 
 
-def test_a_time_limit_falls_back_and_never_blocks(problem):
-    # A limit far below one solve: the first call's solve is left running and the call falls back;
-    # later calls fall back at once while it runs; with the worker free again, solves succeed.
+def test_a_time_limit_falls_back_and_never_blocks(problem, monkeypatch):
+    # The solve is held until the test releases it: every call must come back while it is still
+    # running (a call that waited would never return, and the thread below would stay alive).
     import pickle
+    import threading
 
-    ctrl = CECController(problem, time_limit=1e-6)
+    ctrl = CECController(problem, time_limit=0.05)
+    release, entered, real = threading.Event(), threading.Event(), ctrl._solve_now
+
+    def held(*args):
+        entered.set()
+        release.wait(60)
+        return real(*args)
+
+    monkeypatch.setattr(ctrl, "_solve_now", held)
     x = np.array([1.5, 0.0, np.pi / 2])
-    t0 = time.perf_counter()
-    for k in range(5):
-        v, w = ctrl(k, x)
+    answers = []
+    caller = threading.Thread(target=lambda: answers.extend(ctrl(k, x) for k in range(5)), daemon=True)
+    caller.start()
+    caller.join(60)
+    still_running = not release.is_set() and entered.is_set()
+    release.set()
+    assert not caller.is_alive() and still_running and len(answers) == 5
+    for v, w in answers:
         assert problem.v_bounds[0] <= v <= problem.v_bounds[1] and problem.w_bounds[0] <= w <= problem.w_bounds[1]
-    assert time.perf_counter() - t0 < 0.5
     assert all(r["fallback"] is not None for r in ctrl.log)
     assert any("time limit" in r["status"] for r in ctrl.log)
+    assert any("solver busy" in r["status"] for r in ctrl.log)  # later calls did not wait for it either
     while ctrl._deadline.busy:
         time.sleep(0.01)
+    monkeypatch.setattr(ctrl, "_solve_now", real)
     ctrl.settings = ctrl.settings.replace(time_limit=5.0)
     ctrl(5, x)
     assert ctrl.log[-1]["success"]

@@ -174,3 +174,43 @@ def test_the_time_limit_reaches_cec_and_hybrid(table_path):
     args = compare.build_parser().parse_args(["--time-limit", "0.5"])
     for name in ("cec", "hybrid"):
         assert compare.make_controller(name, table.problem, table, args).settings.time_limit == 0.5
+
+
+def test_every_cec_call_is_capped_by_default_and_falls_back_on_the_table(table_path):
+    import cec
+    from gpi_jax.control.policy import TablePolicy
+    from gpi_jax.io.tables import load_table
+
+    table = load_table(table_path)
+    args = compare.build_parser().parse_args([])
+    for name in ("cec", "hybrid"):
+        ctrl = compare.make_controller(name, table.problem, table, args)
+        assert ctrl.settings.time_limit == cec.TIME_LIMIT and isinstance(ctrl.fallback, TablePolicy)
+
+
+@pytest.mark.slow
+def test_a_box_on_a_figure_eight_runs_every_controller_within_its_limit(tmp_path, capsys):
+    # The new user's world: a bicycle on a figure-eight in a 6 x 6 m room, a box on the track.
+    import numpy as np
+
+    from cec import TIME_LIMIT
+    from gpi_jax.problem.obstacles import Rectangle
+
+    a = 2 * np.pi * np.arange(80) / 80
+    track = np.stack([2.0 * np.sin(a), 1.2 * np.sin(2 * a),
+                      np.unwrap(np.arctan2(2.4 * np.cos(2 * a), 2.0 * np.cos(a)))], -1)
+    box = Rectangle(xmin=1.05, xmax=1.45, ymin=1.0, ymax=1.4)
+    with pytest.warns(UserWarning):  # poses inside the box, turns tighter than the bicycle's
+        problem = Problem(track=track, motion="bicycle", wheelbase=0.4, w_bounds=(-0.6, 0.6), obstacles=(box,))
+    grid = Grid.for_problem(problem, nx=9, nth=9, nv=3, nw=5)
+    path = save_table(tmp_path / "box.h5", problem, grid,
+                      solve_model(build_model(problem, grid), SolverSettings(), progress=False))
+    code = compare.main(["--table", str(path), "--controllers", "cec,gpi,hybrid", "--seeds", "2", "--steps", "80",
+                         "--out", str(tmp_path / "r"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0
+    rows = {r["controller"]: r for r in json.loads((tmp_path / "r" / "compare.json").read_text())["rows"]}
+    assert set(rows) == {"cec", "gpi", "hybrid"}
+    for name in ("cec", "hybrid"):
+        assert rows[name]["step_ms_median"] < 1e3 * TIME_LIMIT
+        assert f"{name} fell back on {rows[name]['fallbacks_all']} of 240 calls" in out

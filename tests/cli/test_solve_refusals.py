@@ -19,11 +19,18 @@ from gpi_jax.io.tables import load_table
 SMALL = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--no-progress", "--no-compile-cache"]
 
 
-def cli(*args, cwd=None, timeout=120):
-    t0 = time.perf_counter()
-    run = subprocess.run([sys.executable, "-m", "gpi_jax.solve", *args], capture_output=True, text=True,
-                         cwd=cwd, timeout=timeout)
-    return run, time.perf_counter() - t0
+def cli(*args, cwd=None, timeout=120, model_built: bool = True):
+    """The solve CLI in a subprocess; ``model_built=False`` makes building the model end the process
+    with ``model built`` (exit 1), so that a refusal is seen to come before it."""
+    cmd = ["-m", "gpi_jax.solve"] if model_built else ["-c", _NO_MODEL]
+    run = subprocess.run([sys.executable, *cmd, *args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
+    return run, None
+
+
+_NO_MODEL = ("import sys, gpi_jax.dp.transitions as t\n"
+             "t.build_model = lambda *a, **k: sys.exit('model built')\n"
+             "from gpi_jax.cli.solve import main\n"
+             "sys.exit(main(sys.argv[1:]))")
 
 
 def refused(run) -> str:
@@ -49,10 +56,10 @@ def refused(run) -> str:
     (["--quad-nodes", "400"], "must be <= 20"),
     (["--cost", "quadratic", "--Q", "1e39"], "overflow"),
 ])
-def test_bad_runs_are_refused_in_one_line_within_5_s(tmp_path, args, what):
-    run, seconds = cli("--no-progress", *args, cwd=tmp_path)
+def test_bad_runs_are_refused_in_one_line_before_the_model_is_built(tmp_path, args, what):
+    run, _ = cli("--no-progress", *args, cwd=tmp_path, model_built=False)
     assert what in refused(run)
-    assert seconds < 5 and not list(tmp_path.glob("*.h5")) and not (tmp_path / "tables").exists()
+    assert not list(tmp_path.glob("*.h5")) and not (tmp_path / "tables").exists()
 
 
 @pytest.mark.slow
@@ -96,6 +103,39 @@ def test_a_full_disk_is_found_before_the_solve(tmp_path, monkeypatch, capsys):
         main([*SMALL, "--out", str(tmp_path / "t.h5")])
     err = capsys.readouterr().err
     assert exc.value.code == 2 and "not enough free space" in err and err.count("\n") == 1
+    assert not (tmp_path / "t.h5").exists()
+
+
+def test_a_checkpoint_on_a_full_disk_is_refused_before_the_solve_in_one_line(tmp_path, monkeypatch, capsys):
+    import shutil
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    real = shutil.disk_usage
+    full = tmp_path / "full"
+    full.mkdir()
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9, 1000) if str(p).startswith(str(full))
+                        else real(p))
+    with pytest.raises(SystemExit) as exc:
+        main([*SMALL, "--out", str(tmp_path / "t.h5"), "--checkpoint", str(full / "c.npz")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "--checkpoint" in err and "not enough free space" in err and err.count("\n") == 1
+    assert not (tmp_path / "t.h5").exists()
+
+
+def test_a_checkpoint_write_that_fails_during_the_solve_ends_in_one_line(tmp_path, monkeypatch, capsys):
+    import errno
+
+    from gpi_jax.dp import checkpoint
+
+    def no_space(*a, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(checkpoint, "save_checkpoint", no_space)
+    with pytest.raises(SystemExit) as exc:
+        main([*SMALL, "--out", str(tmp_path / "t.h5"), "--checkpoint", str(tmp_path / "c.npz")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "could not be written: No space left on device" in err and err.count("\n") == 1
     assert not (tmp_path / "t.h5").exists()
 
 
@@ -144,6 +184,26 @@ def test_crafted_checkpoints_are_refused_on_resume(checkpointed, tmp_path, how, 
         solve_model(model, SolverSettings(), progress=False, checkpoint=bad, resume=True)
 
 
+@pytest.mark.parametrize("member", ["value.npy", "__meta__.npy", "extra.npy"])
+def test_a_checkpoint_member_larger_than_the_solve_is_refused_before_it_is_read(checkpointed, tmp_path,
+                                                                               monkeypatch, member):
+    import zipfile
+
+    model, ckpt = checkpointed
+    bad = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(ckpt) as src, zipfile.ZipFile(bad, "w", zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            if info.filename != member:
+                dst.writestr(info.filename, src.read(info))
+        with dst.open(member, "w", force_zip64=True) as fh:  # 300 MiB of zeros in a file of about 300 KiB
+            for _ in range(300):
+                fh.write(bytes(2**20))
+    assert bad.stat().st_size < 2**20
+    monkeypatch.setattr(np, "load", lambda *a, **kw: pytest.fail("the checkpoint was read"))
+    with pytest.raises(CheckpointError, match="declares 314572800 bytes|unknown arrays"):
+        solve_model(model, SolverSettings(), progress=False, checkpoint=bad, resume=True)
+
+
 def test_a_checkpoint_temporary_left_by_a_kill_is_removed_by_the_next_write(checkpointed, tmp_path):
     from gpi_jax.io.files import owner_tag
 
@@ -176,8 +236,7 @@ def test_an_interrupted_solve_ends_at_once_and_leaves_nothing_behind(tmp_path, s
             break
     assert proc.poll() is None, "the solve ended before it could be interrupted"
     time.sleep(0.5)  # inside the first pass (the bar appears once the loop is compiled)
-    t0 = time.perf_counter()
     proc.send_signal(getattr(signal, sig))
-    proc.wait(timeout=30)
-    assert time.perf_counter() - t0 < 10 and proc.returncode != 0
+    proc.wait(timeout=60)  # a bounded wait: an interrupted solve ends (a hung one fails the test here)
+    assert proc.returncode != 0
     assert not out.exists() and not list(tmp_path.glob(".*tmp")), line

@@ -258,3 +258,13 @@ def test_seeds_run_vectorised_and_match_the_course_loop(tmp_path):
         assert abs(seeds.metrics["C"][idx] - one.C) < 0.05
     slow = run_seeds(problem, p_controller(problem), [10], steps=240)
     assert round(float(slow.metrics["C"][0]), 1) == 277.2 and int(slow.metrics["collisions"][0]) == 7
+
+
+def test_seed_runs_print_short_and_summarise_their_metrics():
+    problem = Problem()
+    runs = run_seeds(problem, p_controller(problem), [10, 11], steps=240)
+    text = repr(runs)
+    assert len(text) < 200 and "2 seeds, 240 steps" in text and ".metrics['C']" in text
+    summary = runs.summary()
+    assert summary["runs"] == 2 and summary["failed"] == 0
+    assert summary["C"] == pytest.approx(float(np.mean(runs.metrics["C"])))

@@ -398,8 +398,15 @@ def test_second_solve_of_the_same_shapes_reuses_the_compiled_code(tiny_problem, 
     xla = SolverSettings(tol=1e-4)
     first = solve_model(build_model(tiny_problem, grid), xla, progress=False)
     other = tiny_problem.replace(Q=20.0)
-    second = solve_model(build_model(other, grid), xla, progress=False)
-    assert second.compile_seconds < 0.2 * first.compile_seconds
+    model = build_model(other, grid)
+    compiled = []
+    listener = lambda name, secs, **kw: compiled.append(name) if "backend_compile" in name else None  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        second = solve_model(model, xla, progress=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiled == []  # XLA compiled nothing for the second solve
     assert not np.allclose(first.value, second.value)
     again = solve_model(build_model(tiny_problem, grid), xla, progress=False)
     np.testing.assert_array_equal(again.value, first.value)

@@ -1,8 +1,8 @@
 """The one table format: every kind's table refuses a bad file with a TableError, before reading what it declares.
 
 Each refusal runs on a grid-MDP table and on a tracking table, through the one loader
-(:func:`gpi_jax.load_table`). Each bad file is a copy of a good one changed with h5py and sealed again (as a buggy writer would), so
-that the checks behind the seal are reached.
+(:func:`gpi_jax.load_table`). Each bad file is a copy of a good one changed with h5py and sealed
+again (as a buggy writer would), so that the checks behind the seal are reached.
 """
 
 from __future__ import annotations

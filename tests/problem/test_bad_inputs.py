@@ -271,6 +271,17 @@ def test_a_track_too_fast_or_through_obstacles_is_warned_about_with_counts():
         Problem(track=_circle(), obstacles=((1.5, 0.0, 0.35),))
 
 
+def test_a_track_tighter_than_the_vehicle_turns_is_warned_about_with_counts():
+    # A bicycle of wheelbase 0.4 m steering 0.5 rad turns at least 0.73 m round; the track's radius is 0.43 m.
+    bike = dict(motion="bicycle", wheelbase=0.4, w_bounds=(-0.5, 0.5), obstacles=())
+    with pytest.warns(UserWarning, match=r"turns tighter than the vehicle can at 20 of 20 steps \(down to a 0.42"):
+        Problem(track=_circle(n=20, radius=0.43), **bike)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Problem(track=_circle(n=20, radius=1.5), **bike)  # wide enough: no warning
+        Problem(track=_circle(n=20, radius=0.43), obstacles=())  # the unicycle turns on the spot
+
+
 def test_the_compile_cache_refuses_an_empty_path_and_a_parent_others_may_write(tmp_path):
     from gpi_jax.dp.cache import enable_compile_cache
 
