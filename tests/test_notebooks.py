@@ -1,4 +1,7 @@
-"""The notebooks run end to end on a small grid (nbclient), and are stored without outputs.
+"""The notebooks run end to end on a small grid (nbclient), and are stored executed, pictures included.
+
+``python docs/execute_notebooks.py`` stores them so; here each stored picture must come back when
+the notebook runs again.
 
 Each notebook is executed in a temporary folder with ``GPI_NOTEBOOK_TABLE`` pointing at a missing file,
 so it solves its own small table first (``GPI_NOTEBOOK_NX``, 9 here). The PNG figures of the executed
@@ -38,13 +41,25 @@ def save_figures(nb, folder: pathlib.Path, stem: str) -> list[pathlib.Path]:
     return paths
 
 
+def _images(nb) -> list[int]:
+    """The indices of the code cells that show a picture."""
+    return [i for i, cell in enumerate(nb.cells) if cell.cell_type == "code"
+            and any("image/png" in out.get("data", {}) for out in cell.get("outputs", []))]
+
+
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_notebook_is_stored_without_outputs(name):
+def test_notebook_is_stored_executed_with_its_pictures(name):
     nb = nbformat.read(ROOT / "notebooks" / f"{name}.ipynb", as_version=4)
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert cell.outputs == [] and cell.execution_count is None, f"{name}: stored with outputs"
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.execution_count is not None for c in code), f"{name}: stored unexecuted"
+    assert not [o for c in code for o in c.outputs if o.get("output_type") == "error"], f"{name}: stored with an error"
+    assert _images(nb), f"{name}: stored without a picture"
     assert any(c.cell_type == "markdown" for c in nb.cells)
+
+
+def test_the_stored_notebooks_are_modest():
+    total = sum((ROOT / "notebooks" / f"{name}.ipynb").stat().st_size for name in NOTEBOOKS)
+    assert total < 5 * 2**20, f"the notebooks take {total / 2**20:.1f} MiB"
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -64,6 +79,8 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
               if out.get("output_type") == "error"]
     assert not errors, errors
     assert not list(tmp_path.glob("*.png")), "the notebook left a picture in its working folder"
+    stored = _images(nbformat.read(src, as_version=4))
+    assert set(stored) <= set(_images(nb)), f"{name}: cells {sorted(set(stored) - set(_images(nb)))} lost their picture"
     nbformat.write(nb, tmp_path / f"{name}.executed.ipynb")
     figs = save_figures(nb, tmp_path / "figures", name)
     assert figs, f"{name} produced no figure"

@@ -20,9 +20,11 @@ from gpi_jax.problem.obstacles import OccupancyGrid
 pytestmark = pytest.mark.slow  # subprocess command lines
 
 SMALL = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--no-progress", "--no-compile-cache"]
-_PEAK = ("import atexit, resource, sys\n"
+# VmHWM is this process image's own peak (ru_maxrss would count the forking parent's pages too).
+_PEAK = ("import atexit, sys\n"
          "out = sys.argv.pop(1)\n"
-         "atexit.register(lambda: open(out, 'w').write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)))\n"
+         "hwm = lambda: next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM'))\n"
+         "atexit.register(lambda: open(out, 'w').write(hwm()))\n"
          "from gpi_jax.cli.solve import main\n"
          "sys.exit(main(sys.argv[1:]))")
 
@@ -34,7 +36,7 @@ def _refused(tmp_path, *args) -> tuple[str, float]:
                          cwd=tmp_path, timeout=120)
     assert run.returncode == 2, run.stderr[-2000:]
     assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr, run.stderr[-2000:]
-    return run.stderr, int(peak.read_text()) / 2**20  # ru_maxrss is in KiB on Linux
+    return run.stderr, int(peak.read_text()) / 2**20  # VmHWM is in KiB
 
 
 def _png(path, width: int, height: int) -> None:

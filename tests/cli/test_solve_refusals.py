@@ -19,16 +19,16 @@ from gpi_jax.io.tables import load_table
 SMALL = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--no-progress", "--no-compile-cache"]
 
 
-def cli(*args, cwd=None, timeout=120, model_built: bool = True):
-    """The solve CLI in a subprocess; ``model_built=False`` makes building the model end the process
-    with ``model built`` (exit 1), so that a refusal is seen to come before it."""
-    cmd = ["-m", "gpi_jax.solve"] if model_built else ["-c", _NO_MODEL]
+def cli(*args, cwd=None, timeout=120, solver_entered: bool = True):
+    """The solve CLI in a subprocess; ``solver_entered=False`` makes entering the solver end the process
+    with ``solver entered`` (exit 1), so that a refusal is seen to come before it."""
+    cmd = ["-m", "gpi_jax.solve"] if solver_entered else ["-c", _NO_SOLVE]
     run = subprocess.run([sys.executable, *cmd, *args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
     return run, None
 
 
-_NO_MODEL = ("import sys, gpi_jax.dp.transitions as t\n"
-             "t.build_model = lambda *a, **k: sys.exit('model built')\n"
+_NO_SOLVE = ("import sys, gpi_jax.dp.solver as s\n"
+             "s.solve_model = lambda *a, **k: sys.exit('solver entered')\n"
              "from gpi_jax.cli.solve import main\n"
              "sys.exit(main(sys.argv[1:]))")
 
@@ -56,8 +56,8 @@ def refused(run) -> str:
     (["--quad-nodes", "400"], "must be <= 20"),
     (["--cost", "quadratic", "--Q", "1e39"], "overflow"),
 ])
-def test_bad_runs_are_refused_in_one_line_before_the_model_is_built(tmp_path, args, what):
-    run, _ = cli("--no-progress", *args, cwd=tmp_path, model_built=False)
+def test_bad_runs_are_refused_in_one_line_before_the_solver_is_entered(tmp_path, args, what):
+    run, _ = cli("--no-progress", *args, cwd=tmp_path, solver_entered=False)
     assert what in refused(run)
     assert not list(tmp_path.glob("*.h5")) and not (tmp_path / "tables").exists()
 
