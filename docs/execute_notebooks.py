@@ -23,8 +23,10 @@ def main(argv: list[str]) -> None:
     import nbformat
 
     names = argv or sorted(p.stem for p in (ROOT / "notebooks").glob("*.ipynb"))
+    # No progress bars in the stored outputs (the page shows them as lines of text).
     os.environ.update(MPLBACKEND="module://matplotlib_inline.backend_inline", JAX_PLATFORMS="cpu",
-                      GPI_NOTEBOOK_TABLE="notebook_table.h5")
+                      GPI_NOTEBOOK_TABLE="notebook_table.h5", TQDM_DISABLE="1",
+                      PYTHONWARNINGS="ignore:IProgress not found")
     for name in names:
         path = ROOT / "notebooks" / f"{name}.ipynb"
         nb = nbformat.read(path, as_version=4)

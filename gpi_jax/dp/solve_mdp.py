@@ -88,9 +88,13 @@ def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
     model = mdp.stored_model(jdt) if isinstance(mdp, ExplicitMDP) else stored_model(mdp, jdt)
     if mesh is None:
         return model
-    if mdp.n_states % mesh.size:
-        raise ValueError(f"{mdp.n_states} states do not split evenly over {mesh.size} devices; "
-                         "choose a divisor of the state count")
+    pad = -mdp.n_states % mesh.size  # rows of state 0's successors, never read back: the mesh splits evenly
+    if pad:
+        def padded(a, axis):
+            return jnp.pad(a, [(0, pad) if i == axis else (0, 0) for i in range(a.ndim)])
+
+        model = dataclasses.replace(model, succ=padded(model.succ, 2), prob=padded(model.prob, 2),
+                                    cost=padded(model.cost, 1))
     return jax.device_put(model, stored_sharding(mesh))
 
 

@@ -131,8 +131,9 @@ def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
         from gpi_jax import SolverSettings, solve_mdp
         st = SolverSettings(tol=1e-5, max_iter=2000)
         assert jax.local_device_count() == 2
-        for path in ("stored", "matrix-free"):
-            a, b = (solve_mdp(_mdp(), dataclasses.replace(st, devices=n), path=path, chunk=7) for n in (1, 2))
+        odd = [np.linspace(-1, 1, 7), np.linspace(-1, 1, 5), -np.pi + 2 * np.pi * np.arange(5) / 5]  # 175 states
+        for path, mdp in (("stored", _mdp()), ("matrix-free", _mdp()), ("stored", _mdp(axes=odd))):
+            a, b = (solve_mdp(mdp, dataclasses.replace(st, devices=n), path=path, chunk=7) for n in (1, 2))
             same = (np.array_equal(a.value, b.value), np.array_equal(a.policy_index, b.policy_index))
             print(*same, a.iterations == b.iterations)
         try:
@@ -143,5 +144,5 @@ def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     lines = run.stdout.splitlines()
-    assert lines[:2] == ["True True True"] * 2
-    assert "devices=3 but this process has 2 local devices" in lines[2]
+    assert lines[:3] == ["True True True"] * 3  # the odd state count padded over the two devices
+    assert "devices=3 but this process has 2 local devices" in lines[3]
