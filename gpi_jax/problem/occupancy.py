@@ -11,6 +11,7 @@ import functools
 import hashlib
 import math
 import os
+import warnings
 import zlib
 from typing import Any, ClassVar
 
@@ -95,13 +96,16 @@ class OccupancyGrid(Shape):
         threshold = finite_number("OccupancyGrid", "threshold", threshold)
         if not os.path.isfile(path):
             raise ValueError(f"occupancy image {str(path)!r} does not exist or is not a regular file")
-        try:  # the header alone: a small file may declare billions of pixels
-            with Image.open(path) as im:
+        guard = Image.MAX_IMAGE_PIXELS
+        try:  # the header alone (our limit below, not Pillow's, which would hide the size)
+            Image.MAX_IMAGE_PIXELS = None
+            with warnings.catch_warnings(), Image.open(path) as im:
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
                 cols, rows = im.size
-        except Image.DecompressionBombError:
-            cols = rows = math.inf
         except (OSError, SyntaxError, ValueError) as exc:
             raise ValueError(f"occupancy image {str(path)!r} cannot be read as an image: {exc}") from None
+        finally:
+            Image.MAX_IMAGE_PIXELS = guard
         if cols * rows > MAX_MAP_PIXELS:
             raise ValueError(f"occupancy image {str(path)!r} declares {cols} x {rows} pixels, more than the "
                              f"{MAX_MAP_PIXELS} a map may have (decoded it would take about "

@@ -53,7 +53,7 @@ def _png(path, width: int, height: int) -> None:
 def test_a_map_png_declaring_too_many_pixels_is_refused_from_its_header(tmp_path, side):
     _png(tmp_path / "map.png", side, side)
     err, peak = _refused(tmp_path, "--map", "map.png", "--map-extent", "-3,3,-3,3")
-    assert f"declares {side} x {side} pixels" in err or "declares inf x inf" in err
+    assert f"declares {side} x {side} pixels" in err
     assert peak < 0.5
     with pytest.raises(ValueError, match="more than the 16777216 a map may have"):
         OccupancyGrid.from_png(tmp_path / "map.png", (-3, 3, -3, 3))
