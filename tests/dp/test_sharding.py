@@ -56,6 +56,7 @@ def test_more_devices_than_there_are_is_refused_in_one_line():
     run = _cli("--devices", "3")
     assert run.returncode == 2
     assert run.stderr.count("\n") == 1 and "devices must be between 1 and the 1 available" in run.stderr
+    assert "--cpu-devices N" in run.stderr and "xla_force_host_platform_device_count" in run.stderr
 
 
 @pytest.fixture(scope="module")
