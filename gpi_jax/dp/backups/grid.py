@@ -105,7 +105,7 @@ class GridBackup:
 
     def _out(self, a):
         """``a [S', ...]`` as the state shape: a stored model padded for a mesh (``S' > S``) cut to ``S``."""
-        return a[: self.mdp.n_states].reshape(self.state_shape)
+        return (a if a.shape[0] == self.mdp.n_states else a[: self.mdp.n_states]).reshape(self.state_shape)
 
     # -- the stored path: data is a StoredModel -------------------------------------------------------
     def _stored_q(self, m: StoredModel, v_next, k):
@@ -185,7 +185,8 @@ class GridBackup:
         pol = policy.reshape(self.steps, -1)  # [T, S]
         if self.path != "stored":
             return self._free_policy(data, pol)
-        pol = jnp.pad(pol, ((0, 0), (0, data.cost.shape[1] - pol.shape[1])))  # a padded model's rows: control 0
+        if data.cost.shape[1] != pol.shape[1]:  # a model padded for a mesh: its extra rows take control 0
+            pol = jnp.pad(pol, ((0, 0), (0, data.cost.shape[1] - pol.shape[1])))
 
         def pick(a):  # [T, (K,) S, A] -> [T, (K,) S]
             idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
