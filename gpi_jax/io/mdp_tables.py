@@ -11,8 +11,6 @@ field.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -22,16 +20,12 @@ import numpy as np
 from gpi_jax.dp.backups.grid import mdp_record
 from gpi_jax.dp.grid_mdp import GridMDP
 from gpi_jax.io.format import Table, TableError, TableKind, read_table, solver_record, write_table
+from gpi_jax.io.records import records_digest
 
 __all__ = ["GRID_MDP", "MDPTable", "check_mdp", "load_mdp_policy", "load_mdp_table", "save_mdp_table"]
 
 #: A loaded grid-MDP table is a :class:`gpi_jax.io.format.Table` of kind ``"grid_mdp"``.
 MDPTable = Table
-
-
-def _digest(record: dict[str, Any]) -> str:
-    plain = {k: np.asarray(v).tolist() if not isinstance(v, str) else v for k, v in record.items()}
-    return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()
 
 
 def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool = False,
@@ -49,7 +43,7 @@ def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool
     axes = (np.arange(mdp.steps, dtype=np.float64), *(np.asarray(ax, dtype=np.float64) for ax in mdp.axes))
     return write_table(path, kind=GRID_MDP.name, value=result.value, policy_index=result.policy_index,
                        controls=mdp.controls, axes=axes, residual_history=result.residual_history,
-                       records={"mdp": record}, solver=solver_record(result), digest=_digest(record),
+                       records={"mdp": record}, solver=solver_record(result), digest=records_digest({"mdp": record}),
                        compression=compression, force=force)
 
 

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from gpi_jax.dp.gpi import SolveResult
 
 __all__ = ["GROUPS", "MODEL_ATTRS", "RecordError", "check_lacking", "check_records", "cost_record",
-           "problem_digest", "tracking_records"]
+           "problem_digest", "records_digest", "tracking_records"]
 
 #: The record groups, in the order they are written.
 GROUPS = ("problem", "cost", "grid", "model")
@@ -72,10 +72,14 @@ def problem_digest(problem: Problem, grid: Grid, cost: dict[str, Any] | None = N
         cost: ``cost_record(problem, grid.axes()[1:])`` when the caller has it (it evaluates the cost on every node).
     """
     cost = cost if cost is not None else cost_record(problem, grid.axes()[1:])
-    record = {"problem": {k: _jsonable(v) for k, v in problem.as_attrs().items()},
-              "cost": {k: _jsonable(v) for k, v in cost.items()},
-              "grid": {f.name: _jsonable(getattr(grid, f.name)) for f in dataclasses.fields(grid)}}
-    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+    return records_digest({"problem": problem.as_attrs(), "cost": cost,
+                           "grid": {f.name: getattr(grid, f.name) for f in dataclasses.fields(grid)}})
+
+
+def records_digest(records: dict[str, dict[str, Any]]) -> str:
+    """SHA-256 (hex) of record groups (name -> attributes; arrays and tuples as lists), as a table's root ``digest``."""
+    plain = {name: {k: _jsonable(v) for k, v in rec.items()} for name, rec in records.items()}
+    return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()
 
 
 def tracking_records(problem: Problem, grid: Grid, result: SolveResult) -> tuple[dict[str, dict[str, Any]], str]:
