@@ -212,7 +212,7 @@ def write_table(path: str | os.PathLike, *, kind: str, value, policy_index, cont
         value: ``[T, n1, ..., nN]`` finite in float32.
         policy_index: ``[T, n1, ..., nN]`` integers in ``[0, A)``.
         controls: ``[A, m]``.
-        axes: ``T + N`` node arrays, one per dimension of ``value``.
+        axes: ``N + 1`` node arrays, one per dimension of ``value`` (the stage axis first).
         residual_history: ``[I]``.
         records: the kind's record groups (name -> attributes).
         solver: the solver record (:func:`solver_record`).
