@@ -73,9 +73,10 @@ def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[in
 
     def one_step(t, x, u, zt):
         k = t % mdp.steps
-        sig = mdp.sigma(k, x[None], u[None], jnp)[0] if callable(mdp.sigma) else jnp.asarray(mdp.sigma)
+        sig = mdp.sigma(k, x[None], u[None], jnp) if callable(mdp.sigma) else mdp.sigma
+        sig = jnp.broadcast_to(jnp.asarray(sig, jnp.float32), (1, *x.shape))[0]  # any shape that broadcasts
         mean = jnp.asarray(mdp.step(k, x[None], u[None], jnp), jnp.float32)[0]
-        return _wrap(mdp, mean + jnp.broadcast_to(jnp.asarray(sig, jnp.float32), x.shape) * zt), u
+        return _wrap(mdp, mean + sig * zt), u
 
     errors = tuple(None for _ in seeds)
     if is_batched(controller):

@@ -112,3 +112,16 @@ def test_the_mountain_car_rocks_back_and_reaches_the_goal_on_every_seed():
     pos = runs.states[:, :, 0]
     assert np.all(pos.max(1) >= 0.5)  # every seed reaches the goal ...
     assert np.all(pos.min(1) < -0.7)  # ... after rocking back up the left slope first (the engine is too weak)
+
+
+def test_a_noise_function_of_one_row_scales_every_axis_as_it_says():
+    # sigma(k, x, u, xp) may return any shape that broadcasts against [..., N]: here one row [N].
+    def step(k, x, u, xp):
+        return x + 0.0 * u
+
+    mdp = GridMDP(step=step, cost=lambda k, x, u, xp: x[..., 0] ** 2 + 0.0 * u[..., 0],
+                  axes=[np.linspace(-5, 5, 5), np.linspace(-5, 5, 5)], controls=np.array([[0.0]]),
+                  sigma=lambda k, x, u, xp: xp.asarray([0.1, 0.3]), gamma=0.9)
+    runs = simulate_mdp(mdp, lambda k, x: (0.0,), (0.0, 0.0), steps=3, seeds=[4])
+    z = np.random.RandomState(4).standard_normal((3, 2))
+    np.testing.assert_allclose(runs.states[0, 1:], np.cumsum(z * [0.1, 0.3], axis=0), atol=1e-6)
