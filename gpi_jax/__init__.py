@@ -28,7 +28,8 @@ _EXPORTS = {
     "p_controller": "control.simulate", "run_course": "control.simulate", "run_seeds": "control.simulate",
     "Controller": "control.controller",
     "GridMDP": "dp.grid_mdp", "ExplicitMDP": "dp.explicit_mdp", "MDPResult": "dp.solve_mdp",
-    "solve_mdp": "dp.solve_mdp",
+    "solve_mdp": "dp.solve_mdp", "prepare": "dp.prepared", "PreparedMDP": "dp.prepared",
+    "RESIDUAL": "dp.settings", "SPAN": "dp.settings", "StoppingRule": "dp.settings",
     "tracking_mdp": "dp.tracking_mdp", "save_mdp_table": "io.mdp_tables", "load_mdp_table": "io.mdp_tables",
     "load_mdp_policy": "io.mdp_tables", "MDPPolicy": "control.mdp_policy", "simulate_mdp": "control.simulate_mdp",
 }

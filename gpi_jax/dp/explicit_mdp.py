@@ -11,7 +11,7 @@ Two forms, as ``quantecon.markov.DiscreteDP`` takes them:
 guarantees as a :class:`gpi_jax.GridMDP` (it has no ``step`` to recompute, so no matrix-free path).
 The value it returns is in the form's own sense: rewards maximised by default, as QuantEcon does.
 
-The solver's layout is dense, ``[K, S, A]`` with ``A`` one more than the largest action index; its
+The solver's layout is dense, ``[S, A, K]`` with ``A`` one more than the largest action index; its
 bytes are estimated before it is built, and it is refused where it exceeds the memory available, or
 where the action indices are labels so sparse that numbering each state's actions 0, 1, ... would
 make it 64 times smaller (``a_indices=[0, 10**9]``).
@@ -20,7 +20,7 @@ make it 64 times smaller (``a_indices=[0, 10**9]``).
 from __future__ import annotations
 
 import dataclasses
-import math
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +31,7 @@ from gpi_jax.dp.grid_mdp import StoredModel
 __all__ = ["ExplicitMDP"]
 
 _ROW_SUM_TOL = 1e-6
-# The dense layout [K, S, A] pads the pairs not listed. Past this many slots, it is refused when a per-state
+# The dense layout [S, A, K] pads the pairs not listed. Past this many slots, it is refused when a per-state
 # numbering of the actions would make it this many times smaller (action labels, not indices).
 _PADDED_SLOTS = 2**24
 _MAX_PADDING = 64
@@ -82,11 +82,18 @@ def _check(R, Q, s, a, S: int) -> None:
     bad = np.flatnonzero(np.abs(sums - 1.0) > _ROW_SUM_TOL)
     if bad.size:
         raise ValueError(f"Q's row for state {s[bad[0]]}, action {a[bad[0]]} sums to {sums[bad[0]]:.9g}, not 1")
-    order = np.lexsort((a, s))  # not s (max a + 1) + a: that overflows int64 for large action indices
-    if np.any((np.diff(s[order]) == 0) & (np.diff(a[order]) == 0)):
+    order = None if _in_order(s, a, S) else np.lexsort((a, s))  # not s (max a + 1) + a: that overflows int64
+    if order is not None and np.any((np.diff(s[order]) == 0) & (np.diff(a[order]) == 0)):
         raise ValueError("a state-action pair is listed twice in s_indices / a_indices")
     if np.unique(s).size != S:
         raise ValueError(f"state {np.setdiff1d(np.arange(S), s)[0]} has no feasible action")
+
+
+def _in_order(s, a, S: int) -> bool:
+    """Whether the pairs are every state's actions ``0 .. A-1``, state by state (no duplicate possible)."""
+    A = s.size // S if S else 0
+    return bool(A * S == s.size and A and np.array_equal(s, np.repeat(np.arange(S), A))
+                and np.array_equal(a, np.tile(np.arange(A), S)))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -118,6 +125,7 @@ class ExplicitMDP:
         set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
         set_("gamma", float(self.gamma))
         set_("_pairs", (R, Q, s, a))
+        set_("_regular", _in_order(s, a, Q.shape[1]) and bool(np.all(np.diff(Q.indptr) == self.n_successors)))
         self._check_layout()
 
     steps = 1
@@ -144,7 +152,7 @@ class ExplicitMDP:
         return max(int(np.diff(self._pairs[1].indptr).max()), 1)
 
     def model_bytes(self, itemsize: int = 4) -> int:
-        """Bytes of the dense entries ``[K, S, A]`` (int32 successors and probabilities), the costs
+        """Bytes of the dense entries ``[S, A, K]`` (int32 successors and probabilities), the costs
         ``[S, A]`` and the occupancy ``[S]``, in ``itemsize``-byte floats."""
         S, A, K = self.n_states, self.n_controls, self.n_successors
         return K * S * A * (4 + itemsize) + S * A * itemsize + S * itemsize
@@ -166,34 +174,51 @@ class ExplicitMDP:
                              "most actions of one state) and map the policy's indices back")
         need, avail = copies * self.model_bytes(itemsize), available_bytes()
         if need > avail:
-            raise ValueError(f"the dense entries [K, S, A] = [{K}, {S}, {A}] take {need / 2**30:.3g} GiB "
+            raise ValueError(f"the dense entries [S, A, K] = [{S}, {A}, {K}] take {need / 2**30:.3g} GiB "
                              f"({copies} cop{'y' if copies == 1 else 'ies'}, {itemsize}-byte floats), more than the "
                              f"{avail / 2**30:.3g} GiB available")
 
     def stored_model(self, dtype=jnp.float32) -> StoredModel:
-        """The entries in the solver's layout ``[1, K, S, A]``; infeasible pairs cost ``+inf``.
+        """The entries in the solver's layout ``[1, S, A, K]``, built on the device; infeasible pairs cost ``+inf``.
+
+        Where every pair is listed once in order (``s = 0, 0, ..., a = 0, 1, ...``) with ``K`` entries,
+        the CSR arrays are that layout already and are only copied; otherwise a compiled scatter
+        places each entry.
 
         Raises:
-            ValueError: the numpy build and the device copy would not fit the memory available
+            ValueError: the host copy and the device entries would not fit the memory available
                 (checked before allocating), or ``R`` would overflow ``dtype`` once discounted.
         """
         dt = np.dtype(jax.dtypes.canonicalize_dtype(jnp.dtype(dtype)))  # what jnp.asarray(., dtype) makes
         self._check_layout(dt.itemsize, copies=2)
+        self.check_overflow(dt, self.gamma)
         R, Q, s, a = self._pairs
-        big, limit = float(np.abs(R).max()), float(jnp.finfo(dt).max)
-        if not 2 * big / (1 - self.gamma) < limit:  # a value, and a residual (twice one), must stay finite
-            raise ValueError(f"R reaches |R| = {big:.3g}: with gamma={self.gamma} the values reach "
-                             f"{big / (1 - self.gamma):.3g} and their differences twice that, beyond {dt.name}'s "
-                             f"largest {limit:.3g}; scale R down or solve in float64")
         S, A, K = self.n_states, self.n_controls, self.n_successors
-        counts = np.diff(Q.indptr)
-        rows = np.repeat(np.arange(R.size), counts)
-        slot = np.arange(Q.nnz) - np.repeat(Q.indptr[:-1], counts)  # each entry's place in its row
-        succ = np.zeros((K, S, A), np.int32)
-        prob = np.zeros((K, S, A), dt)  # in the working dtype: no float64 copy at twice the size
-        succ[slot, s[rows], a[rows]] = Q.indices
-        prob[slot, s[rows], a[rows]] = Q.data
-        cost = np.full((S, A), math.inf, dt)
-        cost[s, a] = -R if self.maximize else R
-        return StoredModel(succ=jnp.asarray(succ[None]), prob=jnp.asarray(prob[None], dtype),
-                           cost=jnp.asarray(cost[None], dtype), occupied=jnp.zeros((1, S), dtype))
+        cost = jnp.asarray(-R if self.maximize else R, dt)
+        data, indices = jnp.asarray(Q.data, dt), jnp.asarray(Q.indices, jnp.int32)
+        if self._regular:
+            succ, prob, cost = indices.reshape(S, A, K), data.reshape(S, A, K), cost.reshape(S, A)
+        else:
+            succ, prob, cost = _scatter(data, indices, jnp.asarray(Q.indptr, jnp.int32), jnp.asarray(s, jnp.int32),
+                                        jnp.asarray(a, jnp.int32), cost, S=S, A=A, K=K)
+        return StoredModel(succ=succ[None], prob=prob[None], cost=cost[None], occupied=jnp.zeros((1, S), dt))
+
+    def check_overflow(self, dtype, gamma: float) -> None:
+        """Refuses rewards whose discounted values (and their differences) would overflow ``dtype``."""
+        big, limit = float(np.abs(self._pairs[0]).max()), float(jnp.finfo(dtype).max)
+        if not 2 * big / (1 - gamma) < limit:  # a value, and a residual (twice one), must stay finite
+            raise ValueError(f"R reaches |R| = {big:.3g}: with gamma={gamma} the values reach "
+                             f"{big / (1 - gamma):.3g} and their differences twice that, beyond "
+                             f"{np.dtype(dtype).name}'s largest {limit:.3g}; scale R down or solve in float64")
+
+
+@functools.partial(jax.jit, static_argnames=("S", "A", "K"))
+def _scatter(data, indices, indptr, s, a, cost, *, S: int, A: int, K: int):
+    """``(succ, prob [S, A, K], cost [S, A])`` from CSR entries: entry ``e`` of row ``r`` goes to slot
+    ``e - indptr[r]`` of pair ``(s[r], a[r])``; unlisted slots hold probability 0, unlisted pairs cost inf."""
+    e = jnp.arange(data.shape[0], dtype=jnp.int32)
+    row = jnp.searchsorted(indptr, e, side="right").astype(jnp.int32) - 1
+    at = (s[row], a[row], e - indptr[row])
+    succ = jnp.zeros((S, A, K), jnp.int32).at[at].set(indices, unique_indices=True)
+    prob = jnp.zeros((S, A, K), data.dtype).at[at].set(data, unique_indices=True)
+    return succ, prob, jnp.full((S, A), jnp.inf, cost.dtype).at[s, a].set(cost, unique_indices=True)

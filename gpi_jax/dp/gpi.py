@@ -73,6 +73,7 @@ class SolveResult:
         residual_history: the residual of each iteration.
         method: ``"value_iteration"``, ``"gpi(m=N)"`` or ``"policy_iteration"``.
         sweep: ``"backward"`` or ``"synchronous"``.
+        stopping: the stopping rule's name (``"residual"`` or ``"span"``, :class:`~gpi_jax.dp.settings.StoppingRule`).
         backup: the backup's name (``"tracking"``, ``"grid/stored"``, ``"grid/matrix-free"``, ``"explicit"``).
         improvement_steps: step backups done by improvement passes (``T`` per full pass, fewer for a
             pass that ended early), the seam checks not counted.
@@ -83,6 +84,7 @@ class SolveResult:
         cpu_seconds: CPU time of the process (all threads) over the same loop.
         settings: the settings used, every ``None`` filled in.
         record: what the backup says of the problem (:meth:`gpi_jax.dp.backup.Backup.record`).
+        build_seconds: wall time building the model before the loop (0 for a prepared one) [s].
     """
 
     value: np.ndarray  # [T, *S]
@@ -94,6 +96,7 @@ class SolveResult:
     residual_history: tuple[float, ...]
     method: str
     sweep: str
+    stopping: str
     backup: str
     improvement_steps: int
     evaluation_sweeps: int
@@ -103,6 +106,7 @@ class SolveResult:
     cpu_seconds: float
     settings: SolverSettings
     record: dict[str, Any]
+    build_seconds: float = 0.0
 
 
 def _host(x) -> np.ndarray:
@@ -116,6 +120,7 @@ def _identity(record: dict, settings: SolverSettings, cfg: Config, extra: dict |
     """What a checkpoint of this solve must match: the problem's record, the caller's fields and the
     settings that change the result (not ``tol`` or ``max_iter``: a resumed solve may change them)."""
     return {**record, **(extra or {}), "method": settings.method, "sweep": settings.sweep,
+            "stopping": settings.stopping.name,
             "eval_sweeps": cfg.eval_sweeps, "chunk": cfg.chunk}
 
 
@@ -232,10 +237,11 @@ def _result(backup, record: dict, cfg: Config, settings: SolverSettings, st: Loo
     value = _host(st.value)
     bound = error_bound(residual, gamma=backup.gamma, steps=backup.steps, backward=cfg.backward,
                         terms=backup.terms, dtype=value.dtype, scale=float(np.abs(value).max(initial=0.0)),
-                        collision_cost=backup.collision_cost)
+                        collision_cost=backup.collision_cost, rule=cfg.rule)
     return SolveResult(value=value, policy_index=_host(st.policy), converged=residual <= cfg.tol,
                        residual=residual, error_bound=float(bound), iterations=it, residual_history=history,
-                       method=settings.method, sweep=settings.sweep, backup=backup.name,
+                       method=settings.method, sweep=settings.sweep, stopping=settings.stopping.name,
+                       backup=backup.name,
                        improvement_steps=int(st.steps), evaluation_sweeps=int(st.sweeps),
                        shifted_passes=int(st.shifted),
                        compile_seconds=compile_s, solve_seconds=solve_s, cpu_seconds=cpu_s, settings=settings,

@@ -260,7 +260,7 @@ class StoredModel:
     as the matrix-free path. :meth:`as_bcoo` gives the same entries as JAX's sparse matrix.
     """
 
-    succ: jax.Array  # [T, K, S, A] int32 successor nodes
+    succ: jax.Array  # [T, K, S, A] int32 successor nodes (an explicit MDP's: [T, S, A, K], rows)
     prob: jax.Array  # [T, K, S, A] their probabilities (summing to 1 over K)
     cost: jax.Array  # [T, S, A]
     occupied: jax.Array  # [T, S]: 1 where the node is outside the free space

@@ -46,6 +46,7 @@ class Config:
     exact: bool  # policy iteration
     backward: bool
     chunk: int  # steps between early-end checks of a backward value-iteration pass
+    rule: Any  # a StoppingRule: what is compared with tol, and whether the value is corrected
 
 
 def _at(V, k):
@@ -138,6 +139,29 @@ def _evaluations(cfg: Config, data, V, pol):
     return v, n
 
 
+def _measure(rule, d):
+    """``(r, mid)``: the rule's measure of ``d = T V - V`` and the midrange ``(lo + hi) / 2``."""
+    if not rule.midpoint:
+        return jnp.abs(d).max(), None
+    lo, hi = d.min(), d.max()
+    return (hi - lo) / 2, (lo + hi) / 2
+
+
+def _corrected_backward(b, V, v_seam, seam, mid):
+    """The midpoint of the McQueen-Porteus bounds after a backward pass whose seam is ``seam``.
+
+    Every step but the seam is consistent, so the period map at the seam has moved the seam's value by
+    ``d``; step ``k`` lies ``(seam - k) mod T`` backups before the seam and moves by ``gamma`` to that
+    power of the seam's correction ``mid / (1 - gamma^T)``; the seam takes its new value ``v_seam``,
+    ``T`` backups on (:mod:`gpi_jax.dp.gpi`).
+    """
+    T, g = b.steps, b.gamma
+    V = _put(V, v_seam, seam)
+    powers = ((seam - 1 - jnp.arange(T)) % T + 1).astype(V.dtype)
+    shifts = (mid / (1 - g**T) * jnp.asarray(g, V.dtype) ** powers).astype(V.dtype)
+    return V + shifts.reshape((T,) + (1,) * (V.ndim - 1))
+
+
 def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
     """One improvement pass, its exact residual, then the evaluations (skipped once it stops)."""
     b = cfg.backup
@@ -147,14 +171,17 @@ def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
         may_end = (st.iteration > 0) & ~st.ended_early & (cfg.eval_sweeps == 0) & (not cfg.exact)
         V, pol, seam, steps, shifted = _backward_pass(cfg, data, V, st.policy, may_end)
         v_seam, p_seam = b.improve(data, _at(V, (seam + 1) % T), seam)
-        r = jnp.abs(v_seam - _at(V, seam)).max().astype(V.dtype)
+        v_seam = v_seam.astype(V.dtype)
+        r, mid = _measure(cfg.rule, v_seam - _at(V, seam))
         pol = _put(pol, p_seam, seam)
-        measured, nxt, ended = V, V, seam != T - 1
+        nxt, ended = V, seam != T - 1
+        measured = _corrected_backward(b, V, v_seam, seam, mid) if cfg.rule.midpoint else V
     else:
         TV, pol = _synchronous(b, lambda v, k: b.improve(data, v, k), V)
         TV = TV.astype(V.dtype)
-        r = jnp.abs(TV - V).max()
-        measured, nxt, ended, steps, shifted = V, TV, jnp.bool_(False), jnp.int32(T), jnp.bool_(False)
+        r, mid = _measure(cfg.rule, TV - V)
+        nxt, ended, steps, shifted = TV, jnp.bool_(False), jnp.int32(T), jnp.bool_(False)
+        measured = TV + (b.gamma / (1 - b.gamma) * mid).astype(V.dtype) if cfg.rule.midpoint else V
     stop = (r <= cfg.tol) | (st.iteration + 1 >= cfg.max_iter) | ~jnp.isfinite(r)
     work = cfg.eval_sweeps > 0 or cfg.exact
     V_next, n = lax.cond(stop, lambda: (measured, jnp.int32(0)),
@@ -191,14 +218,19 @@ def start_state(backup, max_iter: int) -> LoopState:
 
 
 def error_bound(residual: float, *, gamma: float, steps: int, backward: bool, terms: int, dtype,
-                scale: float, collision_cost: float = 0.0) -> float:
+                scale: float, collision_cost: float = 0.0, rule=None) -> float:
     """The bound on ``||V - V*||_inf`` the residual implies, the dtype's rounding included (module docstring).
 
     Args:
         scale: ``max |V|`` of the returned value.
+        rule: the :class:`~gpi_jax.dp.settings.StoppingRule` that measured ``residual`` (``None``: the
+            residual rule).
     """
-    eps = float(np.finfo(np.dtype(dtype)).eps)
-    delta = (terms + 2) * eps * (scale + 2 * (collision_cost + gamma * scale))
+    u = float(np.finfo(np.dtype(dtype)).eps) / 2  # unit roundoff: round to nearest
+    delta = (terms + 3) * u * (scale + 2 * (collision_cost + gamma * scale))
+    if rule is not None and rule.midpoint:
+        return rule.bound(residual, gamma=gamma, contraction=gamma**steps if backward else gamma) \
+            + delta / (1 - gamma)
     if backward:
         return residual / (1 - gamma**steps) + delta / (1 - gamma)
     return (residual + delta) / (1 - gamma)
@@ -213,4 +245,5 @@ def config(backup, settings) -> Config:
     """The static part of a solve of ``backup`` with resolved ``settings``."""
     return Config(backup=backup, tol=float(settings.tol), max_iter=int(settings.max_iter),
                    eval_sweeps=int(settings.eval_sweeps or 0), exact=settings.policy_iteration,
-                   backward=settings.sweep == "backward", chunk=chunk_length(backup.steps, settings.chunk))
+                   backward=settings.sweep == "backward", chunk=chunk_length(backup.steps, settings.chunk),
+                   rule=settings.stopping)

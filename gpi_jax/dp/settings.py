@@ -17,16 +17,51 @@ from collections.abc import Callable
 
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["MDP_DEFAULTS", "SWEEPS", "TRACKING_DEFAULTS", "SolverSettings", "step_name"]
+__all__ = ["MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "SolverSettings", "StoppingRule",
+           "step_name"]
 
 #: Orders of the sweep over ``k``: ``"backward"`` (Gauss-Seidel, the default) or ``"synchronous"`` (Jacobi).
 SWEEPS = ("backward", "synchronous")
 
 #: The tracking problem's defaults: backward value iteration (its passes contract by ``gamma^T``).
 TRACKING_DEFAULTS = {"max_iter": 50, "eval_sweeps": 0, "sweep": "backward"}
+
+
+@dataclasses.dataclass(frozen=True)
+class StoppingRule:
+    """What the loop compares with ``tol``, and what it returns (:mod:`gpi_jax.dp.gpi` states both rules).
+
+    With ``d = T V - V`` (backward: at the seam), ``lo = min d`` and ``hi = max d``:
+
+    * :data:`RESIDUAL`: ``r = max(|lo|, |hi|)``; the value ``V`` is returned as it was measured and
+      ``||V - V*|| <= r / (1 - c)``, ``c = gamma`` (synchronous) or ``gamma^T`` (backward);
+    * :data:`SPAN` (McQueen-Porteus): ``r = (hi - lo) / 2``; the returned value is ``T V`` moved to the
+      midpoint of the bounds, ``T V + gamma (lo + hi) / 2 / (1 - gamma)`` (backward: each step by its
+      power of ``gamma``), and ``||V - V*|| <= gamma r / (1 - c)``. The span is never more than the
+      residual, and on a chain that mixes it falls long before the residual does.
+
+    Attributes:
+        name: what tables and checkpoints record.
+        midpoint: measure the span and correct to the midpoint.
+    """
+
+    name: str
+    midpoint: bool
+
+    def bound(self, r: float, *, gamma: float, contraction: float) -> float:
+        """The bound on ``||V - V*||`` that ``r`` gives (before the dtype's rounding)."""
+        return (gamma * r if self.midpoint else r) / (1.0 - contraction)
+
+
+#: Stop on the sup-norm Bellman residual (the tracking problem's default).
+RESIDUAL = StoppingRule("residual", midpoint=False)
+#: Stop on the span of ``T V - V`` and return the midpoint of the McQueen-Porteus bounds (QuantEcon's rule).
+SPAN = StoppingRule("span", midpoint=True)
+
 #: A generic MDP's defaults: modified policy iteration with 20 evaluation sweeps per improvement, at
-#: most 10,000 improvements; backward passes when it is time-periodic, synchronous when stationary.
-MDP_DEFAULTS = {"max_iter": 10_000, "eval_sweeps": 20}
+#: most 10,000 improvements, stopped on the span; backward passes when it is time-periodic,
+#: synchronous when stationary.
+MDP_DEFAULTS = {"max_iter": 10_000, "eval_sweeps": 20, "stopping": SPAN}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +69,7 @@ class SolverSettings:
     """Frozen solver knobs (see :mod:`gpi_jax.dp.solver` for the stopping rule).
 
     Attributes:
-        tol: stop when the sup-norm Bellman residual is ``<= tol`` [cost units].
+        tol: stop when the stopping rule's measure is ``<= tol`` [cost units].
         max_iter: most improvement passes (honoured exactly); ``None``: the problem's default.
         eval_sweeps: evaluation sweeps between improvement passes (0: value iteration); ``None``: the
             problem's default.
@@ -54,6 +89,8 @@ class SolverSettings:
             A module-level function, so that it is hashable and names itself in checkpoints.
         evaluate: the policy backup ``evaluate(model, v_next, k, policy, *, mesh, heading_batch) ->
             [X, Y, H]``; ``None``: :func:`gpi_jax.dp.bellman.evaluate_step`.
+        stopping: a :class:`StoppingRule`, :data:`RESIDUAL` or :data:`SPAN`; ``None``: the problem's
+            default (the residual for the tracking problem, the span for a user's MDP).
     """
 
     tol: float = 1e-3
@@ -66,6 +103,7 @@ class SolverSettings:
     heading_batch: int | None = None
     improve: Callable | None = None
     evaluate: Callable | None = None
+    stopping: StoppingRule | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
@@ -79,6 +117,8 @@ class SolverSettings:
         integer("heading_batch", self.heading_batch, 1, none_ok=True)
         if self.sweep is not None and self.sweep not in SWEEPS:
             raise ValueError(f"sweep must be one of {SWEEPS} or None, got {self.sweep!r}")
+        if self.stopping is not None and not isinstance(self.stopping, StoppingRule):
+            raise TypeError(f"stopping must be RESIDUAL, SPAN or None, got {self.stopping!r}")
         for name in ("improve", "evaluate"):
             fn = getattr(self, name)
             if fn is not None and not callable(fn):
@@ -86,10 +126,12 @@ class SolverSettings:
 
     def resolved(self, defaults: dict, steps: int) -> SolverSettings:
         """These settings with every ``None`` filled from ``defaults`` (a backup's), the sweep by ``steps``."""
-        fill = {name: defaults[name] for name in ("max_iter", "eval_sweeps", "sweep")
+        fill = {name: defaults[name] for name in ("max_iter", "eval_sweeps", "sweep", "stopping")
                 if getattr(self, name) is None and name in defaults}
         if self.sweep is None and "sweep" not in fill:
             fill["sweep"] = "backward" if steps > 1 else "synchronous"
+        if self.stopping is None and "stopping" not in fill:
+            fill["stopping"] = RESIDUAL
         return dataclasses.replace(self, **fill)
 
     @property

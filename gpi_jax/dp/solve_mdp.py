@@ -2,7 +2,7 @@ r"""A user's own MDP in the one loop: a :class:`~gpi_jax.dp.grid_mdp.GridMDP` or
 
 The operators, sweeps, stopping rule and error bound are those of :mod:`gpi_jax.dp.gpi`; the backup is
 :class:`gpi_jax.dp.backups.grid.GridBackup`. Two ways to apply the operator, with the same arithmetic
-(each accumulates the same successor entries in the same order, :func:`gpi_jax.dp.grid_mdp.expected`):
+(each sums the same successor rows alike, :func:`gpi_jax.dp.grid_mdp.row_values`):
 **stored** (every entry computed once, :func:`gpi_jax.dp.grid_mdp.stored_model`) where it fits
 ``memory_fraction`` of the memory available, else **matrix-free** (recomputed in every backup, in
 state chunks: no memory for ``P``). An :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP` (QuantEcon's
@@ -12,35 +12,21 @@ state chunks: no memory for ``P``). An :class:`~gpi_jax.dp.explicit_mdp.Explicit
 from __future__ import annotations
 
 import dataclasses
-import functools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh
 
-from gpi_jax.dp import grid_mdp
-from gpi_jax.dp.backups.grid import GridBackup, stored_sharding
+from gpi_jax.dp.backups.grid import GridBackup
 from gpi_jax.dp.explicit_mdp import ExplicitMDP
 from gpi_jax.dp.gpi import SolveResult, solve
-from gpi_jax.dp.grid_mdp import GridMDP, occupied_nodes, stored_model
+from gpi_jax.dp.grid_mdp import GridMDP
+from gpi_jax.dp.prepared import PATHS, PreparedMDP, choose_path, prepare, stored_bytes
 from gpi_jax.dp.settings import SolverSettings
-from gpi_jax.dp.user_checks import check_functions
-from gpi_jax.problem.inputs import integer
 
-__all__ = ["MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
-
-PATHS = ("stored", "matrix-free")
+__all__ = ["PATHS", "MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
 
 
 #: The one result type, under the name this module gave it before (:class:`gpi_jax.dp.gpi.SolveResult`).
 MDPResult = SolveResult
-
-
-def stored_bytes(mdp: GridMDP, itemsize: int = 4) -> int:
-    """Bytes the stored successor entries take (indices and probabilities, plus the costs)."""
-    pairs = mdp.steps * mdp.n_states * mdp.n_controls
-    return pairs * (mdp.n_successors * (4 + itemsize) + itemsize)
 
 
 def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384) -> int:
@@ -61,88 +47,39 @@ def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384
     return RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize + policy_entries
 
 
-def choose_path(mdp: GridMDP, *, memory_fraction: float = 0.25, itemsize: int = 4) -> str:
-    """``"stored"`` where the successor entries fit ``memory_fraction`` of the memory available, else matrix-free."""
-    from gpi_jax.dp.memory import available_bytes
-
-    return "stored" if stored_bytes(mdp, itemsize) <= memory_fraction * available_bytes() else "matrix-free"
-
-
-def _mesh(devices: int | None) -> Mesh | None:
-    """A one-axis mesh over ``devices`` local devices (``None``: all); ``None`` for one device."""
-    n = jax.local_device_count() if devices is None else integer("devices", devices, 1)
-    if n > jax.local_device_count():
-        raise ValueError(f"devices={n} but this process has {jax.local_device_count()} local devices")
-    return None if n == 1 else Mesh(np.array(jax.local_devices()[:n]), ("states",))
+def _prepared(mdp, path, dtype: str, chunk: int, devices) -> tuple[PreparedMDP, float]:
+    """``(prepared, build seconds)``: ``mdp`` itself when prepared (its path and dtype kept), else built now."""
+    if not isinstance(mdp, PreparedMDP):
+        prepared = prepare(mdp, path=path, dtype=dtype, chunk=chunk, devices=devices)
+        return prepared, prepared.build_seconds
+    if (path not in (None, mdp.path)) or dtype not in ("float32", mdp.dtype):
+        raise ValueError(f"a prepared MDP is solved on its own path and dtype ({mdp.path!r}, {mdp.dtype!r}), "
+                         f"got path={path!r}, dtype={dtype!r}")
+    return mdp, 0.0
 
 
-def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
-    """The loop's data: the stored entries (split along the states over the mesh: XLA partitions the
-    loop), or the matrix-free path's state chunks (their count a multiple of the mesh's devices) and
-    the occupancy."""
-    occ = occupied_nodes(mdp, jdt) if not isinstance(mdp, ExplicitMDP) else None
-    if path == "matrix-free":
-        n = 1 if mesh is None else mesh.size
-        x_chunks = grid_mdp.chunked_states(mdp, min(chunk, -(-mdp.n_states // n)), jdt, multiple=n)
-        return x_chunks, occ
-    model = mdp.stored_model(jdt) if isinstance(mdp, ExplicitMDP) else stored_model(mdp, jdt)
-    if mesh is None:
-        return model
-    pad = -mdp.n_states % mesh.size  # rows of state 0's successors, never read back: the mesh splits evenly
-    if pad:
-        def padded(a, axis):
-            return jnp.pad(a, [(0, pad) if i == axis else (0, 0) for i in range(a.ndim)])
-
-        model = dataclasses.replace(model, succ=padded(model.succ, 2), prob=padded(model.prob, 2),
-                                    cost=padded(model.cost, 1))
-    return jax.device_put(model, stored_sharding(mesh))
-
-
-@functools.lru_cache(maxsize=32)
-def _checked_functions(mdp: GridMDP, dtype: str) -> None:
-    """The user's functions checked on every node once per MDP object and dtype (a second solve of the same
-    MDP, as a warm benchmark or a sweep over ``tol`` runs it, does not pay for the check again)."""
-    check_functions(mdp, jnp.dtype(dtype))
-
-
-def _checked_path(mdp, path: str | None, dtype: str, checkpoint) -> str:
-    """The path the solve takes (by memory when ``None``), after refusing what cannot be solved so."""
-    if not isinstance(mdp, (GridMDP, ExplicitMDP)):
-        raise TypeError(f"mdp must be a GridMDP or an ExplicitMDP, got {type(mdp).__name__}")
-    explicit = isinstance(mdp, ExplicitMDP)
-    path = path or ("stored" if explicit else choose_path(mdp, itemsize=np.dtype(dtype).itemsize))
-    if path not in PATHS:
-        raise ValueError(f"path must be one of {PATHS} or None, got {path!r}")
-    if explicit and (path != "stored" or checkpoint is not None):
-        raise ValueError("an ExplicitMDP is solved on the stored path without checkpoints (it has no step to "
-                         f"recompute, nor the functions a checkpoint records), got path={path!r}, "
-                         f"checkpoint={checkpoint!r}")
-    if dtype == "float64" and not jax.config.read("jax_enable_x64"):
-        raise ValueError("dtype='float64' needs JAX's x64 mode (jax.config.update('jax_enable_x64', True))")
-    return path
-
-
-def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None, *, path: str | None = None,
-              dtype: str = "float32", chunk: int = 16384, checkpoint=None, checkpoint_every: float = 600.0,
-              resume: bool = False, progress: bool = False) -> SolveResult:
+def solve_mdp(mdp: GridMDP | ExplicitMDP | PreparedMDP, settings: SolverSettings | None = None, *,
+              gamma: float | None = None, path: str | None = None, dtype: str = "float32", chunk: int = 16384,
+              checkpoint=None, checkpoint_every: float = 600.0, resume: bool = False,
+              progress: bool = False) -> SolveResult:
     """Solves ``mdp`` in the one loop (:mod:`gpi_jax.dp.gpi`) with its grid backup (:mod:`gpi_jax.dp.backups.grid`).
 
-    ``mdp`` is a :class:`~gpi_jax.dp.grid_mdp.GridMDP`, or an :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP`
-    (QuantEcon's ``(R, Q)``; stored path, no checkpoints; its value in its own sense, rewards by default).
-    Value iteration (``eval_sweeps=0``), modified policy iteration or policy iteration
-    (``policy_iteration=True``), backward or synchronous sweeps: fields of ``settings``, whose ``None``
-    fields take :data:`~gpi_jax.dp.settings.MDP_DEFAULTS` (backward passes for a time-periodic MDP).
-
-    The loop is compiled once per MDP object and settings: a second solve of the same ``mdp`` in the
-    process reuses the compiled code and the stored entries' build (JAX's caches).
+    ``mdp`` is a :class:`~gpi_jax.dp.grid_mdp.GridMDP`, an :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP`
+    (QuantEcon's ``(R, Q)``; stored path, no checkpoints; its value in its own sense, rewards by default),
+    or either one prepared (:func:`gpi_jax.prepare`): then nothing is built again, and the result's
+    ``build_seconds`` is 0. Value iteration (``eval_sweeps=0``), modified policy iteration or policy
+    iteration (``policy_iteration=True``), backward or synchronous sweeps, the residual or the span
+    rule: fields of ``settings``, whose ``None`` fields take :data:`~gpi_jax.dp.settings.MDP_DEFAULTS`.
 
     Args:
-        settings: ``tol``, ``max_iter``, ``eval_sweeps``, ``policy_iteration``, ``sweep``, ``devices``.
-            ``devices``: local devices the states are split over (``None``: all). Stored: the entries,
-            and XLA partitions the loop; matrix-free: the state chunks, each device backing up its own
-            (``jax.shard_map``). The table is the same bit for bit.
-        path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory).
-        dtype: ``"float32"`` or ``"float64"`` (x64 mode needed).
+        settings: ``tol``, ``max_iter``, ``eval_sweeps``, ``policy_iteration``, ``sweep``, ``stopping``,
+            ``devices`` (local devices the states are split over, ``None``: all; a prepared MDP keeps
+            its own). Stored: the entries, and XLA partitions the loop; matrix-free: the state chunks,
+            each device backing up its own (``jax.shard_map``). The table is the same bit for bit.
+        gamma: a discount in ``(0, 1)`` in place of the MDP's (the entries do not depend on it).
+        path: ``"stored"``, ``"matrix-free"`` or ``None`` (:func:`choose_path` by memory); with a prepared
+            MDP, ``None`` or its own.
+        dtype: ``"float32"`` or ``"float64"`` (x64 mode needed); with a prepared MDP, its own.
         chunk: states per matrix-free batch (bounds its peak memory).
         checkpoint: a file the solve state is written to (:mod:`gpi_jax.dp.checkpoint`, atomic) once
             ``checkpoint_every`` seconds have passed, and when the solve ends unconverged.
@@ -156,18 +93,23 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP, settings: SolverSettings | None = None
         FloatingPointError: the value became non-finite.
     """
     settings = settings or SolverSettings()
-    path = _checked_path(mdp, path, dtype, checkpoint)
-    jdt = jnp.dtype(dtype)
-    integer("chunk", chunk, 1)
-    mesh = _mesh(settings.devices)
-    explicit = isinstance(mdp, ExplicitMDP)
-    if not explicit:
-        _checked_functions(mdp, jdt.name)
-    data = _placed(mdp, path, jdt, chunk, mesh)
-    backup = GridBackup(mdp=mdp, path=path, dtype_name=jdt.name, mesh=mesh if path == "matrix-free" else None,
-                        explicit=explicit)
-    result = solve(backup, data, settings, progress=progress, checkpoint=checkpoint,
+    if isinstance(getattr(mdp, "mdp", mdp), ExplicitMDP) and checkpoint is not None:
+        raise ValueError("an ExplicitMDP is solved on the stored path without checkpoints (it has none of the "
+                         f"functions a checkpoint records), got checkpoint={checkpoint!r}")
+    if gamma is not None and not 0.0 < float(gamma) < 1.0:
+        raise ValueError(f"gamma must lie in (0, 1), got {gamma}")
+    gamma = None if gamma is None else float(gamma)
+    prepared, built = _prepared(mdp, path, dtype, chunk, settings.devices)
+    raw = prepared.mdp
+    explicit = isinstance(raw, ExplicitMDP)
+    if explicit:
+        raw.check_overflow(np.dtype(prepared.dtype), gamma or raw.gamma)
+    backup = GridBackup(mdp=raw, path=prepared.path, dtype_name=prepared.dtype,
+                        mesh=prepared.mesh if prepared.path == "matrix-free" else None, explicit=explicit,
+                        discount=gamma)
+    result = solve(backup, prepared.data, settings, progress=progress, checkpoint=checkpoint,
                    checkpoint_every=checkpoint_every, resume=resume)
-    if explicit and mdp.maximize:
+    result = dataclasses.replace(result, build_seconds=built)
+    if explicit and raw.maximize:
         result = dataclasses.replace(result, value=-result.value)
     return result

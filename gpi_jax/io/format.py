@@ -144,7 +144,7 @@ def versions() -> dict[str, str]:
 def solver_record(result, **extra: Any) -> dict[str, Any]:
     """The ``solver`` record of a :class:`gpi_jax.dp.gpi.SolveResult`, with ``extra`` attributes."""
     s = result.settings
-    return {"method": result.method, "sweep": result.sweep, "eval_sweeps": s.eval_sweeps,
+    return {"method": result.method, "sweep": result.sweep, "stopping": result.stopping, "eval_sweeps": s.eval_sweeps,
             "iterations": int(result.iterations), "residual": float(result.residual),
             "converged": bool(result.converged), "tol": float(s.tol), "max_iter": s.max_iter,
             "error_bound": float(result.error_bound), "backup": result.backup,

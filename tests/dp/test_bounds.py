@@ -11,7 +11,7 @@ import mdptoolbox.example
 import numpy as np
 import pytest
 
-from gpi_jax import ExplicitMDP, SolverSettings, solve_mdp
+from gpi_jax import RESIDUAL, ExplicitMDP, SolverSettings, solve_mdp
 
 
 def _reference(R, Q, gamma):
@@ -43,8 +43,10 @@ CASES = {"forest 3": lambda: _forest(3), "forest 1000": lambda: _forest(1000),
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("case", sorted(CASES))
-@pytest.mark.parametrize("settings", [SolverSettings(tol=1e-3), SolverSettings(tol=1e-6, eval_sweeps=0)],
-                         ids=["mpi 1e-3", "vi 1e-6"])
+@pytest.mark.parametrize("settings", [SolverSettings(tol=1e-3), SolverSettings(tol=1e-6, eval_sweeps=0),
+                                      SolverSettings(tol=1e-3, stopping=RESIDUAL),
+                                      SolverSettings(tol=1e-6, eval_sweeps=0, stopping=RESIDUAL)],
+                         ids=["mpi 1e-3 span", "vi 1e-6 span", "mpi 1e-3 residual", "vi 1e-6 residual"])
 def test_the_true_error_is_within_the_bound_on_every_state(case, dtype, settings):
     R, Q, gamma = CASES[case]()
     want = _reference(R, Q, gamma)

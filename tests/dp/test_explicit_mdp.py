@@ -44,7 +44,7 @@ def test_the_product_form_equals_brute_force(kw):
     with jax.enable_x64(True):
         settings = SolverSettings(tol=1e-9, max_iter=20_000, **kw)
         got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), settings, dtype="float64")
-    assert got.converged and got.backup == "explicit" and got.value.shape == (1, 7)
+    assert got.converged and got.backup == "explicit/rows" and got.value.shape == (1, 7)
     np.testing.assert_allclose(got.value[0], want, atol=1e-7)
     pol = got.policy_index[0]
     assert np.all(np.isfinite(R[np.arange(7), pol])), "an infeasible action was chosen"
@@ -184,7 +184,7 @@ def test_a_dense_layout_beyond_the_memory_available_is_refused_before_allocating
     assert one == mdp.n_successors * 7 * 3 * 8 + 7 * 3 * 4 + 7 * 4
     monkeypatch.setattr(memory, "available_bytes", lambda: one)  # one copy fits, the build's two do not
     monkeypatch.setattr(explicit_mdp, "np", _NoDenseNumpy())
-    with pytest.raises(ValueError, match=r"the dense entries \[K, S, A\] = \[\d+, 7, 3\] take .* GiB \(2 copies, "
+    with pytest.raises(ValueError, match=r"the dense entries \[S, A, K\] = \[7, 3, \d+\] take .* GiB \(2 copies, "
                                          r"4-byte floats\), more than the"):
         mdp.stored_model()
     monkeypatch.setattr(memory, "available_bytes", lambda: one - 1)

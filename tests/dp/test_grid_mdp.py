@@ -117,8 +117,10 @@ def test_value_iteration_equals_brute_force(make, path):
     assert got.converged and got.backup == f"grid/{path}"
     np.testing.assert_allclose(got.value.reshape(1, -1), want, atol=1e-6)
     _assert_greedy_up_to_ties(got.policy_index.reshape(1, -1), Q)
-    # the residual's bound plus float64 rounding, far below it here
-    assert got.residual / (1 - spec["gamma"]) < got.error_bound <= got.residual / (1 - spec["gamma"]) + 1e-10
+    # the span rule's bound, gamma r / (1 - gamma), plus float64 rounding, far below it here
+    assert got.stopping == "span"
+    g = spec["gamma"]
+    assert g * got.residual / (1 - g) < got.error_bound <= g * got.residual / (1 - g) + 1e-10
 
 
 def test_a_time_periodic_mdp_with_a_free_space_equals_brute_force():

@@ -88,10 +88,11 @@ def test_error_bound_and_residual(tiny_problem, tiny_brute, solved, sweep, n):
     assert res.iterations == n == len(res.residual_history)
     assert res.residual == res.residual_history[-1]
     assert not res.converged
-    # The residual's bound plus float32 rounding: (terms + 2) eps (max|V| + 2 (lambda + gamma max|V|)) per backup.
+    # The residual's bound plus float32 rounding: (terms + 3) u (max|V| + 2 (lambda + gamma max|V|)) per backup.
     terms = int(sum(res.record["model"]["widths"])) + 1
     scale = float(np.abs(res.value).max())
-    delta = (terms + 2) * float(np.finfo(np.float32).eps) * (scale + 2 * (tiny_problem.collision_cost + gamma * scale))
+    u = float(np.finfo(np.float32).eps) / 2
+    delta = (terms + 3) * u * (scale + 2 * (tiny_problem.collision_cost + gamma * scale))
     want = res.residual / (1 - gamma**T) + delta / (1 - gamma) if sweep == "backward" else \
         (res.residual + delta) / (1 - gamma)
     assert res.error_bound == pytest.approx(want, rel=1e-6)

@@ -26,7 +26,7 @@ from gpi_jax.dp import grid_mdp
 from gpi_jax.dp.grid_mdp import StoredModel, entries, expected
 from gpi_jax.dp.settings import MDP_DEFAULTS
 
-__all__ = ["GridBackup", "mdp_record", "stored_sharding"]
+__all__ = ["ENTRIES", "ROWS", "GridBackup", "Layout", "mdp_record", "stored_sharding"]
 
 _SAMPLE = 512  # nodes the fingerprints evaluate the user's functions on (evenly spread)
 
@@ -42,6 +42,45 @@ def _q(succ, prob, cost, c):
     return cost + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
 
 
+def _q_rows(succ, prob, cost, c):
+    """``cost + sum_j prob[..., j] c[succ[..., j]]`` over row-major entries ``[..., K]``: a pair's
+    ``[S, A, K]`` rows as one reduction, a policy's ``[S, K]`` column by column in one fused loop (the
+    fastest of each measured by ``benchmarks/sweep_rate.py``, ``docs/performance.md``)."""
+    if succ.ndim >= 3:
+        return cost + (prob * c.at[succ].get(mode="promise_in_bounds")).sum(-1)
+    return cost + expected([(succ[:, j], prob[:, j]) for j in range(succ.shape[-1])], c)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """How stored entries lie, and the sum that reads them (a value the backup picks by a rule).
+
+    Attributes:
+        name: what the result and the table record (``"entries"`` or ``"rows"``).
+        state_axis: the states' axis of ``succ`` and ``prob`` (``[T, K, S, A]`` or ``[T, S, A, K]``).
+    """
+
+    name: str
+    state_axis: int
+
+    def q(self, succ, prob, cost, c):
+        return (_q_rows if self.state_axis == 1 else _q)(succ, prob, cost, c)
+
+    def pick(self, a, pol):
+        """A policy's entries ``[T, (K,) S]`` / ``[T, S(, K)]`` from ``[T, (K,) S, A]`` / ``[T, S, A(, K)]``."""
+        if self.state_axis == 1:
+            return jnp.take_along_axis(a, pol.reshape(pol.shape + (1,) * (a.ndim - 2)), 2)[:, :, 0]
+        idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
+        return jnp.take_along_axis(a, idx, -1)[..., 0]
+
+
+#: Entry-major planes ``[T, K, S, A]``, summed entry by entry: a grid MDP's, whose matrix-free path lays
+#: its chunks out alike, so that the two paths agree bit for bit.
+ENTRIES = Layout("entries", state_axis=2)
+#: Row-major ``[T, S, A, K]``: an explicit MDP's (it has no matrix-free twin), the faster on a CPU.
+ROWS = Layout("rows", state_axis=1)
+
+
 @dataclasses.dataclass(frozen=True)
 class GridBackup:
     """A grid or explicit MDP's backup (static part; hashed by the MDP's identity and the settings).
@@ -51,6 +90,8 @@ class GridBackup:
         path: ``"stored"`` or ``"matrix-free"``.
         dtype_name: ``"float32"`` or ``"float64"``.
         mesh: matrix-free: the devices the state chunks are split over (``None``: one device).
+        explicit: ``mdp`` is an :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP` (stored as :data:`ROWS`).
+        discount: a ``gamma`` in place of the MDP's (``None``: its own).
     """
 
     mdp: Any
@@ -58,10 +99,11 @@ class GridBackup:
     dtype_name: str
     mesh: Mesh | None = None
     explicit: bool = False
+    discount: float | None = None  # a gamma in place of the MDP's
 
     @property
     def name(self) -> str:
-        return "explicit" if self.explicit else f"grid/{self.path}"
+        return "explicit/rows" if self.explicit else f"grid/{self.path}"
 
     @property
     def steps(self) -> int:
@@ -69,7 +111,11 @@ class GridBackup:
 
     @property
     def gamma(self) -> float:
-        return float(self.mdp.gamma)
+        return float(self.mdp.gamma if self.discount is None else self.discount)
+
+    @property
+    def layout(self) -> Layout:
+        return ROWS if self.explicit else ENTRIES
 
     @property
     def state_shape(self) -> tuple[int, ...]:
@@ -110,7 +156,7 @@ class GridBackup:
     # -- the stored path: data is a StoredModel -------------------------------------------------------
     def _stored_q(self, m: StoredModel, v_next, k):
         c = self._continuation(m.occupied, v_next, k)
-        return _q(_row(m.succ, k), _row(m.prob, k), _row(m.cost, k), c)  # [K, S, A] entries
+        return self.layout.q(_row(m.succ, k), _row(m.prob, k), _row(m.cost, k), c)
 
     # -- the matrix-free path: data is (x_chunks [C, B, N], occupied [T, S]) --------------------------
     def _chunk_entries(self, k: int, xc):
@@ -188,25 +234,24 @@ class GridBackup:
         if data.cost.shape[1] != pol.shape[1]:  # a model padded for a mesh: its extra rows take control 0
             pol = jnp.pad(pol, ((0, 0), (0, data.cost.shape[1] - pol.shape[1])))
 
-        def pick(a):  # [T, (K,) S, A] -> [T, (K,) S]
-            idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
-            return jnp.take_along_axis(a, idx, -1)[..., 0]
-
-        return StoredModel(succ=pick(data.succ), prob=pick(data.prob), cost=pick(data.cost), occupied=data.occupied)
+        pick = self.layout.pick
+        return StoredModel(succ=pick(data.succ, pol), prob=pick(data.prob, pol), cost=pick(data.cost, pol),
+                           occupied=data.occupied)
 
     def evaluate(self, data, pdata, v_next, k):  # noqa: ARG002 - the protocol's signature
         c = self._continuation(pdata.occupied, v_next, k)
-        return self._out(_q(_row(pdata.succ, k), _row(pdata.prob, k), _row(pdata.cost, k), c))  # [K, S] entries
+        return self._out(self.layout.q(_row(pdata.succ, k), _row(pdata.prob, k), _row(pdata.cost, k), c))
 
     def record(self) -> dict[str, Any]:
         if self.explicit:
-            return {"explicit": f"{self.mdp.n_states} states, {self.n_controls} actions"}
-        return mdp_record(self.mdp)
+            return {"explicit": f"{self.mdp.n_states} states, {self.n_controls} actions", "gamma": self.gamma}
+        return {**mdp_record(self.mdp), "gamma": self.gamma}
 
 
-def stored_sharding(mesh: Mesh) -> StoredModel:
+def stored_sharding(mesh: Mesh, layout: Layout = ENTRIES) -> StoredModel:
     """The stored entries split along the states over ``mesh`` (XLA partitions the loop)."""
-    split, entry_split = (NamedSharding(mesh, PartitionSpec(*lead, "states")) for lead in ((None,), (None, None)))
+    split = NamedSharding(mesh, PartitionSpec(None, "states"))
+    entry_split = NamedSharding(mesh, PartitionSpec(*(None,) * layout.state_axis, "states"))
     return StoredModel(succ=entry_split, prob=entry_split, cost=split, occupied=NamedSharding(mesh, PartitionSpec()))
 
 
