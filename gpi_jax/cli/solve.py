@@ -84,7 +84,10 @@ def _solver_arguments(ap, s0) -> None:
 
     s = ap.add_argument_group("solver")
     s.add_argument("--tol", type=number(lambda v: v > 0, "> 0"), default=s0.tol,
-                   help="stop when the sup-norm Bellman residual is <= tol")
+                   help="stop when the stopping rule's measure is <= tol")
+    s.add_argument("--stopping", choices=("residual", "span"), default="residual",
+                   help="residual: the sup-norm Bellman residual; span: half the span of T V - V, the value "
+                        "returned at the midpoint of the McQueen-Porteus bounds (docs/method.md)")
     s.add_argument("--max-iter", type=count(1), default=TRACKING_DEFAULTS["max_iter"], help="most improvement passes")
     s.add_argument("--eval-sweeps", type=count(0), default=TRACKING_DEFAULTS["eval_sweeps"],
                    help="policy-evaluation sweeps between improvements (0: value iteration)")
@@ -228,12 +231,13 @@ def _check_memory(ap, args, problem, grid, n_devices: int):
 def _settings(ap, args):
     import jax
 
-    from gpi_jax.dp.settings import SolverSettings
+    from gpi_jax.dp.settings import RESIDUAL, SPAN, SolverSettings
     from gpi_jax.dp.sharding import heading_mesh
 
     try:
         settings = SolverSettings(tol=args.tol, max_iter=args.max_iter, eval_sweeps=args.eval_sweeps,
-                                  sweep=args.sweep, devices=args.devices)
+                                  sweep=args.sweep, devices=args.devices,
+                                  stopping={"residual": RESIDUAL, "span": SPAN}[args.stopping])
         heading_mesh(args.devices)
     except ValueError as exc:
         ap.error(str(exc))
@@ -282,7 +286,7 @@ def _report(args, grid, settings, result, n_devices, est, times, path) -> None:
           f"({result.improvement_steps / grid.nt:.2f} periods of step backups), "
           f"{result.evaluation_sweeps} evaluation sweeps, on {n_devices} "
           f"device{'s' if n_devices > 1 else ''}: {status}")
-    print(f"residual    {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}, "
+    print(f"{result.stopping:<11} {result.residual:.3g} (tol {settings.tol:g}; ||V - V*|| <= {result.error_bound:.3g}, "
           f"{args.dtype} rounding included)")
     print(f"time        {total:.1f} s total: build {build_s:.1f} s, compile {result.compile_seconds:.1f} s, "
           f"passes {result.solve_seconds:.1f} s, write {write_s:.1f} s")

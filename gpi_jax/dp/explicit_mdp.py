@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gpi_jax.dp.backups.grid import ROW_CHUNK
 from gpi_jax.dp.grid_mdp import StoredModel
 
 __all__ = ["ExplicitMDP"]
@@ -179,11 +181,15 @@ class ExplicitMDP:
                              f"{avail / 2**30:.3g} GiB available")
 
     def stored_model(self, dtype=jnp.float32) -> StoredModel:
-        """The entries in the solver's layout ``[1, S, A, K]``, built on the device; infeasible pairs cost ``+inf``.
+        """The entries in the solver's layout ``[1, S', A, K]``, built on the device; infeasible pairs cost ``+inf``.
+
+        ``S'`` is ``S`` rounded up to a multiple of :data:`~gpi_jax.dp.backups.grid.ROW_CHUNK`: the rows
+        past ``S`` have no successor and cost ``+inf``, and no backup reads them back.
 
         Where every pair is listed once in order (``s = 0, 0, ..., a = 0, 1, ...``) with ``K`` entries,
-        the CSR arrays are that layout already and are only copied; otherwise a compiled scatter
-        places each entry.
+        the CSR arrays are that layout already and each is copied once, converted as it is copied
+        (on a CPU the device array then shares the copy's buffer: no second copy); otherwise a
+        compiled scatter places each entry.
 
         Raises:
             ValueError: the host copy and the device entries would not fit the memory available
@@ -194,14 +200,16 @@ class ExplicitMDP:
         self.check_overflow(dt, self.gamma)
         R, Q, s, a = self._pairs
         S, A, K = self.n_states, self.n_controls, self.n_successors
-        cost = jnp.asarray(-R if self.maximize else R, dt)
-        data, indices = jnp.asarray(Q.data, dt), jnp.asarray(Q.indices, jnp.int32)
-        if self._regular:
-            succ, prob, cost = indices.reshape(S, A, K), data.reshape(S, A, K), cost.reshape(S, A)
+        cost = -R if self.maximize else R
+        rows = -(-S // ROW_CHUNK) * ROW_CHUNK  # padded: states of no successor, costing inf, never read back
+        if self._regular:  # the CSR arrays are the layout: one copy each, no temporary
+            succ = _placed(Q.indices.reshape(S, A, K), np.int32, rows)
+            prob, cost = _placed(Q.data.reshape(S, A, K), dt, rows), _placed(cost.reshape(S, A), dt, rows, math.inf)
         else:
-            succ, prob, cost = _scatter(data, indices, jnp.asarray(Q.indptr, jnp.int32), jnp.asarray(s, jnp.int32),
-                                        jnp.asarray(a, jnp.int32), cost, S=S, A=A, K=K)
-        return StoredModel(succ=succ[None], prob=prob[None], cost=cost[None], occupied=jnp.zeros((1, S), dt))
+            succ, prob, cost = _scatter(
+                jnp.asarray(Q.data, dt), jnp.asarray(Q.indices, jnp.int32), jnp.asarray(Q.indptr, jnp.int32),
+                jnp.asarray(s, jnp.int32), jnp.asarray(a, jnp.int32), jnp.asarray(cost, dt), S=rows, A=A, K=K)
+        return StoredModel(succ=succ, prob=prob, cost=cost, occupied=jnp.zeros((1, S), dt))
 
     def check_overflow(self, dtype, gamma: float) -> None:
         """Refuses rewards whose discounted values (and their differences) would overflow ``dtype``."""
@@ -212,13 +220,27 @@ class ExplicitMDP:
                              f"{np.dtype(dtype).name}'s largest {limit:.3g}; scale R down or solve in float64")
 
 
+def _placed(a: np.ndarray, dtype, rows: int, fill=0) -> jax.Array:
+    """``a`` padded with ``fill`` to ``rows`` rows, as a ``[1, rows, ...]`` device array of ``dtype``: converted
+    into one 64-byte-aligned host buffer, which a CPU device takes without a copy (an unaligned one it copies)."""
+    shape = (rows,) + a.shape[1:]
+    n = math.prod(shape) * np.dtype(dtype).itemsize
+    raw = np.empty(n + 64, np.uint8)
+    off = -raw.ctypes.data % 64
+    buf = raw[off:off + n].view(dtype).reshape(shape)
+    np.copyto(buf[: a.shape[0]], a, casting="unsafe")
+    buf[a.shape[0]:] = fill
+    return jax.device_put(buf[None])  # the step axis, as a view: x[None] on the device would copy
+
+
 @functools.partial(jax.jit, static_argnames=("S", "A", "K"))
 def _scatter(data, indices, indptr, s, a, cost, *, S: int, A: int, K: int):
-    """``(succ, prob [S, A, K], cost [S, A])`` from CSR entries: entry ``e`` of row ``r`` goes to slot
+    """``(succ, prob [1, S, A, K], cost [1, S, A])`` from CSR entries: entry ``e`` of row ``r`` goes to slot
     ``e - indptr[r]`` of pair ``(s[r], a[r])``; unlisted slots hold probability 0, unlisted pairs cost inf."""
     e = jnp.arange(data.shape[0], dtype=jnp.int32)
     row = jnp.searchsorted(indptr, e, side="right").astype(jnp.int32) - 1
     at = (s[row], a[row], e - indptr[row])
     succ = jnp.zeros((S, A, K), jnp.int32).at[at].set(indices, unique_indices=True)
     prob = jnp.zeros((S, A, K), data.dtype).at[at].set(data, unique_indices=True)
-    return succ, prob, jnp.full((S, A), jnp.inf, cost.dtype).at[s, a].set(cost, unique_indices=True)
+    cost = jnp.full((S, A), jnp.inf, cost.dtype).at[s, a].set(cost, unique_indices=True)
+    return succ[None], prob[None], cost[None]

@@ -187,7 +187,7 @@ def _run_blocks(run, cfg: Config, st: LoopState, data, bar, blocks: bool, block_
                                      f"(costs overflow {np.dtype(cfg.backup.dtype).name}, or a user function "
                                      "returned NaN or inf); nothing was written")
         bar.update(done_it - it)
-        bar.set_postfix_str(f"residual {r:.3g} (tol {cfg.tol:g})")
+        bar.set_postfix_str(f"{cfg.rule.name} {r:.3g} (tol {cfg.tol:g})")
         finished = r <= cfg.tol or done_it >= cfg.max_iter
         due = last_save is None or time.perf_counter() - last_save >= every
         if checkpoint is not None and jax.process_index() == 0 and (r > cfg.tol if finished else due):

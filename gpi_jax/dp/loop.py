@@ -19,6 +19,9 @@ from jax import lax
 __all__ = ["Config", "LoopState", "chunk_length", "config", "error_bound", "runner", "start_state"]
 
 _MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
+#: Under the span rule, a policy's evaluation ends once a sweep's change has a half-span at most this share
+#: of the last improvement's: what is left of the change is then mostly a constant, which the span ignores.
+EVAL_SHARE = 0.1
 
 
 class LoopState(NamedTuple):
@@ -118,13 +121,25 @@ def _evaluation_sweep(cfg: Config, data, pdata, V):
     return lax.fori_loop(0, T, step, (V[0], V))[1]
 
 
-def _evaluations(cfg: Config, data, V, pol):
+def _evaluations(cfg: Config, data, V, pol, r):
     """``eval_sweeps`` sweeps of ``T_pi`` (until a sweep moves ``V`` by ``<= tol (1 - gamma)`` for
-    policy iteration); returns ``(V, sweeps run)``."""
+    policy iteration; under the span rule, at most ``eval_sweeps``, until a sweep's change has a
+    half-span ``<= EVAL_SHARE r`` of the improvement's ``r``); returns ``(V, sweeps run)``."""
     pdata = cfg.backup.policy_data(data, pol)
-    if not cfg.exact:
+    if not cfg.exact and not cfg.rule.midpoint:
         return lax.fori_loop(0, cfg.eval_sweeps, lambda _, v: _evaluation_sweep(cfg, data, pdata, v), V), \
             jnp.int32(cfg.eval_sweeps)
+    if not cfg.exact:
+        def sweep(c):
+            v, n, _ = c
+            d = _evaluation_sweep(cfg, data, pdata, v)
+            return d, n + 1, (d - v).max() - (d - v).min()
+
+        def more(c):  # a change of small span only shifts V: the next improvement sees through a shift
+            return (c[1] < cfg.eval_sweeps) & (c[2] > 2 * EVAL_SHARE * r)
+
+        v, n, _ = lax.while_loop(more, sweep, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))
+        return v, n
     eval_tol = cfg.tol * (1.0 - cfg.backup.gamma)
 
     def one(c):
@@ -185,7 +200,7 @@ def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
     stop = (r <= cfg.tol) | (st.iteration + 1 >= cfg.max_iter) | ~jnp.isfinite(r)
     work = cfg.eval_sweeps > 0 or cfg.exact
     V_next, n = lax.cond(stop, lambda: (measured, jnp.int32(0)),
-                         lambda: _evaluations(cfg, data, nxt, pol) if work else (nxt, jnp.int32(0)))
+                         lambda: _evaluations(cfg, data, nxt, pol, r) if work else (nxt, jnp.int32(0)))
     return LoopState(value=V_next, policy=pol.astype(jnp.int32), residual=r, iteration=st.iteration + 1,
                      history=st.history.at[st.iteration].set(r), ended_early=ended,
                      steps=st.steps + steps, sweeps=st.sweeps + n, shifted=st.shifted + shifted.astype(jnp.int32))

@@ -89,7 +89,7 @@ def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
     layout = ROWS if isinstance(mdp, ExplicitMDP) else ENTRIES
     if mesh is None:
         return model
-    pad = -mdp.n_states % mesh.size  # rows of state 0's successors, never read back: the mesh splits evenly
+    pad = -model.cost.shape[1] % mesh.size  # rows of state 0's successors, never read back: the mesh splits evenly
     if pad:
         def padded(a, axis):
             return jnp.pad(a, [(0, pad) if i == axis else (0, 0) for i in range(a.ndim)])

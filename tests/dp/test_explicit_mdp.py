@@ -198,4 +198,4 @@ def test_rewards_that_overflow_float32_once_discounted_are_refused():
     with pytest.raises(ValueError, match=r"R reaches \|R\| = 1e\+38: .*beyond float32's largest"):
         ExplicitMDP(R=R, Q=Q, gamma=0.9).stored_model()
     with jax.enable_x64(True):
-        assert np.isfinite(ExplicitMDP(R=R, Q=Q, gamma=0.9).stored_model(np.float64).cost).all()
+        assert np.isfinite(ExplicitMDP(R=R, Q=Q, gamma=0.9).stored_model(np.float64).cost[:, :7]).all()

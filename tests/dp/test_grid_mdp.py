@@ -309,6 +309,6 @@ def test_a_progress_bar_reports_the_residual_and_leaves_the_table_alone(capsys):
     assert capsys.readouterr().err == ""
     shown = solve_mdp(mdp, settings, progress=True, checkpoint_every=7)
     err = capsys.readouterr().err
-    assert "gpi(m=20), grid/stored" in err and "residual" in err and f"{shown.iterations}/3000" in err
+    assert "gpi(m=20), grid/stored" in err and "span" in err and f"{shown.iterations}/3000" in err
     np.testing.assert_array_equal(quiet.value, shown.value)
     assert quiet.iterations == shown.iterations

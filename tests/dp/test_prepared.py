@@ -39,8 +39,9 @@ def test_the_compiled_build_places_every_entry_where_the_dense_form_has_it(seed)
     mdp = ExplicitMDP(R=R, Q=Q, gamma=0.9, s_indices=s, a_indices=a)
     assert not mdp._regular  # out of order, ragged: the scatter, not the reshape
     m = mdp.stored_model()
-    succ, prob, cost = (np.asarray(x[0]) for x in (m.succ, m.prob, m.cost))  # [S, A, K], [S, A]
     S, A = mdp.n_states, mdp.n_controls
+    succ, prob, cost = (np.asarray(x[0, :S]) for x in (m.succ, m.prob, m.cost))  # [S, A, K], [S, A]
+    assert m.succ.shape[1] % 2048 == 0 and np.isinf(np.asarray(m.cost[0, S:])).all()  # padded rows: never chosen
     Rd, P = _dense_reference(R, Q, s, a, S, A)
     rebuilt = np.zeros((S, A, S))
     np.add.at(rebuilt, (np.arange(S)[:, None, None], np.arange(A)[None, :, None], succ), prob)
@@ -61,11 +62,12 @@ def test_pairs_in_order_with_equal_rows_are_reshaped_and_equal_the_scatter():
     mdp = ExplicitMDP(R=R, Q=Q, gamma=0.9, s_indices=s, a_indices=a)
     assert mdp._regular
     m = mdp.stored_model()
-    np.testing.assert_array_equal(np.asarray(m.succ[0]).reshape(-1, K), succ)
+    np.testing.assert_array_equal(np.asarray(m.succ[0, :S]).reshape(-1, K), succ)
     scattered = explicit_mdp._scatter(jax.numpy.asarray(Q.data, np.float32), jax.numpy.asarray(Q.indices),
                                       jax.numpy.asarray(Q.indptr, np.int32), jax.numpy.asarray(s, np.int32),
-                                      jax.numpy.asarray(a, np.int32), jax.numpy.asarray(-R, np.float32), S=S, A=A, K=K)
-    for got, want in zip(scattered, (m.succ[0], m.prob[0], m.cost[0]), strict=True):
+                                      jax.numpy.asarray(a, np.int32), jax.numpy.asarray(-R, np.float32),
+                                      S=m.succ.shape[1], A=A, K=K)
+    for got, want in zip(scattered, (m.succ, m.prob, m.cost), strict=True):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 

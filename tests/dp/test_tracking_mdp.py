@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gpi_jax import Grid, Problem, SolverSettings, build_model, solve_mdp, solve_model
+from gpi_jax import RESIDUAL, Grid, Problem, SolverSettings, build_model, solve_mdp, solve_model
 from gpi_jax.dp.tracking_mdp import tracking_mdp
 
 
@@ -14,7 +14,7 @@ def test_the_generic_tracking_table_agrees_with_the_structured_one():
     track = np.stack([0.6 * np.cos(angle), 0.6 * np.sin(angle), angle + np.pi / 2], axis=-1)
     p = Problem(track=track, obstacles=((0.0, 0.0, 0.3),))
     g = Grid.for_problem(p, nx=7, nth=8, nv=3, nw=3, theta_concentration=0.0)
-    settings = SolverSettings(tol=1e-5, max_iter=5000)
+    settings = SolverSettings(tol=1e-5, max_iter=5000, stopping=RESIDUAL)  # the same rule on both engines
     structured = solve_model(build_model(p, g), settings, progress=False)
     generic = solve_mdp(tracking_mdp(p, g), settings)
     assert structured.converged and generic.converged

@@ -26,7 +26,7 @@ from gpi_jax.dp import grid_mdp
 from gpi_jax.dp.grid_mdp import StoredModel, entries, expected
 from gpi_jax.dp.settings import MDP_DEFAULTS
 
-__all__ = ["ENTRIES", "ROWS", "GridBackup", "Layout", "mdp_record", "stored_sharding"]
+__all__ = ["ENTRIES", "ROWS", "ROW_CHUNK", "GridBackup", "Layout", "mdp_record", "stored_sharding"]
 
 _SAMPLE = 512  # nodes the fingerprints evaluate the user's functions on (evenly spread)
 
@@ -74,6 +74,9 @@ class Layout:
         return jnp.take_along_axis(a, idx, -1)[..., 0]
 
 
+#: States per chunk of a row-major improvement (``benchmarks/sweep_rate.py``; an explicit MDP's rows are
+#: padded to a multiple of it).
+ROW_CHUNK = 2048
 #: Entry-major planes ``[T, K, S, A]``, summed entry by entry: a grid MDP's, whose matrix-free path lays
 #: its chunks out alike, so that the two paths agree bit for bit.
 ENTRIES = Layout("entries", state_axis=2)
@@ -221,8 +224,25 @@ class GridBackup:
 
     # -- the protocol ---------------------------------------------------------------------------------
     def improve(self, data, v_next, k):
+        if self.layout is ROWS:
+            return self._rows_improve(data, v_next, k)
         q = self._stored_q(data, v_next, k) if self.path == "stored" else self._free_q(data, v_next, k)
         return self._out(q.min(-1)), self._out(q.argmin(-1).astype(jnp.int32))
+
+    def _rows_improve(self, m: StoredModel, v_next, k):
+        """The row-major improvement, :data:`ROW_CHUNK` states at a time: each chunk's gathered rows stay
+        in cache and are never laid out whole (XLA would keep them as an ``[S, A, K]`` temporary)."""
+        c = self._continuation(m.occupied, v_next, k)
+        succ, prob, cost = _row(m.succ, k), _row(m.prob, k), _row(m.cost, k)  # [S', A, K], [S', A]
+        n = succ.shape[0] // ROW_CHUNK if succ.shape[0] % ROW_CHUNK == 0 else 1
+
+        def chunk(t):
+            q = _q_rows(*t, c)
+            return q.min(-1), q.argmin(-1).astype(jnp.int32)
+
+        split = lambda a: a.reshape((n, -1) + a.shape[1:])  # noqa: E731
+        v, p = lax.map(chunk, (split(succ), split(prob), split(cost)))
+        return self._out(v.reshape(-1)), self._out(p.reshape(-1))
 
     def policy_data(self, data, policy):
         """The policy's entries picked once per improvement (a sweep then costs ``1 / A`` of an
