@@ -28,11 +28,14 @@ optimal to ``2 gamma delta``: ``V*(s) - Q*(s, pi(s)) <= 2 gamma delta``.
 Each measurement is a fresh process (``subprocess``): it reads the model from disk, builds the
 solver's model, solves once (*fresh*: interpreter start to answer, timed by the parent), then solves
 again in the same process (*warm*: the solve call alone; ours on the prepared model, QuantEcon on its
-``DiscreteDP``, mdpsolver on its model), and reports its peak resident memory. The solvers take turns,
+``DiscreteDP``, mdpsolver on its model), and reports its peak resident memory. ``--compile-cache DIR``
+gives ours JAX's persistent compilation cache (``gpi_jax.dp.cache.enable_compile_cache``), filled by
+an untimed first run: the fresh time of a user's second run of a script. The solvers take turns,
 ``--rounds`` rounds; ratios are peer / ours within a round, min and median over rounds.
 
     python benchmarks/peers_mdp.py --problems random:1e4 random:1e5 random:1e6 pendulum:101 pendulum:301 \\
         pendulum:1001 --out docs/data/peers_mdp.json
+    python benchmarks/peers_mdp.py --table docs/data/peers_mdp.json   # the markdown table again
 """
 
 from __future__ import annotations
@@ -73,7 +76,6 @@ def _model_file(problem: str, folder: Path) -> Path:
         gamma = 0.9
     else:
         import jax
-
         from pendulum import pendulum
 
         jax.config.update("jax_enable_x64", True)
@@ -184,6 +186,10 @@ def _mdpsolver(path: Path, delta: float):
 
 def _worker(args) -> None:
     path = Path(args.model)
+    if args.compile_cache:
+        from gpi_jax.dp.cache import enable_compile_cache
+
+        enable_compile_cache(args.compile_cache)
     if args.worker == "ours":
         build, solve = _ours(args.problem, path, args.delta)
     elif args.worker == "reference":
@@ -201,10 +207,12 @@ def _worker(args) -> None:
                       "peak_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}))
 
 
-def _run(solver: str, problem: str, model: Path, answer: Path, delta: float, timeout: float) -> dict:
+def _run(solver: str, problem: str, model: Path, answer: Path, delta: float, timeout: float,
+         cache: Path | None = None) -> dict:
+    flags = ["--compile-cache", str(cache)] if cache and solver == "ours" else []
     t0 = time.perf_counter()
     done = subprocess.run([sys.executable, __file__, "--worker", solver, "--problem", problem, "--model", str(model),
-                           "--answer", str(answer), "--delta", str(delta)], capture_output=True, text=True,
+                           "--answer", str(answer), "--delta", str(delta), *flags], capture_output=True, text=True,
                           timeout=timeout)
     wall = time.perf_counter() - t0
     if done.returncode:
@@ -234,6 +242,33 @@ def _ratios(rounds: list[dict], solver: str, key: str) -> dict:
     return {"min": float(min(r)), "median": float(np.median(r))} if r else {}
 
 
+def table(out: dict) -> str:
+    """The markdown table of ``out``: per problem and peer, warm and fresh ratios (peer / ours, min and
+    median over rounds), peak memory, and whether every answer met delta and the greedy check."""
+    lines = ["| problem | solver | warm s (median) | warm peer / ours | fresh peer / ours | peak GiB | "
+             "max err / delta | greedy ok |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | :---: |"]
+    for problem, entry in out["problems"].items():
+        for solver in out["solvers"]:
+            rows = [r[solver] for r in entry["rounds"] if "error" not in r.get(solver, {"error": 1})]
+            if not rows:
+                err = next((r[solver]["error"] for r in entry["rounds"] if solver in r), "not run")
+                lines.append(f"| {problem} | {solver} | - | - | - | - | - | {err} |")
+                continue
+            rat = entry["ratios"].get(solver, {})
+
+            def fmt(key, rat=rat):
+                r = rat.get(key) or {}
+                return f"{r['min']:.2f} / {r['median']:.2f}" if r else "1"
+
+            warm = float(np.median([r["warm_s"] for r in rows]))
+            peak = float(np.median([r["peak_gib"] for r in rows]))
+            err = max(r["max_err"] for r in rows) / out["delta"]
+            ok = all(r["greedy_within_2_gamma_delta"] and r["within_delta"] for r in rows)
+            lines.append(f"| {problem} | {solver} | {warm:.3g} | {fmt('warm_s')} | {fmt('fresh_s')} | {peak:.2f} | "
+                         f"{err:.2g} | {'yes' if ok else 'NO'} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--problems", nargs="+", default=["random:1e4", "random:1e5", "pendulum:101"])
@@ -242,6 +277,10 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds one process may take")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--table", type=Path, default=None, help="print the markdown table of a written JSON and exit")
+    ap.add_argument("--compile-cache", type=Path, default=None,
+                    help="ours keeps its compiled programs in this folder (filled by an untimed first run): "
+                         "the fresh time of a user's second run")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--problem", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--model", default=None, help=argparse.SUPPRESS)
@@ -249,6 +288,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.worker:
         return _worker(args)
+    if args.table:
+        return print(table(json.loads(args.table.read_text())))
     solvers = args.solvers.split(",")
     t0 = time.perf_counter()
     imp = subprocess.run([sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"], check=True)
@@ -262,12 +303,14 @@ def main() -> None:
             ref_row = _run("reference", problem, model, ref, args.delta, args.timeout)
             if "error" in ref_row:
                 raise SystemExit(f"{problem}: the reference failed: {ref_row['error']}")
-            entry = {"reference": ref_row, "rounds": []}
+            entry = {"reference": ref_row, "rounds": [], "compile_cache": bool(args.compile_cache)}
+            if args.compile_cache:  # fills the cache: the timed runs find every program compiled
+                _run("ours", problem, model, folder / "warmup.npz", args.delta, args.timeout, args.compile_cache)
             for _ in range(args.rounds):
                 row = {}
                 for solver in solvers:
                     ans = folder / f"{solver}.npz"
-                    row[solver] = _run(solver, problem, model, ans, args.delta, args.timeout)
+                    row[solver] = _run(solver, problem, model, ans, args.delta, args.timeout, args.compile_cache)
                     if "error" not in row[solver]:
                         row[solver].update(_check(ans, ref, model, args.delta))
                 entry["rounds"].append(row)
@@ -277,6 +320,7 @@ def main() -> None:
                                for s in solvers if s != "ours"}
             out["problems"][problem] = entry
     write_report(out, args.out)
+    print(table(out))
 
 
 if __name__ == "__main__":

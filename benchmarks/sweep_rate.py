@@ -8,6 +8,8 @@ candidates, each a jitted JAX function over the same entries:
 * ``entries``: entry-major planes ``[K, L]``, accumulated plane by plane (what the engine used before);
 * ``rows``: row-major ``[L, K]``, ``sum(-1)``;
 * ``rows_seq``: row-major, accumulated column by column (one fused loop);
+* ``rows_chunkedB``: ``rows``, ``B`` states at a time under ``lax.map`` (what an explicit MDP's
+  improvement runs, ``B = 2048``: the gathered rows are never laid out whole);
 * ``*_i64``: the same with int64 indices; ``*_clip``: the default index mode (bounds handled) in place
   of ``promise_in_bounds``;
 * ``bcsr``: ``jax.experimental.sparse.BCSR`` matvec;
@@ -32,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
+from jax import lax
 
 jax.config.update("jax_enable_x64", True)
 
@@ -69,6 +72,13 @@ def _candidates(S: int, succ, prob, dtype):
     def least(f):
         return jax.jit(lambda I, P, c: f(I, P, c).reshape(S, A).min(-1))
 
+    def chunked(B):  # the engine's explicit improvement: lax.map over B states at a time
+        def f(I, P, c):
+            split = lambda a: a.reshape(S // B, B * A, K)  # noqa: E731
+            return lax.map(lambda t: rows(promise)(*t, c).reshape(B, A).min(-1), (split(I), split(P))).reshape(S)
+
+        return jax.jit(f)
+
     promise = "promise_in_bounds"
     out = {}
     for kind, (pI, pP, tI, tP, tI64, pI64) in {"improve": (I, P, IT, PT, IT64, I64),
@@ -80,6 +90,9 @@ def _candidates(S: int, succ, prob, dtype):
         out[f"{kind}/rows"] = (kind, wrap(rows(promise)), (pI, pP))
         out[f"{kind}/rows_i64"] = (kind, wrap(rows(promise)), (pI64, pP))
         out[f"{kind}/rows_seq"] = (kind, wrap(rows_seq), (pI, pP))
+    for B in (500, 2000, 8000):
+        if S % B == 0:
+            out[f"improve/rows_chunked{B}"] = ("improve", chunked(B), (I, P))
     return out
 
 

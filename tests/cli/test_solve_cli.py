@@ -27,6 +27,18 @@ def test_small_solve_writes_a_table_and_summary(tmp_path, capsys):
     assert table.solver["converged"]
 
 
+def test_the_span_rule_is_recorded_and_its_midpoint_stays_within_both_bounds(tmp_path, capsys):
+    common = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5",
+              "--no-progress", "--tol", "1e-4"]
+    assert main([*common, "--stopping", "span", "--out", str(tmp_path / "s.h5")]) == 0
+    assert capsys.readouterr().out.count("span ") >= 1
+    assert main([*common, "--out", str(tmp_path / "r.h5")]) == 0
+    span, res = load_table(tmp_path / "s.h5"), load_table(tmp_path / "r.h5")
+    assert (span.solver["stopping"], res.solver["stopping"]) == ("span", "residual")
+    gap = abs(span.value - res.value).max()
+    assert gap <= span.solver["error_bound"] + res.solver["error_bound"]
+
+
 def test_float64_solve_agrees_with_float32(tmp_path):
     # A subprocess: --dtype float64 switches JAX's x64 mode on for the whole process.
     common = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5", "--no-progress"]
