@@ -204,7 +204,16 @@ def _worker(args) -> None:
     warm = time.perf_counter() - t0
     np.savez(args.answer, v=v, pol=pol)
     print(json.dumps({"build_s": build, "warm_s": warm, "bound": float(bound), "dtype": dtype,
-                      "peak_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}))
+                      "peak_gib": _peak_gib()}))
+
+
+def _peak_gib() -> float:
+    """This process's peak resident memory [GiB]: ``VmHWM``, which starts afresh at ``exec`` (``ru_maxrss``
+    keeps the forking parent's peak across it)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
 def _run(solver: str, problem: str, model: Path, answer: Path, delta: float, timeout: float,
