@@ -49,14 +49,14 @@ def _worker(n: int, dtype: str, quick: bool, chunk: int) -> dict:
     cfg = loop.config(backup, settings)
     state = loop.start_state(backup, cfg.max_iter)
     t0 = time.perf_counter()
-    lowered = jax.jit(loop._run_impl, static_argnums=0).lower(cfg, state, jnp.int32(1), model)
+    lowered = jax.jit(loop._run_impl, static_argnums=0).lower(cfg, state, jnp.int32(1), model, cfg.tolerances())
     t1 = time.perf_counter()
     exe = lowered.compile(compiler_options=dict(QUICK_COMPILE) if quick else None)
     t2 = time.perf_counter()
     calls = []
     for stop in range(1, 4):  # the first pass, then two more (a block of one pass each)
         t = time.perf_counter()
-        state = jax.block_until_ready(exe(state, jnp.int32(stop), model))
+        state = jax.block_until_ready(exe(state, jnp.int32(stop), model, cfg.tolerances()))
         calls.append(time.perf_counter() - t)
     return dict(lower_s=t1 - t0, compile_s=t2 - t1, first_call_s=calls[0],
                 block_s=statistics.median(calls[1:]), steps_per_block=backup.steps,

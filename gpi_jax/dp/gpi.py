@@ -159,7 +159,7 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     st = backup.place(st)
     run = runner(tuple(getattr(backup, "compiler_options", ())))
     t0 = time.perf_counter()
-    run.lower(cfg, st, jnp.int32(0), data).compile()  # JAX's cache: nearly free for a loop compiled before
+    run.lower(cfg, st, jnp.int32(0), data, cfg.tolerances()).compile()  # JAX's cache: nearly free the second time
     t1, c1 = time.perf_counter(), time.process_time()
     blocks = progress or checkpoint is not None
     with tqdm(total=cfg.max_iter, initial=int(st.iteration), unit="it", desc=f"{settings.method}, {backup.name}",
@@ -177,7 +177,7 @@ def _run_blocks(run, cfg: Config, st: LoopState, data, bar, blocks: bool, block_
         it = int(st.iteration)
         stop = min(it + n, cfg.max_iter) if blocks else cfg.max_iter
         t = time.perf_counter()
-        st = jax.block_until_ready(run(cfg, st, jnp.int32(stop), data))
+        st = jax.block_until_ready(run(cfg, st, jnp.int32(stop), data, cfg.tolerances()))
         n = n * 2 if time.perf_counter() - t < block_seconds / 2 else n
         done_it = int(st.iteration)
         hist = _host(st.history)

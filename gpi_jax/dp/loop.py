@@ -43,13 +43,19 @@ class Config:
     """What the compiled loop is specialised on (static and hashable)."""
 
     backup: Any
-    tol: float
+    tol: Any = dataclasses.field(compare=False)  # a value of the solve, not of the program (``tolerances``)
     max_iter: int
     eval_sweeps: int
     exact: bool  # policy iteration
     backward: bool
     chunk: int  # steps between early-end checks of a backward value-iteration pass
     rule: Any  # a StoppingRule: what is compared with tol, and whether the value is corrected
+    eval_tol: Any = dataclasses.field(default=None, compare=False)  # policy iteration's: tol (1 - gamma)
+
+    def tolerances(self):
+        """``[tol, eval_tol]`` in the backup's dtype: arguments of the compiled loop, so that another
+        ``tol`` reuses it."""
+        return jnp.asarray([self.tol, self.tol * (1.0 - self.backup.gamma)], self.backup.dtype)
 
 
 def _at(V, k):
@@ -140,7 +146,7 @@ def _evaluations(cfg: Config, data, V, pol, r):
 
         v, n, _ = lax.while_loop(more, sweep, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))
         return v, n
-    eval_tol = cfg.tol * (1.0 - cfg.backup.gamma)
+    eval_tol = cfg.eval_tol
 
     def one(c):
         v, n, _ = c
@@ -206,9 +212,11 @@ def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
                      steps=st.steps + steps, sweeps=st.sweeps + n, shifted=st.shifted + shifted.astype(jnp.int32))
 
 
-def _run_impl(cfg: Config, st: LoopState, stop_at, data) -> LoopState:
+def _run_impl(cfg: Config, st: LoopState, stop_at, data, tols) -> LoopState:
     """Iterations from ``st`` until ``stop_at`` (a block's end, or ``max_iter``), convergence or a
-    non-finite residual."""
+    non-finite residual; ``tols`` is :meth:`Config.tolerances`."""
+    cfg = dataclasses.replace(cfg, tol=tols[0], eval_tol=tols[1])
+
     def cond(s):
         last = s.history[jnp.maximum(s.iteration - 1, 0)]
         bad = (s.iteration > 0) & ~jnp.isfinite(last)

@@ -203,7 +203,9 @@ def test_a_second_solve_of_the_same_mdp_reuses_the_compiled_loop():
     again = solve_mdp(mdp, settings)
     assert (loop.runner(())._cache_size(), grid_mdp._stored_step._cache_size()) == sizes
     np.testing.assert_array_equal(first.value, again.value)
-    solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=3000))  # other settings: another compiled loop
+    solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=3000))  # another tol: the same compiled loop
+    assert loop.runner(())._cache_size() == sizes[0]
+    solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=3000, eval_sweeps=3))  # another method: one more
     assert loop.runner(())._cache_size() == sizes[0] + 1
 
 

@@ -368,7 +368,7 @@ def test_a_pass_after_one_that_ended_early_runs_in_full(tiny_model):
     for ended, full in ((False, False), (True, True)):
         st = loop.start_state(backup, cfg.max_iter)._replace(iteration=jnp.int32(1), ended_early=jnp.bool_(ended),
                                                             history=jnp.zeros((cfg.max_iter,), jnp.float32))
-        out = loop.runner(())(cfg, st, jnp.int32(2), tiny_model)
+        out = loop.runner(())(cfg, st, jnp.int32(2), tiny_model, cfg.tolerances())
         assert int(out.iteration) == 2
         assert (int(out.steps) == T) is full  # the huge tol ends every pass it may at its first check
 

@@ -132,7 +132,12 @@ def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
         st = SolverSettings(tol=1e-5, max_iter=2000)
         assert jax.local_device_count() == 2
         odd = [np.linspace(-1, 1, 7), np.linspace(-1, 1, 5), -np.pi + 2 * np.pi * np.arange(5) / 5]  # 175 states
-        for path, mdp in (("stored", _mdp()), ("matrix-free", _mdp()), ("stored", _mdp(axes=odd))):
+        from gpi_jax import ExplicitMDP
+        rng = np.random.default_rng(0)
+        Q = (rng.random((2100, 3, 2100)) < 0.003) + 1e-3 * (np.arange(2100) == 0)
+        explicit = ExplicitMDP(R=rng.random((2100, 3)), Q=Q / Q.sum(-1, keepdims=True), gamma=0.9)  # 2 chunks
+        for path, mdp in (("stored", _mdp()), ("matrix-free", _mdp()), ("stored", _mdp(axes=odd)),
+                          ("stored", explicit)):
             a, b = (solve_mdp(mdp, dataclasses.replace(st, devices=n), path=path, chunk=7) for n in (1, 2))
             same = (np.array_equal(a.value, b.value), np.array_equal(a.policy_index, b.policy_index))
             print(*same, a.iterations == b.iterations)
@@ -144,5 +149,5 @@ def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     lines = run.stdout.splitlines()
-    assert lines[:3] == ["True True True"] * 3  # the odd state count padded over the two devices
-    assert "devices=3 but this process has 2 local devices" in lines[3]
+    assert lines[:4] == ["True True True"] * 4  # the odd state count padded over the two devices
+    assert "devices=3 but this process has 2 local devices" in lines[4]
