@@ -12,7 +12,7 @@ run() {  # tree label grid flags...
   local t0 t1
   t0=$(date +%s.%N)
   (cd "$root" && PYTHONPATH=$root python -m gpi_jax.solve $grid --no-progress --compile-cache "$out/cache_$label" \
-    --out "$out/$label.h5" "$@" | grep -E "^(solver|residual|span|time)" | sed "s/^/$label $grid | /")
+    --out "$out/$label${grid// /_}.h5" "$@" | grep -E "^(solver|residual|span|time)" | sed "s/^/$label $grid | /")
   t1=$(date +%s.%N)
   echo "$label $grid | process $(python -c "print(round($t1 - $t0, 2))") s"
 }
