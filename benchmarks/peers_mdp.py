@@ -33,6 +33,7 @@ gives ours JAX's persistent compilation cache (``gpi_jax.dp.cache.enable_compile
 an untimed first run: the fresh time of a user's second run of a script. The solvers take turns,
 ``--rounds`` rounds; ratios are peer / ours within a round, min and median over rounds.
 
+    pip install -e ".[bench]"   # quantecon and mdpsolver
     python benchmarks/peers_mdp.py --problems random:1e4 random:1e5 random:1e6 pendulum:101 pendulum:301 \\
         pendulum:1001 --out docs/data/peers_mdp.json
     python benchmarks/peers_mdp.py --table docs/data/peers_mdp.json   # the markdown table again
