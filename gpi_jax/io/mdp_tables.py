@@ -39,6 +39,10 @@ def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool
     """
     if not isinstance(mdp, GridMDP):
         raise TypeError(f"mdp must be a GridMDP, got {type(mdp).__name__}")
+    solved = (getattr(result, "record", None) or {}).get("gamma", mdp.gamma)
+    if float(solved) != float(mdp.gamma):  # solve_mdp(..., gamma=) on a prepared MDP: the table must say so
+        raise ValueError(f"the result was solved at gamma={solved}, the MDP's is {mdp.gamma}: save it with "
+                         f"dataclasses.replace(mdp, gamma={solved})")
     record = mdp_record(mdp)
     axes = (np.arange(mdp.steps, dtype=np.float64), *(np.asarray(ax, dtype=np.float64) for ax in mdp.axes))
     return write_table(path, kind=GRID_MDP.name, value=result.value, policy_index=result.policy_index,

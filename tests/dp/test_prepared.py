@@ -111,3 +111,17 @@ def test_a_prepared_mdp_refuses_another_path_or_dtype_and_bad_gamma():
         prepare(mdp, dtype="float16")
     with pytest.raises(TypeError, match="GridMDP or an ExplicitMDP"):
         prepare("not an mdp")
+
+
+def test_a_table_of_a_solve_at_another_gamma_is_refused_unless_the_mdp_says_so(tmp_path):
+    import dataclasses
+
+    from gpi_jax import load_mdp_table, save_mdp_table
+
+    mdp = GridMDP(step=lambda k, x, u, xp: x + 0.3 * u, cost=lambda k, x, u, xp: x[..., 0] ** 2,
+                  axes=(np.linspace(-1, 1, 9),), controls=np.array([[-1.0], [1.0]]), sigma=(0.1,), gamma=0.9)
+    res = solve_mdp(prepare(mdp), SolverSettings(tol=1e-4), gamma=0.6)
+    with pytest.raises(ValueError, match=r"solved at gamma=0.6, the MDP's is 0.9"):
+        save_mdp_table(tmp_path / "t.h5", mdp, res)
+    save_mdp_table(tmp_path / "t.h5", dataclasses.replace(mdp, gamma=0.6), res)
+    assert load_mdp_table(tmp_path / "t.h5").records["mdp"]["gamma"] == 0.6
