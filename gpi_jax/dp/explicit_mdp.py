@@ -69,7 +69,7 @@ def _pair_form(R, Q, s_indices, a_indices):
     return R, Q, s, a
 
 
-def _check(R, Q, s, a, S: int) -> None:
+def _check(R, Q, s, a, S: int, in_order: bool) -> None:
     """Refuses bad probabilities, rewards or indices, naming the first bad pair."""
     if R.size == 0:
         raise ValueError("the MDP has no state-action pair")
@@ -84,7 +84,7 @@ def _check(R, Q, s, a, S: int) -> None:
     bad = np.flatnonzero(np.abs(sums - 1.0) > _ROW_SUM_TOL)
     if bad.size:
         raise ValueError(f"Q's row for state {s[bad[0]]}, action {a[bad[0]]} sums to {sums[bad[0]]:.9g}, not 1")
-    order = None if _in_order(s, a, S) else np.lexsort((a, s))  # not s (max a + 1) + a: that overflows int64
+    order = None if in_order else np.lexsort((a, s))  # not s (max a + 1) + a: that overflows int64
     if order is not None and np.any((np.diff(s[order]) == 0) & (np.diff(a[order]) == 0)):
         raise ValueError("a state-action pair is listed twice in s_indices / a_indices")
     if np.unique(s).size != S:
@@ -123,11 +123,12 @@ class ExplicitMDP:
         if not isinstance(self.maximize, bool):
             raise TypeError(f"maximize must be True or False, got {self.maximize!r}")
         R, Q, s, a = _pair_form(self.R, self.Q, self.s_indices, self.a_indices)
-        _check(R, Q, s, a, Q.shape[1])
+        in_order = _in_order(s, a, Q.shape[1])
+        _check(R, Q, s, a, Q.shape[1], in_order)
         set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
         set_("gamma", float(self.gamma))
         set_("_pairs", (R, Q, s, a))
-        set_("_regular", _in_order(s, a, Q.shape[1]) and bool(np.all(np.diff(Q.indptr) == self.n_successors)))
+        set_("_regular", in_order and bool(np.all(np.diff(Q.indptr) == self.n_successors)))
         self._check_layout()
 
     steps = 1

@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from gpi_jax.dp.settings import RESIDUAL
+
 __all__ = ["Config", "LoopState", "chunk_length", "config", "error_bound", "runner", "start_state"]
 
 _MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
@@ -251,12 +253,8 @@ def error_bound(residual: float, *, gamma: float, steps: int, backward: bool, te
     """
     u = float(np.finfo(np.dtype(dtype)).eps) / 2  # unit roundoff: round to nearest
     delta = (terms + 3) * u * (scale + 2 * (collision_cost + gamma * scale))
-    if rule is not None and rule.midpoint:
-        return rule.bound(residual, gamma=gamma, contraction=gamma**steps if backward else gamma) \
-            + delta / (1 - gamma)
-    if backward:
-        return residual / (1 - gamma**steps) + delta / (1 - gamma)
-    return (residual + delta) / (1 - gamma)
+    contraction = gamma**steps if backward else gamma
+    return (rule or RESIDUAL).bound(residual, gamma=gamma, contraction=contraction) + delta / (1 - gamma)
 
 
 def chunk_length(T: int, chunk: int) -> int:
