@@ -28,7 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.dp.backups.grid import ROW_CHUNK
-from gpi_jax.dp.grid_mdp import StoredModel
+from gpi_jax.dp.grid_mdp import StoredModel, check_horizon
+from gpi_jax.dp.settings import discount_sum
 
 __all__ = ["ExplicitMDP"]
 
@@ -108,6 +109,9 @@ class ExplicitMDP:
         gamma: discount in ``(0, 1)`` (QuantEcon's ``beta``).
         s_indices, a_indices: ``[L]`` state and action of each pair (the pair form only).
         maximize: ``R`` is a reward to maximise (QuantEcon's convention), else a cost to minimise.
+        horizon: ``H`` stages of a finite-horizon MDP (``None``: discounted, infinite); ``gamma`` may then
+            be 1, and :func:`gpi_jax.solve_mdp` runs backward induction (QuantEcon's ``backward_induction``).
+        terminal: with ``horizon``, ``[S]`` the reward (or cost) of ending in each state (default 0).
     """
 
     R: np.ndarray
@@ -116,17 +120,23 @@ class ExplicitMDP:
     s_indices: np.ndarray | None = None
     a_indices: np.ndarray | None = None
     maximize: bool = True
+    horizon: int | None = None
+    terminal: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        if not 0.0 < float(self.gamma) < 1.0:
-            raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
+        set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
+        check_horizon(self, set_)
         if not isinstance(self.maximize, bool):
             raise TypeError(f"maximize must be True or False, got {self.maximize!r}")
         R, Q, s, a = _pair_form(self.R, self.Q, self.s_indices, self.a_indices)
         in_order = _in_order(s, a, Q.shape[1])
         _check(R, Q, s, a, Q.shape[1], in_order)
-        set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
-        set_("gamma", float(self.gamma))
+        if self.terminal is not None:
+            term = np.asarray(self.terminal, dtype=float)
+            if term.shape != (Q.shape[1],) or not np.all(np.isfinite(term)):
+                raise ValueError(f"terminal must hold {Q.shape[1]} finite values (one per state), "
+                                 f"got shape {term.shape}")
+            set_("terminal", term)
         set_("_pairs", (R, Q, s, a))
         set_("_regular", in_order and bool(np.all(np.diff(Q.indptr) == self.n_successors)))
         self._check_layout()
@@ -212,12 +222,20 @@ class ExplicitMDP:
                 jnp.asarray(s, jnp.int32), jnp.asarray(a, jnp.int32), jnp.asarray(cost, dt), S=rows, A=A, K=K)
         return StoredModel(succ=succ, prob=prob, cost=cost, occupied=jnp.zeros((1, S), dt))
 
+    def terminal_values(self, dtype) -> jax.Array:
+        """``[S]``: the terminal cost (the negated reward when ``maximize``), 0 without ``terminal``."""
+        term = np.zeros(self.n_states) if self.terminal is None else self.terminal
+        return jnp.asarray(-term if self.maximize else term, dtype)
+
     def check_overflow(self, dtype, gamma: float) -> None:
         """Refuses rewards whose discounted values (and their differences) would overflow ``dtype``."""
         big, limit = float(np.abs(self._pairs[0]).max()), float(jnp.finfo(dtype).max)
-        if not 2 * big / (1 - gamma) < limit:  # a value, and a residual (twice one), must stay finite
+        if self.terminal is not None:
+            big = max(big, float(np.abs(self.terminal).max()))
+        most = big * discount_sum(gamma, self.horizon) + (big if self.horizon else 0.0)
+        if not 2 * most < limit:  # a value, and a residual (twice one), must stay finite
             raise ValueError(f"R reaches |R| = {big:.3g}: with gamma={gamma} the values reach "
-                             f"{big / (1 - gamma):.3g} and their differences twice that, beyond "
+                             f"{most:.3g} and their differences twice that, beyond "
                              f"{np.dtype(dtype).name}'s largest {limit:.3g}; scale R down or solve in float64")
 
 

@@ -47,6 +47,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from typing import Any
 
 import jax
@@ -238,6 +239,7 @@ def _result(backup, record: dict, cfg: Config, settings: SolverSettings, st: Loo
     bound = error_bound(residual, gamma=backup.gamma, steps=backup.steps, backward=cfg.backward,
                         terms=backup.terms, dtype=value.dtype, scale=float(np.abs(value).max(initial=0.0)),
                         collision_cost=backup.collision_cost, rule=cfg.rule)
+    _warn_loose(residual <= cfg.tol, float(bound), value, cfg.tol)
     return SolveResult(value=value, policy_index=_host(st.policy), converged=residual <= cfg.tol,
                        residual=residual, error_bound=float(bound), iterations=it, residual_history=history,
                        method=settings.method, sweep=settings.sweep, stopping=settings.stopping.name,
@@ -246,3 +248,12 @@ def _result(backup, record: dict, cfg: Config, settings: SolverSettings, st: Loo
                        shifted_passes=int(st.shifted),
                        compile_seconds=compile_s, solve_seconds=solve_s, cpu_seconds=cpu_s, settings=settings,
                        record=record)
+
+
+def _warn_loose(converged: bool, bound: float, value: np.ndarray, tol: float) -> None:
+    """Warns when a converged solve's error bound exceeds a tenth of the value's range (``gamma`` near 1)."""
+    spread = float(value.max() - value.min()) if value.size else 0.0
+    if converged and spread > 0 and bound > 0.1 * spread:
+        warnings.warn(f"converged at tol={tol:g}, but the error bound {bound:.3g} is more than a tenth of the "
+                      f"value's range {spread:.3g}: lower tol (the bound scales with tol / (1 - gamma)), or solve "
+                      "in float64 if the bound is rounding", RuntimeWarning, stacklevel=5)

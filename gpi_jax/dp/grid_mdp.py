@@ -38,7 +38,7 @@ from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp
 from gpi_jax.problem.inputs import integer
 
 __all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
-           "stored_model", "successors", "to_sa_pairs"]
+           "check_horizon", "stored_model", "successors", "terminal_values", "to_sa_pairs"]
 
 
 def _axis(a, i: int) -> tuple[float, ...]:
@@ -69,6 +69,12 @@ class GridMDP:
         quad_nodes: Gauss-Hermite points per noisy axis.
         safe_control: ``[m]`` what a table policy answers to a non-finite state (default: the control
             of least norm, the first on a tie).
+        horizon: ``H`` stages of a finite-horizon MDP (``None``: discounted, infinite). Then ``step``,
+            ``cost`` and ``sigma`` see the stage ``k = 0 .. H-1``, ``free`` also ``k = H``, ``steps`` becomes
+            ``H`` (a model per stage), ``gamma`` may be 1, and :func:`gpi_jax.solve_mdp` runs backward
+            induction (:mod:`gpi_jax.dp.horizon`).
+        terminal: with ``horizon``, ``terminal(x [..., N], xp) -> [...]``, the cost of ending at ``x``
+            (default 0).
     """
 
     step: Callable
@@ -83,6 +89,8 @@ class GridMDP:
     collision_cost: float = 0.0
     quad_nodes: int = QUAD_NODES
     safe_control: Sequence[float] | None = None
+    horizon: int | None = None
+    terminal: Callable | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
@@ -114,10 +122,8 @@ class GridMDP:
             if len(sigma) != len(axes) or not all(math.isfinite(s) and s >= 0 for s in sigma):
                 raise ValueError(f"sigma must hold {len(axes)} finite standard deviations >= 0, got {self.sigma}")
             set_("sigma", sigma)
-        if not 0.0 < float(self.gamma) < 1.0:
-            raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
-        set_("gamma", float(self.gamma))
         set_("steps", integer("steps", self.steps, 1))
+        check_horizon(self, set_)
         set_("quad_nodes", integer("quad_nodes", self.quad_nodes, 1))
         if self.quad_nodes > MAX_QUAD_NODES:
             raise ValueError(f"quad_nodes must be <= {MAX_QUAD_NODES}, got {self.quad_nodes}")
@@ -148,6 +154,25 @@ class GridMDP:
         points on a noisy axis, or its window of :func:`_window` nodes)."""
         noisy = self.noisy_axes()
         return math.prod((_window(self, i) or 2 * self.quad_nodes) if i in noisy else 2 for i in range(len(self.axes)))
+
+
+def check_horizon(mdp, set_) -> None:
+    """Checks ``gamma``, ``horizon`` and ``terminal`` (a GridMDP's or an ExplicitMDP's); a horizon sets ``steps``."""
+    H = integer("horizon", mdp.horizon, 1, none_ok=True)
+    if H is None and mdp.terminal is not None:
+        raise ValueError("terminal is the cost of a finite horizon's last stage: give horizon=H with it")
+    top = 1.0 if H is not None else 0.0  # a finite sum may be undiscounted
+    if not (0.0 < float(mdp.gamma) < 1.0 or float(mdp.gamma) == top):
+        raise ValueError(f"gamma must lie in (0, 1){' or be 1' if H else ''}, got {mdp.gamma}")
+    set_("gamma", float(mdp.gamma))
+    if H is not None and isinstance(mdp, GridMDP):
+        if mdp.steps not in (1, H):
+            raise ValueError(f"a finite-horizon MDP's functions see the stage k = 0 .. H-1, so steps is H = {H}; "
+                             f"got steps={mdp.steps}")
+        if mdp.terminal is not None and not callable(mdp.terminal):
+            raise TypeError(f"terminal must be a function terminal(x, xp), got {mdp.terminal!r}")
+        set_("steps", H)
+    set_("horizon", H)
 
 
 def node_states(mdp: GridMDP, xp=np):
@@ -275,11 +300,25 @@ class StoredModel:
 
 
 def occupied_nodes(mdp: GridMDP, dtype=jnp.float32) -> jax.Array:
-    """``[T, S]``: 1.0 where node ``s`` at step ``k`` is outside the free space (0 everywhere without ``free``)."""
+    """``[T, S]`` (``[H + 1, S]`` with a horizon: stage ``H`` too): 1.0 where node ``s`` at step ``k`` is
+    outside the free space (0 everywhere without ``free``)."""
+    stages = mdp.steps + (mdp.horizon is not None)
     if mdp.free is None:
-        return jnp.zeros((mdp.steps, mdp.n_states), dtype)
+        return jnp.zeros((stages, mdp.n_states), dtype)
     x = node_states(mdp, jnp)
-    return jnp.stack([1.0 - jnp.asarray(mdp.free(k, x, jnp), dtype) for k in range(mdp.steps)])
+    return jnp.stack([1.0 - jnp.asarray(mdp.free(k, x, jnp), dtype) for k in range(stages)])
+
+
+def terminal_values(mdp: GridMDP, dtype=jnp.float32) -> jax.Array:
+    """``[n1, ..., nN]``: the terminal cost on every node (0 without ``terminal``); refuses non-finite ones."""
+    shape = mdp.shape[1:]
+    if mdp.terminal is None:
+        return jnp.zeros(shape, dtype)
+    x = node_states(mdp, jnp)
+    v = jnp.broadcast_to(jnp.asarray(mdp.terminal(x, jnp), dtype), x.shape[:1])
+    if not bool(jnp.all(jnp.isfinite(v))):
+        raise ValueError(f"terminal returned non-finite values on {int((~jnp.isfinite(v)).sum())} nodes")
+    return v.reshape(shape)
 
 
 def chunked_states(mdp: GridMDP, chunk: int, dtype=jnp.float32, *, multiple: int = 1) -> jax.Array:

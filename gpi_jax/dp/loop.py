@@ -18,7 +18,8 @@ from jax import lax
 
 from gpi_jax.dp.settings import RESIDUAL
 
-__all__ = ["Config", "LoopState", "chunk_length", "config", "error_bound", "runner", "start_state"]
+__all__ = ["Config", "LoopState", "chunk_length", "config", "error_bound", "rounding", "runner",
+           "start_state"]
 
 _MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
 #: Under the span rule, a policy's evaluation ends once a sweep's change has a half-span at most this share
@@ -52,6 +53,7 @@ class Config:
     backward: bool
     chunk: int  # steps between early-end checks of a backward value-iteration pass
     rule: Any  # a StoppingRule: what is compared with tol, and whether the value is corrected
+    krylov: Any = None  # a Krylov: evaluations by a Krylov solver
     eval_tol: Any = dataclasses.field(default=None, compare=False)  # policy iteration's: tol (1 - gamma)
 
     def tolerances(self):
@@ -134,6 +136,8 @@ def _evaluations(cfg: Config, data, V, pol, r):
     policy iteration; under the span rule, at most ``eval_sweeps``, until a sweep's change has a
     half-span ``<= EVAL_SHARE r`` of the improvement's ``r``); returns ``(V, sweeps run)``."""
     pdata = cfg.backup.policy_data(data, pol)
+    if cfg.krylov is not None:
+        return _krylov(cfg, data, pdata, V, r)
     if not cfg.exact and not cfg.rule.midpoint:
         return lax.fori_loop(0, cfg.eval_sweeps, lambda _, v: _evaluation_sweep(cfg, data, pdata, v), V), \
             jnp.int32(cfg.eval_sweeps)
@@ -160,6 +164,27 @@ def _evaluations(cfg: Config, data, V, pol, r):
 
     v, n, _ = lax.while_loop(go, one, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))
     return v, n
+
+
+def _krylov(cfg: Config, data, pdata, V, r):
+    """``(V, 0)``: ``(I - gamma P_pi) V = c_pi`` solved from ``V`` by the settings' Krylov solver until its
+    residual's 2-norm is ``<= forcing r`` (:class:`~gpi_jax.dp.settings.Krylov`); ``P_pi`` is ``T_pi`` less
+    its constant part, applied synchronously to every step (one period's equations at once)."""
+    b, kr = cfg.backup, cfg.krylov
+    solver = kr.solver or jax.scipy.sparse.linalg.bicgstab
+
+    def t_pi(v):
+        return _synchronous(b, lambda vn, k: b.evaluate(data, pdata, vn, k), v).astype(V.dtype)
+
+    c = t_pi(jnp.zeros_like(V))
+    g = jnp.asarray(b.gamma, V.dtype)
+    # Rows of P_pi sum to 1, so (I - gamma P_pi) 1 = (1 - gamma) 1: the slowest direction for gamma near 1,
+    # moved to 1 by a right preconditioner, M = I + gamma / (1 - gamma) * mean (M^-1 = I - gamma * mean).
+    precond = lambda y: y + g / (1 - g) * y.mean()  # noqa: E731
+    operator = lambda y: (lambda v: v - (t_pi(v) - c))(precond(y))  # noqa: E731
+    y, _ = solver(operator, c, V - g * V.mean(), tol=0.0, atol=(kr.forcing * r).astype(V.dtype),
+                  maxiter=kr.max_iter)
+    return precond(y).astype(V.dtype), jnp.int32(0)
 
 
 def _measure(rule, d):
@@ -191,7 +216,8 @@ def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
     T = b.steps
     V = st.value
     if cfg.backward:
-        may_end = (st.iteration > 0) & ~st.ended_early & (cfg.eval_sweeps == 0) & (not cfg.exact)
+        may_end = (st.iteration > 0) & ~st.ended_early & (cfg.eval_sweeps == 0) & (not cfg.exact) \
+            & (cfg.krylov is None)
         V, pol, seam, steps, shifted = _backward_pass(cfg, data, V, st.policy, may_end)
         v_seam, p_seam = b.improve(data, _at(V, (seam + 1) % T), seam)
         v_seam = v_seam.astype(V.dtype)
@@ -206,7 +232,7 @@ def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
         nxt, ended, steps, shifted = TV, jnp.bool_(False), jnp.int32(T), jnp.bool_(False)
         measured = TV + (b.gamma / (1 - b.gamma) * mid).astype(V.dtype) if cfg.rule.midpoint else V
     stop = (r <= cfg.tol) | (st.iteration + 1 >= cfg.max_iter) | ~jnp.isfinite(r)
-    work = cfg.eval_sweeps > 0 or cfg.exact
+    work = cfg.eval_sweeps > 0 or cfg.exact or cfg.krylov is not None
     V_next, n = lax.cond(stop, lambda: (measured, jnp.int32(0)),
                          lambda: _evaluations(cfg, data, nxt, pol, r) if work else (nxt, jnp.int32(0)))
     return LoopState(value=V_next, policy=pol.astype(jnp.int32), residual=r, iteration=st.iteration + 1,
@@ -251,10 +277,16 @@ def error_bound(residual: float, *, gamma: float, steps: int, backward: bool, te
         rule: the :class:`~gpi_jax.dp.settings.StoppingRule` that measured ``residual`` (``None``: the
             residual rule).
     """
-    u = float(np.finfo(np.dtype(dtype)).eps) / 2  # unit roundoff: round to nearest
-    delta = (terms + 3) * u * (scale + 2 * (collision_cost + gamma * scale))
+    delta = rounding(terms=terms, dtype=dtype, scale=scale, collision_cost=collision_cost, gamma=gamma)
     contraction = gamma**steps if backward else gamma
     return (rule or RESIDUAL).bound(residual, gamma=gamma, contraction=contraction) + delta / (1 - gamma)
+
+
+def rounding(*, terms: int, dtype, scale: float, collision_cost: float, gamma: float) -> float:
+    """How far one computed backup may lie from the exact one, ``(terms + 3) u (scale + 2 (lambda + gamma
+    scale))`` with ``u`` the dtype's unit roundoff (:mod:`gpi_jax.dp.gpi`)."""
+    u = float(np.finfo(np.dtype(dtype)).eps) / 2  # round to nearest
+    return (terms + 3) * u * (scale + 2 * (collision_cost + gamma * scale))
 
 
 def chunk_length(T: int, chunk: int) -> int:
@@ -267,4 +299,4 @@ def config(backup, settings) -> Config:
     return Config(backup=backup, tol=float(settings.tol), max_iter=int(settings.max_iter),
                    eval_sweeps=int(settings.eval_sweeps or 0), exact=settings.policy_iteration,
                    backward=settings.sweep == "backward", chunk=chunk_length(backup.steps, settings.chunk),
-                   rule=settings.stopping)
+                   rule=settings.stopping, krylov=settings.krylov)

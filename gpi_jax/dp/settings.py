@@ -17,8 +17,8 @@ from collections.abc import Callable
 
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "SolverSettings", "StoppingRule",
-           "step_name"]
+__all__ = ["KRYLOV", "MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "Krylov", "SolverSettings",
+           "StoppingRule", "discount_sum", "step_name"]
 
 #: Orders of the sweep over ``k``: ``"backward"`` (Gauss-Seidel, the default) or ``"synchronous"`` (Jacobi).
 SWEEPS = ("backward", "synchronous")
@@ -58,6 +58,40 @@ RESIDUAL = StoppingRule("residual", midpoint=False)
 #: Stop on the span of ``T V - V`` and return the midpoint of the McQueen-Porteus bounds (QuantEcon's rule).
 SPAN = StoppingRule("span", midpoint=True)
 
+@dataclasses.dataclass(frozen=True)
+class Krylov:
+    """Inexact policy iteration: each greedy policy's evaluation ``(I - gamma P_pi) V = c_pi`` solved by a
+    Krylov method of ``jax.scipy.sparse.linalg``, matrix-free (the backup's ``T_pi`` as the operator), to
+    a tolerance tied to the current measure ``r`` (Gargiani et al.'s inexact policy iteration).
+
+    Attributes:
+        solver: ``solver(A, b, x0, *, tol, atol, maxiter) -> (x, info)``, a module-level function (static
+            and hashable): ``None`` for ``jax.scipy.sparse.linalg.bicgstab`` (measured faster than GMRES
+            on the pendulum, ``docs/performance.md``); ``jax.scipy.sparse.linalg.gmres`` also fits.
+        forcing: the evaluation stops once its linear residual ``||c_pi - (I - gamma P_pi) V||_2`` is at
+            most ``forcing r`` (the 2-norm bounds the sup norm: the evaluation is never looser than asked).
+        max_iter: the solver's iterations per evaluation at most (GMRES: restarts).
+    """
+
+    solver: Callable | None = None
+    forcing: float = 0.1
+    max_iter: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.solver is not None and not callable(self.solver):
+            raise TypeError(f"solver must be a Krylov solver function or None, got {self.solver!r}")
+        if not (isinstance(self.forcing, (int, float)) and 0 < self.forcing < 1):
+            raise ValueError(f"forcing must lie in (0, 1), got {self.forcing!r}")
+        integer("max_iter", self.max_iter, 1)
+
+    @property
+    def name(self) -> str:
+        return getattr(self.solver, "__name__", "krylov") if self.solver is not None else "bicgstab"
+
+
+#: Inexact policy iteration with BiCGStab, forcing 0.1.
+KRYLOV = Krylov()
+
 #: A generic MDP's defaults: modified policy iteration with 20 evaluation sweeps per improvement, at
 #: most 10,000 improvements, stopped on the span; backward passes when it is time-periodic,
 #: synchronous when stationary.
@@ -91,6 +125,9 @@ class SolverSettings:
             [X, Y, H]``; ``None``: :func:`gpi_jax.dp.bellman.evaluate_step`.
         stopping: a :class:`StoppingRule`, :data:`RESIDUAL` or :data:`SPAN`; ``None``: the problem's
             default (the residual for the tracking problem, the span for a user's MDP).
+        krylov: a :class:`Krylov` (:data:`KRYLOV`): inexact policy iteration, each policy evaluated by
+            a Krylov solver (``eval_sweeps`` and ``policy_iteration`` are then unused); ``None``: sweeps.
+            For ``gamma`` near 1, where sweeps contract slowly.
     """
 
     tol: float = 1e-3
@@ -104,6 +141,7 @@ class SolverSettings:
     improve: Callable | None = None
     evaluate: Callable | None = None
     stopping: StoppingRule | None = None
+    krylov: Krylov | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
@@ -119,6 +157,8 @@ class SolverSettings:
             raise ValueError(f"sweep must be one of {SWEEPS} or None, got {self.sweep!r}")
         if self.stopping is not None and not isinstance(self.stopping, StoppingRule):
             raise TypeError(f"stopping must be RESIDUAL, SPAN or None, got {self.stopping!r}")
+        if self.krylov is not None and not isinstance(self.krylov, Krylov):
+            raise TypeError(f"krylov must be a Krylov (gpi_jax.KRYLOV) or None, got {self.krylov!r}")
         for name in ("improve", "evaluate"):
             fn = getattr(self, name)
             if fn is not None and not callable(fn):
@@ -136,7 +176,10 @@ class SolverSettings:
 
     @property
     def method(self) -> str:
-        """``"value_iteration"``, ``"gpi(m=N)"`` or ``"policy_iteration"``, as tables record it."""
+        """``"value_iteration"``, ``"gpi(m=N)"``, ``"policy_iteration"`` or ``"inexact_pi(bicgstab)"``, as
+        tables record it."""
+        if self.krylov is not None:
+            return f"inexact_pi({self.krylov.name})"
         if self.policy_iteration:
             return "policy_iteration"
         return "value_iteration" if not self.eval_sweeps else f"gpi(m={self.eval_sweeps})"
@@ -146,6 +189,14 @@ class SolverSettings:
         from gpi_jax.dp import bellman, box
 
         return self.improve or box.cheaper_step(model), self.evaluate or bellman.evaluate_step
+
+
+def discount_sum(gamma: float, horizon: int | None = None) -> float:
+    """``sum_k gamma^k`` over ``horizon`` stages (``None``: infinitely many): the most a value multiplies a
+    per-stage cost by, what overflow checks and rounding bounds scale with."""
+    if horizon is None:
+        return 1.0 / (1.0 - gamma)
+    return float(horizon) if gamma == 1.0 else (1.0 - gamma**horizon) / (1.0 - gamma)
 
 
 def step_name(fn: Callable) -> str:

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.dp.backups.grid import GridBackup
 from gpi_jax.dp.explicit_mdp import ExplicitMDP
 from gpi_jax.dp.gpi import SolveResult, solve
-from gpi_jax.dp.grid_mdp import GridMDP
+from gpi_jax.dp.grid_mdp import GridMDP, terminal_values
+from gpi_jax.dp.horizon import solve_horizon
 from gpi_jax.dp.prepared import PATHS, PreparedMDP, choose_path, prepare, stored_bytes
 from gpi_jax.dp.settings import SolverSettings
 
@@ -58,6 +60,27 @@ def _prepared(mdp, path, dtype: str, chunk: int, devices) -> tuple[PreparedMDP, 
     return mdp, 0.0
 
 
+def _checked(raw, gamma, checkpoint) -> float | None:
+    """``gamma`` as a float (or ``None``), after refusing what this MDP cannot be solved with."""
+    if isinstance(raw, ExplicitMDP) and checkpoint is not None:
+        raise ValueError("an ExplicitMDP is solved on the stored path without checkpoints (it has none of the "
+                         f"functions a checkpoint records), got checkpoint={checkpoint!r}")
+    horizon = getattr(raw, "horizon", None)
+    if gamma is not None and not (0.0 < float(gamma) < 1.0 or (horizon and float(gamma) == 1.0)):
+        raise ValueError(f"gamma must lie in (0, 1){' or be 1' if horizon else ''}, got {gamma}")
+    if horizon and checkpoint is not None:
+        raise ValueError(f"a finite horizon is solved in one pass of {horizon} backups, with no checkpoint; "
+                         f"got checkpoint={checkpoint!r}")
+    return None if gamma is None else float(gamma)
+
+
+def _finite(backup: GridBackup, prepared: PreparedMDP, settings: SolverSettings) -> SolveResult:
+    """Backward induction from the MDP's terminal values (:mod:`gpi_jax.dp.horizon`)."""
+    raw, jdt = prepared.mdp, jnp.dtype(prepared.dtype)
+    terminal = raw.terminal_values(jdt) if isinstance(raw, ExplicitMDP) else terminal_values(raw, jdt)
+    return solve_horizon(backup, prepared.data, terminal, settings, horizon=raw.horizon)
+
+
 def solve_mdp(mdp: GridMDP | ExplicitMDP | PreparedMDP, settings: SolverSettings | None = None, *,
               gamma: float | None = None, path: str | None = None, dtype: str = "float32", chunk: int = 16384,
               checkpoint=None, checkpoint_every: float = 600.0, resume: bool = False,
@@ -70,6 +93,8 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP | PreparedMDP, settings: SolverSettings
     ``build_seconds`` is 0. Value iteration (``eval_sweeps=0``), modified policy iteration or policy
     iteration (``policy_iteration=True``), backward or synchronous sweeps, the residual or the span
     rule: fields of ``settings``, whose ``None`` fields take :data:`~gpi_jax.dp.settings.MDP_DEFAULTS`.
+    An MDP with a ``horizon`` is solved by backward induction instead (:mod:`gpi_jax.dp.horizon`): value
+    ``[H + 1, *S]`` (stage ``H`` the terminal), policy ``[H, *S]``, exact for the model.
 
     Args:
         settings: ``tol``, ``max_iter``, ``eval_sweeps``, ``policy_iteration``, ``sweep``, ``stopping``,
@@ -93,12 +118,7 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP | PreparedMDP, settings: SolverSettings
         FloatingPointError: the value became non-finite.
     """
     settings = settings or SolverSettings()
-    if isinstance(getattr(mdp, "mdp", mdp), ExplicitMDP) and checkpoint is not None:
-        raise ValueError("an ExplicitMDP is solved on the stored path without checkpoints (it has none of the "
-                         f"functions a checkpoint records), got checkpoint={checkpoint!r}")
-    if gamma is not None and not 0.0 < float(gamma) < 1.0:
-        raise ValueError(f"gamma must lie in (0, 1), got {gamma}")
-    gamma = None if gamma is None else float(gamma)
+    gamma = _checked(getattr(mdp, "mdp", mdp), gamma, checkpoint)
     prepared, built = _prepared(mdp, path, dtype, chunk, settings.devices)
     raw = prepared.mdp
     explicit = isinstance(raw, ExplicitMDP)
@@ -107,8 +127,11 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP | PreparedMDP, settings: SolverSettings
     backup = GridBackup(mdp=raw, path=prepared.path, dtype_name=prepared.dtype,
                         mesh=prepared.mesh if prepared.path == "matrix-free" else None, explicit=explicit,
                         discount=gamma)
-    result = solve(backup, prepared.data, settings, progress=progress, checkpoint=checkpoint,
-                   checkpoint_every=checkpoint_every, resume=resume)
+    if raw.horizon:
+        result = _finite(backup, prepared, settings)
+    else:
+        result = solve(backup, prepared.data, settings, progress=progress, checkpoint=checkpoint,
+                       checkpoint_every=checkpoint_every, resume=resume)
     result = dataclasses.replace(result, build_seconds=built)
     if explicit and raw.maximize:
         result = dataclasses.replace(result, value=-result.value)

@@ -19,6 +19,7 @@ import numpy as np
 from jax import lax
 
 from gpi_jax.dp.grid_mdp import GridMDP, all_pairs, chunked_states
+from gpi_jax.dp.settings import discount_sum
 from gpi_jax.problem.inputs import integer
 
 __all__ = ["MAX_STEPS", "check_functions", "check_sizes", "min_working_bytes"]
@@ -217,14 +218,14 @@ def _refuse_bad(mdp: GridMDP, k: int, name: str, found, chunk: int) -> None:
 def _refuse_overflow(mdp: GridMDP, k: int, dtype: np.dtype, sizes, at, chunk: int) -> None:
     """Raises ValueError where the largest ``|cost|`` at step ``k`` could overflow ``dtype`` once discounted.
 
-    A value is at most ``(max |cost| + collision_cost) / (1 - gamma)`` in magnitude (the collision cost
+    A value is at most ``(max |cost| + collision_cost) sum_k gamma^k`` in magnitude (the collision cost
     only with ``free``), and a residual, the difference of two values, twice that: both must stay finite.
     """
     sizes, at = np.asarray(sizes), np.asarray(at)
     c = int(np.argmax(sizes))
     big = float(sizes[c])
     lam = mdp.collision_cost if mdp.free is not None else 0.0
-    bound = (big + lam) / (1.0 - mdp.gamma)
+    bound = (big + lam) * discount_sum(mdp.gamma, mdp.horizon)
     limit = float(jnp.finfo(dtype).max)
     if 2.0 * bound < limit:
         return

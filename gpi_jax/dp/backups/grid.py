@@ -148,8 +148,8 @@ class GridBackup:
         return tree
 
     def _continuation(self, occ, v_next, k):
-        """``[S]``: ``lambda occ_{k+1} + gamma V_{k+1}``."""
-        k1 = (k + 1) % self.steps
+        """``[S]``: ``lambda occ_{k+1} + gamma V_{k+1}`` (``occ [T, S]``, or a horizon's ``[H + 1, S]``)."""
+        k1 = (k + 1) % occ.shape[0]
         return self.collision_cost * _row(occ, k1) + self.gamma * v_next.reshape(-1)
 
     def _out(self, a):
@@ -264,7 +264,9 @@ class GridBackup:
 
     def record(self) -> dict[str, Any]:
         if self.explicit:
-            return {"explicit": f"{self.mdp.n_states} states, {self.n_controls} actions", "gamma": self.gamma}
+            horizon = {} if self.mdp.horizon is None else {"horizon": self.mdp.horizon}
+            return {"explicit": f"{self.mdp.n_states} states, {self.n_controls} actions", "gamma": self.gamma,
+                    **horizon}
         return {**mdp_record(self.mdp), "gamma": self.gamma}
 
 
@@ -301,4 +303,16 @@ def mdp_record(mdp: grid_mdp.GridMDP) -> dict[str, Any]:
             "quad_nodes": mdp.quad_nodes, "collision_cost": float(mdp.collision_cost),
             "safe_control": np.asarray(mdp.safe_control),
             "sigma": f"function#{_digest(*sigmas)}" if callable(mdp.sigma) else np.asarray(mdp.sigma),
-            "step": _digest(*steps), "cost": _digest(*costs), "free": "none" if mdp.free is None else _digest(*frees)}
+            "step": _digest(*steps), "cost": _digest(*costs), "free": "none" if mdp.free is None else _digest(*frees),
+            **_horizon_record(mdp, x)}
+
+
+def _horizon_record(mdp: grid_mdp.GridMDP, x) -> dict[str, Any]:
+    """A finite horizon's ``H``, and fingerprints of the terminal cost and of ``free`` at stage ``H``
+    (nothing for an infinite one: its records stay as they were)."""
+    if mdp.horizon is None:
+        return {}
+    with np.errstate(all="ignore"):
+        term = np.zeros(len(x)) if mdp.terminal is None else np.broadcast_to(mdp.terminal(x, np), x.shape[:1])
+        last = np.zeros(len(x)) if mdp.free is None else mdp.free(mdp.horizon, x, np)
+    return {"horizon": mdp.horizon, "terminal": _digest(term, last)}

@@ -1,0 +1,121 @@
+"""Finite horizons: backward induction against a dense one written here, and against QuantEcon's."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from gpi_jax import ExplicitMDP, GridMDP, SolverSettings, solve_mdp
+from gpi_jax.dp.grid_mdp import stored_model
+
+
+def _dense_induction(R, Q, gamma, H, terminal):
+    """``(V [H + 1, S], sigma [H, S])`` maximising rewards on dense ``R [S, A]``, ``Q [S, A, S]``."""
+    V = [terminal]
+    sig = []
+    for _ in range(H):
+        q = R + gamma * Q @ V[0]
+        V.insert(0, q.max(-1))
+        sig.insert(0, q.argmax(-1))
+    return np.stack(V), np.stack(sig)
+
+
+def _random(seed, S, A):
+    rng = np.random.default_rng(seed)
+    R = rng.normal(size=(S, A))
+    Q = rng.random((S, A, S)) ** 8
+    Q /= Q.sum(-1, keepdims=True)
+    return R, Q, rng.normal(size=S)
+
+
+@pytest.mark.parametrize("gamma", [0.95, 1.0])
+def test_explicit_backward_induction_matches_a_dense_one(gamma):
+    R, Q, term = _random(1, 40, 3)
+    with jax.enable_x64(True):
+        r = solve_mdp(ExplicitMDP(R, Q, gamma, horizon=12, terminal=term), dtype="float64")
+    V, sig = _dense_induction(R, Q, gamma, 12, term)
+    assert r.value.shape == (13, 40) and r.policy_index.shape == (12, 40)
+    np.testing.assert_allclose(r.value, V, atol=1e-12)
+    assert np.array_equal(r.policy_index, sig)
+    assert r.converged and r.residual == 0.0 and r.method == "backward_induction" and r.stopping == "exact"
+    assert 0 < r.error_bound < 1e-10
+
+
+def test_explicit_backward_induction_matches_quantecon():
+    markov = pytest.importorskip("quantecon.markov")
+    R, Q, term = _random(2, 1000, 4)
+    vs, sigma = markov.backward_induction(markov.DiscreteDP(R, Q, 0.95), 30, term)
+    with jax.enable_x64(True):
+        r = solve_mdp(ExplicitMDP(R, Q, 0.95, horizon=30, terminal=term), dtype="float64")
+    assert np.abs(r.value - vs).max() < 1e-9
+    assert np.array_equal(r.policy_index, sigma)
+
+
+def _moving_wall_mdp(**kw):
+    """A 1-D walker, its cost and wall changing with the stage, a terminal cost."""
+    kw.setdefault("terminal", lambda x, xp: 4 * x[..., 0] ** 2)
+    return GridMDP(step=lambda k, x, u, xp: x + 0.1 * u,
+                   cost=lambda k, x, u, xp: (x[..., 0] - 0.03 * k) ** 2 + 0.01 * u[..., 0] ** 2,
+                   axes=[np.linspace(-1, 1, 17)], controls=np.linspace(-1, 1, 5), sigma=[0.07],
+                   free=lambda k, x, xp: x[..., 0] < 0.8 - 0.05 * k, collision_cost=3.0, **kw)
+
+
+@pytest.mark.parametrize("path", ["stored", "matrix-free"])
+def test_grid_backward_induction_matches_the_dense_law_of_the_same_model(path):
+    H, gamma = 8, 1.0
+    mdp = _moving_wall_mdp(horizon=H, gamma=gamma)
+    with jax.enable_x64(True):
+        r = solve_mdp(mdp, dtype="float64", path=path)
+        m = stored_model(mdp, np.float64)
+    succ, prob, cost = (np.asarray(a) for a in (m.succ, m.prob, m.cost))  # [H, K, S, A]
+    S, A = cost.shape[1:]
+    x = np.linspace(-1, 1, 17)
+    occ = np.stack([(x >= 0.8 - 0.05 * k).astype(float) for k in range(H + 1)])
+    V = 4 * x**2
+    values, policies = [V], []
+    for k in reversed(range(H)):
+        P = np.zeros((S, A, S))
+        for j in range(succ.shape[1]):
+            np.add.at(P, (np.arange(S)[:, None], np.arange(A)[None], succ[k, j]), prob[k, j])
+        q = cost[k] + P @ (3.0 * occ[k + 1] + gamma * V)
+        V = q.min(-1)
+        values.insert(0, V)
+        policies.insert(0, q.argmin(-1))
+    np.testing.assert_allclose(r.value, np.stack(values), atol=1e-11)
+    assert np.array_equal(r.policy_index, np.stack(policies))
+
+
+def test_a_horizon_gives_the_functions_its_stages_and_refuses_what_does_not_fit():
+    seen = set()
+
+    def step(k, x, u, xp):
+        seen.add(k)
+        return x + 0.1 * u
+
+    mdp = dataclasses.replace(_moving_wall_mdp(horizon=5, gamma=0.9), step=step)
+    assert mdp.steps == 5 and mdp.horizon == 5
+    solve_mdp(mdp)
+    assert seen == {0, 1, 2, 3, 4}
+    with pytest.raises(ValueError, match="gamma"):
+        _moving_wall_mdp(gamma=1.0, terminal=None)  # no horizon: gamma must be below 1
+    with pytest.raises(ValueError, match="terminal"):
+        _moving_wall_mdp(gamma=0.9)  # a terminal with no horizon
+    with pytest.raises(ValueError, match="steps"):
+        _moving_wall_mdp(horizon=5, steps=3, gamma=0.9)
+    with pytest.raises(ValueError, match="horizon"):
+        _moving_wall_mdp(horizon=0, gamma=0.9)
+    with pytest.raises(ValueError, match="terminal"):
+        ExplicitMDP(np.zeros((3, 1)), np.full((3, 1, 3), 1 / 3), 0.9, horizon=2, terminal=[0.0, np.nan, 1.0])
+    with pytest.raises(ValueError, match="checkpoint"):
+        solve_mdp(mdp, checkpoint="x.h5")
+
+
+def test_a_horizon_with_a_stage_dependent_wall_steers_clear_of_it_late():
+    mdp = _moving_wall_mdp(horizon=10, gamma=1.0)
+    r = solve_mdp(mdp, SolverSettings())
+    assert np.all(np.isfinite(r.value)) and r.value.shape == (11, 17)
+    # the terminal stage is the terminal cost, the first stages cost more than it where the wall closes in
+    np.testing.assert_allclose(r.value[-1], 4 * np.linspace(-1, 1, 17) ** 2, rtol=1e-6)
