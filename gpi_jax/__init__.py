@@ -30,6 +30,9 @@ _EXPORTS = {
     "GridMDP": "dp.grid_mdp", "ExplicitMDP": "dp.explicit_mdp", "MDPResult": "dp.solve_mdp",
     "solve_mdp": "dp.solve_mdp", "prepare": "dp.prepared", "PreparedMDP": "dp.prepared",
     "RESIDUAL": "dp.settings", "SPAN": "dp.settings", "StoppingRule": "dp.settings",
+    "KRYLOV": "dp.settings", "Krylov": "dp.settings",
+    "reach_avoid": "dp.reach", "ReachResult": "dp.reach", "policy_probability": "control.probability",
+    "Estimate": "control.probability",
     "tracking_mdp": "dp.tracking_mdp", "save_mdp_table": "io.mdp_tables", "load_mdp_table": "io.mdp_tables",
     "load_mdp_policy": "io.mdp_tables", "MDPPolicy": "control.mdp_policy", "simulate_mdp": "control.simulate_mdp",
 }
