@@ -188,8 +188,11 @@ def _run_all(args, names, problem, table, seed_list):
     return course, seeds, failures
 
 
-def _rows(args, course, seeds) -> list[dict]:
-    """One row per controller: course metrics, the seeds' C with its interval, the paired differences."""
+def _rows(args, course, seeds, problem=None, table=None) -> list[dict]:
+    """One row per controller: course metrics, the seeds' C with its interval, the paired differences, and
+    (a table with a collision probability) its windows' predicted and observed collisions."""
+    from gpi_jax.control.collisions import collision_windows
+
     rows = []
     for name, run in course.items():
         row = dict(controller=name, stream="course", **dict(run.metrics))
@@ -200,6 +203,7 @@ def _rows(args, course, seeds) -> list[dict]:
                        seeds_collision_steps=int(sm["collisions"].sum()),
                        seeds_runs_with_collision=int((sm["collisions"] > 0).sum()),
                        seeds_PA_mean=float(sm["PA"].mean()))
+            row.update(collision_windows(problem, table, seeds[name].states) or {})
             # Paired against the CEC (every controller) and, for the hybrid, against the table policy too.
             for other in [o for o in ("cec", "gpi") if o in seeds and o != name and (o == "cec" or name == "hybrid")]:
                 diff = sm["C"] - seeds[other].metrics["C"]
@@ -232,6 +236,13 @@ def _print_rows(args, rows, failures) -> None:
                       f"{row[f'paired_vs_{other}_C_mean']:+.3f} [{row[f'paired_vs_{other}_C_lo']:+.3f}, "
                       f"{row[f'paired_vs_{other}_C_hi']:+.3f}] (95% CI), "
                       f"lower on {row[f'seeds_better_than_{other}']} of {args.seeds} seeds")
+    for row in rows:
+        if "collision_windows" in row:
+            print(f"{row['controller']} runs in {row['collision_windows']} windows of {row['collision_horizon']}"
+                  f" steps: "
+                  f"{row['observed_collision_windows']} with a collision; the table policy's DP predicts "
+                  f"{row['predicted_collision_windows']:.2f} [{row['predicted_lo']:.2f}, {row['predicted_hi']:.2f}] "
+                  "(95%) from the same states" + (" (the check of its model)" if row["controller"] == "gpi" else ""))
     for row in rows:
         if "fallbacks_all" in row:
             share = row["fallbacks_all"] / max(row["calls_all"], 1)
@@ -293,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     problem, table = _problem_and_table(ap, args, names)
     seed_list = list(range(args.first_seed, args.first_seed + args.seeds))
     course, seeds, failures = _run_all(args, names, problem, table, seed_list)
-    rows = _rows(args, course, seeds)
+    rows = _rows(args, course, seeds, problem, table)
     _print_rows(args, rows, failures)
     _write(args, problem, rows, failures, course, seeds, seed_list)
     return 1 if failures else 0

@@ -143,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--force", action="store_true",
                    help="replace an existing --out that is not a table, or a table of another problem")
     o.add_argument("--compress", action="store_true", help="gzip the table's per-step chunks (smaller, slower)")
+    o.add_argument("--probability-horizon", type=count(1), default=None, metavar="H",
+                   help="store the table policy's collision probability within H steps (dataset collision_probability)")
     o.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
@@ -337,17 +339,18 @@ def _enable_cache(ap, args) -> None:
         ap.fail(f"--compile-cache: {exc} (or pass --no-compile-cache)")
 
 
-def _write(ap, args, out, problem, grid, result, n_devices, build_s) -> Path:
+def _write(ap, args, out, problem, grid, result, n_devices, build_s, prob) -> Path:
     import jax
 
     from gpi_jax.io.tables import save_table
 
+    horizon = {} if prob is None else {"probability_horizon": args.probability_horizon}
     try:
         return save_table(out, problem, grid, result, force=True,  # --out was checked before the solve
                           extra_solver_attrs={"devices": n_devices, "processes": jax.process_count(),
                                               "improvement_steps": result.improvement_steps,
-                                              "model_build_seconds": build_s},
-                          compression="gzip" if args.compress else None)
+                                              "model_build_seconds": build_s, **horizon},
+                          compression="gzip" if args.compress else None, collision_probability=prob)
     except (OSError, ValueError) as exc:
         ap.fail(f"--out {out}: the table could not be written: {exc}")
 
@@ -372,7 +375,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     import jax
 
-    path = _write(ap, args, out, problem, grid, result, n_devices, build_s) if jax.process_index() == 0 else None
+    prob = None
+    if args.probability_horizon:
+        from gpi_jax.dp.collision import collision_probability
+
+        prob = collision_probability(model, result.policy_index, args.probability_horizon, result.settings)
+        print(f"collisions  P(within {args.probability_horizon} steps) of the table policy: max {prob.max():.3g}, "
+              f"mean {prob.mean():.3g} over the states")
+    path = _write(ap, args, out, problem, grid, result, n_devices, build_s, prob) if jax.process_index() == 0 else None
     _report(args, grid, settings, result, n_devices, est, (build_s, time.perf_counter() - t0,
                                                             time.perf_counter() - t_start), path)
     return 0 if result.converged else 1

@@ -72,6 +72,8 @@ class Table:
         path: where it was read from.
         problem: a tracking table's :class:`gpi_jax.problem.Problem` (``None`` for other kinds).
         grid: a tracking table's :class:`gpi_jax.dp.grid.Grid` (``None`` for other kinds).
+        collision_probability: ``[T, n1, ..., nN]`` the table policy's probability of a collision within
+            ``solver["probability_horizon"]`` steps (:mod:`gpi_jax.dp.collision`), where it was stored.
     """
 
     value: np.ndarray  # [T, n1, ..., nN]
@@ -88,6 +90,7 @@ class Table:
     path: str
     problem: Any = None
     grid: Any = None
+    collision_probability: np.ndarray | None = None  # [T, n1, ..., nN]
 
     @functools.cached_property
     def policy(self) -> np.ndarray:
@@ -201,7 +204,7 @@ def _checked_arrays(value, policy_index, controls, axes, compression):
 
 def write_table(path: str | os.PathLike, *, kind: str, value, policy_index, controls, axes, residual_history,
                 records: Mapping[str, Mapping[str, Any]], solver: Mapping[str, Any], digest: str,
-                compression: str | None = None, force: bool = False) -> Path:
+                compression: str | None = None, force: bool = False, collision_probability=None) -> Path:
     """Writes a table atomically and sealed; returns its path.
 
     ``value`` and ``policy_index`` are chunked per stage and written one stage at a time, so no second
@@ -217,6 +220,7 @@ def write_table(path: str | os.PathLike, *, kind: str, value, policy_index, cont
         records: the kind's record groups (name -> attributes).
         solver: the solver record (:func:`solver_record`).
         digest: what identifies the problem.
+        collision_probability: ``[T, n1, ..., nN]`` in ``[0, 1]``, or ``None`` (not stored).
 
     Raises:
         ValueError: shapes that disagree, non-finite values, indices out of range, a solver record
@@ -226,12 +230,17 @@ def write_table(path: str | os.PathLike, *, kind: str, value, policy_index, cont
     """
     path = Path(path)
     value, policy, controls, shape = _checked_arrays(value, policy_index, controls, axes, compression)
+    stages = [("value", value, np.float32), ("policy_index", policy, policy_index_dtype(len(controls)))]
+    if collision_probability is not None:
+        prob = np.asarray(collision_probability)
+        if prob.shape != shape or not np.all((prob >= 0) & (prob <= 1)):
+            raise ValueError(f"collision_probability must be {shape} probabilities in [0, 1], got shape {prob.shape}")
+        stages.append(("collision_probability", prob, np.float32))
     _check_solver(dict(solver), "the result", ValueError)
     check_target(path, force=force)
     small = {"controls": controls, "residual_history": np.asarray(residual_history, dtype=np.float64),
              **{f"axes/{i}": np.asarray(ax, dtype=np.float64) for i, ax in enumerate(axes)}}
-    index_dtype = policy_index_dtype(len(controls))
-    check_free_space(path, _file_bytes(small, records) + value.size * (4 + index_dtype.itemsize))
+    check_free_space(path, _file_bytes(small, records) + sum(value.size * np.dtype(d).itemsize for *_, d in stages))
     path.parent.mkdir(parents=True, exist_ok=True)
     with sealed_hdf5(path) as f:
         f.attrs.update(format_version=FORMAT_VERSION, kind=kind, digest=digest,
@@ -241,7 +250,7 @@ def write_table(path: str | os.PathLike, *, kind: str, value, policy_index, cont
             for key, val in rec.items():
                 if val is not None:  # HDF5 attributes have no null: an unknown figure is left out
                     group.attrs[key] = val
-        for name, arr, dtype in (("value", value, np.float32), ("policy_index", policy, index_dtype)):
+        for name, arr, dtype in stages:
             ds = f.create_dataset(name, shape=shape, dtype=dtype, chunks=(1,) + shape[1:], compression=compression)
             for k in range(shape[0]):  # one stage's slab at a time: no full converted copy
                 ds[k] = arr[k].astype(dtype, copy=False)
@@ -328,6 +337,8 @@ def _read(f, path: Path, where: str, kinds: Mapping[str, TableKind], allow_uncon
     _declared(f, "value", where, file_bytes, ("float32",), shape=shape)
     _declared(f, "policy_index", where, file_bytes, ("u",), shape=shape)
     _declared(f, "residual_history", where, file_bytes, ("f",), ndim=1, sizes=(0, _MAX_HISTORY))
+    if "collision_probability" in f:
+        _declared(f, "collision_probability", where, file_bytes, ("float32",), shape=shape)
     fields = kind.check_records(records, shape, controls.shape, where)
     axes = tuple(f[f"axes/{i}"][()] for i in range(len(shape)))
     value, policy, ctrl, history = (f[name][()] for name in ("value", "policy_index", "controls", "residual_history"))
@@ -342,10 +353,13 @@ def _read(f, path: Path, where: str, kinds: Mapping[str, TableKind], allow_uncon
         raise TableError(f"{where}: policy_index holds indices up to {policy.max()}, outside [0, {len(ctrl)})")
     if not np.all(np.isfinite(history) & (history >= 0)):
         raise TableError(f"{where}: residual_history holds non-finite or negative residuals")
+    prob = f["collision_probability"][()] if "collision_probability" in f else None
+    if prob is not None and not np.all((prob >= 0) & (prob <= 1)):
+        raise TableError(f"{where}: collision_probability holds values outside [0, 1]")
     table = Table(value=value, policy_index=policy, controls=ctrl, residual_history=history, axes=axes,
                   kind=kind.name, records=records, solver=solver, versions=_record(f, "versions", where),
                   created=str(attrs.get("created", "")), digest=str(attrs.get("digest", "")), path=str(path),
-                  **fields)
+                  collision_probability=prob, **fields)
     if kind.check_arrays is not None:
         kind.check_arrays(table, where)
     return table

@@ -70,7 +70,7 @@ def stored_digest(path: str | os.PathLike) -> str | None:
 
 def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: SolveResult,
                *, extra_solver_attrs: dict[str, Any] | None = None, compression: str | None = None,
-               force: bool = False) -> Path:
+               force: bool = False, collision_probability=None) -> Path:
     """Writes a tracking solve's result atomically and sealed (:func:`gpi_jax.io.format.write_table`); returns the path.
 
     Raises:
@@ -82,7 +82,7 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
     return write_table(path, kind=TRACKING.name, value=result.value, policy_index=result.policy_index,
                        controls=grid.controls(problem), axes=grid.axes(), residual_history=result.residual_history,
                        records=records, solver=solver_record(result, **(extra_solver_attrs or {})), digest=digest,
-                       compression=compression, force=force)
+                       compression=compression, force=force, collision_probability=collision_probability)
 
 
 def table_kinds() -> dict[str, TableKind]:

@@ -214,3 +214,23 @@ def test_a_box_on_a_figure_eight_runs_every_controller_within_its_limit(tmp_path
     for name in ("cec", "hybrid"):
         assert rows[name]["step_ms_median"] < 1e3 * TIME_LIMIT
         assert f"{name} fell back on {rows[name]['fallbacks_all']} of 240 calls" in out
+
+
+def test_a_table_with_a_collision_probability_reports_predicted_beside_observed(tmp_path, capsys):
+    from gpi_jax.dp.collision import collision_probability
+
+    problem = Problem(gamma=0.5, sigma=(0.08, 0.08, 0.01))
+    grid = Grid.for_problem(problem, nx=5, ny=5, nth=6, nv=2, nw=3, extent=(1.0, 1.0))
+    model = build_model(problem, grid)
+    res = solve_model(model, SolverSettings(), progress=False)
+    prob = collision_probability(model, res.policy_index, 5)
+    path = save_table(tmp_path / "p.h5", problem, grid, res, collision_probability=prob,
+                      extra_solver_attrs={"probability_horizon": 5})
+    assert compare.main(["--table", str(path), "--controllers", "p,gpi", "--seeds", "4", "--steps", "20",
+                         "--out", str(tmp_path / "o"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "gpi runs in 16 windows of 5 steps" in out and "the check of its model" in out
+    rows = {r["controller"]: r for r in json.loads((tmp_path / "o" / "compare.json").read_text())["rows"]}
+    gpi = rows["gpi"]
+    assert gpi["predicted_lo"] <= gpi["predicted_collision_windows"] <= gpi["predicted_hi"]
+    assert 0 <= gpi["observed_collision_windows"] <= 16 and "collision_windows" in rows["p"]

@@ -3,6 +3,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from gpi_jax.cli.solve import main
@@ -37,6 +38,21 @@ def test_the_span_rule_is_recorded_and_its_midpoint_stays_within_both_bounds(tmp
     assert (span.solver["stopping"], res.solver["stopping"]) == ("span", "residual")
     gap = abs(span.value - res.value).max()
     assert gap <= span.solver["error_bound"] + res.solver["error_bound"]
+
+
+def test_the_probability_horizon_stores_the_table_policys_collision_probability(tmp_path, capsys):
+    from gpi_jax.dp.collision import collision_probability
+    from gpi_jax.dp.transitions import build_model
+
+    out = tmp_path / "p.h5"
+    assert main(["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5",
+                 "--no-progress", "--probability-horizon", "4", "--out", str(out)]) == 0
+    assert "P(within 4 steps)" in capsys.readouterr().out
+    table = load_table(out)
+    assert table.solver["probability_horizon"] == 4
+    want = collision_probability(build_model(table.problem, table.grid), table.policy_index, 4)
+    np.testing.assert_allclose(table.collision_probability, want, atol=1e-6)
+    assert load_table(tmp_path / "p.h5").collision_probability.shape == table.value.shape
 
 
 def test_float64_solve_agrees_with_float32(tmp_path):

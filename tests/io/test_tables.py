@@ -52,6 +52,19 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
     assert not [p for p in path.parent.iterdir() if p.name != "t.h5"], "temporary file left behind"
 
 
+def test_a_collision_probability_round_trips_and_one_outside_0_1_is_refused(solved, tmp_path):
+    problem, grid, result = solved
+    prob = np.linspace(0, 1, result.value.size, dtype=np.float32).reshape(result.value.shape)
+    table = load_table(save_table(tmp_path / "p.h5", problem, grid, result, collision_probability=prob))
+    np.testing.assert_array_equal(table.collision_probability, prob)
+    assert load_table(save_table(tmp_path / "q.h5", problem, grid, result)).collision_probability is None
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        save_table(tmp_path / "r.h5", problem, grid, result, collision_probability=prob + 0.5)
+    with pytest.raises(ValueError, match="collision_probability"):
+        save_table(tmp_path / "r.h5", problem, grid, result, collision_probability=prob[:1])
+    assert not (tmp_path / "r.h5").exists()
+
+
 def test_missing_file_is_refused(tmp_path):
     with pytest.raises(TableError, match="does not exist"):
         load_table(tmp_path / "nope.h5")
