@@ -106,14 +106,15 @@ class MDPLookahead:
         from gpi_jax.dp.grid_mdp import occupied_nodes
 
         self.mdp = mdp
-        occ = np.asarray(occupied_nodes(mdp))  # [T, S]
-        val = np.asarray(table.value, np.float32).reshape(mdp.steps, -1)  # [T, S]
+        occ = np.asarray(occupied_nodes(mdp))  # [T, S] (a finite horizon's [H + 1, S])
+        val = np.asarray(table.value, np.float32).reshape(len(occ), -1)
         self._cont = jnp.asarray(mdp.collision_cost * occ + mdp.gamma * val, jnp.float32)  # [T, S]
 
     def q_values(self, k: jax.Array, state: jax.Array) -> jax.Array:
         """Q-values ``[A]`` of every control at ``state [N]``, step ``k``."""
         from gpi_jax.dp.grid_mdp import successors
 
-        t = k % self.mdp.steps
+        T = self.mdp.steps
+        t = jnp.minimum(k, T - 1) if self.mdp.horizon is not None else k % T  # past a horizon: its last stage
         succ, prob, cost = successors(self.mdp, t, state[None])  # [1, A, K], [1, A]
-        return cost[0] + (prob[0] * self._cont[(t + 1) % self.mdp.steps][succ[0]]).sum(-1)
+        return cost[0] + (prob[0] * self._cont[(t + 1) % len(self._cont)][succ[0]]).sum(-1)

@@ -14,6 +14,7 @@ from gpi_jax.control.policy import TablePolicy
 from gpi_jax.dp.backups.grid import mdp_record
 from gpi_jax.dp.grid_mdp import GridMDP
 from gpi_jax.io.format import Table
+from gpi_jax.io.mdp_tables import stage_policy
 
 __all__ = ["MDP_POLICY_MODES", "MDPPolicy"]
 
@@ -26,26 +27,29 @@ class MDPPolicy(TablePolicy):
 
     Args:
         mdp: the solved :class:`GridMDP`.
-        policy_index: ``[T, n1, ..., nN]`` control indices (``result.policy_index``).
+        policy_index: ``[T, n1, ..., nN]`` control indices (``result.policy_index``; a finite horizon's
+            ``[H, ...]``: past stage ``H - 1`` the controller holds the last stage's controls).
         mode: one of :data:`MDP_POLICY_MODES`.
-        value: ``[T, n1, ..., nN]`` the solved value (``result.value``), needed for ``"lookahead"``.
+        value: ``[T, n1, ..., nN]`` the solved value (``result.value``; a horizon's ``[H + 1, ...]``), needed
+            for ``"lookahead"``.
     """
 
     def __init__(self, mdp: GridMDP, policy_index, mode: str = "lookup", *, value=None) -> None:
         if not isinstance(mdp, GridMDP):
             raise TypeError(f"mdp must be a GridMDP, got {type(mdp).__name__}")
-        idx = np.asarray(policy_index)
-        if idx.shape != mdp.shape:
-            raise ValueError(f"policy_index has shape {idx.shape}, expected {mdp.shape} for this MDP")
+        shape = (mdp.steps + (mdp.horizon is not None), *mdp.shape[1:])  # a horizon's value: H + 1 stages
+        idx = stage_policy(mdp, policy_index)
+        if idx.shape != shape:
+            raise ValueError(f"policy_index has shape {np.shape(policy_index)}, expected {mdp.shape} for this MDP")
         if not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() >= mdp.n_controls:
             raise ValueError(f"policy_index must hold integers in [0, {mdp.n_controls})")
         if value is None and mode == "lookahead":
             raise ValueError("mode 'lookahead' needs the solved value: pass value=result.value")
-        value = np.zeros(mdp.shape, np.float32) if value is None else np.asarray(value, np.float32)
-        if value.shape != mdp.shape:
-            raise ValueError(f"value has shape {value.shape}, expected {mdp.shape} for this MDP")
+        value = np.zeros(shape, np.float32) if value is None else np.asarray(value, np.float32)
+        if value.shape != shape:
+            raise ValueError(f"value has shape {value.shape}, expected {shape} for this MDP")
         table = Table(value=value, policy_index=idx, controls=mdp.controls, residual_history=np.zeros(0),
-                      axes=(np.arange(mdp.steps, dtype=float), *(np.asarray(a) for a in mdp.axes)), kind="grid_mdp",
+                      axes=(np.arange(shape[0], dtype=float), *(np.asarray(a) for a in mdp.axes)), kind="grid_mdp",
                       records={"mdp": mdp_record(mdp)}, solver={}, versions={}, created="", digest="",
                       path="<in memory>")
         super().__init__(table, mode, problem=mdp)

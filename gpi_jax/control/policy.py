@@ -125,6 +125,7 @@ class TablePolicy:
         self.problem = self._kind.problem
         T = table.value.shape[0]
         self._T = T
+        self._hold = bool(table.mdp.get("horizon"))  # a finite horizon: stages past H hold its last one
         self._axes = tuple(np.asarray(a) for a in table.state_axes)
         self._lo = jnp.asarray([a[0] for a in self._axes], jnp.float32)
         self._hi = jnp.asarray([a[-1] for a in self._axes], jnp.float32)
@@ -146,12 +147,16 @@ class TablePolicy:
         """Lookahead Q-values ``[A]`` of every table control at ``state``, step ``k`` (mode ``"lookahead"``)."""
         if self._kind.lookahead is None:
             raise ValueError(f"q_values needs mode 'lookahead', this policy's is {self.mode!r}")
-        return self._kind.lookahead.q_values(k % self._T, state)
+        return self._kind.lookahead.q_values(self._stage(k), state)
 
     def batch(self, k: jax.Array, state: jax.Array) -> jax.Array:
         """Pure JAX policy: ``(k [], state [n]) -> u [m]`` (vmap it for batches)."""
-        t = k % self._T
+        t = self._stage(k)
         return self._control(t, state, None if self.mode == "lookahead" else self._kind.observe(t, state))
+
+    def _stage(self, k):
+        """The table stage of step ``k``: modulo the period, or (a finite horizon) at most the last."""
+        return jnp.minimum(k, self._T - 1) if self._hold else k % self._T
 
     def _control(self, t, state, x):
         """The control at stage ``t`` of ``state``, whose table coordinates are ``x [N]`` (lookup and nearest)."""
@@ -177,7 +182,8 @@ class TablePolicy:
             self.n_bad_states += 1
             return self.safe_control
         # numpy arguments take jit's C++ dispatch path: a jnp.asarray per call cost 0.1-0.15 ms.
-        out = np.asarray(self._single(np.int32(int(k) % self._T), x.astype(np.float32))).tolist()
+        t = min(int(k), self._T - 1) if self._hold else int(k) % self._T
+        out = np.asarray(self._single(np.int32(t), x.astype(np.float32))).tolist()
         self.n_clamped += out[-1] > 0
         return tuple(out[:-1])
 

@@ -65,6 +65,9 @@ def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[in
         metric: ``metric(states [steps + 1, N], controls [steps, m]) -> float``, per run.
     """
     N, m = len(mdp.axes), mdp.controls.shape[1]
+    if mdp.horizon is not None and steps > mdp.horizon:
+        raise ValueError(f"a finite-horizon MDP's dynamics end at stage {mdp.horizon}: steps must be at most "
+                         f"{mdp.horizon}, got {steps}")
     seeds = np.asarray(list(seeds), dtype=int)
     z = noise_draws(seeds, steps, N)  # [S, steps, N]; checks steps and seeds
     x0 = np.asarray(x0, dtype=float)

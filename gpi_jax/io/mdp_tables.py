@@ -1,6 +1,7 @@
 """Grid-MDP tables in the one table format (:mod:`gpi_jax.io.format`): the ``grid_mdp`` kind.
 
-Beside the arrays every table has (``value [T, n1, ..., nN]``, ``axes/0`` the stages ``0 .. T-1``,
+Beside the arrays every table has (``value [T, n1, ..., nN]``, ``axes/0`` the stages ``0 .. T-1``; a
+finite horizon's ``T = H + 1``, its terminal stage's policy the last decision stage's,
 ``axes/1 .. axes/N`` the MDP's axes), the kind records one group, ``mdp``: ``gamma``, ``steps``,
 ``periodic``, ``quad_nodes``, ``collision_cost``, ``sigma`` or a noise function's fingerprint, and
 ``step``, ``cost``, ``free``, SHA-256 fingerprints of the user's functions on a fixed sample of
@@ -22,7 +23,7 @@ from gpi_jax.dp.grid_mdp import GridMDP
 from gpi_jax.io.format import Table, TableError, TableKind, read_table, solver_record, write_table
 from gpi_jax.io.records import records_digest
 
-__all__ = ["GRID_MDP", "MDPTable", "check_mdp", "load_mdp_policy", "load_mdp_table", "save_mdp_table"]
+__all__ = ["GRID_MDP", "MDPTable", "check_mdp", "load_mdp_policy", "load_mdp_table", "save_mdp_table", "stage_policy"]
 
 #: A loaded grid-MDP table is a :class:`gpi_jax.io.format.Table` of kind ``"grid_mdp"``.
 MDPTable = Table
@@ -44,11 +45,22 @@ def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool
         raise ValueError(f"the result was solved at gamma={solved}, the MDP's is {mdp.gamma}: save it with "
                          f"dataclasses.replace(mdp, gamma={solved})")
     record = mdp_record(mdp)
-    axes = (np.arange(mdp.steps, dtype=np.float64), *(np.asarray(ax, dtype=np.float64) for ax in mdp.axes))
-    return write_table(path, kind=GRID_MDP.name, value=result.value, policy_index=result.policy_index,
+    stages = mdp.steps + (mdp.horizon is not None)
+    axes = (np.arange(stages, dtype=np.float64), *(np.asarray(ax, dtype=np.float64) for ax in mdp.axes))
+    policy = stage_policy(mdp, result.policy_index)
+    return write_table(path, kind=GRID_MDP.name, value=result.value, policy_index=policy,
                        controls=mdp.controls, axes=axes, residual_history=result.residual_history,
                        records={"mdp": record}, solver=solver_record(result), digest=records_digest({"mdp": record}),
                        compression=compression, force=force)
+
+
+def stage_policy(mdp: GridMDP, policy_index) -> np.ndarray:
+    """The policy a table stores: a finite horizon's ``[H, *S]`` with its last decision stage repeated at
+    stage ``H`` (the terminal), so that value and policy share the stage axis; others as they are."""
+    idx = np.asarray(policy_index)
+    if mdp.horizon is None or idx.shape[0] != mdp.horizon:
+        return idx
+    return np.concatenate([idx, idx[-1:]])
 
 
 def _mdp_records(rec: dict[str, dict[str, Any]], shape: tuple[int, ...], _controls_shape: tuple[int, ...],
@@ -60,8 +72,9 @@ def _mdp_records(rec: dict[str, dict[str, Any]], shape: tuple[int, ...], _contro
         raise TableError(f"{where}: the mdp record's steps is {steps!r}, expected an integer in [1, 1e6]")
     if not (isinstance(periodic, list) and 1 <= len(periodic) <= 4):
         raise TableError(f"{where}: the mdp record's periodic is {periodic!r}, expected 1 to 4 flags (one per axis)")
-    if shape != (steps, *shape[1:]) or len(shape) != len(periodic) + 1:
-        raise TableError(f"{where}: value {shape} disagrees with the mdp record's {steps} steps and "
+    stages = steps + (1 if mdp.get("horizon") else 0)  # a finite horizon's terminal stage
+    if shape != (stages, *shape[1:]) or len(shape) != len(periodic) + 1:
+        raise TableError(f"{where}: value {shape} disagrees with the mdp record's {stages} stages and "
                          f"{len(periodic)} axes")
     return {}
 

@@ -253,7 +253,7 @@ def test_a_missing_or_misplaced_part_is_a_table_error(solved, tmp_path, edit, ma
 
 @pytest.mark.parametrize("edit, match", [
     (_attr("mdp", "steps", 10**9), r"steps is 1000000000, expected an integer in \[1, 1e6\]"),
-    (_attr("mdp", "steps", 3), r"value \(2, 5, 4\) disagrees with the mdp record's 3 steps"),
+    (_attr("mdp", "steps", 3), r"value \(2, 5, 4\) disagrees with the mdp record's 3 stages"),
     (_attr("mdp", "steps"), "steps is None"),
     (_attr("mdp", "periodic"), "periodic is None"),
     (_attr("mdp", "steps", "two"), "steps is 'two'"),

@@ -151,3 +151,31 @@ def test_a_solve_split_over_two_devices_is_the_same_bit_for_bit_on_both_paths():
     lines = run.stdout.splitlines()
     assert lines[:4] == ["True True True"] * 4  # the odd state count padded over the two devices
     assert "devices=3 but this process has 2 local devices" in lines[4]
+
+
+def test_a_finite_horizon_table_keeps_its_terminal_stage_and_its_policy_its_stages(tmp_path):
+    from gpi_jax import MDPPolicy, simulate_mdp
+    from gpi_jax.dp.grid_mdp import node_states
+
+    mdp = GridMDP(step=lambda k, x, u, xp: x + 0.1 * u, cost=lambda k, x, u, xp: (x[..., 0] - 0.05 * k) ** 2,
+                  axes=[np.linspace(-1, 1, 17)], controls=np.linspace(-1, 1, 5), sigma=[0.05], gamma=1.0,
+                  horizon=6, terminal=lambda x, xp: 3 * x[..., 0] ** 2)
+    r = solve_mdp(mdp)
+    path = save_mdp_table(tmp_path / "h.h5", mdp, r)
+    table = load_mdp_table(path, mdp)
+    assert table.value.shape == (7, 17) and table.mdp["horizon"] == 6
+    np.testing.assert_array_equal(table.value, r.value.astype(np.float32))
+    np.testing.assert_array_equal(table.policy_index[:6], r.policy_index)
+    x = node_states(mdp)
+    lookup, ahead = load_mdp_policy(path, mdp), load_mdp_policy(path, mdp, mode="lookahead")
+    for k in range(6):  # on the nodes the lookahead on the stored value is the solver's policy, terminal included
+        want = mdp.controls[r.policy_index[k], 0]
+        np.testing.assert_allclose([ahead(k, xi)[0] for xi in x], want)
+        np.testing.assert_allclose([lookup(k, xi)[0] for xi in x], want)
+    assert lookup(40, x[3]) == lookup(5, x[3])  # past the horizon: its last stage
+    with pytest.raises(ValueError, match="at most 6"):
+        simulate_mdp(mdp, MDPPolicy(mdp, r.policy_index), [0.0], steps=7, seeds=[0])
+    other = GridMDP(**{**{f: getattr(mdp, f) for f in ("step", "cost", "axes", "controls", "sigma")},
+                       "gamma": 1.0, "horizon": 5})
+    with pytest.raises(TableError, match="horizon"):
+        load_mdp_table(path, other)
