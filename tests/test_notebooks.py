@@ -24,7 +24,7 @@ nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-NOTEBOOKS = ("value_slices", "closed_loop", "own_vehicle", "any_mdp")
+NOTEBOOKS = ("value_slices", "closed_loop", "own_vehicle", "any_mdp", "horizons_and_probabilities")
 
 
 def save_figures(nb, folder: pathlib.Path, stem: str) -> list[pathlib.Path]:

@@ -355,6 +355,19 @@ def _write(ap, args, out, problem, grid, result, n_devices, build_s, prob) -> Pa
         ap.fail(f"--out {out}: the table could not be written: {exc}")
 
 
+def _probability(args, model, result):
+    """The table policy's collision probability within ``--probability-horizon`` steps (``None`` without it)."""
+    if not args.probability_horizon:
+        return None
+    from gpi_jax.dp.collision import collision_probability
+
+    t0 = time.perf_counter()
+    prob = collision_probability(model, result.policy_index, args.probability_horizon, result.settings)
+    print(f"collisions  P(within {args.probability_horizon} steps) of the table policy: max {prob.max():.3g}, "
+          f"mean {prob.mean():.3g} over the states ({time.perf_counter() - t0:.1f} s)")
+    return prob
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(join_negative_lists(sys.argv[1:] if argv is None else list(argv), _LIST_OPTIONS))
@@ -372,16 +385,10 @@ def main(argv: list[str] | None = None) -> int:
 
         jax.config.update("jax_enable_x64", True)
     model, result, build_s = _solve(ap, args, problem, grid, settings)
-    t0 = time.perf_counter()
     import jax
 
-    prob = None
-    if args.probability_horizon:
-        from gpi_jax.dp.collision import collision_probability
-
-        prob = collision_probability(model, result.policy_index, args.probability_horizon, result.settings)
-        print(f"collisions  P(within {args.probability_horizon} steps) of the table policy: max {prob.max():.3g}, "
-              f"mean {prob.mean():.3g} over the states")
+    prob = _probability(args, model, result)
+    t0 = time.perf_counter()
     path = _write(ap, args, out, problem, grid, result, n_devices, build_s, prob) if jax.process_index() == 0 else None
     _report(args, grid, settings, result, n_devices, est, (build_s, time.perf_counter() - t0,
                                                             time.perf_counter() - t_start), path)

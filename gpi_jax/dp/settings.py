@@ -66,8 +66,8 @@ class Krylov:
 
     Attributes:
         solver: ``solver(A, b, x0, *, tol, atol, maxiter) -> (x, info)``, a module-level function (static
-            and hashable): ``None`` for ``jax.scipy.sparse.linalg.bicgstab`` (measured faster than GMRES
-            on the pendulum, ``docs/performance.md``); ``jax.scipy.sparse.linalg.gmres`` also fits.
+            and hashable): ``None`` for ``jax.scipy.sparse.linalg.bicgstab``; ``jax.scipy.sparse.linalg.gmres``
+            also fits.
         forcing: the evaluation stops once its linear residual ``||c_pi - (I - gamma P_pi) V||_2`` is at
             most ``forcing r`` (the 2-norm bounds the sup norm: the evaluation is never looser than asked).
         max_iter: the solver's iterations per evaluation at most (GMRES: restarts).
