@@ -58,6 +58,9 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
         raise TypeError(f"table must be a loaded Table or the path of a table file, got {type(table).__name__}")
     elif table.kind != "tracking":
         raise TableError(f"table {table.path!r} is of kind {table.kind!r}; the hybrid needs a tracking table")
+    if table.problem.horizon is not None:
+        raise TableError(f"table {table.path!r} holds a finite horizon of {table.problem.horizon} steps; the hybrid's "
+                         "terminal reads a discounted table's value")
     if problem is None:
         problem = table.problem
     if settings is None:

@@ -32,7 +32,7 @@ _EXPORTS = {
     "RESIDUAL": "dp.settings", "SPAN": "dp.settings", "StoppingRule": "dp.settings",
     "KRYLOV": "dp.settings", "Krylov": "dp.settings",
     "reach_avoid": "dp.reach", "ReachResult": "dp.reach", "policy_probability": "control.probability",
-    "Estimate": "control.probability",
+    "Estimate": "control.probability", "ReachPolicy": "control.reach_policy",
     "tracking_mdp": "dp.tracking_mdp", "save_mdp_table": "io.mdp_tables", "load_mdp_table": "io.mdp_tables",
     "load_mdp_policy": "io.mdp_tables", "MDPPolicy": "control.mdp_policy", "simulate_mdp": "control.simulate_mdp",
 }

@@ -23,6 +23,7 @@ from gpi_jax.cli.args import (
     program,
     writable_file_problem,
 )
+from gpi_jax.cli.processes import start_jax
 from gpi_jax.cli.world import add_world_arguments, world_kwargs
 
 
@@ -53,7 +54,9 @@ def _problem_arguments(ap, p0) -> None:
     from gpi_jax.problem import COST_KINDS
 
     c = ap.add_argument_group("problem")
-    c.add_argument("--gamma", type=number(lambda v: 0 < v < 1, "in (0, 1)"), default=p0.gamma, help="discount")
+    c.add_argument("--gamma", type=number(lambda v: 0 < v <= 1, "in (0, 1]"), default=p0.gamma,
+                   help="discount (1 only with --horizon)")
+    c.add_argument("--horizon", type=count(1), default=None, help="steps of a finite horizon (backward induction)")
     c.add_argument("--cost", choices=COST_KINDS, default=p0.cost,
                    help="state cost: smoothed w_pos |e_p| + w_head |eth| (norm) or ep'Q ep + q (1 - cos eth)^2")
     c.add_argument("--w-pos", type=number(lambda v: v >= 0, ">= 0"), default=p0.w_pos,
@@ -129,17 +132,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = Parser(prog=program("gpi-solve", "gpi_jax.solve"),
                  description="Solve the stochastic tracking problem by GPI on a dense error grid; write an HDF5 table.",
-                 epilog="Compiled code is cached on disk (--compile-cache) so that the next run of the same "
-                        "shapes starts at once; JAX trusts that directory's contents, so it must stay "
-                        "private.",
+                 epilog="Compiled code is cached on disk (--compile-cache) so that the next run of the same shapes "
+                        "starts at once; JAX trusts that directory's contents, so it must stay private.",
                  formatter_class=Formatter)
     _grid_arguments(ap, Grid())
     _problem_arguments(ap, Problem())
     _solver_arguments(ap, SolverSettings())
     _scale_arguments(ap)
     o = ap.add_argument_group("output")
-    o.add_argument("--out", type=path, default=None,
-                   help="output file (default: tables/gpi_<grid>_<problem digest>.h5)")
+    o.add_argument("--out", type=path, default=None, help="output file (default: tables/gpi_<grid>_<digest>.h5)")
     o.add_argument("--force", action="store_true",
                    help="replace an existing --out that is not a table, or a table of another problem")
     o.add_argument("--compress", action="store_true", help="gzip the table's per-step chunks (smaller, slower)")
@@ -150,27 +151,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _LIST_OPTIONS = ("--sigma", "--extent", "--Q", "--R", "--theta-nodes", "--map-extent", "--polygons", "--obstacles")
-
-
-def _start_jax(ap, args) -> None:
-    """Device count and multi-process set-up: both must happen before JAX starts its backend."""
-    import jax
-
-    if args.cpu_devices:
-        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
-    explicit = (args.coordinator, args.num_processes, args.process_id)
-    if any(v is not None for v in explicit) and not all(v is not None for v in explicit):
-        ap.error("--coordinator, --num-processes and --process-id go together")
-    if args.distributed or args.coordinator:
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU collectives across processes
-        try:
-            if args.coordinator:
-                jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
-                                           process_id=args.process_id)
-            else:
-                jax.distributed.initialize()  # the cluster's own variables (SLURM, Open MPI, cloud TPU, ...)
-        except (RuntimeError, ValueError) as exc:
-            ap.fail(f"jax.distributed.initialize failed: {str(exc).splitlines()[0]}")
 
 
 #: The weights each built-in state cost reads; setting another cost's weights does nothing.
@@ -196,7 +176,8 @@ def _problem_and_grid(ap, args):
         world.update(world_kwargs(args, Problem()))
         problem = Problem(gamma=args.gamma, cost=args.cost, w_pos=args.w_pos, w_head=args.w_head,
                           smoothing=args.smoothing, Q=args.Q, R=args.R, q=args.q, sigma=args.sigma,
-                          collision_cost=args.collision_cost, safety_margin=args.safety_margin, **world)
+                          collision_cost=args.collision_cost, safety_margin=args.safety_margin, horizon=args.horizon,
+                          **world)
         nth = len(args.theta_nodes) if args.theta_nodes else args.nth
         # A one-control motion (dubins) takes one node of its unused first control unless --nv says otherwise.
         nv = 1 if problem.n_controls == 1 and args.nv == ap.get_default("nv") else args.nv
@@ -264,7 +245,8 @@ def _solve(ap, args, problem, grid, settings):
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         result = solve_model(model, settings, progress=not args.no_progress, checkpoint=args.checkpoint,
-                             checkpoint_every=args.checkpoint_every, resume=args.resume, identity=identity)
+                             checkpoint_every=args.checkpoint_every, resume=args.resume, identity=identity,
+                             horizon=problem.horizon)
     except FloatingPointError as exc:
         ap.fail(f"{exc}; nothing was written")
     except CheckpointError as exc:
@@ -284,7 +266,7 @@ def _report(args, grid, settings, result, n_devices, est, times, path) -> None:
     status = "converged" if result.converged else f"NOT converged after max_iter={settings.max_iter}"
     print(f"states      {grid.n_states:,} ({grid.nt} x {grid.nx} x {grid.ny} x {grid.nth})")
     print(f"controls    {grid.n_controls} ({grid.nv} x {grid.nw})")
-    print(f"solver      {settings.method}, {settings.sweep} sweeps, {result.iterations} improvement passes "
+    print(f"solver      {result.method}, {result.sweep} sweeps, {result.iterations} improvement passes "
           f"({result.improvement_steps / grid.nt:.2f} periods of step backups), "
           f"{result.evaluation_sweeps} evaluation sweeps, on {n_devices} "
           f"device{'s' if n_devices > 1 else ''}: {status}")
@@ -374,7 +356,11 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     if args.resume and args.checkpoint is None:
         ap.error("--resume needs --checkpoint PATH")
-    _start_jax(ap, args)
+    if args.gamma == 1 and not args.horizon:
+        ap.error("--gamma 1 needs --horizon (an infinite horizon needs gamma < 1)")
+    if args.horizon and (args.checkpoint or args.probability_horizon):
+        ap.error("--horizon is solved in one pass: no --checkpoint, and no --probability-horizon (a period's)")
+    start_jax(ap, args)
     problem, grid = _problem_and_grid(ap, args)
     settings, n_devices = _settings(ap, args)
     est = _check_memory(ap, args, problem, grid, n_devices)

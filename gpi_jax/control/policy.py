@@ -125,7 +125,8 @@ class TablePolicy:
         self.problem = self._kind.problem
         T = table.value.shape[0]
         self._T = T
-        self._hold = bool(table.mdp.get("horizon"))  # a finite horizon: stages past H hold its last one
+        # a finite horizon: stages past H hold its last one
+        self._hold = bool(table.mdp.get("horizon")) or getattr(table.problem, "horizon", None) is not None
         self._axes = tuple(np.asarray(a) for a in table.state_axes)
         self._lo = jnp.asarray([a[0] for a in self._axes], jnp.float32)
         self._hi = jnp.asarray([a[-1] for a in self._axes], jnp.float32)

@@ -53,6 +53,9 @@ class ReachResult:
         converged: the finite horizon's are exact (True); ``horizon=None``: whether the rule was met.
         residual: the last stage's largest change (0 for a finite horizon).
         error_bound: the rounding bound on ``probability`` (``H`` backups of :func:`gpi_jax.dp.loop.rounding`).
+        value: ``[H + 1, *S]`` the recursion's own value: a grid MDP's probability on every node as if the
+            node were free (what :class:`gpi_jax.control.reach_policy.ReachPolicy` interpolates), an
+            explicit MDP's ``probability``.
     """
 
     probability: np.ndarray  # [H + 1, *S]
@@ -61,6 +64,7 @@ class ReachResult:
     converged: bool
     residual: float
     error_bound: float
+    value: np.ndarray  # [H + 1, *S]
 
 
 def _sets(mdp, fn: Callable | None, stages: int, name: str) -> np.ndarray:
@@ -92,28 +96,46 @@ def _zero_cost(k, x, u, xp):  # noqa: ARG001 - the cost's signature
 
 
 def _setup(mdp, target, avoid, horizon: int, dtype: str, path):
-    """``(backup, data, terminal [*S], absorb)`` of the reach-avoid recursion over ``horizon`` stages."""
+    """``(backup, data, terminal [*S], absorb, shown)`` of the reach-avoid recursion over ``horizon`` stages;
+    ``shown(V)`` is the probability table a result reports."""
     if isinstance(mdp, GridMDP):
-        avoid = avoid if avoid is not None else outside_free(mdp)
-        if mdp.horizon is not None and horizon > mdp.horizon:
-            raise ValueError(f"horizon={horizon} is longer than the MDP's own horizon {mdp.horizon}")
-        raw = dataclasses.replace(mdp, cost=_zero_cost, free=None, collision_cost=0.0, terminal=None)
-    elif isinstance(mdp, ExplicitMDP):
-        raw = mdp
-    else:
+        return _grid_setup(mdp, target, avoid, horizon, dtype)
+    if not isinstance(mdp, ExplicitMDP):
         raise TypeError(f"mdp must be a GridMDP or an ExplicitMDP, got {type(mdp).__name__}")
-    prepared = prepare(raw, path=path, dtype=dtype)
-    data = prepared.data
-    if isinstance(mdp, ExplicitMDP):  # no cost: infeasible pairs keep theirs (inf)
-        free_cost = jnp.where(jnp.isfinite(data.cost), 0.0, data.cost).astype(data.cost.dtype)
-        data = dataclasses.replace(data, cost=free_cost)
-    backup = GridBackup(mdp=raw, path=prepared.path, dtype_name=prepared.dtype, explicit=isinstance(mdp, ExplicitMDP),
-                        mesh=prepared.mesh if prepared.path == "matrix-free" else None, discount=1.0)
+    prepared = prepare(mdp, path=path, dtype=dtype)
+    data = prepared.data  # no cost: infeasible pairs keep theirs (inf)
+    data = dataclasses.replace(data, cost=jnp.where(jnp.isfinite(data.cost), 0.0, data.cost).astype(data.cost.dtype))
+    backup = GridBackup(mdp=mdp, path="stored", dtype_name=prepared.dtype, explicit=True, discount=1.0)
     tgt, avd = _sets(mdp, target, horizon + 1, "target"), _sets(mdp, avoid, horizon + 1, "avoid")
     shape, jdt = (horizon + 1, *backup.state_shape), jnp.dtype(prepared.dtype)
     won = -jnp.asarray((tgt & ~avd).reshape(shape), jdt)  # the backup minimises -P
     absorb = (jnp.asarray((tgt | avd).reshape(shape)[:-1]), won[:-1])
-    return backup, data, won[-1], absorb
+    return backup, data, won[-1], absorb, lambda V: -np.asarray(V)
+
+
+def _grid_setup(mdp: GridMDP, target, avoid, horizon: int, dtype: str):
+    """A grid MDP's: the sets tested at the quadrature points (:mod:`gpi_jax.dp.reach_model`); the nodes'
+    own membership only in the table shown (1 on the target, 0 on the avoid set)."""
+    from gpi_jax.dp.reach_model import point_model
+    from gpi_jax.dp.user_checks import check_functions
+
+    avoid = avoid if avoid is not None else outside_free(mdp)
+    if mdp.horizon is not None and horizon > mdp.horizon:
+        raise ValueError(f"horizon={horizon} is longer than the MDP's own horizon {mdp.horizon}")
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    tgt, avd = _sets(mdp, target, horizon + 1, "target"), _sets(mdp, avoid, horizon + 1, "avoid")
+    check_functions(dataclasses.replace(mdp, cost=_zero_cost, free=None, collision_cost=0.0), jnp.dtype(dtype))
+    data = point_model(mdp, target, avoid, horizon, jnp.dtype(dtype))
+    backup = GridBackup(mdp=mdp, path="stored", dtype_name=jnp.dtype(dtype).name, discount=1.0,
+                        entries=int(data.succ.shape[1]), stages=int(data.succ.shape[0]))
+    shape = (horizon + 1, *backup.state_shape)
+    tgt, avd = tgt.reshape(shape), avd.reshape(shape)
+
+    def shown(V):
+        return np.where(avd, 0.0, np.where(tgt, 1.0, -np.asarray(V)))
+
+    return backup, data, jnp.zeros(backup.state_shape, jnp.dtype(dtype)), None, shown
 
 
 def reach_avoid(mdp: GridMDP | ExplicitMDP, *, target: Callable, avoid: Callable | None = None,
@@ -133,15 +155,16 @@ def reach_avoid(mdp: GridMDP | ExplicitMDP, *, target: Callable, avoid: Callable
     if horizon is None:
         return _unbounded(mdp, target, avoid, dtype, path, float(tol), integer("max_stages", max_stages, 1))
     horizon = integer("horizon", horizon, 1)
-    backup, data, terminal, absorb = _setup(mdp, target, avoid, horizon, dtype, path)
+    backup, data, terminal, absorb, shown = _setup(mdp, target, avoid, horizon, dtype, path)
     V, P = induction(backup, horizon, data, terminal, absorb=absorb)
-    return _result(backup, V, P, horizon, True, 0.0)
+    return _result(backup, shown(V), V, P, horizon, True, 0.0)
 
 
-def _result(backup, V, P, horizon: int, converged: bool, residual: float) -> ReachResult:
-    delta = rounding(terms=backup.terms, dtype=V.dtype, scale=1.0, collision_cost=0.0, gamma=1.0)
-    return ReachResult(probability=np.clip(-np.asarray(V), 0.0, 1.0), policy_index=np.asarray(P), horizon=horizon,
-                       converged=converged, residual=residual, error_bound=delta * horizon)
+def _result(backup, prob, V, P, horizon: int, converged: bool, residual: float) -> ReachResult:
+    delta = rounding(terms=backup.terms, dtype=backup.dtype, scale=1.0, collision_cost=0.0, gamma=1.0)
+    return ReachResult(probability=np.clip(prob, 0.0, 1.0), policy_index=np.asarray(P), horizon=horizon,
+                       converged=converged, residual=residual, error_bound=delta * horizon,
+                       value=np.clip(-np.asarray(V), 0.0, 1.0))
 
 
 def _unbounded(mdp, target, avoid, dtype, path, tol: float, max_stages: int) -> ReachResult:
@@ -151,17 +174,16 @@ def _unbounded(mdp, target, avoid, dtype, path, tol: float, max_stages: int) -> 
     if getattr(mdp, "steps", 1) != 1 or getattr(mdp, "horizon", None) is not None:
         raise ValueError("horizon=None needs a stationary MDP (steps == 1, no horizon of its own)")
     n, total = 16, 0
-    backup, data, terminal, absorb = _setup(mdp, target, avoid, 1, dtype, path)
-    mask, won = absorb[0][0], absorb[1][0]
+    backup, data, terminal, absorb, shown = _setup(mdp, target, avoid, 1, dtype, path)
     v = terminal
     while True:
         n = min(n, max_stages - total)
-        stages = (jnp.broadcast_to(mask, (n, *mask.shape)), jnp.broadcast_to(won, (n, *won.shape)))
+        stages = None if absorb is None else tuple(jnp.broadcast_to(a[0], (n, *a.shape[1:])) for a in absorb)
         V, P = induction(backup, n, data, v, absorb=stages)
         total += n
         change = float(jnp.abs(V[0] - V[1]).max())
         if change <= tol or total >= max_stages:
-            return _result(backup, V[:1], P[:1], total, change <= tol, change)
+            return _result(backup, shown(V[:2])[:1], V[:1], P[:1], total, change <= tol, change)
         v, n = V[0], 2 * n
 
 
@@ -181,7 +203,7 @@ def reach_policy(mdp: GridMDP | ExplicitMDP, policy, *, target: Callable, avoid:
     ``target`` before ``avoid`` within ``horizon`` steps (``T_pi`` in place of the maximum)."""
     horizon = integer("horizon", horizon, 1)
     pol = _policy_array(mdp, policy, horizon)
-    backup, data, terminal, absorb = _setup(mdp, target, avoid, horizon, dtype, path)
+    backup, data, terminal, absorb, shown = _setup(mdp, target, avoid, horizon, dtype, path)
     V, P = induction(backup, horizon, data, terminal, jnp.asarray(pol.reshape(horizon, *backup.state_shape)),
                      absorb=absorb)
-    return _result(backup, V, P, horizon, True, 0.0)
+    return _result(backup, shown(V), V, P, horizon, True, 0.0)

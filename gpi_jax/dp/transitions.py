@@ -34,6 +34,7 @@ from gpi_jax import problem as pb
 from gpi_jax.dp.grid import Grid
 from gpi_jax.dp.interp import periodic_index
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, interp_kernel, quadrature_points
+from gpi_jax.dp.settings import discount_sum
 from gpi_jax.problem import Problem
 from gpi_jax.problem.inputs import integer
 
@@ -343,12 +344,13 @@ def build_model(problem: Problem, grid: Grid, *, quad_nodes: int = QUAD_NODES,
 def _check_cost_range(problem: Problem, cs: np.ndarray, cu: np.ndarray, dtype: str) -> None:
     """Refuses costs whose values overflow the working precision (or are not finite) before any solve.
 
-    Values are bounded by ``max stage cost / (1 - gamma)``; that bound must stay a factor 1e3 below
+    Values are bounded by ``max stage cost sum_k gamma^k``; that bound must stay a factor 1e3 below
     the dtype's largest number, so sums of weighted successors cannot overflow either.
     """
     if not (np.all(np.isfinite(cs)) and np.all(np.isfinite(cu))):
         raise ValueError("the stage cost is not finite on every grid node and control (check the cost and weights)")
-    bound = (float(np.max(cs)) + float(np.max(cu)) + problem.collision_cost) / (1.0 - problem.gamma)
+    bound = (float(np.max(cs)) + float(np.max(cu)) + problem.collision_cost) * discount_sum(problem.gamma,
+                                                                                           problem.horizon)
     limit = float(np.finfo(dtype).max) / 1e3
     if bound > limit:
         raise ValueError(f"values up to {bound:.3g} (max stage cost + collision_cost, over 1 - gamma) overflow "

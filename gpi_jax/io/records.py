@@ -101,7 +101,8 @@ def check_lacking(records: dict[str, dict[str, Any]]) -> None:
     """Raises :class:`RecordError` if a tracking record lacks a field its reader needs."""
     if "kind" not in records["cost"] or "R" not in records["cost"]:
         raise RecordError("lacks the cost attributes kind and R")
-    for label, names in (("problem", [fl.name for fl in dataclasses.fields(Problem) if fl.name != "cost"]),
+    optional = ("cost", "horizon")  # the cost has its own record; no horizon is recorded as none
+    for label, names in (("problem", [fl.name for fl in dataclasses.fields(Problem) if fl.name not in optional]),
                          ("grid", [fl.name for fl in dataclasses.fields(Grid)]), ("model", MODEL_ATTRS)):
         lacking = [n for n in names if n not in records[label]]
         if lacking:

@@ -46,7 +46,8 @@ if TYPE_CHECKING:
 
 __all__ = ["FORMAT_VERSION", "MODEL_ATTRS", "TRACKING", "Table", "TableError", "check_table",
            "cost_record", "default_table_path", "load_table", "policy_index_dtype", "problem_digest",
-           "save_table", "stored_digest", "table_bytes", "table_kinds", "table_mismatch"]
+           "save_table", "stage_axes", "stored_digest", "table_bytes", "table_kinds",
+           "table_mismatch"]
 
 
 def default_table_path(grid: Grid, digest: str) -> Path:
@@ -79,10 +80,20 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
         OSError: not enough free space for the table (checked before writing).
     """
     records, digest = tracking_records(problem, grid, result)
-    return write_table(path, kind=TRACKING.name, value=result.value, policy_index=result.policy_index,
-                       controls=grid.controls(problem), axes=grid.axes(), residual_history=result.residual_history,
+    policy = np.asarray(result.policy_index)
+    if problem.horizon is not None and len(policy) == problem.horizon:  # the terminal stage repeats the last
+        policy = np.concatenate([policy, policy[-1:]])
+    return write_table(path, kind=TRACKING.name, value=result.value, policy_index=policy,
+                       controls=grid.controls(problem), axes=stage_axes(problem, grid),
+                       residual_history=result.residual_history,
                        records=records, solver=solver_record(result, **(extra_solver_attrs or {})), digest=digest,
                        compression=compression, force=force, collision_probability=collision_probability)
+
+
+def stage_axes(problem: Problem, grid: Grid) -> tuple[np.ndarray, ...]:
+    """A table's axes: the grid's, its stages ``0 .. T-1`` or, for a finite horizon, ``0 .. H``."""
+    axes = grid.axes()
+    return axes if problem.horizon is None else (np.arange(problem.horizon + 1), *axes[1:])
 
 
 def table_kinds() -> dict[str, TableKind]:
@@ -113,9 +124,10 @@ def _tracking_records(rec: dict[str, dict[str, Any]], shape: tuple[int, ...], co
     try:
         check_lacking(rec)
         problem, grid = _problem_and_grid(rec, where)
-        if shape != grid.shape or controls_shape != (grid.n_controls, 2):
+        want = tuple(len(a) for a in stage_axes(problem, grid))
+        if shape != want or controls_shape != (grid.n_controls, 2):
             raise TableError(f"{where}: value {shape} and controls {controls_shape} do not match the grid's "
-                             f"{grid.shape} and ({grid.n_controls}, 2)")
+                             f"{want} and ({grid.n_controls}, 2)")
         check_records(problem, grid, rec)
     except RecordError as exc:
         raise TableError(f"{where} {exc}") from None
@@ -123,7 +135,7 @@ def _tracking_records(rec: dict[str, dict[str, Any]], shape: tuple[int, ...], co
 
 
 def _tracking_arrays(table: Table, where: str) -> None:
-    for name, a, b in zip(("t", "x", "y", "theta"), table.axes, table.grid.axes(), strict=True):
+    for name, a, b in zip(("t", "x", "y", "theta"), table.axes, stage_axes(table.problem, table.grid), strict=True):
         if not np.array_equal(a, b):
             raise TableError(f"{where}: axes of {name} do not match the grid attributes")
     if not np.array_equal(table.controls, table.grid.controls(table.problem)):

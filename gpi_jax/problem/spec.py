@@ -34,6 +34,7 @@ from gpi_jax.problem.inputs import (
     checked_track,
     finite_number,
     finite_tuple,
+    integer,
     parse_obstacles,
     read_track,
 )
@@ -109,7 +110,7 @@ class Problem:
         Q: ``"quadratic"`` cost: position-error weight, 2x2.
         R: control weight, 2x2 (every cost kind).
         q: ``"quadratic"`` cost: heading-error weight on ``(1 - cos eth)^2``.
-        gamma: discount factor in (0, 1).
+        gamma: discount factor in (0, 1) (with a ``horizon``, in (0, 1]).
         v_bounds: ``(low, high)`` of the first control (``v`` [m/s] for every built-in motion; unused by
             ``"dubins"``).
         w_bounds: ``(low, high)`` of the second control (``w`` [rad/s]; the steering angle ``delta`` [rad]
@@ -134,6 +135,8 @@ class Problem:
             ``motion(theta, u1, u2, dt, xp) -> (dx, dy, dth)`` (:mod:`gpi_jax.problem.motion`).
         wheelbase: ``"bicycle"``: the distance ``L`` between the axles [m].
         speed: ``"dubins"``: the constant speed [m/s].
+        horizon: ``H`` steps of a finite-horizon problem (no terminal cost; ``None``: discounted, infinite):
+            solved by backward induction, its table holds ``H + 1`` stages (:mod:`gpi_jax.dp.horizon`).
     """
 
     dt: float = 0.5
@@ -160,6 +163,7 @@ class Problem:
     motion: Any = "unicycle"
     wheelbase: float = 0.5
     speed: float = 0.5
+    horizon: int | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -171,8 +175,9 @@ class Problem:
                                ("smoothing", True), ("safety_margin", False), ("collision_cost", False),
                                ("ref_ratio", False), ("ref_phase", None)):
             set_(self, name, finite_number(name, getattr(self, name), positive))
-        if not (0.0 < self.gamma < 1.0):
-            raise ValueError(f"gamma must lie in (0, 1), got {self.gamma}")
+        set_(self, "horizon", integer("horizon", self.horizon, 1, none_ok=True))
+        if not (0.0 < self.gamma < 1.0 or (self.horizon is not None and self.gamma == 1.0)):
+            raise ValueError(f"gamma must lie in (0, 1){' or be 1' if self.horizon else ''}, got {self.gamma}")
         set_(self, "gamma", float(self.gamma))
         if not (callable(self.cost) or self.cost in COST_KINDS):
             raise ValueError(f"cost must be one of {COST_KINDS} or a callable cost(ex, ey, eth, xp), got {self.cost!r}")
@@ -331,6 +336,10 @@ class Problem:
                 continue
             if f.name == "obstacles":  # shape records as JSON text (a map with its bits and digest)
                 out[f.name] = json.dumps([ob.record() for ob in self.obstacles], sort_keys=True)
+                continue
+            if f.name == "horizon":  # an infinite horizon records nothing: older tables read as before
+                if self.horizon is not None:
+                    out[f.name] = np.asarray(self.horizon, dtype=int)
                 continue
             if f.name == "track":  # no track (the Lissajous curve) is stored as no poses
                 out[f.name] = np.asarray(self.track if self.track is not None else np.zeros((0, 3)), dtype=float)

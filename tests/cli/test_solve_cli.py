@@ -55,6 +55,22 @@ def test_the_probability_horizon_stores_the_table_policys_collision_probability(
     assert load_table(tmp_path / "p.h5").collision_probability.shape == table.value.shape
 
 
+def test_a_finite_horizon_table_holds_its_stages_and_its_policy_looks_them_up(tmp_path, capsys):
+    from gpi_jax import load_policy, run_course
+
+    out = tmp_path / "h.h5"
+    assert main(["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "1",
+                 "--horizon", "12", "--no-progress", "--out", str(out)]) == 0
+    assert "backward_induction" in capsys.readouterr().out
+    table = load_table(out)
+    assert table.problem.horizon == 12 and table.value.shape == (13, 5, 5, 6)
+    np.testing.assert_array_equal(table.value[-1], 0)  # the terminal stage
+    np.testing.assert_array_equal(table.policy_index[-1], table.policy_index[-2])
+    policy = load_policy(out)
+    assert policy(40, (1.5, 0.0, 1.5)) == policy(11, (1.5, 0.0, 1.5))  # past the horizon: its last stage
+    assert run_course(table.problem, policy, steps=12).error is None
+
+
 def test_float64_solve_agrees_with_float32(tmp_path):
     # A subprocess: --dtype float64 switches JAX's x64 mode on for the whole process.
     common = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5", "--no-progress"]
@@ -81,6 +97,8 @@ def test_max_iter_one_reports_not_converged(tmp_path, capsys):
     (["--extent", "0"], "--extent"),
     (["--extent", "-1"], "--extent"),
     (["--bogus"], "--bogus"),
+    (["--horizon", "0"], "--horizon"),
+    (["--horizon", "5", "--checkpoint", "c.ckpt"], "--horizon"),
     (["--nx", "many"], "--nx"),
 ])
 def test_bad_arguments_exit_2_with_one_line(args, word):

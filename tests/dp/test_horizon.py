@@ -119,3 +119,36 @@ def test_a_horizon_with_a_stage_dependent_wall_steers_clear_of_it_late():
     assert np.all(np.isfinite(r.value)) and r.value.shape == (11, 17)
     # the terminal stage is the terminal cost, the first stages cost more than it where the wall closes in
     np.testing.assert_allclose(r.value[-1], 4 * np.linspace(-1, 1, 17) ** 2, rtol=1e-6)
+
+
+def test_the_tracking_problems_finite_horizon_is_backward_induction_on_its_dense_law(tiny_model, tiny_grid,
+                                                                                     tiny_brute, tiny_problem):
+    from gpi_jax import solve_model
+
+    H = 7
+    r = solve_model(tiny_model, horizon=H, progress=False)
+    T, X, Y, Hh = tiny_grid.shape
+    assert r.value.shape == (H + 1, X, Y, Hh) and r.policy_index.shape == (H, X, Y, Hh)
+    assert r.method == "backward_induction" and r.converged and r.residual == 0.0
+    V = [np.zeros(tiny_grid.n_states)]  # V^n: the best n-step cost from every (k, x), all k at once
+    for _ in range(H):
+        V.append((tiny_brute["cost"] + tiny_problem.gamma * tiny_brute["P"] @ V[-1]).reshape(
+            tiny_grid.n_states, -1).min(1))
+    for j in range(H + 1):
+        want = V[H - j].reshape(T, X, Y, Hh)[j % T]
+        np.testing.assert_allclose(r.value[j], want, rtol=1e-5, atol=1e-4 * np.abs(want).max())
+    with pytest.raises(ValueError, match="checkpoint"):
+        solve_model(tiny_model, horizon=H, checkpoint="c.h5", progress=False)
+
+
+def test_a_tracking_problems_horizon_is_checked_and_recorded_only_when_given():
+    from gpi_jax import Problem
+
+    assert Problem(horizon=5, gamma=1.0).as_attrs()["horizon"] == 5
+    assert "horizon" not in Problem().as_attrs()  # tables of infinite horizons read as before
+    with pytest.raises(ValueError, match="gamma"):
+        Problem(gamma=1.0)
+    with pytest.raises(ValueError, match="horizon"):
+        Problem(horizon=0)
+    with pytest.raises(TypeError, match="horizon"):
+        Problem(horizon=2.5)

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gpi_jax import ExplicitMDP, GridMDP, MDPPolicy, policy_probability, reach_avoid
+from gpi_jax import ExplicitMDP, GridMDP, ReachPolicy, policy_probability, reach_avoid
 from gpi_jax.control.probability import wilson
 
 GOAL = 20
@@ -114,18 +112,49 @@ def _wall(k, x, xp):
 
 
 @pytest.mark.slow
-def test_the_double_integrators_probability_lies_in_the_simulated_interval_away_from_the_wall():
+def test_the_double_integrators_probability_lies_in_the_simulated_interval_of_its_own_policy():
     import scipy.interpolate as si
 
-    mdp, H = _double_integrator(81), 30
+    mdp, H = _double_integrator(161, 9), 30
     r = reach_avoid(mdp, target=_box, avoid=_wall, horizon=H)
-    policy = MDPPolicy(dataclasses.replace(mdp, horizon=H), r.policy_index)
+    policy = ReachPolicy(mdp, r, target=_box, avoid=_wall)
     at = si.RegularGridInterpolator(mdp.axes, r.probability[0])
-    for x0 in [(1.5, 0.0), (1.0, -0.5), (0.5, 1.0), (-0.8, -0.8), (0.0, 1.5), (-0.6, -1.2)]:
+    for x0 in [(1.0, -0.5), (-1.1, -0.3), (0.5, 1.0), (-0.8, -0.8), (0.0, 1.5), (-0.6, -1.2)]:  # two near the wall
         est = policy_probability(mdp, policy, target=_box, avoid=_wall, horizon=H, x0=np.array(x0),
                                  seeds=range(2000))
         dp = float(np.ravel(at(np.array(x0)))[0])
         assert est.low - 1e-6 <= dp <= est.high + 1e-6, (x0, dp, est)
+
+
+def test_the_reach_policy_is_the_tables_on_the_nodes():
+    from gpi_jax.dp.grid_mdp import node_states
+
+    mdp = _double_integrator(21, 3)
+    r = reach_avoid(mdp, target=_box, avoid=_wall, horizon=8)
+    policy = ReachPolicy(mdp, r, target=_box, avoid=_wall)
+    x = node_states(mdp)
+    for k in (0, 7):
+        q = np.stack([np.asarray(policy.q_values(k, xi)) for xi in x])  # [S, A]
+        chosen = q[np.arange(len(x)), r.policy_index[k].reshape(-1)]
+        np.testing.assert_allclose(chosen, q.max(1), atol=1e-5)  # the table's control is a maximiser
+        np.testing.assert_allclose(q.max(1), r.value[k].reshape(-1), atol=1e-5)  # and Q's max the value
+
+
+def test_set_membership_is_tested_at_the_points_so_the_grid_does_not_move_it():
+    import math
+
+    def one_step(n, q):
+        mdp = GridMDP(step=lambda k, x, u, xp: x + 0 * u, cost=lambda k, x, u, xp: xp.zeros(x.shape[:-1]),
+                      axes=[np.linspace(-4, 4, n)], controls=[0.0], sigma=[1.0], gamma=0.9, quad_nodes=q)
+        with jax.enable_x64(True):
+            r = reach_avoid(mdp, target=lambda k, x, xp: x[..., 0] >= 0.5, horizon=1, dtype="float64")
+        return r.probability[0][n // 2]  # from x = 0
+
+    z, w = np.polynomial.hermite_e.hermegauss(9)
+    assert one_step(11, 9) == pytest.approx(w[z >= 0.5].sum() / w.sum(), abs=1e-12)  # the rule's own answer
+    assert one_step(11, 9) == pytest.approx(one_step(81, 9), abs=1e-12)  # wherever the nodes lie
+    exact = 0.5 * math.erfc(0.5 / math.sqrt(2))
+    assert abs(one_step(11, 20) - exact) < abs(one_step(11, 3) - exact)  # more points, nearer the Gaussian
 
 
 def test_the_double_integrators_grid_reaches_more_from_nearer_the_box_and_never_leaves_0_1():

@@ -95,6 +95,8 @@ class GridBackup:
         mesh: matrix-free: the devices the state chunks are split over (``None``: one device).
         explicit: ``mdp`` is an :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP` (stored as :data:`ROWS`).
         discount: a ``gamma`` in place of the MDP's (``None``: its own).
+        entries, stages: a stored model's entries per pair and steps where they are not the MDP's (the
+            reach-avoid model of :mod:`gpi_jax.dp.reach_model`); ``None``: the MDP's.
     """
 
     mdp: Any
@@ -103,6 +105,8 @@ class GridBackup:
     mesh: Mesh | None = None
     explicit: bool = False
     discount: float | None = None  # a gamma in place of the MDP's
+    entries: int | None = None
+    stages: int | None = None
 
     @property
     def name(self) -> str:
@@ -110,7 +114,7 @@ class GridBackup:
 
     @property
     def steps(self) -> int:
-        return int(self.mdp.steps)
+        return int(self.mdp.steps if self.stages is None else self.stages)
 
     @property
     def gamma(self) -> float:
@@ -130,7 +134,7 @@ class GridBackup:
 
     @property
     def terms(self) -> int:
-        return int(self.mdp.n_successors) + 1
+        return int(self.mdp.n_successors if self.entries is None else self.entries) + 1
 
     @property
     def collision_cost(self) -> float:
