@@ -1,5 +1,5 @@
-"""The tracking table policy's collision probability: against the generic engine's reach probability of the
-same model, its invariants, and the windows' prediction the compare CLI prints."""
+"""The tracking table policy's collision probability: against a dense first-hit probability written here,
+its invariants, and the windows' prediction the compare CLI prints."""
 
 from __future__ import annotations
 
@@ -11,8 +11,6 @@ import pytest
 from gpi_jax import RESIDUAL, Grid, Problem, SolverSettings, build_model, solve_model
 from gpi_jax.control.collisions import collision_windows
 from gpi_jax.dp.collision import collision_probability
-from gpi_jax.dp.reach import reach_policy
-from gpi_jax.dp.tracking_mdp import tracking_mdp
 
 
 @pytest.fixture(scope="module")
@@ -26,19 +24,20 @@ def ring():
     return p, g, model, result
 
 
-def test_the_collision_probability_is_the_generic_engines_reach_probability_of_its_obstacles(ring):
-    p, g, model, result = ring
+def test_the_collision_probability_is_the_dense_first_hit_probability_of_the_same_law(tiny_model, tiny_grid,
+                                                                                       tiny_brute):
+    result = solve_model(tiny_model, progress=False)
     H = 6
-    C = collision_probability(model, result.policy_index, H)
-    mdp = tracking_mdp(p, g)
-    T = result.policy_index.shape[0]
-    policy = result.policy_index[np.arange(H) % T]  # stage k plays step k's policy
-    hit = reach_policy(mdp, policy, target=lambda k, x, xp: ~np.asarray(mdp.free(k % T, x, xp), bool),
-                       avoid=lambda k, x, xp: np.zeros(x.shape[:-1], bool), horizon=H)
-    free = np.asarray(mdp.free(0, np.stack(np.meshgrid(*mdp.axes, indexing="ij"), -1).reshape(-1, 3), np)
-                      ).reshape(C.shape[1:])
-    assert np.abs(C[0][free] - hit.probability[0][free]).max() < 1e-4
-    assert C.max() > 0.05  # the obstacle is within reach
+    C = collision_probability(tiny_model, result.policy_index, H)
+    P, occ = tiny_brute["P"], tiny_brute["occ"]  # [S A, S], [T, X, Y]
+    S, A = tiny_grid.n_states, tiny_grid.n_controls
+    hit = np.broadcast_to(occ[..., None], tiny_grid.shape).reshape(-1).astype(float)
+    rows = P[np.arange(S) * A + result.policy_index.reshape(-1)]  # [S, S]: the policy's law, every step at once
+    c = np.zeros(S)
+    for _ in range(H):
+        c = rows @ (hit + (1 - hit) * c)
+    np.testing.assert_allclose(C.reshape(-1), c, atol=2e-5)
+    assert c.max() > 0.05  # the obstacle is within reach
 
 
 def test_the_probability_grows_with_the_horizon_and_stays_a_probability(ring):

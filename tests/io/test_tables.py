@@ -45,7 +45,7 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
         assert f["policy_index"].dtype == np.uint8  # the smallest type for the grid's controls
         assert int(f.attrs["format_version"]) == FORMAT_VERSION
         for field in dataclasses.fields(Problem):  # records are groups with attributes
-            assert field.name in f["problem"].attrs or field.name == "cost"
+            assert field.name in f["problem"].attrs or field.name in ("cost", "horizon")  # no horizon: none
         assert f["cost"].attrs["kind"] == "norm" and len(f["cost"].attrs["digest"]) == 64
         assert set(f["grid"].attrs) >= {"nx", "ny", "nth"} and "quad_nodes" in f["model"].attrs
         assert len(f.attrs["digest"]) == 64  # the problem and grid's digest
