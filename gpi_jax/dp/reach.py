@@ -26,6 +26,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -70,6 +71,8 @@ class ReachResult:
 def _sets(mdp, fn: Callable | None, stages: int, name: str) -> np.ndarray:
     """``[stages, S]`` bool: ``fn(k, x, np)`` on every node (an explicit MDP's states: their indices)."""
     x = np.arange(mdp.n_states) if isinstance(mdp, ExplicitMDP) else node_states(mdp, np)
+    if fn is None and name == "target":
+        raise TypeError("target must be a function target(k, x, xp) -> bool, got None")
     if fn is None:
         return np.zeros((stages, len(x)), bool)
     if not callable(fn):
@@ -124,6 +127,8 @@ def _grid_setup(mdp: GridMDP, target, avoid, horizon: int, dtype: str):
         raise ValueError(f"horizon={horizon} is longer than the MDP's own horizon {mdp.horizon}")
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    if dtype == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ValueError("dtype='float64' needs JAX's x64 mode (jax.config.update('jax_enable_x64', True))")
     tgt, avd = _sets(mdp, target, horizon + 1, "target"), _sets(mdp, avoid, horizon + 1, "avoid")
     check_functions(dataclasses.replace(mdp, cost=_zero_cost, free=None, collision_cost=0.0), jnp.dtype(dtype))
     data = point_model(mdp, target, avoid, horizon, jnp.dtype(dtype))

@@ -181,6 +181,10 @@ def _file_bytes(arrays: Mapping[str, np.ndarray], records: Mapping[str, Mapping[
     return sum(int(a.nbytes) for a in arrays.values()) + rec + 2**16
 
 
+def _positive_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) and v >= 1
+
+
 def _checked_arrays(value, policy_index, controls, axes, compression):
     """``(value, policy, controls [A, m] float64, shape)`` after the checks of :func:`write_table`."""
     if compression not in (None, "gzip", "lzf"):
@@ -235,6 +239,8 @@ def write_table(path: str | os.PathLike, *, kind: str, value, policy_index, cont
         prob = np.asarray(collision_probability)
         if prob.shape != shape or not np.all((prob >= 0) & (prob <= 1)):
             raise ValueError(f"collision_probability must be {shape} probabilities in [0, 1], got shape {prob.shape}")
+        if not _positive_int(solver.get("probability_horizon")):
+            raise ValueError("collision_probability needs the solver record's probability_horizon (its steps, >= 1)")
         stages.append(("collision_probability", prob, np.float32))
     _check_solver(dict(solver), "the result", ValueError)
     check_target(path, force=force)
@@ -339,6 +345,8 @@ def _read(f, path: Path, where: str, kinds: Mapping[str, TableKind], allow_uncon
     _declared(f, "residual_history", where, file_bytes, ("f",), ndim=1, sizes=(0, _MAX_HISTORY))
     if "collision_probability" in f:
         _declared(f, "collision_probability", where, file_bytes, ("float32",), shape=shape)
+        if not _positive_int(solver.get("probability_horizon")):
+            raise TableError(f"{where}: collision_probability without a solver/probability_horizon of >= 1 steps")
     fields = kind.check_records(records, shape, controls.shape, where)
     axes = tuple(f[f"axes/{i}"][()] for i in range(len(shape)))
     value, policy, ctrl, history = (f[name][()] for name in ("value", "policy_index", "controls", "residual_history"))

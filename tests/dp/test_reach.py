@@ -174,6 +174,10 @@ def test_reach_refuses_sets_that_are_not_sets_and_policies_of_the_wrong_shape():
         reach_avoid(mdp, target=lambda k, x, xp: x * 0.5, horizon=3)
     with pytest.raises(TypeError, match="target"):
         reach_avoid(mdp, target="goal", horizon=3)
+    with pytest.raises(TypeError, match="target"):
+        reach_avoid(mdp, target=None, horizon=3)
+    with pytest.raises(ValueError, match="x64"):
+        reach_avoid(_double_integrator(5, 1), target=_box, horizon=2, dtype="float64")
     with pytest.raises(ValueError, match="horizon"):
         reach_avoid(mdp, target=_target, horizon=0)
     with pytest.raises(ValueError, match="shape"):

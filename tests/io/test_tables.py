@@ -55,11 +55,16 @@ def test_round_trip_preserves_every_dataset_and_attribute(solved, tmp_path):
 def test_a_collision_probability_round_trips_and_one_outside_0_1_is_refused(solved, tmp_path):
     problem, grid, result = solved
     prob = np.linspace(0, 1, result.value.size, dtype=np.float32).reshape(result.value.shape)
-    table = load_table(save_table(tmp_path / "p.h5", problem, grid, result, collision_probability=prob))
+    horizon = {"probability_horizon": 3}
+    table = load_table(save_table(tmp_path / "p.h5", problem, grid, result, collision_probability=prob,
+                                  extra_solver_attrs=horizon))
     np.testing.assert_array_equal(table.collision_probability, prob)
     assert load_table(save_table(tmp_path / "q.h5", problem, grid, result)).collision_probability is None
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        save_table(tmp_path / "r.h5", problem, grid, result, collision_probability=prob + 0.5)
+        save_table(tmp_path / "r.h5", problem, grid, result, collision_probability=prob + 0.5,
+                   extra_solver_attrs=horizon)
+    with pytest.raises(ValueError, match="probability_horizon"):
+        save_table(tmp_path / "r.h5", problem, grid, result, collision_probability=prob)
     with pytest.raises(ValueError, match="collision_probability"):
         save_table(tmp_path / "r.h5", problem, grid, result, collision_probability=prob[:1])
     assert not (tmp_path / "r.h5").exists()
