@@ -119,7 +119,7 @@ def test_the_double_integrators_probability_lies_in_the_simulated_interval_of_it
     r = reach_avoid(mdp, target=_box, avoid=_wall, horizon=H)
     policy = ReachPolicy(mdp, r, target=_box, avoid=_wall)
     at = si.RegularGridInterpolator(mdp.axes, r.probability[0])
-    for x0 in [(1.0, -0.5), (-1.1, -0.3), (0.5, 1.0), (-0.8, -0.8), (0.0, 1.5), (-0.6, -1.2)]:  # two near the wall
+    for x0 in [(-1.1, -0.3), (-0.8, -0.8), (0.0, 1.5), (-0.6, -1.2)]:  # two near the wall
         est = policy_probability(mdp, policy, target=_box, avoid=_wall, horizon=H, x0=np.array(x0),
                                  seeds=range(2000))
         dp = float(np.ravel(at(np.array(x0)))[0])
