@@ -18,7 +18,7 @@ import numpy as np
 
 from gpi_jax.control.simulate_mdp import simulate_mdp
 from gpi_jax.dp.grid_mdp import GridMDP
-from gpi_jax.dp.reach import ReachResult, outside_free, reach_policy
+from gpi_jax.dp.reach import ReachResult, marks, outside_free, reach_policy
 from gpi_jax.problem.inputs import integer
 
 __all__ = ["Estimate", "policy_probability", "wilson"]
@@ -71,13 +71,12 @@ def policy_probability(mdp, policy: Any, *, target: Callable, avoid: Callable | 
     avoid = avoid if avoid is not None else outside_free(mdp)
     st = simulate_mdp(mdp, policy, x0, steps=horizon, seeds=seeds).states  # [R, H + 1, N]
 
-    def marked(fn):
+    def marked(fn, name):
         if fn is None:
             return np.zeros(st.shape[:2], bool)
-        return np.stack([np.broadcast_to(np.asarray(fn(k, st[:, k], np), bool), st.shape[:1])
-                         for k in range(horizon + 1)], 1)
+        return np.stack([marks(fn, k, st[:, k], name) for k in range(horizon + 1)], 1)
 
-    tgt, avd = marked(target), marked(avoid)
+    tgt, avd = marked(target, "target"), marked(avoid, "avoid")
     done = tgt | avd
     won = done.any(1) & (tgt & ~avd)[np.arange(len(st)), done.argmax(1)]  # the first stage that decides
     return wilson(int(won.sum()), len(st))

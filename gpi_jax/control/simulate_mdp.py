@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.control.rollout import host_rollout, is_batched, noise_draws, scan_rollout
-from gpi_jax.dp.grid_mdp import GridMDP
+from gpi_jax.dp.grid_mdp import GridMDP, wrapped
 
 __all__ = ["MDPRuns", "simulate_mdp"]
 
@@ -41,18 +41,6 @@ class MDPRuns:
     controls: np.ndarray  # [S, steps, m]
     metric: np.ndarray | None  # [S]
     errors: tuple = ()
-
-
-def _wrap(mdp: GridMDP, x):
-    """``x [..., N]`` with every periodic axis reduced into ``[lo, lo + n h)``."""
-    out = []
-    for i, (ax, per) in enumerate(zip(mdp.axes, mdp.periodic, strict=True)):
-        if per:
-            period = len(ax) * (ax[1] - ax[0])
-            out.append(ax[0] + jnp.mod(x[..., i] - ax[0], period))
-        else:
-            out.append(x[..., i])
-    return jnp.stack(out, -1)
 
 
 def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[int],
@@ -79,7 +67,7 @@ def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[in
         sig = mdp.sigma(k, x[None], u[None], jnp) if callable(mdp.sigma) else mdp.sigma
         sig = jnp.broadcast_to(jnp.asarray(sig, jnp.float32), (1, *x.shape))[0]  # any shape that broadcasts
         mean = jnp.asarray(mdp.step(k, x[None], u[None], jnp), jnp.float32)[0]
-        return _wrap(mdp, mean + sig * zt), u
+        return wrapped(mdp, mean + sig * zt), u
 
     errors = tuple(None for _ in seeds)
     if is_batched(controller):

@@ -38,7 +38,7 @@ from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp
 from gpi_jax.problem.inputs import integer
 
 __all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
-           "check_horizon", "stored_model", "successors", "terminal_values", "to_sa_pairs"]
+           "check_horizon", "stored_model", "successors", "terminal_values", "to_sa_pairs", "wrapped"]
 
 
 def _axis(a, i: int) -> tuple[float, ...]:
@@ -173,6 +173,19 @@ def check_horizon(mdp, set_) -> None:
             raise TypeError(f"terminal must be a function terminal(x, xp), got {mdp.terminal!r}")
         set_("steps", H)
     set_("horizon", H)
+
+
+def wrapped(mdp: GridMDP, x):
+    """``x [..., N]`` with every periodic axis reduced into ``[lo, lo + n h)`` (JAX): where a simulated state
+    or a quadrature point lies on a periodic axis."""
+    out = []
+    for i, (ax, per) in enumerate(zip(mdp.axes, mdp.periodic, strict=True)):
+        if per:
+            period = len(ax) * (ax[1] - ax[0])
+            out.append(ax[0] + jnp.mod(x[..., i] - ax[0], period))
+        else:
+            out.append(x[..., i])
+    return jnp.stack(out, -1)
 
 
 def node_states(mdp: GridMDP, xp=np):

@@ -38,7 +38,7 @@ from gpi_jax.dp.loop import rounding
 from gpi_jax.dp.prepared import prepare
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["ReachResult", "outside_free", "reach_avoid", "reach_policy"]
+__all__ = ["ReachResult", "marks", "outside_free", "reach_avoid", "reach_policy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,14 +77,16 @@ def _sets(mdp, fn: Callable | None, stages: int, name: str) -> np.ndarray:
         return np.zeros((stages, len(x)), bool)
     if not callable(fn):
         raise TypeError(f"{name} must be a function {name}(k, x, xp) -> bool, got {fn!r}")
-    out = []
-    for k in range(stages):
-        v = np.broadcast_to(np.asarray(fn(k, x, np)), (len(x),))
-        if v.dtype != bool and not np.all((v == 0) | (v == 1)):
-            raise ValueError(f"{name}(k={k}, ...) must return booleans (or 0 and 1), got values like "
-                             f"{v[(v != 0) & (v != 1)][:3].tolist()}")
-        out.append(v.astype(bool))
-    return np.stack(out)
+    return np.stack([marks(fn, k, x, name) for k in range(stages)])
+
+
+def marks(fn: Callable, k: int, x: np.ndarray, name: str) -> np.ndarray:
+    """``[...]`` bool: the set ``fn(k, x [..., N], np)`` on the points ``x``, refused unless boolean (or 0 and 1)."""
+    v = np.broadcast_to(np.asarray(fn(k, x, np)), x.shape[:-1] if x.ndim > 1 else x.shape)
+    if v.dtype != bool and not np.all((v == 0) | (v == 1)):
+        raise ValueError(f"{name}(k={k}, ...) must return booleans (or 0 and 1), got values like "
+                         f"{v[(v != 0) & (v != 1)][:3].tolist()}")
+    return v.astype(bool)
 
 
 def outside_free(mdp: GridMDP) -> Callable | None:

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.dp import interp
-from gpi_jax.dp.grid_mdp import GridMDP, StoredModel, all_pairs, node_states
+from gpi_jax.dp.grid_mdp import GridMDP, StoredModel, all_pairs, node_states, wrapped
 from gpi_jax.dp.kernels import gauss_hermite
 
 __all__ = ["point_model", "point_terms", "quadrature_rule"]
@@ -44,15 +44,6 @@ def quadrature_rule(mdp: GridMDP) -> tuple[np.ndarray, np.ndarray]:
         for axis, j in zip(noisy, combo, strict=True):
             z[p, axis], w[p] = z1[j], w[p] * w1[j]
     return z, w
-
-
-def _wrapped(mdp: GridMDP, y):
-    """``y [..., N]`` with every periodic axis reduced into its period (as the simulator reduces states)."""
-    out = []
-    for i, (ax, per) in enumerate(zip(mdp.axes, mdp.periodic, strict=True)):
-        period = len(ax) * (ax[1] - ax[0])
-        out.append(ax[0] + jnp.mod(y[..., i] - ax[0], period) if per else y[..., i])
-    return jnp.stack(out, -1)
 
 
 def _marked(fn, k, y):
@@ -77,7 +68,7 @@ def point_terms(mdp: GridMDP, k, x, u, target, avoid, dtype=jnp.float32):
     mean = jnp.broadcast_to(jnp.asarray(mdp.step(kd, xb, ub, jnp), dtype), xb.shape)
     sig = jnp.broadcast_to(jnp.asarray(mdp.sigma(kd, xb, ub, jnp) if callable(mdp.sigma) else mdp.sigma, dtype),
                            xb.shape)
-    y = _wrapped(mdp, mean[..., None, :] + sig[..., None, :] * jnp.asarray(z, dtype))  # [B, A, P, N]
+    y = wrapped(mdp, mean[..., None, :] + sig[..., None, :] * jnp.asarray(z, dtype))  # [B, A, P, N]
     tgt, avd = _marked(target, k + 1, y), _marked(avoid, k + 1, y)
     wp = jnp.asarray(w, dtype)
     idx, wc = interp.corners(mdp.axes, mdp.periodic, y, jnp)  # [B, A, P, 2^N]
