@@ -104,6 +104,8 @@ def _setup(mdp, target, avoid, horizon: int, dtype: str, path):
     """``(backup, data, terminal [*S], absorb, shown)`` of the reach-avoid recursion over ``horizon`` stages;
     ``shown(V)`` is the probability table a result reports."""
     if isinstance(mdp, GridMDP):
+        if path not in (None, "stored"):
+            raise ValueError(f"a grid MDP's reach-avoid model is stored (the points' tests kept), got path={path!r}")
         return _grid_setup(mdp, target, avoid, horizon, dtype)
     if not isinstance(mdp, ExplicitMDP):
         raise TypeError(f"mdp must be a GridMDP or an ExplicitMDP, got {type(mdp).__name__}")

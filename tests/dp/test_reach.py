@@ -176,6 +176,8 @@ def test_reach_refuses_sets_that_are_not_sets_and_policies_of_the_wrong_shape():
         reach_avoid(mdp, target="goal", horizon=3)
     with pytest.raises(TypeError, match="target"):
         reach_avoid(mdp, target=None, horizon=3)
+    with pytest.raises(ValueError, match="stored"):
+        reach_avoid(_double_integrator(5, 1), target=_box, horizon=2, path="matrix-free")
     with pytest.raises(ValueError, match="x64"):
         reach_avoid(_double_integrator(5, 1), target=_box, horizon=2, dtype="float64")
     with pytest.raises(ValueError, match="horizon"):
