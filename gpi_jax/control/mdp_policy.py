@@ -13,8 +13,7 @@ from gpi_jax.control.controller import POLICY_MODES
 from gpi_jax.control.policy import TablePolicy
 from gpi_jax.dp.backups.grid import mdp_record
 from gpi_jax.dp.grid_mdp import GridMDP
-from gpi_jax.io.format import Table
-from gpi_jax.io.mdp_tables import stage_policy
+from gpi_jax.io.format import Table, stage_policy
 
 __all__ = ["MDP_POLICY_MODES", "MDPPolicy"]
 
@@ -38,7 +37,7 @@ class MDPPolicy(TablePolicy):
         if not isinstance(mdp, GridMDP):
             raise TypeError(f"mdp must be a GridMDP, got {type(mdp).__name__}")
         shape = (mdp.steps + (mdp.horizon is not None), *mdp.shape[1:])  # a horizon's value: H + 1 stages
-        idx = stage_policy(mdp, policy_index)
+        idx = stage_policy(policy_index, mdp.horizon)
         if idx.shape != shape:
             raise ValueError(f"policy_index has shape {np.shape(policy_index)}, expected {mdp.shape} for this MDP")
         if not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() >= mdp.n_controls:

@@ -35,7 +35,7 @@ from jax.experimental import sparse
 
 from gpi_jax.dp import interp
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
-from gpi_jax.problem.inputs import integer
+from gpi_jax.problem.inputs import discount, integer
 
 __all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
            "check_horizon", "stored_model", "successors", "terminal_values", "to_sa_pairs", "wrapped"]
@@ -161,10 +161,7 @@ def check_horizon(mdp, set_) -> None:
     H = integer("horizon", mdp.horizon, 1, none_ok=True)
     if H is None and mdp.terminal is not None:
         raise ValueError("terminal is the cost of a finite horizon's last stage: give horizon=H with it")
-    top = 1.0 if H is not None else 0.0  # a finite sum may be undiscounted
-    if not (0.0 < float(mdp.gamma) < 1.0 or float(mdp.gamma) == top):
-        raise ValueError(f"gamma must lie in (0, 1){' or be 1' if H else ''}, got {mdp.gamma}")
-    set_("gamma", float(mdp.gamma))
+    set_("gamma", discount(mdp.gamma, H))
     if H is not None and isinstance(mdp, GridMDP):
         if mdp.steps not in (1, H):
             raise ValueError(f"a finite-horizon MDP's functions see the stage k = 0 .. H-1, so steps is H = {H}; "

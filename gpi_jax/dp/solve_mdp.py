@@ -23,6 +23,7 @@ from gpi_jax.dp.grid_mdp import GridMDP, terminal_values
 from gpi_jax.dp.horizon import solve_horizon
 from gpi_jax.dp.prepared import PATHS, PreparedMDP, choose_path, prepare, stored_bytes
 from gpi_jax.dp.settings import SolverSettings
+from gpi_jax.problem.inputs import discount
 
 __all__ = ["PATHS", "MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
 
@@ -66,12 +67,10 @@ def _checked(raw, gamma, checkpoint) -> float | None:
         raise ValueError("an ExplicitMDP is solved on the stored path without checkpoints (it has none of the "
                          f"functions a checkpoint records), got checkpoint={checkpoint!r}")
     horizon = getattr(raw, "horizon", None)
-    if gamma is not None and not (0.0 < float(gamma) < 1.0 or (horizon and float(gamma) == 1.0)):
-        raise ValueError(f"gamma must lie in (0, 1){' or be 1' if horizon else ''}, got {gamma}")
     if horizon and checkpoint is not None:
         raise ValueError(f"a finite horizon is solved in one pass of {horizon} backups, with no checkpoint; "
                          f"got checkpoint={checkpoint!r}")
-    return None if gamma is None else float(gamma)
+    return None if gamma is None else discount(gamma, horizon)
 
 
 def _finite(backup: GridBackup, prepared: PreparedMDP, settings: SolverSettings) -> SolveResult:

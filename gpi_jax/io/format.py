@@ -35,7 +35,7 @@ from gpi_jax.io.hdf5 import check_storage, plain_attrs, read_hdf5
 from gpi_jax.io.seal import check_seal
 
 __all__ = ["FORMAT_VERSION", "SOLVER_KEYS", "Table", "TableError", "TableKind", "read_table", "solver_record",
-           "versions", "write_table"]
+           "stage_policy", "versions", "write_table"]
 
 #: 7: one N-D format for every problem kind (``kind`` at the root, ``axes/0 .. axes/N``). Versions
 #: 1-6 (tracking tables) and ``gpi_jax.mdp/1`` (grid-MDP tables) are refused with "solve again".
@@ -179,6 +179,15 @@ def _file_bytes(arrays: Mapping[str, np.ndarray], records: Mapping[str, Mapping[
     """Bytes ``arrays`` and ``records`` take in the file (stored uncompressed), with room for headers."""
     rec = sum(np.asarray(v).nbytes if not isinstance(v, str) else len(v) for r in records.values() for v in r.values())
     return sum(int(a.nbytes) for a in arrays.values()) + rec + 2**16
+
+
+def stage_policy(policy_index, horizon: int | None) -> np.ndarray:
+    """The policy a table stores: a finite horizon's ``[H, *S]`` with its last decision stage repeated at
+    stage ``H`` (the terminal), so that value and policy share the stage axis; others as they are."""
+    idx = np.asarray(policy_index)
+    if horizon is None or idx.shape[0] != horizon:
+        return idx
+    return np.concatenate([idx, idx[-1:]])
 
 
 def _positive_int(v) -> bool:

@@ -20,10 +20,10 @@ import numpy as np
 
 from gpi_jax.dp.backups.grid import mdp_record
 from gpi_jax.dp.grid_mdp import GridMDP
-from gpi_jax.io.format import Table, TableError, TableKind, read_table, solver_record, write_table
+from gpi_jax.io.format import Table, TableError, TableKind, read_table, solver_record, stage_policy, write_table
 from gpi_jax.io.records import records_digest
 
-__all__ = ["GRID_MDP", "MDPTable", "check_mdp", "load_mdp_policy", "load_mdp_table", "save_mdp_table", "stage_policy"]
+__all__ = ["GRID_MDP", "MDPTable", "check_mdp", "load_mdp_policy", "load_mdp_table", "save_mdp_table"]
 
 #: A loaded grid-MDP table is a :class:`gpi_jax.io.format.Table` of kind ``"grid_mdp"``.
 MDPTable = Table
@@ -47,20 +47,11 @@ def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool
     record = mdp_record(mdp)
     stages = mdp.steps + (mdp.horizon is not None)
     axes = (np.arange(stages, dtype=np.float64), *(np.asarray(ax, dtype=np.float64) for ax in mdp.axes))
-    policy = stage_policy(mdp, result.policy_index)
+    policy = stage_policy(result.policy_index, mdp.horizon)
     return write_table(path, kind=GRID_MDP.name, value=result.value, policy_index=policy,
                        controls=mdp.controls, axes=axes, residual_history=result.residual_history,
                        records={"mdp": record}, solver=solver_record(result), digest=records_digest({"mdp": record}),
                        compression=compression, force=force)
-
-
-def stage_policy(mdp: GridMDP, policy_index) -> np.ndarray:
-    """The policy a table stores: a finite horizon's ``[H, *S]`` with its last decision stage repeated at
-    stage ``H`` (the terminal), so that value and policy share the stage axis; others as they are."""
-    idx = np.asarray(policy_index)
-    if mdp.horizon is None or idx.shape[0] != mdp.horizon:
-        return idx
-    return np.concatenate([idx, idx[-1:]])
 
 
 def _mdp_records(rec: dict[str, dict[str, Any]], shape: tuple[int, ...], _controls_shape: tuple[int, ...],

@@ -25,6 +25,7 @@ from gpi_jax.io.format import (
     TableKind,
     read_table,
     solver_record,
+    stage_policy,
     write_table,
 )
 from gpi_jax.io.records import (
@@ -80,10 +81,8 @@ def save_table(path: str | os.PathLike, problem: Problem, grid: Grid, result: So
         OSError: not enough free space for the table (checked before writing).
     """
     records, digest = tracking_records(problem, grid, result)
-    policy = np.asarray(result.policy_index)
-    if problem.horizon is not None and len(policy) == problem.horizon:  # the terminal stage repeats the last
-        policy = np.concatenate([policy, policy[-1:]])
-    return write_table(path, kind=TRACKING.name, value=result.value, policy_index=policy,
+    return write_table(path, kind=TRACKING.name, value=result.value,
+                       policy_index=stage_policy(result.policy_index, problem.horizon),
                        controls=grid.controls(problem), axes=stage_axes(problem, grid),
                        residual_history=result.residual_history,
                        records=records, solver=solver_record(result, **(extra_solver_attrs or {})), digest=digest,

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NotAnInteger", "as_matrix", "check_user_cost", "checked_state", "checked_track", "finite_number",
-           "finite_tuple", "integer", "parse_obstacles", "read_track"]
+__all__ = ["NotAnInteger", "as_matrix", "check_user_cost", "checked_state", "checked_track", "discount",
+           "finite_number", "finite_tuple", "integer", "parse_obstacles", "read_track"]
 
 Pair = tuple[float, float]
 
@@ -127,6 +127,18 @@ def parse_obstacles(text: str) -> tuple[tuple[float, float, float], ...]:
 
 class NotAnInteger(TypeError, ValueError):
     """A count that is not an integer: a wrong kind (TypeError) of a bad value (ValueError), caught as either."""
+
+
+def discount(gamma: Any, horizon: int | None) -> float:
+    """``gamma`` as a float in ``(0, 1)``, or 1 as well where there is a finite ``horizon`` (an undiscounted sum).
+
+    Raises:
+        ValueError: naming the range and the value.
+    """
+    g = float(gamma)
+    if not (0.0 < g < 1.0 or (horizon is not None and g == 1.0)):
+        raise ValueError(f"gamma must lie in (0, 1){' or be 1' if horizon is not None else ''}, got {gamma}")
+    return g
 
 
 def integer(name: str, value: Any, minimum: int, *, none_ok: bool = False) -> int | None:

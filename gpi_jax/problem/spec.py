@@ -32,6 +32,7 @@ from gpi_jax.problem.inputs import (
     check_user_cost,
     checked_state,
     checked_track,
+    discount,
     finite_number,
     finite_tuple,
     integer,
@@ -176,9 +177,7 @@ class Problem:
                                ("ref_ratio", False), ("ref_phase", None)):
             set_(self, name, finite_number(name, getattr(self, name), positive))
         set_(self, "horizon", integer("horizon", self.horizon, 1, none_ok=True))
-        if not (0.0 < self.gamma < 1.0 or (self.horizon is not None and self.gamma == 1.0)):
-            raise ValueError(f"gamma must lie in (0, 1){' or be 1' if self.horizon else ''}, got {self.gamma}")
-        set_(self, "gamma", float(self.gamma))
+        set_(self, "gamma", discount(self.gamma, self.horizon))
         if not (callable(self.cost) or self.cost in COST_KINDS):
             raise ValueError(f"cost must be one of {COST_KINDS} or a callable cost(ex, ey, eth, xp), got {self.cost!r}")
         if callable(self.cost) and not isinstance(self.cost, RecordedCost):

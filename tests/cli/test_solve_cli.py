@@ -14,6 +14,10 @@ def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "gpi_jax.solve", *args], capture_output=True, text=True, timeout=300)
 
 
+#: A tiny grid for the real runs below.
+TINY = ["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--no-progress"]
+
+
 def test_small_solve_writes_a_table_and_summary(tmp_path, capsys):
     out = tmp_path / "t.h5"
     code = main(["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5",
@@ -45,22 +49,20 @@ def test_the_probability_horizon_stores_the_table_policys_collision_probability(
     from gpi_jax.dp.transitions import build_model
 
     out = tmp_path / "p.h5"
-    assert main(["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "0.5",
-                 "--no-progress", "--probability-horizon", "4", "--out", str(out)]) == 0
+    assert main([*TINY, "--gamma", "0.5", "--probability-horizon", "4", "--out", str(out)]) == 0
     assert "P(within 4 steps)" in capsys.readouterr().out
     table = load_table(out)
     assert table.solver["probability_horizon"] == 4
     want = collision_probability(build_model(table.problem, table.grid), table.policy_index, 4)
+    assert table.collision_probability.shape == table.value.shape
     np.testing.assert_allclose(table.collision_probability, want, atol=1e-6)
-    assert load_table(tmp_path / "p.h5").collision_probability.shape == table.value.shape
 
 
 def test_a_finite_horizon_table_holds_its_stages_and_its_policy_looks_them_up(tmp_path, capsys):
     from gpi_jax import load_policy, run_course
 
     out = tmp_path / "h.h5"
-    assert main(["--nx", "5", "--nth", "6", "--nv", "3", "--nw", "3", "--extent", "0.5", "--gamma", "1",
-                 "--horizon", "12", "--no-progress", "--out", str(out)]) == 0
+    assert main([*TINY, "--gamma", "1", "--horizon", "12", "--out", str(out)]) == 0
     assert "backward_induction" in capsys.readouterr().out
     table = load_table(out)
     assert table.problem.horizon == 12 and table.value.shape == (13, 5, 5, 6)
