@@ -13,6 +13,10 @@ script runs each ``(obstacle_margin, backoff)`` on the course stream and on seed
     python benchmarks/tune_cec.py                              # the sweep behind the defaults
     python benchmarks/tune_cec.py --margin 0.2 --backoff 0     # the old default (soft 0.2 m, no back-off)
     python benchmarks/tune_cec.py --margin 0.05 --backoff 2.5 --seeds 250   # more seeds for one setting
+    python benchmarks/tune_cec.py --table T.h5 --chance 0.01 0.02 --backoff 0 1   # chance-constrained
+
+``--chance`` bounds each predicted state's collision probability read from ``--table`` (solved with
+``--probability-horizon H``; :mod:`cec.chance`); ``0`` in the list means no chance constraint.
 """
 
 from __future__ import annotations
@@ -67,26 +71,36 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--R", type=float, nargs="*", default=[Problem().R[0][0]], help="Problem R = value * I")
     ap.add_argument("--smoothing", type=float, nargs="*", default=[Problem().smoothing], help="Problem.smoothing")
     ap.add_argument("--gamma", type=float, nargs="*", default=[Problem().gamma], help="Problem.gamma")
+    ap.add_argument("--table", type=Path, default=None, help="tracking table with a collision probability")
+    ap.add_argument("--chance", type=float, nargs="*", default=[0.0],
+                    help="CECSettings.chance (delta; 0: none), needs --table")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--seeds", type=int, default=50, help="extra seeds 0..seeds-1 (besides the course stream)")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "tune_cec.json")
     args = ap.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rows = []
-    print(f"{'R':>5} {'eps':>5} {'gamma':>5} {'margin':>7} {'backoff':>7} "
+    table = None
+    if args.table is not None:
+        from gpi_jax.io.tables import load_table
+
+        table = load_table(args.table, kind="tracking")
+    print(f"{'R':>5} {'eps':>5} {'gamma':>5} {'margin':>7} {'backoff':>7} {'chance':>7} "
           f"{'course C':>9} {'coll':>5} {'seeds mean C':>13} {'coll steps':>10} "
           f"{'runs hit':>8} {'fallbacks':>9} {'ms median':>9} {'s':>6}")
-    for R, eps, gamma, margin, backoff in itertools.product(args.R, args.smoothing, args.gamma, args.margin,
-                                                           args.backoff):
+    for R, eps, gamma, margin, backoff, chance in itertools.product(args.R, args.smoothing, args.gamma, args.margin,
+                                                                   args.backoff, args.chance):
         problem = Problem(R=R, smoothing=eps, gamma=gamma)
+        delta = chance or None
         ctrl = CECController(problem, horizon=args.horizon, obstacle_margin=margin, backoff=backoff,
-                             hard_margin=args.hard_margin)
-        row = dict(R=R, smoothing=eps, gamma=gamma, obstacle_margin=margin, backoff=backoff, horizon=args.horizon,
-                   hard_margin=args.hard_margin,
+                             hard_margin=args.hard_margin, chance=delta, chance_table=table if delta else None)
+        row = dict(R=R, smoothing=eps, gamma=gamma, obstacle_margin=margin, backoff=backoff, chance=delta,
+                   horizon=args.horizon, hard_margin=args.hard_margin,
                    **closed_loop_row(problem, ctrl, args.seeds, args.first_seed))
         seeds, ms = row["seeds"], row["step_ms_median"]
         rows.append(row)
-        print(f"{R:5g} {eps:5g} {gamma:5g} {margin:7.2f} {backoff:7.2f} {row['C']:9.2f} {row['collisions']:5d} "
+        print(f"{R:5g} {eps:5g} {gamma:5g} {margin:7.2f} {backoff:7.2f} {chance:7.3f} {row['C']:9.2f} "
+              f"{row['collisions']:5d} "
               f"{row['seeds_C_mean'] if seeds else float('nan'):13.2f} {row['seeds_collision_steps']:10d} "
               f"{row['seeds_runs_with_collision']:8d} {row['seeds_fallbacks']:9d} {ms:9.2f} {row['seconds']:6.0f}",
               flush=True)

@@ -23,6 +23,7 @@ from pathlib import Path
 from tune_cec import closed_loop_row, save_rows  # same directory: this file runs as a script
 
 from cec import HYBRID_HORIZON, CECController, CECSettings, hybrid_controller
+from cec.guide import GUIDE_TOLERANCE
 from cec.hybrid import HYBRID_BOX, HYBRID_CLEARANCE
 from gpi_jax.io.tables import TableError, load_table
 
@@ -42,6 +43,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="obstacle-margin growth (CECController's backoff)")
     ap.add_argument("--margin", type=float, nargs="*", default=[CEC_DEFAULTS.obstacle_margin],
                     help="obstacle margin at stage 0 [m] (CECSettings.obstacle_margin)")
+    ap.add_argument("--chance", type=float, nargs="*", default=[0.0],
+                    help="CECSettings.chance of the hybrid (0: none; needs tables with a collision probability)")
+    ap.add_argument("--tolerance", type=float, nargs="*", default=[GUIDE_TOLERANCE],
+                    help="the table guide's Q tolerance (cec.guide; negative: no guide)")
     ap.add_argument("--no-split", action="store_true", help="fit V itself, not V - state cost")
     ap.add_argument("--hard-margin", type=float, default=0.0, help="CECSettings.hard_margin [m] (both)")
     ap.add_argument("--clearance", type=float, nargs="*", default=[HYBRID_CLEARANCE],
@@ -81,18 +86,22 @@ def main(argv: list[str] | None = None) -> int:
     boxes = [tuple(vals[i:i + 3]) for i in range(0, len(vals), 3)]
     # A box fits over a fixed physical neighbourhood; 0 0 0 over the (2 radius + 1)^3 nodes.
     fits = [(r, None) for b in boxes if not any(b) for r in args.radius] + [(None, b) for b in boxes if any(b)]
-    grid = itertools.product(tables, fits, args.scale, args.backoff, args.margin, args.clearance)
-    for (path, table), (radius, box), scale, backoff, margin, clear in grid:
+    grid = itertools.product(tables, fits, args.scale, args.backoff, args.margin, args.clearance, args.chance,
+                             args.tolerance)
+    for (path, table), (radius, box), scale, backoff, margin, clear, chance, tol in grid:
         try:
-            ctrl = hybrid_controller(table, horizon=args.horizon, radius=radius or 1, box=box, scale=scale,
-                                     backoff=backoff, obstacle_margin=margin, split_state_cost=not args.no_split,
-                                     clearance=None if clear < 0 else clear, hard_margin=args.hard_margin)
+            ctrl = hybrid_controller(table, CECSettings(horizon=args.horizon), radius=radius or 1, box=box,
+                                     scale=scale, backoff=backoff, obstacle_margin=margin,
+                                     split_state_cost=not args.no_split, clearance=None if clear < 0 else clear,
+                                     hard_margin=args.hard_margin, chance=chance or None, guide=tol >= 0,
+                                     tolerance=max(tol, 0.0))
         except ValueError as exc:
             print(f"{path.name:>28} {radius!s:>14} {scale:>5} {backoff:>7} {margin:>6} skipped: {exc}")
             continue
         radius = (str(radius) if box is None else "box " + ",".join(f"{b:g}" for b in box)) + f" c{clear:g}"
         row = dict(table=str(path), grid=list(table.value.shape), radius=radius, scale=scale, backoff=backoff,
-                   obstacle_margin=margin, **closed_loop_row(table.problem, ctrl, args.seeds, args.first_seed))
+                   obstacle_margin=margin, chance=chance or None, tolerance=tol if tol >= 0 else None,
+                   **closed_loop_row(table.problem, ctrl, args.seeds, args.first_seed))
         rows.append(row)
         show(path.name, radius, scale, backoff, margin, row)
     save_rows(args.out, rows, "tune_hybrid.py", argv)

@@ -6,6 +6,8 @@ Public API:
     :class:`CECSettings`: the frozen settings of the transcription and the solver.
     :class:`QuadraticTableTerminal`: smooth terminal cost refitted from a table at every solve.
     :func:`hybrid_controller`: the CEC with a table's value as terminal cost (the hybrid).
+    :class:`TableChance`: the chance constraint from a table's collision probability.
+    :class:`TableGuide`: a table's rollout starts and lookahead check for the hybrid.
 
 The names load their modules on first use, so that ``python -m cec.compare --help`` does not load
 CasADi.
@@ -21,6 +23,7 @@ _EXPORTS = {
     "error_step_function": "nlp",
     "SOLVERS": "settings", "CECSettings": "settings", "TIME_LIMIT": "settings",
     "QuadraticTableTerminal": "terminal",
+    "CEC_CHANCE": "chance", "TableChance": "chance", "TableGuide": "guide",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from cec.chance import chance_of
 from cec.deadline import Deadline
 from cec.nlp import NLP, build_nlp, terminal_param_count
 from cec.settings import CECSettings
@@ -66,6 +67,11 @@ class CECController:
             ``n_params``, ``parameters(k_N, e_guess)`` and ``expr(e, params)``
             (:class:`cec.terminal.QuadraticTableTerminal`) is refitted at every solve.
         fallback: controller used when the solve fails and no previous plan is left.
+        chance_table: with ``settings.chance``, the tracking table whose ``collision_probability`` bounds each
+            predicted state (or a :class:`cec.chance.TableChance` of it); refused without one.
+        guide: a :class:`cec.guide.TableGuide`: cold solves start from its table's rollout, and a control
+            its table's Q scores worse than the table's is re-solved from the rollout or replaced by the
+            table's control (logged with fallback ``"table"``).
         solver_options: extra options merged into the nlpsol options (nested per plugin).
         **changes: :class:`cec.settings.CECSettings` fields, shorthand for ``settings.replace(...)``
             (``CECController(problem, horizon=8)``).
@@ -74,14 +80,16 @@ class CECController:
         settings: the settings in force.
         nlp: the transcribed NLP and its solver (:class:`cec.nlp.NLP`).
         log: one dict per call: ``k, solve_s, iter, status, success, fallback`` (``None``,
-            ``"plan"``, ``"user"``, ``"default"`` or ``"bad state"``), ``cost``.
+            ``"plan"``, ``"user"``, ``"default"``, ``"table"`` or ``"bad state"``), ``cost``, ``restart``
+            (whether the guide's check sent the call to a solve from the table's rollout).
         n_fallbacks: number of calls that did not apply a fresh successful solution.
         n_bad_states: calls with a non-finite state (answered with ``problem.safe_control``).
         last_plan: :class:`Plan` of the last call (computed on access).
     """
 
     def __init__(self, problem: Problem, settings: CECSettings | None = None, *, terminal: Any = None,
-                 fallback: Controller | None = None, solver_options: dict | None = None, **changes: Any) -> None:
+                 fallback: Controller | None = None, chance_table: Any = None, guide: Any = None,
+                 solver_options: dict | None = None, **changes: Any) -> None:
         settings = settings if settings is not None else CECSettings()
         if not isinstance(settings, CECSettings):
             raise TypeError(f"settings must be a CECSettings, got {type(settings).__name__}")
@@ -90,7 +98,8 @@ class CECController:
             raise TypeError(f"CECController got unknown setting(s) {', '.join(unknown)}; "
                             f"CECSettings has {', '.join(f.name for f in dataclasses.fields(CECSettings))}")
         self.settings = settings.replace(**changes) if changes else settings
-        self.problem, self.terminal, self.fallback = problem, terminal, fallback
+        self.problem, self.terminal, self.fallback, self.guide = problem, terminal, fallback, guide
+        self.chance = chance_of(chance_table, self.settings.chance, problem)
         self._n_tp = terminal_param_count(terminal)
         self._deadline = Deadline() if self.settings.time_limit is not None else None
         self._call_end = math.inf  # wall-clock time by which the current call must return
@@ -127,6 +136,7 @@ class CECController:
         self._plan_age = self.horizon  # stages since the last successful plan
         self._last = None
         self._prev_k: int | None = None
+        self._table_plan = None  # the guide's rollout at this call: (errors [N + 1, 3], controls [N, 2])
 
     def _window(self, k: int) -> np.ndarray:
         """``[3, N + 1]`` reference poses ``r_k .. r_{k+N}`` (one period tabulated at build time)."""
@@ -143,18 +153,37 @@ class CECController:
             ref = float(self._warm_x[self.nlp.e_index[0, 2]])
             e[2] = ref + pb.wrap_angle(e[2] - ref, math)
         kN = (k % self._period + self.horizon) % self._period
-        p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)]])
-        if self._n_tp:
-            if self._warm_x is not None and self.nlp.e_index is not None:
-                guess = self._warm_x[self.nlp.e_index[-1]]  # the shifted plan's terminal error
-            else:
-                guess = e
-            p = np.concatenate([p, self.terminal.parameters(kN, guess)])
+        n_cp = 7 * self.horizon if self.chance is not None else 0
+        p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)], np.zeros(self._n_tp + n_cp)])
+        if not (self._n_tp or n_cp):
+            return p
+        warm = self._warm_x is not None
+        if not warm and self.guide is not None:
+            self._table_plan = self.guide.rollout(k, e)
+        E = self._guess_errors(p)  # [N + 1, 3]: the shifted plan, or the cold start
+        if self._n_tp:  # around the plan's terminal error (the straight-ahead cold start's: the current one)
+            guess = E[-1] if (warm or self.guide is not None) else e
+            p[p.size - n_cp - self._n_tp:p.size - n_cp] = self.terminal.parameters(kN, guess)
+        if n_cp:
+            p[p.size - n_cp:] = self.chance.fit(k + np.arange(1, self.horizon + 1), E[1:]).ravel()
         return p
+
+    def _guess_errors(self, p: np.ndarray) -> np.ndarray:
+        """``[N + 1, 3]`` the errors the solve will start from (the shifted plan's, or the cold start's)."""
+        x = self._warm_x if self._warm_x is not None else self._initial_guess(p)
+        E = np.array(self.nlp.predict(x, p)).reshape(self.horizon + 1, 3)
+        E[0] = p[:3]
+        return E
 
     def _initial_guess(self, p: np.ndarray, u: tuple[float, float] | None = None) -> np.ndarray:
         """The cold start: a constant control (``u``, default the middle of ``v``, no turn), rolled out."""
         x = self.nlp.x_guess.copy()
+        if u is None and self._table_plan is not None:  # the guide's rollout of its table's policy
+            E, U = self._table_plan
+            x[self.nlp.u_index] = U
+            if self.nlp.e_index is not None:
+                x[self.nlp.e_index] = E
+            return x
         if u is not None:
             x[self.nlp.u_index] = u
         if self.nlp.e_index is not None:  # roll the constant control guess out
@@ -175,30 +204,33 @@ class CECController:
             self.n_bad_states += 1
             self.reset()  # the shifted plan no longer describes where the robot is
             self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "non-finite state", "success": False,
-                             "fallback": "bad state", "cost": math.nan})
+                             "fallback": "bad state", "cost": math.nan, "restart": False})
             return self.problem.safe_control
         if self.problem.far_off_map(state):  # no NLP for absurd magnitudes: its solver may not return
             self.n_fallbacks += 1
             self.reset()  # also drops the plan, so the fallback is the user's or the default
             u, fb = self._fall_back(k, state, None)
             self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "state far off the map", "success": False,
-                             "fallback": fb, "cost": math.nan})
+                             "fallback": fb, "cost": math.nan, "restart": False})
             return self._clipped(u)
         if self._prev_k is not None and k != self._prev_k + 1:
             self.reset()  # a new run (or a jump in k): the shifted plan belongs to another time
         self._prev_k = k
+        self._table_plan = None
         p = self.parameters(k, state)
         t0 = time.perf_counter()
         self._call_end = t0 + self.settings.time_limit if self.settings.time_limit is not None else math.inf
         status, success, iters, cost, x, lam = self._solve_with_retries(p)
-        solve_s = time.perf_counter() - t0
-        if success:
+        restart = False
+        if success and self.guide is not None:
+            u, fb, restart = self._guided(k, state, x, p, lam)
+        elif success:
             u, fb = self._accept(k, x, p, lam), None
         else:
-            self.n_fallbacks += 1
             u, fb = self._fall_back(k, state, p)
-        self.log.append({"k": k, "solve_s": solve_s, "iter": iters, "status": status, "success": success,
-                         "fallback": fb, "cost": cost})
+        self.n_fallbacks += fb is not None
+        self.log.append({"k": k, "solve_s": time.perf_counter() - t0, "iter": iters, "status": status,
+                         "success": success, "fallback": fb, "cost": cost, "restart": restart})
         return self._clipped(u)
 
     def _clipped(self, u) -> tuple[float, float]:
@@ -226,6 +258,25 @@ class CECController:
             if retry[1]:
                 return (retry[0] + " (cold retry)",) + retry[1:]
         return out
+
+    def _guided(self, k: int, state: np.ndarray, x: np.ndarray, p: np.ndarray, lam: Any):
+        """``(u, fallback, restart)`` of a successful solve under the guide's check (module :mod:`cec.guide`)."""
+        nlp, guide = self.nlp, self.guide
+        u_tab = guide.prefer_table(k, state, x[nlp.u_index[0]])
+        if u_tab is None:
+            return self._accept(k, x, p, lam), None, False
+        fresh = self._table_plan is None  # this solve did not start from the rollout: try it
+        if fresh:
+            self._table_plan = guide.rollout(k, p[:3])
+            out = self._solve(self._initial_guess(p), p, None, None)
+            if out[1] and guide.prefer_table(k, state, out[4][nlp.u_index[0]]) is None:
+                return self._accept(k, out[4], p, out[5]), None, True
+        x_tab = self._initial_guess(p)  # the table's rollout: the next solve starts in its basin
+        self._last = (k, x_tab, p, False)
+        self._warm_x, self._plan_age = x_tab[nlp.x_shift], 0
+        if self.settings.dual_start:
+            self._warm_lam_x = self._warm_lam_g = None
+        return u_tab, "table", fresh
 
     def _accept(self, k: int, x: np.ndarray, p: np.ndarray, lam: Any) -> np.ndarray:
         """Keeps a successful solution (shifted, for the next warm start); returns its first control."""
@@ -329,3 +380,4 @@ class CECController:
                 "solve_ms_median": float(np.median(t)), "solve_ms_p95": float(np.percentile(t, 95)),
                 "solve_ms_p99": float(np.percentile(t, 99)), "solve_ms_max": float(t.max()),
                 "iter_mean": float(it.mean()), "iter_max": int(it.max())}
+

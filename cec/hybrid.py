@@ -4,7 +4,10 @@ One cost everywhere: the NLP's stage costs are the table's :class:`gpi_jax.Probl
 terminal cost at stage ``N`` is a smooth local fit of the table's ``V(k + N, .)``
 (:class:`cec.terminal.QuadraticTableTerminal`), so the short horizon is closed by the value of
 the stochastic problem instead of the state cost alone. When a solve fails and no plan is left,
-the table's own ``lookup`` policy acts.
+the table's own ``lookup`` policy acts. The table also guides the NLP (:mod:`cec.guide`): cold solves
+start from a rollout of its policy, and a control that its lookahead Q scores worse than its own
+is re-solved from that rollout or replaced by the table's control. With a table that holds a
+collision probability, the obstacle back-off gives way to the chance constraint of :mod:`cec.chance`.
 """
 
 from __future__ import annotations
@@ -15,12 +18,16 @@ from cec.controller import CECController
 from cec.settings import CECSettings
 from cec.terminal import QuadraticTableTerminal
 
-__all__ = ["HYBRID_BACKOFF", "HYBRID_BOX", "HYBRID_CLEARANCE", "HYBRID_HORIZON", "hybrid_controller"]
+__all__ = ["HYBRID_BACKOFF", "HYBRID_BOX", "HYBRID_CHANCE", "HYBRID_CHANCE_BACKOFF", "HYBRID_CLEARANCE",
+           "HYBRID_HORIZON", "hybrid_controller"]
 
 #: The hybrid's horizon (``benchmarks/tune_hybrid.py --horizon ...``, README).
 HYBRID_HORIZON = 10
 #: The hybrid's obstacle back-off (:attr:`cec.settings.CECSettings.backoff`), one step safer than the plain CEC's.
 HYBRID_BACKOFF = 2.8
+#: The hybrid's chance bound (:attr:`cec.settings.CECSettings.chance`) where its table holds a collision
+#: probability, and the back-off beside it (``benchmarks/tune_hybrid.py --chance ...``, ``docs/tuning.md``).
+HYBRID_CHANCE, HYBRID_CHANCE_BACKOFF = 0.003, 0.0
 #: Half-widths (m, m, rad) of the neighbourhood the terminal quadratic is fitted over.
 HYBRID_BOX = (0.3, 0.3, 0.6)
 #: Samples of the fit closer than this to a disc [m] are left out (None: none are).
@@ -30,7 +37,7 @@ HYBRID_CLEARANCE = 0.3
 def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | None = None, *, radius: int = 1,
                       scale: float = 1.0, box: tuple[float, float, float] | None = HYBRID_BOX,
                       split_state_cost: bool = True, clearance: float | None = HYBRID_CLEARANCE,
-                      **cec_options: Any) -> CECController:
+                      guide: bool = True, tolerance: float | None = None, **cec_options: Any) -> CECController:
     """The CEC of ``problem`` with ``table``'s value as terminal cost and its lookup policy as fallback.
 
     Args:
@@ -39,10 +46,14 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
         problem: the problem to control; the table must have been solved for it (checked, naming the
             fields that differ). ``None`` takes the table's own (not possible for a user cost).
         settings: the CEC's settings (default: ``CECSettings(horizon=HYBRID_HORIZON,
-            backoff=HYBRID_BACKOFF)``).
+            backoff=HYBRID_BACKOFF)``, or with a table holding a collision probability
+            ``CECSettings(horizon=HYBRID_HORIZON, obstacle_margin=0, backoff=HYBRID_CHANCE_BACKOFF,
+            chance=HYBRID_CHANCE)``). With ``settings.chance`` the table must hold the probability.
         radius, scale, box, split_state_cost, clearance: of the terminal fit
             (:class:`cec.terminal.QuadraticTableTerminal`; ``box`` ``None`` fits the
             ``(2 radius + 1)^3`` nodes around the terminal guess instead).
+        guide: whether the table guides the NLP (:class:`cec.guide.TableGuide`: rollout starts, Q check).
+        tolerance: the guide's Q slack (default :data:`cec.guide.GUIDE_TOLERANCE`).
         cec_options: further :class:`cec.CECController` arguments: ``solver_options`` and
             :class:`cec.settings.CECSettings` fields (``horizon``, ``solver``, margins, ...).
     """
@@ -63,9 +74,19 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
                          "terminal reads a discounted table's value")
     if problem is None:
         problem = table.problem
-    if settings is None:
+    if settings is None and table.collision_probability is not None:
+        settings = CECSettings(horizon=HYBRID_HORIZON, obstacle_margin=0.0, backoff=HYBRID_CHANCE_BACKOFF,
+                               chance=HYBRID_CHANCE)
+    elif settings is None:
         settings = CECSettings(horizon=HYBRID_HORIZON, backoff=HYBRID_BACKOFF)
+    settings = settings.replace(**{k: cec_options.pop(k) for k in list(cec_options) if hasattr(settings, k)})
     terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem, box=box,
                                       split_state_cost=split_state_cost, clearance=clearance)
-    return CECController(problem, settings, terminal=terminal,
-                         fallback=TablePolicy(table, "lookup", problem=problem), **cec_options)
+    if guide:
+        from cec.guide import GUIDE_TOLERANCE, TableGuide
+
+        guide = TableGuide(table, problem, settings.horizon,
+                           tolerance=GUIDE_TOLERANCE if tolerance is None else tolerance)
+    return CECController(problem, settings, terminal=terminal, fallback=TablePolicy(table, "lookup", problem=problem),
+                         chance_table=table if settings.chance is not None else None, guide=guide or None,
+                         **cec_options)

@@ -5,6 +5,7 @@ The problem (``docs/problem.md``) over the error state, with the noise at its me
     min_u  sum_{t<N} gamma^t l(e_t, u_t) + gamma^N terminal(k_N, e_N)
     s.t.   e_{t+1} = e_t + d(k+t, e_t, u_t),  u_t in U,
            e_t + r_{k+t} outside every disc (radius + margin(t)), inside the map (t = 1..N),
+           z_t(e_t) <= Phi^{-1}(delta)   (with settings.chance: the table's collision probability, cec.chance),
 
 with ``d`` :func:`gpi_jax.problem.error_displacement` between the reference poses of the window,
 which are parameters (so the NLP is built once and re-solved). Inside the NLP the heading error is
@@ -14,7 +15,7 @@ parameter-only operation), so predicted errors equal :func:`gpi_jax.problem.erro
 ``2 pi``.
 
 Parameter vector ``p``: ``[e_0 (3), r_k .. r_{k+N} (3 (N + 1), pose by pose), k_N (1),
-terminal parameters]``.
+terminal parameters, chance parameters (7 per stage t = 1..N, with settings.chance)]``.
 """
 
 from __future__ import annotations
@@ -25,8 +26,10 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from scipy.special import ndtri
 
 from cec.buffer import BufferedCall
+from cec.chance import TableChance
 from cec.settings import CECSettings, nlpsol_options
 from gpi_jax import problem as pb
 from gpi_jax.problem import Problem
@@ -98,7 +101,8 @@ class NLP:
         x_labels, g_labels: the labels of the variables and constraints.
         u_index: ``[N, 2]`` positions of the controls in ``x``.
         e_index: ``[N + 1, 3]`` positions of the states (``None`` for single shooting).
-        s_index: ``[N, n_obstacles]`` positions of the slacks (``None`` without the soft margin).
+        s_index: ``[N, n_obstacles (+ 1 with the chance constraint)]`` positions of the slacks (``None``
+            without slacks).
         x_shift, g_shift: ``[nx]``, ``[ng]`` index maps of a one-stage shift (warm start).
         n_params: length of ``p``.
     """
@@ -133,8 +137,8 @@ class NLP:
 class _Builder:
     """Collects the NLP's variables, constraints and cost stage by stage."""
 
-    def __init__(self, problem: Problem, settings: CECSettings) -> None:
-        self.problem, self.settings = problem, settings
+    def __init__(self, problem: Problem, settings: CECSettings, chance: Any = None) -> None:
+        self.problem, self.settings, self.chance = problem, settings, chance  # chance [7 N] parameters or None
         self.xs, self.x_labels, self.lbx, self.ubx, self.x_guess = [], [], [], [], []
         self.gs, self.g_labels, self.lbg, self.ubg, self.equality = [], [], [], [], []
         (vlo, vhi), (wlo, whi) = problem.v_bounds, problem.w_bounds
@@ -165,9 +169,11 @@ class _Builder:
         st = self.settings
         if not st.soft:
             return None, 0
-        n = len(self.problem.obstacles)
         m = st.margin(self.problem.sigma_bound, stage)
         hi = [_bound(ob, m) - _bound(ob, st.hard_margin) for ob in self.problem.obstacles]
+        if self.chance is not None:
+            hi.append(math.inf)  # the chance constraint's slack, in probit units
+        n = len(hi)
         s = self.add_x(ca.SX.sym(f"s{stage}", n), stage, "s", [0.0] * n, hi, [0.0] * n)
         return s, st.soft_penalty * (ca.sum1(s) + 10.0 * ca.sumsqr(s))
 
@@ -190,6 +196,11 @@ class _Builder:
             g.append(d if s is None else d + s[i])
             lb.append(_bound(ob, m))
             ub.append(math.inf)
+        if self.chance is not None:
+            z = TableChance.expr(e, self.chance[7 * (stage - 1):7 * stage])
+            g.append(z if s is None else z - s[len(self.problem.obstacles)])
+            lb.append(-math.inf)
+            ub.append(float(ndtri(st.chance)))
         xmin, xmax, ymin, ymax = self.problem.map_bounds
         hm = st.hard_margin if st.soft else m
         self.add_g(g + [px, py], stage, "path", lb + [xmin + hm, ymin + hm], ub + [xmax - hm, ymax - hm], False)
@@ -268,10 +279,11 @@ def build_nlp(problem: Problem, settings: CECSettings, terminal: Any = None, sol
     check_cost_gradient(problem)
     N = settings.horizon
     n_tp = terminal_param_count(terminal)
-    P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1 + n_tp)
+    n_cp = 7 * N if settings.chance is not None else 0
+    P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1 + n_tp + n_cp)
     e0, Rw = P[0:3], ca.reshape(P[3:3 + 3 * (N + 1)], 3, N + 1)
-    kN, TP = P[3 + 3 * (N + 1)], P[4 + 3 * (N + 1):]
-    b = _Builder(problem, settings)
+    kN, TP = P[3 + 3 * (N + 1)], P[4 + 3 * (N + 1):4 + 3 * (N + 1) + n_tp]
+    b = _Builder(problem, settings, P[P.numel() - n_cp:] if n_cp else None)
     J, E = (_multiple_shooting if settings.shooting == "multiple" else _single_shooting)(b, e0, Rw)
     J += problem.gamma ** N * _terminal_expr(problem, terminal, kN, E[N], TP)
     X, G = ca.vertcat(*b.xs), ca.vertcat(*b.gs)
@@ -289,6 +301,6 @@ def build_nlp(problem: Problem, settings: CECSettings, terminal: Any = None, sol
         x_guess=np.array(b.x_guess), x_labels=tuple(b.x_labels), g_labels=tuple(b.g_labels),
         u_index=_positions(b.x_labels, "u", (N, 2)),
         e_index=_positions(b.x_labels, "e", (N + 1, 3)) if settings.shooting == "multiple" else None,
-        s_index=_positions(b.x_labels, "s", (N, n_obs)) if settings.soft else None,
+        s_index=_positions(b.x_labels, "s", (N, n_obs + (n_cp > 0))) if settings.soft else None,
         x_shift=_shift_index(b.x_labels), g_shift=_shift_index(b.g_labels), n_params=int(P.numel()), **bounds,
     )

@@ -44,7 +44,11 @@ class CECSettings:
             noise's reach; 0 gives a constant margin. Defaults (0.05 m, 2.75) from
             ``benchmarks/tune_cec.py``.
         soft_penalty: slack penalty; ``None`` makes the whole ``obstacle_margin`` hard (map borders
-            then shrink by it too).
+            then shrink by it too), and the chance constraint hard.
+        chance: ``delta``, the bound on each predicted state's collision probability read from a table
+            (:mod:`cec.chance`; the controller then needs a table holding ``collision_probability``), or
+            ``None`` (no chance constraint). Combined with the margin above, which may then be smaller;
+            its slack (in probit units) is penalised like the margin's.
         warm_start: start each solve from the shifted previous solution (primal and, where the
             solver takes them, dual). ``False`` starts every solve from a fixed guess. A call whose
             ``k`` does not follow the previous call's (a new run) starts cold.
@@ -68,6 +72,7 @@ class CECSettings:
     max_iter: int | None = None
     default_control: tuple[float, float] = (0.0, 0.0)
     time_limit: float | None = TIME_LIMIT
+    chance: float | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -93,6 +98,11 @@ class CECSettings:
             set_(self, "soft_penalty", finite_number("soft_penalty", self.soft_penalty, False))
         if self.time_limit is not None:
             set_(self, "time_limit", finite_number("time_limit", self.time_limit, True))
+        if self.chance is not None:
+            c = finite_number("chance", self.chance, True)
+            if c >= 1.0:
+                raise ValueError(f"chance must be a probability in (0, 1), got {self.chance!r}")
+            set_(self, "chance", c)
         u = tuple(finite_number("default_control", c, None) for c in self.default_control)
         if len(u) != 2:
             raise ValueError(f"default_control must be (v, w), got {self.default_control!r}")
@@ -110,8 +120,9 @@ class CECSettings:
 
     @property
     def soft(self) -> bool:
-        """Whether the obstacle margin has a soft ring (slack variables in the NLP)."""
-        return self.soft_penalty is not None and (self.hard_margin < self.obstacle_margin or self.backoff > 0)
+        """Whether the NLP has slack variables (a soft margin ring, or a soft chance constraint)."""
+        return self.soft_penalty is not None and (self.hard_margin < self.obstacle_margin or self.backoff > 0
+                                                  or self.chance is not None)
 
     @property
     def dual_start(self) -> bool:

@@ -89,6 +89,10 @@ def make_controller(name: str, problem, table, args):
         kwargs["time_limit"] = args.time_limit
     if name == "cec":  # where a table is given, its policy is the CEC's fallback (the hybrid's too)
         fallback = TablePolicy(table, "lookup", problem=checked) if table is not None else None
+        if table is not None and table.collision_probability is not None and not args.allow_mismatch:
+            from cec.chance import CEC_CHANCE  # the table's probability replaces the back-off
+
+            kwargs.update(chance=CEC_CHANCE, obstacle_margin=0.0, backoff=0.0, chance_table=table)
         return cec.CECController(problem, fallback=fallback, **kwargs)
     # Hybrid: the CEC with the table's value as terminal cost, in the same cost as its stages.
     return cec.hybrid_controller(table, checked, **kwargs)
@@ -184,6 +188,9 @@ def _run_all(args, names, problem, table, seed_list):
         if hasattr(ctrl, "n_fallbacks"):  # every call, the course's and the seeds'
             course[name].metrics["fallbacks_all"] = int(ctrl.n_fallbacks)
             course[name].metrics["calls_all"] = args.steps * (1 + (args.seeds if name in seeds else 0))
+            log = getattr(ctrl, "log", [])
+            course[name].metrics["table_controls"] = sum(r.get("fallback") == "table" for r in log)
+            course[name].metrics["restarts"] = sum(bool(r.get("restart")) for r in log)
     bar.close()
     return course, seeds, failures
 
@@ -246,7 +253,9 @@ def _print_rows(args, rows, failures) -> None:
     for row in rows:
         if "fallbacks_all" in row:
             share = row["fallbacks_all"] / max(row["calls_all"], 1)
-            print(f"{row['controller']} fell back on {row['fallbacks_all']} of {row['calls_all']} calls"
+            guided = (f" ({row['table_controls']} kept the table's control, {row['restarts']} re-solved from its "
+                      "rollout)") if row.get("restarts") or row.get("table_controls") else ""
+            print(f"{row['controller']} fell back on {row['fallbacks_all']} of {row['calls_all']} calls" + guided
                   + (": MOST of them (time limit, failed solves); its C is mostly its fallback's" if share > 0.5
                      else ""))
     for name, msg in failures.items():

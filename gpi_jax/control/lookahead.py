@@ -45,54 +45,59 @@ class TrackingLookahead:
                                  jnp.float32)  # [T, X + 2, Y + 2, H]
         self._quad_nodes = int(table.model["quad_nodes"])
         # Noise standard deviations in node units (x, y; the heading's in units of its narrowest
-        # gap, which bounds the width there); each axis' kernel has a static width.
-        spacing = (*grid.spacing[:2], float(np.min(grid.theta_spacing())))
-        if callable(problem.sigma):  # per table control [A], in node units
+        # gap, which bounds the width there); each axis' kernel has a static width (for a noise that
+        # depends on the control, the widest over the table's controls).
+        self._units = (*grid.spacing[:2], float(np.min(grid.theta_spacing())))
+        if callable(problem.sigma):
             v, w = table.controls[:, 0], table.controls[:, 1]
             sig = [np.broadcast_to(np.asarray(sg, float), v.shape) for sg in pb.noise_std(problem, v, w)]
-            self._sig = tuple(jnp.asarray(sg / h, jnp.float32) for sg, h in zip(sig, spacing, strict=True))
+            self._sig = None
             self._widths = tuple(kernel_width(float(np.max(sg)) / h, self._quad_nodes)
-                                 for sg, h in zip(sig, spacing, strict=True))
+                                 for sg, h in zip(sig, self._units, strict=True))
         else:
-            self._sig = tuple(float(sg) / float(h) for sg, h in zip(problem.sigma, spacing, strict=True))
+            self._sig = tuple(float(sg) / float(h) for sg, h in zip(problem.sigma, self._units, strict=True))
             self._widths = tuple(kernel_width(sg, self._quad_nodes) for sg in self._sig)
 
-    def _kernel(self, f: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
+    def _kernel(self, f: jax.Array, axis: int, controls: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Node indices ``[A, W]`` (unclamped) and probabilities ``[A, W]`` around successor ``f [A]``.
 
-        ``f`` is a fractional index for x and y, and the heading [rad] for ``axis == 2``.
+        ``f`` is a fractional index for x and y, and the heading [rad] for ``axis == 2``; ``controls
+        [A, 2]`` set the noise where it depends on them.
         """
-        width, sig, p = self._widths[axis], self._sig[axis], self.problem
-        if axis < 2 and not callable(p.sigma):
-            base, wts, _ = kernel_1d(f, sig, self._quad_nodes, xp=jnp, width=width)
-        elif axis < 2:  # one deviation per control
+        width, p = self._widths[axis], self.problem
+        if callable(p.sigma):  # one deviation per control, in node units (x, y) or radians (heading)
+            sd = pb.noise_std(p, controls[:, 0], controls[:, 1], jnp)[axis]
+            sd = jnp.broadcast_to(jnp.asarray(sd, jnp.float32), f.shape)[:, None]  # [A, 1]
+            scale = sd / self._units[axis] if axis < 2 else sd
             z, wq = gauss_hermite(1.0, self._quad_nodes)
-            pos = f[:, None] + sig[:, None] * jnp.asarray(z, jnp.float32)
-            base, wts, _ = interp_kernel(pos, jnp.asarray(wq, jnp.float32), xp=jnp, width=width)
+        elif axis < 2:
+            base, wts, _ = kernel_1d(f, self._sig[axis], self._quad_nodes, xp=jnp, width=width)
+            return base[:, None] + jnp.arange(width), wts
         else:
-            if callable(p.sigma):
-                s_th = pb.noise_std(p, self._controls[:, 0], self._controls[:, 1], jnp)[2]
-                scale = jnp.broadcast_to(jnp.asarray(s_th, jnp.float32), f.shape)[:, None]  # [A, 1] rad
-                z, wq = gauss_hermite(1.0, self._quad_nodes)
-            else:
-                scale = p.sigma[2]
-                z, wq = gauss_hermite(scale, self._quad_nodes)
-            pos = periodic_index(f[:, None] + scale * jnp.asarray(z, jnp.float32), self._theta, jnp)
-            base, wts, _ = interp_kernel(pos, jnp.asarray(wq, jnp.float32), xp=jnp, width=width)
+            scale = p.sigma[2]
+            z, wq = gauss_hermite(scale, self._quad_nodes)
+        pos = f[:, None] + scale * jnp.asarray(z, jnp.float32)
+        if axis == 2:
+            pos = periodic_index(pos, self._theta, jnp)
+        base, wts, _ = interp_kernel(pos, jnp.asarray(wq, jnp.float32), xp=jnp, width=width)
         return base[:, None] + jnp.arange(width), wts
 
     def q_values(self, k: jax.Array, state: jax.Array) -> jax.Array:
         """Q-values ``[A]`` of every table control at world ``state [3]``, course step ``k``."""
+        return self.q_controls(k, state, self._controls)
+
+    def q_controls(self, k: jax.Array, state: jax.Array, controls: jax.Array) -> jax.Array:
+        """Q-values ``[B]`` of any ``controls [B, 2]`` (within the bounds) at world ``state [3]``, step ``k``."""
         p = self.problem
         t = k % self.nt
         rx, ry, alpha = pb.reference(p, t, jnp)
         ex, ey, eth = state[0] - rx, state[1] - ry, pb.wrap_angle(state[2] - alpha, jnp)
-        v, w = self._controls[:, 0], self._controls[:, 1]  # [A]
+        v, w = controls[:, 0], controls[:, 1]  # [B]
         sx_, sy_, sth_ = pb.error_step(p, t, ex, ey, eth, v, w, jnp)  # [A], noise-free successor
         fx, fy = (sx_ - self._origin[0]) / self._spacing[0], (sy_ - self._origin[1]) / self._spacing[1]
         cont = self._cont[(t + 1) % self.nt]  # [X + 2, Y + 2, H], padded by the edge rule
         X, Y, H = cont.shape[0] - 2, cont.shape[1] - 2, cont.shape[2]
-        (ix, wx), (iy, wy), (it, wt) = (self._kernel(f, axis) for axis, f in enumerate((fx, fy, sth_)))
+        (ix, wx), (iy, wy), (it, wt) = (self._kernel(f, axis, controls) for axis, f in enumerate((fx, fy, sth_)))
         vals = cont[jnp.clip(ix, -1, X)[:, :, None, None] + 1, jnp.clip(iy, -1, Y)[:, None, :, None] + 1,
                     (it % H)[:, None, None, :]]  # [A, Wx, Wy, Wt]
         expect = jnp.einsum("axyt,ax,ay,at->a", vals, wx, wy, wt)
