@@ -8,6 +8,10 @@ ratio of the medians is what carries over to another machine. Writes
 ``benchmarks/out/cec_call_time.json``.
 
     python benchmarks/cec_call_time.py
+    python benchmarks/cec_call_time.py --table T.h5 --out docs/data/cec_call_time_chance.json
+
+With ``--table`` (a table holding a collision probability) the pair is the chance-constrained CEC
+(``cec.CEC_CHANCE``, no back-off) against the back-off CEC of ``CECSettings()``.
 """
 
 from __future__ import annotations
@@ -33,23 +37,33 @@ VARIANTS = {"default (norm cost)": (Problem(), {}),
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--table", type=Path, default=None, help="table with a collision probability: chance vs back-off")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "cec_call_time.json")
     args = ap.parse_args(argv)
-    ctrls = {name: CECController(p, **kw) for name, (p, kw) in VARIANTS.items()}
+    variants = VARIANTS
+    if args.table is not None:
+        from cec import CEC_CHANCE
+        from gpi_jax.io.tables import load_table
+
+        table = load_table(args.table, kind="tracking")
+        variants = {"chance-constrained": (Problem(), dict(chance=CEC_CHANCE, obstacle_margin=0.0, backoff=0.0,
+                                                           chance_table=table)),
+                    "back-off (CECSettings())": (Problem(), {})}
+    ctrls = {name: CECController(p, **kw) for name, (p, kw) in variants.items()}
     times: dict[str, list[float]] = {name: [] for name in ctrls}
     courses: dict[str, float] = {}
     for _ in range(args.rounds):
         for name, ctrl in ctrls.items():
             ctrl.reset()
-            run = run_course(VARIANTS[name][0], ctrl)
+            run = run_course(variants[name][0], ctrl)
             times[name].extend(run.step_seconds.tolist())
             courses[name] = run.C
     med = {name: 1e3 * float(np.median(t)) for name, t in times.items()}
-    new, old = med["default (norm cost)"], med["previous default (quadratic cost)"]
+    new, old = (med[name] for name in variants)
     for name in ctrls:
         print(f"{name:>36}: median call {med[name]:.3f} ms, p95 {1e3 * np.percentile(times[name], 95):.3f} ms, "
               f"course C {courses[name]:.2f}")
-    print(f"ratio default / previous: {new / old:.3f}")
+    print(f"ratio {' / '.join(variants)}: {new / old:.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(dict(median_ms=med, ratio=new / old, course_C=courses, rounds=args.rounds,
                                         command="python benchmarks/cec_call_time.py " + " ".join(argv or sys.argv[1:])),
