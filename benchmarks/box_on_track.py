@@ -87,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=160)
     ap.add_argument("--probability-horizon", type=int, default=10)
     ap.add_argument("--controllers", default="gpi,hybrid,cec")
+    ap.add_argument("--tolerance", type=float, default=None,
+                    help="the hybrid guide's Q tolerance (default cec.guide.GUIDE_TOLERANCE; negative: no guide)")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "box_on_track.json")
     args = ap.parse_args(argv)
     import cec
@@ -100,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         for nx in args.nx:
             table = solved_table(problem, nx, args.probability_horizon, Path(tmp))
             makers = {"gpi": lambda t=table: TablePolicy(t, "lookup", problem=problem),
-                      "hybrid": lambda t=table: cec.hybrid_controller(t, problem),
+                      "hybrid": lambda t=table: cec.hybrid_controller(
+                          t, problem, guide=args.tolerance is None or args.tolerance >= 0, tolerance=args.tolerance),
                       "cec": lambda t=table: cec.CECController(problem, fallback=TablePolicy(t, "lookup",
                                                                                              problem=problem))}
             for name in args.controllers.split(","):

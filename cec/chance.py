@@ -108,8 +108,7 @@ class TableChance:
         self._stencil = st
         # Least squares of an affine model on a symmetric stencil: z_0 the mean, g_i = sum(z d_i) / sum(d_i^2).
         self._norm = (st ** 2).sum(0)  # [3]
-        self._fit = jax.jit(self._fit_jax)
-        self._fit(np.zeros(1, np.float32), np.zeros((1, 3), np.float32))
+        self._fit = jax.jit(self._fit_jax)  # compiled per horizon on its first call (the controller warms it)
 
     def risk(self, ks: np.ndarray, errors: np.ndarray, C: np.ndarray) -> np.ndarray:
         """``A`` ``[...]`` at steps ``ks [...]`` and errors ``errors [..., 3]`` given ``C [...]`` there (broadcast;

@@ -69,8 +69,8 @@ class CECController:
         fallback: controller used when the solve fails and no previous plan is left.
         chance_table: with ``settings.chance``, the tracking table whose ``collision_probability`` bounds each
             predicted state (or a :class:`cec.chance.TableChance` of it); refused without one.
-        guide: a :class:`cec.guide.TableGuide`: cold solves start from its table's rollout, and a control
-            its table's Q scores worse than the table's is re-solved from the rollout or replaced by the
+        guide: a :class:`cec.guide.TableGuide`: cold solves start from its table's rollout, and a plan its
+            table's value scores worse than that rollout is re-solved from the rollout or replaced by the
             table's control (logged with fallback ``"table"``).
         solver_options: extra options merged into the nlpsol options (nested per plugin).
         **changes: :class:`cec.settings.CECSettings` fields, shorthand for ``settings.replace(...)``
@@ -100,6 +100,8 @@ class CECController:
         self.settings = settings.replace(**changes) if changes else settings
         self.problem, self.terminal, self.fallback, self.guide = problem, terminal, fallback, guide
         self.chance = chance_of(chance_table, self.settings.chance, problem)
+        if self.chance is not None:  # compile the fit for this horizon now, not in the loop
+            self.chance.fit(np.arange(1, self.horizon + 1), np.zeros((self.horizon, 3)))
         self._n_tp = terminal_param_count(terminal)
         self._deadline = Deadline() if self.settings.time_limit is not None else None
         self._call_end = math.inf  # wall-clock time by which the current call must return
@@ -223,7 +225,7 @@ class CECController:
         status, success, iters, cost, x, lam = self._solve_with_retries(p)
         restart = False
         if success and self.guide is not None:
-            u, fb, restart = self._guided(k, state, x, p, lam)
+            u, fb, restart = self._guided(k, x, p, lam)
         elif success:
             u, fb = self._accept(k, x, p, lam), None
         else:
@@ -259,24 +261,24 @@ class CECController:
                 return (retry[0] + " (cold retry)",) + retry[1:]
         return out
 
-    def _guided(self, k: int, state: np.ndarray, x: np.ndarray, p: np.ndarray, lam: Any):
+    def _guided(self, k: int, x: np.ndarray, p: np.ndarray, lam: Any):
         """``(u, fallback, restart)`` of a successful solve under the guide's check (module :mod:`cec.guide`)."""
         nlp, guide = self.nlp, self.guide
-        u_tab = guide.prefer_table(k, state, x[nlp.u_index[0]])
-        if u_tab is None:
+        better = guide.check(k, np.array(nlp.predict(x, p)), x[nlp.u_index])
+        if better is None:
             return self._accept(k, x, p, lam), None, False
         fresh = self._table_plan is None  # this solve did not start from the rollout: try it
+        self._table_plan = better
         if fresh:
-            self._table_plan = guide.rollout(k, p[:3])
             out = self._solve(self._initial_guess(p), p, None, None)
-            if out[1] and guide.prefer_table(k, state, out[4][nlp.u_index[0]]) is None:
+            if out[1] and guide.check(k, np.array(nlp.predict(out[4], p)), out[4][nlp.u_index]) is None:
                 return self._accept(k, out[4], p, out[5]), None, True
         x_tab = self._initial_guess(p)  # the table's rollout: the next solve starts in its basin
         self._last = (k, x_tab, p, False)
         self._warm_x, self._plan_age = x_tab[nlp.x_shift], 0
         if self.settings.dual_start:
             self._warm_lam_x = self._warm_lam_g = None
-        return u_tab, "table", fresh
+        return better[1][0], "table", fresh
 
     def _accept(self, k: int, x: np.ndarray, p: np.ndarray, lam: Any) -> np.ndarray:
         """Keeps a successful solution (shifted, for the next warm start); returns its first control."""

@@ -5,9 +5,9 @@ terminal cost at stage ``N`` is a smooth local fit of the table's ``V(k + N, .)`
 (:class:`cec.terminal.QuadraticTableTerminal`), so the short horizon is closed by the value of
 the stochastic problem instead of the state cost alone. When a solve fails and no plan is left,
 the table's own ``lookup`` policy acts. The table also guides the NLP (:mod:`cec.guide`): cold solves
-start from a rollout of its policy, and a control that its lookahead Q scores worse than its own
-is re-solved from that rollout or replaced by the table's control. With a table that holds a
-collision probability, the obstacle back-off gives way to the chance constraint of :mod:`cec.chance`.
+start from a rollout of its policy, and a plan that the table's value scores worse than that rollout
+is re-solved from the rollout or replaced by the table's control. ``settings.chance`` adds the chance
+constraint of :mod:`cec.chance` (the table must then hold a collision probability).
 """
 
 from __future__ import annotations
@@ -18,16 +18,12 @@ from cec.controller import CECController
 from cec.settings import CECSettings
 from cec.terminal import QuadraticTableTerminal
 
-__all__ = ["HYBRID_BACKOFF", "HYBRID_BOX", "HYBRID_CHANCE", "HYBRID_CHANCE_BACKOFF", "HYBRID_CLEARANCE",
-           "HYBRID_HORIZON", "hybrid_controller"]
+__all__ = ["HYBRID_BACKOFF", "HYBRID_BOX", "HYBRID_CLEARANCE", "HYBRID_HORIZON", "hybrid_controller"]
 
 #: The hybrid's horizon (``benchmarks/tune_hybrid.py --horizon ...``, README).
 HYBRID_HORIZON = 10
 #: The hybrid's obstacle back-off (:attr:`cec.settings.CECSettings.backoff`), one step safer than the plain CEC's.
 HYBRID_BACKOFF = 2.8
-#: The hybrid's chance bound (:attr:`cec.settings.CECSettings.chance`) where its table holds a collision
-#: probability, and the back-off beside it (``benchmarks/tune_hybrid.py --chance ...``, ``docs/tuning.md``).
-HYBRID_CHANCE, HYBRID_CHANCE_BACKOFF = 0.003, 0.0
 #: Half-widths (m, m, rad) of the neighbourhood the terminal quadratic is fitted over.
 HYBRID_BOX = (0.3, 0.3, 0.6)
 #: Samples of the fit closer than this to a disc [m] are left out (None: none are).
@@ -46,14 +42,12 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
         problem: the problem to control; the table must have been solved for it (checked, naming the
             fields that differ). ``None`` takes the table's own (not possible for a user cost).
         settings: the CEC's settings (default: ``CECSettings(horizon=HYBRID_HORIZON,
-            backoff=HYBRID_BACKOFF)``, or with a table holding a collision probability
-            ``CECSettings(horizon=HYBRID_HORIZON, obstacle_margin=0, backoff=HYBRID_CHANCE_BACKOFF,
-            chance=HYBRID_CHANCE)``). With ``settings.chance`` the table must hold the probability.
+            backoff=HYBRID_BACKOFF)``). With ``settings.chance`` the table must hold a collision probability.
         radius, scale, box, split_state_cost, clearance: of the terminal fit
             (:class:`cec.terminal.QuadraticTableTerminal`; ``box`` ``None`` fits the
             ``(2 radius + 1)^3`` nodes around the terminal guess instead).
-        guide: whether the table guides the NLP (:class:`cec.guide.TableGuide`: rollout starts, Q check).
-        tolerance: the guide's Q slack (default :data:`cec.guide.GUIDE_TOLERANCE`).
+        guide: whether the table guides the NLP (:class:`cec.guide.TableGuide`: rollout starts, plan check).
+        tolerance: the guide's slack (default :data:`cec.guide.GUIDE_TOLERANCE`).
         cec_options: further :class:`cec.CECController` arguments: ``solver_options`` and
             :class:`cec.settings.CECSettings` fields (``horizon``, ``solver``, margins, ...).
     """
@@ -74,10 +68,7 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
                          "terminal reads a discounted table's value")
     if problem is None:
         problem = table.problem
-    if settings is None and table.collision_probability is not None:
-        settings = CECSettings(horizon=HYBRID_HORIZON, obstacle_margin=0.0, backoff=HYBRID_CHANCE_BACKOFF,
-                               chance=HYBRID_CHANCE)
-    elif settings is None:
+    if settings is None:
         settings = CECSettings(horizon=HYBRID_HORIZON, backoff=HYBRID_BACKOFF)
     settings = settings.replace(**{k: cec_options.pop(k) for k in list(cec_options) if hasattr(settings, k)})
     terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem, box=box,

@@ -49,6 +49,9 @@ def build_parser() -> Parser:
     ap.add_argument("--time-limit", type=number(lambda v: v > 0, "> 0"), default=None,
                     help="wall-clock limit per cec and hybrid call [s], with their fallback (default: "
                          "cec.TIME_LIMIT, 0.25 s; the limit's worker thread adds about 0.5 ms per call)")
+    ap.add_argument("--chance", type=number(lambda v: 0 < v < 1, "in (0, 1)"), default=None,
+                    help="cec and hybrid bound each predicted state's collision probability read from --table by "
+                         "DELTA instead of the back-off (cec.chance; the table needs --probability-horizon)")
     ap.add_argument("--track", type=path, default=None,
                     help="reference as a CSV file of 'x,y,theta' per step (default: docs/problem.md's Lissajous curve)")
     ap.add_argument("--obstacles", default=None,
@@ -87,12 +90,14 @@ def make_controller(name: str, problem, table, args):
         kwargs["solver"] = args.solver
     if args.time_limit is not None:
         kwargs["time_limit"] = args.time_limit
+    if args.chance is not None:  # the chance family of docs/tuning.md: the bound instead of the back-off
+        if table is None or table.collision_probability is None:
+            raise ValueError("--chance needs a --table solved with --probability-horizon H")
+        kwargs.update(chance=args.chance, obstacle_margin=0.0, backoff=0.0)
     if name == "cec":  # where a table is given, its policy is the CEC's fallback (the hybrid's too)
         fallback = TablePolicy(table, "lookup", problem=checked) if table is not None else None
-        if table is not None and table.collision_probability is not None and not args.allow_mismatch:
-            from cec.chance import CEC_CHANCE  # the table's probability replaces the back-off
-
-            kwargs.update(chance=CEC_CHANCE, obstacle_margin=0.0, backoff=0.0, chance_table=table)
+        if args.chance is not None:
+            kwargs["chance_table"] = table
         return cec.CECController(problem, fallback=fallback, **kwargs)
     # Hybrid: the CEC with the table's value as terminal cost, in the same cost as its stages.
     return cec.hybrid_controller(table, checked, **kwargs)

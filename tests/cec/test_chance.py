@@ -137,26 +137,37 @@ def test_q_of_any_controls_matches_the_q_values_of_the_table_controls(world, tab
     assert q_some == pytest.approx(q_all[pick], rel=1e-6)
 
 
-def test_the_guide_keeps_the_tables_control_only_where_its_q_is_better(world, tables):
+def test_the_guide_prefers_its_rollout_only_over_a_plan_its_value_scores_worse(world, tables):
     problem, _ = world
     table = tables[1]
     guide = TableGuide(table, problem, 5, tolerance=0.0)
-    state = np.array([1.5, 0.0, np.pi / 2])
-    u_tab = np.array(guide.policy(0, state))
-    assert guide.prefer_table(0, state, u_tab) is None  # the same control is never worse
-    look = TrackingLookahead(table, problem)
-    cand = np.asarray(table.controls, np.float32)
-    q = np.asarray(look.q_controls(np.int32(0), state.astype(np.float32), cand))
-    worst = cand[np.argmax(q)]
-    assert guide.prefer_table(0, state, worst) == pytest.approx(u_tab)
-    loose = TableGuide(table, problem, 5, tolerance=1e9)
-    assert loose.prefer_table(0, state, worst) is None
+    e0 = np.array([0.1, -0.15, 0.2])
+    E, U = guide.rollout(3, e0)
+    assert guide.check(3, E, U) is None  # the rollout is never worse than itself
+    # a plan that stands still (v = 0) while the reference runs away scores worse than the table's
+    stand = np.zeros_like(U)
+    Es = [e0]
+    for t in range(5):
+        r0, r1 = pb.reference(problem, 3 + t), pb.reference(problem, 4 + t)
+        Es.append(Es[-1] + np.array(pb.error_displacement(problem, Es[-1][2], 0.0, 0.0, r0, r1)))
+    better = guide.check(3, np.array(Es), stand)
+    assert better is not None and better[1][0] == pytest.approx(U[0])
+    # the score is the plan's discounted stage costs plus gamma^N V at its end, written out here
+    from gpi_jax.dp.interp import multilinear
+
+    g = problem.gamma
+    J = sum(g ** t * pb.stage_cost(problem, *np.array(Es)[t], *stand[t]) for t in range(5))
+    J += g ** 5 * multilinear(np.asarray(table.value[8]), [np.asarray(a) for a in table.axes[1:]], (False, False, True),
+                              np.array(Es)[-1][None], periods=(None, None, 2 * np.pi))[0]
+    j_plan, *_ = guide._check(np.int32(3), np.float32(e0), np.float32(np.array(Es)), np.float32(stand))  # noqa: SLF001
+    assert float(j_plan) == pytest.approx(J, rel=1e-4)
+    assert TableGuide(table, problem, 5, tolerance=1e9).check(3, np.array(Es), stand) is None
 
 
 def test_the_hybrid_with_a_probability_table_is_chance_constrained_and_guided(world, tables):
     problem, _ = world
-    h = cec.hybrid_controller(tables[0], problem, time_limit=None)
-    assert h.settings.chance == cec.hybrid.HYBRID_CHANCE and h.chance is not None and h.guide is not None
+    h = cec.hybrid_controller(tables[0], problem, time_limit=None, chance=0.003, backoff=0.0)
+    assert h.settings.chance == 0.003 and h.chance is not None and h.guide is not None
     x = np.array([1.5, 0.0, np.pi / 2])
     for k in range(5):
         u = h(k, x)
@@ -164,3 +175,5 @@ def test_the_hybrid_with_a_probability_table_is_chance_constrained_and_guided(wo
         x = np.array(pb.motion(problem, *x, *u))
     plain = cec.hybrid_controller(tables[1], problem, guide=False)
     assert plain.chance is None and plain.guide is None and plain.settings.backoff == cec.hybrid.HYBRID_BACKOFF
+    with pytest.raises(ValueError, match="holds no collision probability"):
+        cec.hybrid_controller(tables[1], problem, chance=0.01)
