@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                              args.tolerance)
     for (path, table), (radius, box), scale, backoff, margin, clear, chance, tol in grid:
         try:
-            ctrl = hybrid_controller(table, CECSettings(horizon=args.horizon), radius=radius or 1, box=box,
+            ctrl = hybrid_controller(table, settings=CECSettings(horizon=args.horizon), radius=radius or 1, box=box,
                                      scale=scale, backoff=backoff, obstacle_margin=margin,
                                      split_state_cost=not args.no_split, clearance=None if clear < 0 else clear,
                                      hard_margin=args.hard_margin, chance=chance or None, guide=tol >= 0,

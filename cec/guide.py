@@ -31,7 +31,7 @@ from gpi_jax.problem.inputs import finite_number
 __all__ = ["GUIDE_TOLERANCE", "TableGuide"]
 
 #: How much worse (in the table's cost units) the NLP's plan may score than the table's rollout.
-GUIDE_TOLERANCE = 0.0
+GUIDE_TOLERANCE = 1.0
 
 
 class TableGuide:
