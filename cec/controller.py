@@ -157,11 +157,11 @@ class CECController:
         kN = (k % self._period + self.horizon) % self._period
         n_cp = 7 * self.horizon if self.chance is not None else 0
         p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)], np.zeros(self._n_tp + n_cp)])
+        warm = self._warm_x is not None
+        if not warm and self.guide is not None:  # the cold start: the guide's rollout
+            self._table_plan = self.guide.rollout(k, e)
         if not (self._n_tp or n_cp):
             return p
-        warm = self._warm_x is not None
-        if not warm and self.guide is not None:
-            self._table_plan = self.guide.rollout(k, e)
         E = self._guess_errors(p)  # [N + 1, 3]: the shifted plan, or the cold start
         if self._n_tp:  # around the plan's terminal error (the straight-ahead cold start's: the current one)
             guess = E[-1] if (warm or self.guide is not None) else e

@@ -177,3 +177,35 @@ def test_the_hybrid_with_a_probability_table_is_chance_constrained_and_guided(wo
     assert plain.chance is None and plain.guide is None and plain.settings.backoff == cec.hybrid.HYBRID_BACKOFF
     with pytest.raises(ValueError, match="holds no collision probability"):
         cec.hybrid_controller(tables[1], problem, chance=0.01)
+
+
+class _StubGuide:
+    """A guide whose rollout is a fixed plan and whose check always (or never) prefers it."""
+
+    def __init__(self, horizon: int, prefer: bool) -> None:
+        self.horizon, self.prefer, self.calls = horizon, prefer, 0
+        self.U = np.tile([0.3, -0.2], (horizon, 1))
+
+    def rollout(self, k, e0):
+        return np.tile(np.asarray(e0, float), (self.horizon + 1, 1)), self.U.copy()
+
+    def check(self, k, errors, controls):
+        self.calls += 1
+        return self.rollout(k, errors[0]) if self.prefer else None
+
+
+def test_the_controller_applies_the_guides_control_where_its_check_prefers_the_rollout(world):
+    problem, _ = world
+    x = np.array([1.5, 0.0, np.pi / 2])
+    never = _StubGuide(10, prefer=False)
+    free = cec.CECController(problem, guide=never, time_limit=None)
+    u = free(0, x)
+    assert free.log[-1]["fallback"] is None and not free.log[-1]["restart"] and never.calls == 1
+    always = _StubGuide(10, prefer=True)
+    ctrl = cec.CECController(problem, guide=always, time_limit=None)
+    u = ctrl(0, x)
+    # the cold solve started from the rollout already: no second solve, the table's control applied
+    assert u == pytest.approx((0.3, -0.2)) and ctrl.log[-1]["fallback"] == "table" and ctrl.n_fallbacks == 1
+    assert ctrl.last_plan.controls == pytest.approx(always.U)  # the next solve starts from the rollout
+    u = ctrl(1, x)  # a warm solve: the check sends it to a solve from the rollout, which fails the check too
+    assert ctrl.log[-1]["restart"] and ctrl.log[-1]["fallback"] == "table" and always.calls == 3
