@@ -31,15 +31,12 @@ it), where a back-off is the open-loop spread. It is checked against the simulat
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.special import ndtr, ndtri
 
-from gpi_jax.dp.interp import multilinear
+from gpi_jax.dp.interp import periodic_index
 from gpi_jax.problem.reference import reference
 
 __all__ = ["CEC_CHANCE", "CHANCE_BOX", "CHANCE_FLOOR", "TableChance", "chance_of"]
@@ -108,7 +105,6 @@ class TableChance:
         self._stencil = st
         # Least squares of an affine model on a symmetric stencil: z_0 the mean, g_i = sum(z d_i) / sum(d_i^2).
         self._norm = (st ** 2).sum(0)  # [3]
-        self._fit = jax.jit(self._fit_jax)  # compiled per horizon on its first call (the controller warms it)
 
     def risk(self, ks: np.ndarray, errors: np.ndarray, C: np.ndarray) -> np.ndarray:
         """``A`` ``[...]`` at steps ``ks [...]`` and errors ``errors [..., 3]`` given ``C [...]`` there (broadcast;
@@ -121,26 +117,36 @@ class TableChance:
                               + [ob.signed_distance(px, py) for ob in self.problem.obstacles])
         return 1.0 - (1.0 - ndtr(-d / self._sigma)) * (1.0 - np.clip(C, 0.0, 1.0))
 
-    def _z_at(self, ks, errors):
-        pos = jnp.concatenate([jnp.broadcast_to(ks[..., None], errors.shape[:-1] + (1,)), errors], -1)
-        return multilinear(jnp.asarray(self._z, jnp.float32), self._axes, (True, False, False, True), pos, jnp,
-                           periods=(float(self._T), None, None, 2 * math.pi))
-
-    def _fit_jax(self, ks, guess):
-        pts = guess[:, None, :] + jnp.asarray(self._stencil, jnp.float32)[None]  # [N, M, 3]
-        z = self._z_at(jnp.mod(ks, self._T)[:, None], pts)  # [N, M]
-        z0 = z.mean(1)
-        g = jnp.einsum("nm,md->nd", z - z0[:, None], jnp.asarray(self._stencil, jnp.float32)) / self._norm
-        return jnp.concatenate([guess, z0[:, None], g], 1)
+    def _z_at(self, ks: np.ndarray, errors: np.ndarray) -> np.ndarray:
+        """``z [...]`` interpolated at integer steps ``ks [...]`` and errors ``errors [..., 3]``: multilinear over
+        the error axes (clamped at the box, periodic in the heading), exact in the step."""
+        k = np.asarray(ks).astype(int) % self._T
+        errors = np.asarray(errors, dtype=float)
+        x_ax, y_ax, th_ax = self._axes[1:]
+        # On a CPU, numpy's own interp and eight gathers beat a compiled call's dispatch for a few dozen points.
+        fx, fy = (np.interp(errors[..., i], ax, np.arange(ax.size, dtype=float)) for i, ax in ((0, x_ax), (1, y_ax)))
+        ix, iy = np.minimum(fx.astype(int), x_ax.size - 2), np.minimum(fy.astype(int), y_ax.size - 2)
+        ft = periodic_index(errors[..., 2], th_ax)
+        it = np.floor(ft).astype(int)
+        wx, wy, wt = fx - ix, fy - iy, ft - it
+        out = np.zeros(errors.shape[:-1])
+        for a, wa in ((ix, 1.0 - wx), (ix + 1, wx)):
+            for b, wb in ((iy, 1.0 - wy), (iy + 1, wy)):
+                for c, wc in ((it % th_ax.size, 1.0 - wt), ((it + 1) % th_ax.size, wt)):
+                    out += wa * wb * wc * self._z[k, a, b, c]
+        return out
 
     def fit(self, ks: np.ndarray, guess: np.ndarray) -> np.ndarray:
         """``[N, 7]`` per stage ``(guess, z_0, g)`` for steps ``ks [N]`` around errors ``guess [N, 3]``."""
-        return np.asarray(self._fit(np.asarray(ks, np.float32), np.asarray(guess, np.float32)), dtype=float)
+        guess = np.asarray(guess, dtype=float)
+        z = self._z_at(np.asarray(ks)[:, None], guess[:, None, :] + self._stencil[None])  # [N, M]
+        z0 = z.mean(1)
+        g = (z - z0[:, None]) @ self._stencil / self._norm
+        return np.concatenate([guess, z0[:, None], g], 1)
 
     def probability(self, ks: np.ndarray, errors: np.ndarray) -> np.ndarray:
         """``[...]`` ``A`` interpolated at steps ``ks`` and errors ``errors [..., 3]`` (as the fits see it)."""
-        z = self._z_at(jnp.mod(jnp.asarray(ks, jnp.float32), self._T), jnp.asarray(errors, jnp.float32))
-        return ndtr(np.asarray(z, dtype=float))
+        return ndtr(self._z_at(ks, errors))
 
     @staticmethod
     def expr(e: Any, tp: Any) -> Any:

@@ -100,8 +100,6 @@ class CECController:
         self.settings = settings.replace(**changes) if changes else settings
         self.problem, self.terminal, self.fallback, self.guide = problem, terminal, fallback, guide
         self.chance = chance_of(chance_table, self.settings.chance, problem)
-        if self.chance is not None:  # compile the fit for this horizon now, not in the loop
-            self.chance.fit(np.arange(1, self.horizon + 1), np.zeros((self.horizon, 3)))
         self._n_tp = terminal_param_count(terminal)
         self._deadline = Deadline() if self.settings.time_limit is not None else None
         self._call_end = math.inf  # wall-clock time by which the current call must return
@@ -173,7 +171,10 @@ class CECController:
     def _guess_errors(self, p: np.ndarray) -> np.ndarray:
         """``[N + 1, 3]`` the errors the solve will start from (the shifted plan's, or the cold start's)."""
         x = self._warm_x if self._warm_x is not None else self._initial_guess(p)
-        E = np.array(self.nlp.predict(x, p)).reshape(self.horizon + 1, 3)
+        if self.nlp.e_index is not None:  # multiple shooting: the states are variables
+            E = x[self.nlp.e_index].copy()
+        else:
+            E = np.array(self.nlp.predict(x, p)).reshape(self.horizon + 1, 3)
         E[0] = p[:3]
         return E
 

@@ -209,3 +209,18 @@ def test_the_controller_applies_the_guides_control_where_its_check_prefers_the_r
     assert ctrl.last_plan.controls == pytest.approx(always.U)  # the next solve starts from the rollout
     u = ctrl(1, x)  # a warm solve: the check sends it to a solve from the rollout, which fails the check too
     assert ctrl.log[-1]["restart"] and ctrl.log[-1]["fallback"] == "table" and always.calls == 3
+
+
+def test_the_risk_interpolant_is_the_multilinear_one_of_the_node_values(world, tables):
+    from gpi_jax.dp.interp import multilinear
+
+    problem, _ = world
+    chance = TableChance(tables[0], 0.01, problem=problem)
+    rng = np.random.default_rng(3)
+    ks = rng.integers(-50, 50, 200)
+    E = rng.uniform([-1.3, -1.3, -7.0], [1.3, 1.3, 7.0], (200, 3))  # past the box, and round the heading
+    T = chance._z.shape[0]  # noqa: SLF001 - the node values the fits read
+    axes = (np.arange(T, dtype=float), *(np.asarray(a, float) for a in tables[0].axes[1:]))
+    pos = np.concatenate([(ks % T)[:, None].astype(float), E], 1)
+    ref = multilinear(chance._z, axes, (True, False, False, True), pos, periods=(float(T), None, None, 2 * np.pi))  # noqa: SLF001
+    assert chance.probability(ks, E) == pytest.approx(ndtr(ref), abs=1e-12)
