@@ -11,7 +11,8 @@ ratio of the medians is what carries over to another machine. Writes
     python benchmarks/cec_call_time.py --table T.h5 --out docs/data/cec_call_time_chance.json
 
 With ``--table`` (a table holding a collision probability) the pair is the chance-constrained CEC
-(``cec.CEC_CHANCE``, no back-off) against the back-off CEC of ``CECSettings()``.
+(``cec.CEC_CHANCE``, no back-off) against the back-off CEC of ``CECSettings()``; with ``--table`` and
+``--hybrid``, the hybrid guided by its table (the default) against the hybrid without the guide.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cec import CECController
+from cec import CECController, hybrid_controller
 from gpi_jax import Problem
 from gpi_jax.control.simulate import run_course
 
@@ -38,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--table", type=Path, default=None, help="table with a collision probability: chance vs back-off")
+    ap.add_argument("--hybrid", action="store_true", help="with --table: the guided hybrid against the unguided")
     ap.add_argument("--out", type=Path, default=HERE / "out" / "cec_call_time.json")
     args = ap.parse_args(argv)
     variants = VARIANTS
@@ -49,7 +51,13 @@ def main(argv: list[str] | None = None) -> int:
         variants = {"chance-constrained": (Problem(), dict(chance=CEC_CHANCE, obstacle_margin=0.0, backoff=0.0,
                                                            chance_table=table)),
                     "back-off (CECSettings())": (Problem(), {})}
-    ctrls = {name: CECController(p, **kw) for name, (p, kw) in variants.items()}
+        if args.hybrid:
+            variants = {"hybrid, guided": (Problem(), dict(guide=True)),
+                        "hybrid, no guide": (Problem(), dict(guide=False))}
+    if args.hybrid and args.table is None:
+        ap.error("--hybrid needs --table")
+    make = (lambda p, kw: hybrid_controller(table, p, **kw)) if args.hybrid else (lambda p, kw: CECController(p, **kw))
+    ctrls = {name: make(p, kw) for name, (p, kw) in variants.items()}
     times: dict[str, list[float]] = {name: [] for name in ctrls}
     courses: dict[str, float] = {}
     for _ in range(args.rounds):

@@ -383,4 +383,3 @@ class CECController:
                 "solve_ms_median": float(np.median(t)), "solve_ms_p95": float(np.percentile(t, 95)),
                 "solve_ms_p99": float(np.percentile(t, 99)), "solve_ms_max": float(t.max()),
                 "iter_mean": float(it.mean()), "iter_max": int(it.max())}
-
