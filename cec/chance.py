@@ -41,8 +41,8 @@ from gpi_jax.problem.reference import reference
 
 __all__ = ["CEC_CHANCE", "CHANCE_BOX", "CHANCE_FLOOR", "TableChance", "chance_of"]
 
-#: The CEC's chance bound where its table holds a collision probability (then with no back-off and no
-#: margin): ``benchmarks/tune_cec.py --chance ...`` on seeds 0-49, ``docs/tuning.md``.
+#: The chance bound that won the tuning on seeds 0-49 (no back-off, no margin; ``benchmarks/tune_cec.py
+#: --chance ...``). Not a default: it collided on held-out seeds where the back-off did not (``docs/tuning.md``).
 CEC_CHANCE = 0.003
 #: Half-widths (m, m, rad) of the stencil the per-stage affine fit samples.
 CHANCE_BOX = (0.06, 0.06, 0.15)
