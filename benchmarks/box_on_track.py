@@ -14,7 +14,6 @@ every controller runs the course stream and ``--seeds`` seeds::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -22,6 +21,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from tune_cec import save_rows  # same directory: this file runs as a script
 
 HERE = Path(__file__).resolve().parent
 WORLDS = {"issue": ((-1.6, -1.0, -0.35, 0.35), (1.35, 1.75, 1.15, 1.65)),
@@ -113,9 +113,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['seeds_collision_steps']:10d} {r['table_controls']:7d} {r['restarts']:8d} "
                       f"{r['seconds']:5.0f}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(dict(rows=rows, command="python benchmarks/box_on_track.py "
-                                        + " ".join(argv if argv is not None else sys.argv[1:])), indent=1))
-    print(f"wrote {args.out}")
+    save_rows(args.out, rows, "box_on_track.py", argv)
     return 0
 
 

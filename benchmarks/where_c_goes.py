@@ -11,11 +11,11 @@ seeds ``--first-seed ..``; per controller the script reports C over the near ste
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
+from tune_cec import save_rows  # same directory: this file runs as a script
 
 from cec import CECController
 from gpi_jax import Problem
@@ -67,9 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:>26} {row['C']:7.2f} {c_near:7.2f} {c_rest:7.2f} {c_near / row['C']:10.2f} "
               f"{row['collision_steps']:10d}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(dict(rows=rows, command="python benchmarks/where_c_goes.py "
-                                        + " ".join(argv if argv is not None else sys.argv[1:])), indent=1))
-    print(f"wrote {args.out}")
+    save_rows(args.out, rows, "where_c_goes.py", argv)
     return 0
 
 
