@@ -153,7 +153,7 @@ class CECController:
             ref = float(self._warm_x[self.nlp.e_index[0, 2]])
             e[2] = ref + pb.wrap_angle(e[2] - ref, math)
         kN = (k % self._period + self.horizon) % self._period
-        n_cp = 7 * self.horizon if self.chance is not None else 0
+        n_cp = self.chance.n_per_stage * self.horizon if self.chance is not None else 0
         p = np.concatenate([e, Rw.ravel(order="F"), [float(kN)], np.zeros(self._n_tp + n_cp)])
         warm = self._warm_x is not None
         if not warm and self.guide is not None:  # the cold start: the guide's rollout

@@ -12,6 +12,7 @@ constraint of :mod:`cec.chance` (the table must then hold a collision probabilit
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from cec.controller import CECController
@@ -70,7 +71,8 @@ def hybrid_controller(table: Any, problem: Any = None, settings: CECSettings | N
         problem = table.problem
     if settings is None:
         settings = CECSettings(horizon=HYBRID_HORIZON, backoff=HYBRID_BACKOFF)
-    settings = settings.replace(**{k: cec_options.pop(k) for k in list(cec_options) if hasattr(settings, k)})
+    fields = {f.name for f in dataclasses.fields(CECSettings)}  # the rest goes to CECController (it names unknowns)
+    settings = settings.replace(**{k: cec_options.pop(k) for k in list(cec_options) if k in fields})
     terminal = QuadraticTableTerminal(table, radius=radius, scale=scale, problem=problem, box=box,
                                       split_state_cost=split_state_cost, clearance=clearance)
     if guide:

@@ -197,7 +197,8 @@ class _Builder:
             lb.append(_bound(ob, m))
             ub.append(math.inf)
         if self.chance is not None:
-            z = TableChance.expr(e, self.chance[7 * (stage - 1):7 * stage])
+            n = TableChance.n_per_stage
+            z = TableChance.expr(e, self.chance[n * (stage - 1):n * stage])
             g.append(z if s is None else z - s[len(self.problem.obstacles)])
             lb.append(-math.inf)
             ub.append(float(ndtri(st.chance)))
@@ -279,7 +280,7 @@ def build_nlp(problem: Problem, settings: CECSettings, terminal: Any = None, sol
     check_cost_gradient(problem)
     N = settings.horizon
     n_tp = terminal_param_count(terminal)
-    n_cp = 7 * N if settings.chance is not None else 0
+    n_cp = TableChance.n_per_stage * N if settings.chance is not None else 0
     P = ca.SX.sym("p", 3 + 3 * (N + 1) + 1 + n_tp + n_cp)
     e0, Rw = P[0:3], ca.reshape(P[3:3 + 3 * (N + 1)], 3, N + 1)
     kN, TP = P[3 + 3 * (N + 1)], P[4 + 3 * (N + 1):4 + 3 * (N + 1) + n_tp]
