@@ -261,10 +261,15 @@ def runner(options: tuple):
 
 def start_state(backup, max_iter: int) -> LoopState:
     """The state before the first iteration: ``V = 0``."""
-    shape = (backup.steps, *backup.state_shape)
-    return LoopState(value=jnp.zeros(shape, backup.dtype), policy=jnp.zeros(shape, jnp.int32),
-                     residual=jnp.asarray(jnp.inf, backup.dtype), iteration=jnp.int32(0),
-                     history=jnp.zeros((max_iter,), backup.dtype), ended_early=jnp.bool_(False),
+    return _zero_state((backup.steps, *backup.state_shape), jnp.dtype(backup.dtype).name, int(max_iter))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _zero_state(shape: tuple, dtype: str, max_iter: int) -> LoopState:
+    # One compiled call in place of nine op-by-op dispatches: most of a small warm solve's time outside the loop.
+    return LoopState(value=jnp.zeros(shape, dtype), policy=jnp.zeros(shape, jnp.int32),
+                     residual=jnp.asarray(jnp.inf, dtype), iteration=jnp.int32(0),
+                     history=jnp.zeros((max_iter,), dtype), ended_early=jnp.bool_(False),
                      steps=jnp.int32(0), sweeps=jnp.int32(0), shifted=jnp.int32(0))
 
 
