@@ -38,8 +38,10 @@ the dtype's machine epsilon), so the error bound is ``r / (1 - gamma^T) + delta 
 A non-finite residual raises :class:`FloatingPointError` naming the iteration, with nothing returned.
 
 The whole loop runs on the device (a ``lax.while_loop``), compiled once per backup and settings
-(JAX's cache). With a progress bar or a checkpoint it runs in blocks of iterations, each block
-about ``block_seconds`` long, between which the bar moves and the checkpoint is written.
+(JAX's cache), for at most :data:`~gpi_jax.dp.loop.HISTORY` iterations a call: the device keeps that
+many residuals and the host collects them. With a progress bar or a checkpoint it runs in blocks of
+iterations, each block about ``block_seconds`` long, between which the bar moves and the checkpoint
+is written.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpi_jax.dp.loop import Config, LoopState, config, error_bound, runner, start_state
+from gpi_jax.dp.loop import HISTORY, Config, LoopState, config, error_bound, runner, start_state
 from gpi_jax.dp.settings import SolverSettings
 
 __all__ = ["SolveResult", "solve"]
@@ -156,7 +158,7 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
         raise ValueError("resume=True needs the checkpoint path")
     record = backup.record()  # a grid MDP's evaluates its functions on sample nodes: once per solve
     ident = _identity(record, settings, cfg, identity)
-    st = _resumed(checkpoint, ident, backup, cfg) if resume else start_state(backup, cfg.max_iter)
+    st, hist = _resumed(checkpoint, ident, backup, cfg) if resume else (start_state(backup, cfg.max_iter), [])
     st = backup.place(st)
     run = runner(tuple(getattr(backup, "compiler_options", ())))
     t0 = time.perf_counter()
@@ -165,24 +167,26 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     blocks = progress or checkpoint is not None
     with tqdm(total=cfg.max_iter, initial=int(st.iteration), unit="it", desc=f"{settings.method}, {backup.name}",
               disable=not progress, dynamic_ncols=True, leave=False) as bar:
-        st = _run_blocks(run, cfg, st, data, bar, blocks, block_seconds, checkpoint, checkpoint_every, ident)
+        st = _run_blocks(run, cfg, st, hist, data, bar, blocks, block_seconds, checkpoint, checkpoint_every, ident)
     t2, c2 = time.perf_counter(), time.process_time()
-    return _result(backup, record, cfg, settings, st, t1 - t0, t2 - t1, c2 - c1)
+    return _result(backup, record, cfg, settings, st, hist, t1 - t0, t2 - t1, c2 - c1)
 
 
-def _run_blocks(run, cfg: Config, st: LoopState, data, bar, blocks: bool, block_seconds: float, checkpoint,
-                every: float, ident: dict) -> LoopState:
-    """Runs the compiled loop to the end: in one call, or in blocks that grow to ``block_seconds``."""
-    n, last_save = 1, None
+def _run_blocks(run, cfg: Config, st: LoopState, hist: list, data, bar, blocks: bool, block_seconds: float,
+                checkpoint, every: float, ident: dict) -> LoopState:
+    """Runs the compiled loop to the end, appending each iteration's residual to ``hist``: in calls of at
+    most the device's history length, or in blocks that grow to ``block_seconds``."""
+    n, last_save, ring = 1, None, st.history.shape[0]
     while True:
         it = int(st.iteration)
-        stop = min(it + n, cfg.max_iter) if blocks else cfg.max_iter
+        stop = min(it + n if blocks else cfg.max_iter, it + ring, cfg.max_iter)
         t = time.perf_counter()
         st = jax.block_until_ready(run(cfg, st, jnp.int32(stop), data, cfg.tolerances()))
         n = n * 2 if time.perf_counter() - t < block_seconds / 2 else n
         done_it = int(st.iteration)
-        hist = _host(st.history)
-        r = float(hist[done_it - 1]) if done_it else math.inf
+        last = _host(st.history)
+        hist.extend(float(last[i % ring]) for i in range(it, done_it))
+        r = hist[-1] if hist else math.inf
         if not math.isfinite(r):
             raise FloatingPointError(f"the residual became {r} in iteration {done_it}: the value is not finite "
                                      f"(costs overflow {np.dtype(cfg.backup.dtype).name}, or a user function "
@@ -192,24 +196,25 @@ def _run_blocks(run, cfg: Config, st: LoopState, data, bar, blocks: bool, block_
         finished = r <= cfg.tol or done_it >= cfg.max_iter
         due = last_save is None or time.perf_counter() - last_save >= every
         if checkpoint is not None and jax.process_index() == 0 and (r > cfg.tol if finished else due):
-            _save(checkpoint, st, ident)
+            _save(checkpoint, st, hist, ident)
             last_save = time.perf_counter()
         if finished:
             return st
 
 
-def _save(path, st: LoopState, ident: dict) -> None:
+def _save(path, st: LoopState, hist: list, ident: dict) -> None:
     from gpi_jax.dp.checkpoint import save_checkpoint
 
     it = int(st.iteration)
-    counters = {"iteration": it, "history": [float(h) for h in _host(st.history)[:it]],
+    counters = {"iteration": it, "history": list(hist),
                 "ended_early": bool(st.ended_early), "steps": int(st.steps), "sweeps": int(st.sweeps),
                 "shifted": int(st.shifted)}
     save_checkpoint(path, {"value": _host(st.value), "policy": _host(st.policy)}, counters, ident)
 
 
-def _resumed(path, ident: dict, backup, cfg: Config) -> LoopState:
-    """The state a checkpoint holds, checked; its residual is not trusted (the next iteration recomputes it)."""
+def _resumed(path, ident: dict, backup, cfg: Config) -> tuple[LoopState, list]:
+    """The state a checkpoint holds, checked, and its residual history; its residual is not trusted (the
+    next iteration recomputes it)."""
     from gpi_jax.dp.checkpoint import CheckpointError, load_checkpoint
 
     shape = (backup.steps, *backup.state_shape)
@@ -222,18 +227,21 @@ def _resumed(path, ident: dict, backup, cfg: Config) -> LoopState:
     if it >= cfg.max_iter:
         raise ValueError(f"checkpoint {str(path)!r} has run {it} iterations already; give max_iter > {it} "
                          "to continue it")
-    history = np.zeros((cfg.max_iter,), np.dtype(backup.dtype))
-    history[:it] = c["history"]
-    return LoopState(value=jnp.asarray(arrays["value"]), policy=jnp.asarray(arrays["policy"]),
-                     residual=jnp.asarray(jnp.inf, backup.dtype), iteration=jnp.int32(it),
-                     history=jnp.asarray(history), ended_early=jnp.bool_(c["ended_early"]),
-                     steps=jnp.int32(c["steps"]), sweeps=jnp.int32(c["sweeps"]), shifted=jnp.int32(c["shifted"]))
+    ring = min(cfg.max_iter, HISTORY)
+    history = np.zeros((ring,), np.dtype(backup.dtype))
+    for i in range(max(0, it - ring), it):
+        history[i % ring] = c["history"][i]
+    st = LoopState(value=jnp.asarray(arrays["value"]), policy=jnp.asarray(arrays["policy"]),
+                   residual=jnp.asarray(jnp.inf, backup.dtype), iteration=jnp.int32(it),
+                   history=jnp.asarray(history), ended_early=jnp.bool_(c["ended_early"]),
+                   steps=jnp.int32(c["steps"]), sweeps=jnp.int32(c["sweeps"]), shifted=jnp.int32(c["shifted"]))
+    return st, [float(h) for h in c["history"]]
 
 
-def _result(backup, record: dict, cfg: Config, settings: SolverSettings, st: LoopState, compile_s: float,
-            solve_s: float, cpu_s: float) -> SolveResult:
+def _result(backup, record: dict, cfg: Config, settings: SolverSettings, st: LoopState, hist: list,
+            compile_s: float, solve_s: float, cpu_s: float) -> SolveResult:
     it = int(st.iteration)
-    history = tuple(float(h) for h in _host(st.history)[:it])
+    history = tuple(hist)
     residual = history[-1] if history else math.inf
     value = _host(st.value)
     bound = error_bound(residual, gamma=backup.gamma, steps=backup.steps, backward=cfg.backward,

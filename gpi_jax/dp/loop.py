@@ -18,13 +18,16 @@ from jax import lax
 
 from gpi_jax.dp.settings import RESIDUAL
 
-__all__ = ["Config", "LoopState", "chunk_length", "config", "error_bound", "rounding", "runner",
+__all__ = ["HISTORY", "Config", "LoopState", "chunk_length", "config", "error_bound", "rounding", "runner",
            "start_state"]
 
 _MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any float's resolution long before)
 #: Under the span rule, a policy's evaluation ends once a sweep's change has a half-span at most this share
 #: of the last improvement's: what is left of the change is then mostly a constant, which the span ignores.
 EVAL_SHARE = 0.1
+#: Residuals the device keeps, the last iterations' (a ring): the host reads them after each call of the
+#: compiled loop, which runs at most this many iterations, so that no state grows with ``max_iter``.
+HISTORY = 1024
 
 
 class LoopState(NamedTuple):
@@ -34,7 +37,7 @@ class LoopState(NamedTuple):
     policy: jax.Array  # [T, *S] int32
     residual: jax.Array  # [] the last iteration's
     iteration: jax.Array  # [] int32, iterations run
-    history: jax.Array  # [max_iter] residual per iteration (0 beyond; NaN would differ between processes)
+    history: jax.Array  # [min(max_iter, HISTORY)] residuals, iteration i at i mod length (0 before any)
     ended_early: jax.Array  # [] bool: the last pass ended early (the next runs in full)
     steps: jax.Array  # [] int32 improvement step backups
     sweeps: jax.Array  # [] int32 evaluation sweeps
@@ -236,17 +239,17 @@ def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
     V_next, n = lax.cond(stop, lambda: (measured, jnp.int32(0)),
                          lambda: _evaluations(cfg, data, nxt, pol, r) if work else (nxt, jnp.int32(0)))
     return LoopState(value=V_next, policy=pol.astype(jnp.int32), residual=r, iteration=st.iteration + 1,
-                     history=st.history.at[st.iteration].set(r), ended_early=ended,
+                     history=st.history.at[st.iteration % st.history.shape[0]].set(r), ended_early=ended,
                      steps=st.steps + steps, sweeps=st.sweeps + n, shifted=st.shifted + shifted.astype(jnp.int32))
 
 
 def _run_impl(cfg: Config, st: LoopState, stop_at, data, tols) -> LoopState:
-    """Iterations from ``st`` until ``stop_at`` (a block's end, or ``max_iter``), convergence or a
-    non-finite residual; ``tols`` is :meth:`Config.tolerances`."""
+    """Iterations from ``st`` until ``stop_at`` (a block's end, or ``max_iter``; at most :data:`HISTORY`
+    on), convergence or a non-finite residual; ``tols`` is :meth:`Config.tolerances`."""
     cfg = dataclasses.replace(cfg, tol=tols[0], eval_tol=tols[1])
 
     def cond(s):
-        last = s.history[jnp.maximum(s.iteration - 1, 0)]
+        last = s.history[jnp.maximum(s.iteration - 1, 0) % s.history.shape[0]]
         bad = (s.iteration > 0) & ~jnp.isfinite(last)
         return (s.iteration < stop_at) & (s.residual > cfg.tol) & ~bad
 
@@ -261,15 +264,15 @@ def runner(options: tuple):
 
 def start_state(backup, max_iter: int) -> LoopState:
     """The state before the first iteration: ``V = 0``."""
-    return _zero_state((backup.steps, *backup.state_shape), jnp.dtype(backup.dtype).name, int(max_iter))
+    return _zero_state((backup.steps, *backup.state_shape), jnp.dtype(backup.dtype).name, min(int(max_iter), HISTORY))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _zero_state(shape: tuple, dtype: str, max_iter: int) -> LoopState:
+def _zero_state(shape: tuple, dtype: str, n_history: int) -> LoopState:
     # One compiled call in place of nine op-by-op dispatches: most of a small warm solve's time outside the loop.
     return LoopState(value=jnp.zeros(shape, dtype), policy=jnp.zeros(shape, jnp.int32),
                      residual=jnp.asarray(jnp.inf, dtype), iteration=jnp.int32(0),
-                     history=jnp.zeros((max_iter,), dtype), ended_early=jnp.bool_(False),
+                     history=jnp.zeros((n_history,), dtype), ended_early=jnp.bool_(False),
                      steps=jnp.int32(0), sweeps=jnp.int32(0), shifted=jnp.int32(0))
 
 

@@ -17,8 +17,8 @@ from collections.abc import Callable
 
 from gpi_jax.problem.inputs import integer
 
-__all__ = ["KRYLOV", "MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "Krylov", "SolverSettings",
-           "StoppingRule", "discount_sum", "step_name"]
+__all__ = ["KRYLOV", "MAX_ITER", "MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "Krylov",
+           "SolverSettings", "StoppingRule", "discount_sum", "step_name"]
 
 #: Orders of the sweep over ``k``: ``"backward"`` (Gauss-Seidel, the default) or ``"synchronous"`` (Jacobi).
 SWEEPS = ("backward", "synchronous")
@@ -95,6 +95,8 @@ KRYLOV = Krylov()
 #: A generic MDP's defaults: modified policy iteration with 20 evaluation sweeps per improvement, at
 #: most 10,000 improvements, stopped on the span; backward passes when it is time-periodic,
 #: synchronous when stationary.
+#: The most iterations a solve may be given: the compiled loop counts them in int32.
+MAX_ITER = 2**31 - 1
 MDP_DEFAULTS = {"max_iter": 10_000, "eval_sweeps": 20, "stopping": SPAN}
 
 
@@ -147,6 +149,9 @@ class SolverSettings:
         if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
             raise ValueError(f"tol must be a finite number > 0, got {self.tol!r}")
         integer("max_iter", self.max_iter, 1, none_ok=True)
+        if self.max_iter is not None and self.max_iter > MAX_ITER:
+            raise ValueError(f"max_iter must be at most {MAX_ITER} (the loop counts iterations in int32), "
+                             f"got {self.max_iter!r}")
         integer("chunk", self.chunk, 1)
         integer("eval_sweeps", self.eval_sweeps, 0, none_ok=True)
         if not isinstance(self.policy_iteration, bool):

@@ -115,3 +115,33 @@ def test_settings_that_set_only_tol_reach_it_on_a_generic_mdp():
     Q /= Q.sum(-1, keepdims=True)
     res = solve_mdp(ExplicitMDP(R=rng.normal(size=(30, 3)), Q=Q, gamma=0.99), SolverSettings(tol=1e-4))
     assert res.converged and res.residual <= 1e-4 and res.method == "gpi(m=20)"
+
+
+def test_a_solve_longer_than_the_device_history_is_the_same_bit_for_bit(monkeypatch):
+    from gpi_jax.dp import gpi, loop
+
+    backup, data, _ = _dense(gamma=0.9)
+    settings = SolverSettings(tol=1e-6, eval_sweeps=0, sweep="synchronous")
+    whole = solve(backup, data, settings)
+    monkeypatch.setattr(loop, "HISTORY", 4)
+    monkeypatch.setattr(gpi, "HISTORY", 4)
+    assert loop.start_state(backup, 10**6).history.shape == (4,)
+    for progress in (False, True):
+        ringed = solve(backup, data, settings, progress=progress)
+        assert ringed.iterations == whole.iterations > 4 * 5  # many turns of the ring
+        assert ringed.residual_history == whole.residual_history
+        np.testing.assert_array_equal(ringed.value, whole.value)
+        np.testing.assert_array_equal(ringed.policy_index, whole.policy_index)
+
+
+def test_a_huge_max_iter_allocates_nothing_in_proportion():
+    # The residual history was [max_iter] on the device: 1e9 asked for 4 GB before the first iteration.
+    from gpi_jax.dp import loop
+    from gpi_jax.dp.settings import MAX_ITER
+
+    backup, data, _ = _dense()
+    assert loop.start_state(backup, MAX_ITER).history.shape == (loop.HISTORY,)
+    res = solve(backup, data, SolverSettings(tol=1e-5, max_iter=MAX_ITER))
+    assert res.converged and len(res.residual_history) == res.iterations
+    with pytest.raises(ValueError, match=r"max_iter must be at most 2147483647 .*got 100000000000"):
+        SolverSettings(max_iter=10**11)

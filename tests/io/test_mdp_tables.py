@@ -77,10 +77,15 @@ def test_a_tampered_unconverged_or_foreign_file_is_refused(saved, tmp_path):
         load_mdp_table(tmp_path / "missing.h5")
 
 
-def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+@pytest.mark.parametrize("ring", [None, 2])
+def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, ring):
     from gpi_jax.dp import checkpoint as ck
+    from gpi_jax.dp import gpi, loop
     from gpi_jax.dp.checkpoint import CheckpointError
 
+    if ring:  # the device keeps 2 residuals: the checkpoints and the resumed history come from the host's
+        monkeypatch.setattr(loop, "HISTORY", ring)
+        monkeypatch.setattr(gpi, "HISTORY", ring)
     mdp = _mdp()
     settings = SolverSettings(tol=1e-5, max_iter=2000, eval_sweeps=0)
     whole = solve_mdp(mdp, settings)
@@ -99,12 +104,13 @@ def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monk
     monkeypatch.setattr(ck, "save_checkpoint", dies_after_three)
     with pytest.raises(KeyboardInterrupt):
         solve_mdp(mdp, settings, checkpoint=ckpt, checkpoint_every=0.0)
-    monkeypatch.undo()
-    assert writes == [1, 3, 7]
+    monkeypatch.setattr(ck, "save_checkpoint", save)
+    assert writes == ([1, 3, 7] if ring is None else [1, 3, 5])  # blocks of 1, 2, then at most the ring's 2
     resumed = solve_mdp(mdp, settings, checkpoint=ckpt, resume=True)
     np.testing.assert_array_equal(resumed.value, whole.value)
     np.testing.assert_array_equal(resumed.policy_index, whole.policy_index)
     assert resumed.iterations == whole.iterations and resumed.residual == whole.residual
+    assert resumed.residual_history == whole.residual_history
     with pytest.raises(CheckpointError, match="gamma: checkpoint 0.9 vs 0.8"):
         solve_mdp(_mdp(gamma=0.8), settings, checkpoint=ckpt, resume=True)
     with pytest.raises(CheckpointError, match="method: checkpoint 'value_iteration' vs 'policy_iteration'"):
