@@ -26,8 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.control.controller import BatchController, ReportsFallback
+from gpi_jax.dp.memory import available_bytes
 
-__all__ = ["HostRun", "host_rollout", "is_batched", "noise_draws", "scan_rollout", "timing"]
+__all__ = ["ROLLOUT_COPIES", "HostRun", "host_rollout", "is_batched", "noise_draws", "scan_rollout", "timing"]
+
+#: Arrays of the draws' size a rollout holds at once (the draws, their device copy, the states and the
+#: stacked per-seed draws), the factor of its memory check.
+ROLLOUT_COPIES = 4
 
 
 def noise_draws(seeds: Sequence[int], steps: int, n: int) -> np.ndarray:
@@ -37,6 +42,11 @@ def noise_draws(seeds: Sequence[int], steps: int, n: int) -> np.ndarray:
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must not be empty")
+    need, avail = ROLLOUT_COPIES * 8 * len(seeds) * int(steps) * n, available_bytes()
+    if need > avail:  # before the draws: numpy would fail only after taking what it could
+        raise ValueError(f"{len(seeds)} seeds of {steps} steps need about {need / 2**30:.3g} GiB for their draws "
+                         f"and the runs they drive, more than the {avail / 2**30:.3g} GiB available; run fewer "
+                         "seeds or steps at a time")
     return np.stack([np.random.RandomState(s).standard_normal((int(steps), n)) for s in seeds])
 
 

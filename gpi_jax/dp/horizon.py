@@ -21,6 +21,7 @@ fixed [H, *S])`` holds ``V_k = fixed_k`` where ``mask_k`` (the reach-avoid recur
 from __future__ import annotations
 
 import functools
+import math
 import time
 
 import jax
@@ -30,6 +31,7 @@ from jax import lax
 
 from gpi_jax.dp.gpi import SolveResult
 from gpi_jax.dp.loop import rounding
+from gpi_jax.dp.memory import available_bytes
 from gpi_jax.dp.settings import SolverSettings, discount_sum
 
 __all__ = ["induction", "solve_horizon"]
@@ -67,6 +69,18 @@ def induction(backup, horizon: int, data, terminal, policy=None, absorb=None):
     return jnp.concatenate([V, terminal[None]]), P
 
 
+def _check_tables(backup, horizon: int) -> None:
+    """Refuses a horizon whose value ``[H + 1, *S]`` and policy ``[H, *S]`` (on the device, then on the
+    host) would not fit the memory available, before anything is allocated."""
+    S = math.prod(backup.state_shape)
+    need = 2 * S * ((horizon + 1) * np.dtype(backup.dtype).itemsize + horizon * 4)
+    avail = available_bytes()
+    if need > avail:
+        raise ValueError(f"a horizon of {horizon} stages over {S} states needs {need / 2**30:.3g} GiB for its "
+                         f"value [H + 1, S] and policy [H, S] (device and host), more than the "
+                         f"{avail / 2**30:.3g} GiB available; shorten the horizon")
+
+
 def solve_horizon(backup, data, terminal, settings: SolverSettings | None = None, *, horizon: int) -> SolveResult:
     """The finite-horizon solve of ``backup`` from ``terminal [*S]``: value ``[H + 1, *S]``, policy ``[H, *S]``.
 
@@ -74,9 +88,11 @@ def solve_horizon(backup, data, terminal, settings: SolverSettings | None = None
     ``stopping="exact"``); its ``error_bound`` is the rounding bound of the module docstring.
 
     Raises:
+        ValueError: the tables of ``horizon`` stages would not fit the memory available (checked first).
         FloatingPointError: the value became non-finite.
     """
     settings = (settings or SolverSettings()).resolved(backup.defaults, backup.steps)
+    _check_tables(backup, horizon)
     t0 = time.perf_counter()
     induction.lower(backup, horizon, data, terminal).compile()  # JAX's cache: nearly free the second time
     t1, c1 = time.perf_counter(), time.process_time()

@@ -25,6 +25,8 @@ SWEEPS = ("backward", "synchronous")
 
 #: The tracking problem's defaults: backward value iteration (its passes contract by ``gamma^T``).
 TRACKING_DEFAULTS = {"max_iter": 50, "eval_sweeps": 0, "sweep": "backward"}
+#: The most iterations (sweeps, Krylov steps) a solve may be given: the compiled loop counts in int32.
+MAX_ITER = 2**31 - 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +85,8 @@ class Krylov:
         if not (isinstance(self.forcing, (int, float)) and 0 < self.forcing < 1):
             raise ValueError(f"forcing must lie in (0, 1), got {self.forcing!r}")
         integer("max_iter", self.max_iter, 1)
+        if self.max_iter > MAX_ITER:
+            raise ValueError(f"max_iter must be at most {MAX_ITER} (the solver counts in int32), got {self.max_iter!r}")
 
     @property
     def name(self) -> str:
@@ -95,8 +99,6 @@ KRYLOV = Krylov()
 #: A generic MDP's defaults: modified policy iteration with 20 evaluation sweeps per improvement, at
 #: most 10,000 improvements, stopped on the span; backward passes when it is time-periodic,
 #: synchronous when stationary.
-#: The most iterations a solve may be given: the compiled loop counts them in int32.
-MAX_ITER = 2**31 - 1
 MDP_DEFAULTS = {"max_iter": 10_000, "eval_sweeps": 20, "stopping": SPAN}
 
 
@@ -149,11 +151,12 @@ class SolverSettings:
         if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
             raise ValueError(f"tol must be a finite number > 0, got {self.tol!r}")
         integer("max_iter", self.max_iter, 1, none_ok=True)
-        if self.max_iter is not None and self.max_iter > MAX_ITER:
-            raise ValueError(f"max_iter must be at most {MAX_ITER} (the loop counts iterations in int32), "
-                             f"got {self.max_iter!r}")
         integer("chunk", self.chunk, 1)
         integer("eval_sweeps", self.eval_sweeps, 0, none_ok=True)
+        for name in ("max_iter", "eval_sweeps"):
+            if (getattr(self, name) or 0) > MAX_ITER:
+                raise ValueError(f"{name} must be at most {MAX_ITER} (the loop counts in int32), "
+                                 f"got {getattr(self, name)!r}")
         if not isinstance(self.policy_iteration, bool):
             raise TypeError(f"policy_iteration must be True or False, got {self.policy_iteration!r}")
         integer("devices", self.devices, 1, none_ok=True)

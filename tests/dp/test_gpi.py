@@ -137,11 +137,14 @@ def test_a_solve_longer_than_the_device_history_is_the_same_bit_for_bit(monkeypa
 def test_a_huge_max_iter_allocates_nothing_in_proportion():
     # The residual history was [max_iter] on the device: 1e9 asked for 4 GB before the first iteration.
     from gpi_jax.dp import loop
-    from gpi_jax.dp.settings import MAX_ITER
+    from gpi_jax.dp.settings import MAX_ITER, Krylov
 
     backup, data, _ = _dense()
     assert loop.start_state(backup, MAX_ITER).history.shape == (loop.HISTORY,)
     res = solve(backup, data, SolverSettings(tol=1e-5, max_iter=MAX_ITER))
     assert res.converged and len(res.residual_history) == res.iterations
+    for name in ("max_iter", "eval_sweeps"):  # an OverflowError from inside the compiled loop before
+        with pytest.raises(ValueError, match=rf"{name} must be at most 2147483647 .*got 100000000000"):
+            SolverSettings(**{name: 10**11})
     with pytest.raises(ValueError, match=r"max_iter must be at most 2147483647 .*got 100000000000"):
-        SolverSettings(max_iter=10**11)
+        Krylov(max_iter=10**11)
