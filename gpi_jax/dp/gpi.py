@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpi_jax.dp.loop import HISTORY, Config, LoopState, config, error_bound, runner, start_state
+from gpi_jax.dp.loop import Config, LoopState, config, error_bound, runner, start_state
 from gpi_jax.dp.settings import SolverSettings
 
 __all__ = ["SolveResult", "solve"]
@@ -227,14 +227,13 @@ def _resumed(path, ident: dict, backup, cfg: Config) -> tuple[LoopState, list]:
     if it >= cfg.max_iter:
         raise ValueError(f"checkpoint {str(path)!r} has run {it} iterations already; give max_iter > {it} "
                          "to continue it")
-    ring = min(cfg.max_iter, HISTORY)
-    history = np.zeros((ring,), np.dtype(backup.dtype))
-    for i in range(max(0, it - ring), it):
-        history[i % ring] = c["history"][i]
-    st = LoopState(value=jnp.asarray(arrays["value"]), policy=jnp.asarray(arrays["policy"]),
-                   residual=jnp.asarray(jnp.inf, backup.dtype), iteration=jnp.int32(it),
-                   history=jnp.asarray(history), ended_early=jnp.bool_(c["ended_early"]),
-                   steps=jnp.int32(c["steps"]), sweeps=jnp.int32(c["sweeps"]), shifted=jnp.int32(c["shifted"]))
+    st = start_state(backup, cfg.max_iter)  # its residual, inf, is recomputed by the next iteration
+    ring = np.zeros(st.history.shape, np.dtype(backup.dtype))
+    for i in range(max(0, it - len(ring)), it):
+        ring[i % len(ring)] = c["history"][i]
+    st = st._replace(value=jnp.asarray(arrays["value"]), policy=jnp.asarray(arrays["policy"]),
+                     iteration=jnp.int32(it), history=jnp.asarray(ring), ended_early=jnp.bool_(c["ended_early"]),
+                     steps=jnp.int32(c["steps"]), sweeps=jnp.int32(c["sweeps"]), shifted=jnp.int32(c["shifted"]))
     return st, [float(h) for h in c["history"]]
 
 

@@ -118,13 +118,12 @@ def test_settings_that_set_only_tol_reach_it_on_a_generic_mdp():
 
 
 def test_a_solve_longer_than_the_device_history_is_the_same_bit_for_bit(monkeypatch):
-    from gpi_jax.dp import gpi, loop
+    from gpi_jax.dp import loop
 
     backup, data, _ = _dense(gamma=0.9)
     settings = SolverSettings(tol=1e-6, eval_sweeps=0, sweep="synchronous")
     whole = solve(backup, data, settings)
     monkeypatch.setattr(loop, "HISTORY", 4)
-    monkeypatch.setattr(gpi, "HISTORY", 4)
     assert loop.start_state(backup, 10**6).history.shape == (4,)
     for progress in (False, True):
         ringed = solve(backup, data, settings, progress=progress)

@@ -80,12 +80,11 @@ def test_a_tampered_unconverged_or_foreign_file_is_refused(saved, tmp_path):
 @pytest.mark.parametrize("ring", [None, 2])
 def test_a_checkpointed_solve_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, ring):
     from gpi_jax.dp import checkpoint as ck
-    from gpi_jax.dp import gpi, loop
+    from gpi_jax.dp import loop
     from gpi_jax.dp.checkpoint import CheckpointError
 
     if ring:  # the device keeps 2 residuals: the checkpoints and the resumed history come from the host's
         monkeypatch.setattr(loop, "HISTORY", ring)
-        monkeypatch.setattr(gpi, "HISTORY", ring)
     mdp = _mdp()
     settings = SolverSettings(tol=1e-5, max_iter=2000, eval_sweeps=0)
     whole = solve_mdp(mdp, settings)
