@@ -269,7 +269,7 @@ def start_state(backup, max_iter: int) -> LoopState:
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
 def _zero_state(shape: tuple, dtype: str, n_history: int) -> LoopState:
-    # One compiled call in place of nine op-by-op dispatches: most of a small warm solve's time outside the loop.
+    # One compiled call in place of nine op-by-op dispatches, each a round trip that a small solve feels.
     return LoopState(value=jnp.zeros(shape, dtype), policy=jnp.zeros(shape, jnp.int32),
                      residual=jnp.asarray(jnp.inf, dtype), iteration=jnp.int32(0),
                      history=jnp.zeros((n_history,), dtype), ended_early=jnp.bool_(False),
