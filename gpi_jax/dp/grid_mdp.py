@@ -35,7 +35,7 @@ from jax.experimental import sparse
 
 from gpi_jax.dp import interp
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
-from gpi_jax.dp.settings import MAX_ITER
+from gpi_jax.dp.settings import loop_count
 from gpi_jax.problem.inputs import discount, integer
 
 __all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
@@ -159,9 +159,7 @@ class GridMDP:
 
 def check_horizon(mdp, set_) -> None:
     """Checks ``gamma``, ``horizon`` and ``terminal`` (a GridMDP's or an ExplicitMDP's); a horizon sets ``steps``."""
-    H = integer("horizon", mdp.horizon, 1, none_ok=True)
-    if H is not None and H > MAX_ITER:
-        raise ValueError(f"horizon must be at most {MAX_ITER} (the stages are counted in int32), got {H}")
+    H = loop_count("horizon", mdp.horizon, 1, none_ok=True)
     if H is None and mdp.terminal is not None:
         raise ValueError("terminal is the cost of a finite horizon's last stage: give horizon=H with it")
     set_("gamma", discount(mdp.gamma, H))

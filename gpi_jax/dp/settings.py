@@ -18,15 +18,24 @@ from collections.abc import Callable
 from gpi_jax.problem.inputs import integer
 
 __all__ = ["KRYLOV", "MAX_ITER", "MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "Krylov",
-           "SolverSettings", "StoppingRule", "discount_sum", "step_name"]
+           "SolverSettings", "StoppingRule", "discount_sum", "loop_count", "step_name"]
 
 #: Orders of the sweep over ``k``: ``"backward"`` (Gauss-Seidel, the default) or ``"synchronous"`` (Jacobi).
 SWEEPS = ("backward", "synchronous")
 
 #: The tracking problem's defaults: backward value iteration (its passes contract by ``gamma^T``).
 TRACKING_DEFAULTS = {"max_iter": 50, "eval_sweeps": 0, "sweep": "backward"}
-#: The most iterations (sweeps, Krylov steps) a solve may be given: the compiled loop counts in int32.
+#: The most iterations (sweeps, Krylov steps, stages) a solve may be given: the compiled loop counts in int32.
 MAX_ITER = 2**31 - 1
+
+
+def loop_count(name: str, value, minimum: int, *, none_ok: bool = False) -> int | None:
+    """``value`` as an int in ``[minimum, MAX_ITER]`` (:func:`~gpi_jax.problem.inputs.integer`, then the bound
+    of a count the compiled loop keeps in int32)."""
+    n = integer(name, value, minimum, none_ok=none_ok)
+    if n is not None and n > MAX_ITER:
+        raise ValueError(f"{name} must be at most {MAX_ITER} (the loop counts in int32), got {value!r}")
+    return n
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,9 +93,7 @@ class Krylov:
             raise TypeError(f"solver must be a Krylov solver function or None, got {self.solver!r}")
         if not (isinstance(self.forcing, (int, float)) and 0 < self.forcing < 1):
             raise ValueError(f"forcing must lie in (0, 1), got {self.forcing!r}")
-        integer("max_iter", self.max_iter, 1)
-        if self.max_iter > MAX_ITER:
-            raise ValueError(f"max_iter must be at most {MAX_ITER} (the solver counts in int32), got {self.max_iter!r}")
+        loop_count("max_iter", self.max_iter, 1)
 
     @property
     def name(self) -> str:
@@ -150,13 +157,9 @@ class SolverSettings:
     def __post_init__(self) -> None:
         if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
             raise ValueError(f"tol must be a finite number > 0, got {self.tol!r}")
-        integer("max_iter", self.max_iter, 1, none_ok=True)
+        loop_count("max_iter", self.max_iter, 1, none_ok=True)
         integer("chunk", self.chunk, 1)
-        integer("eval_sweeps", self.eval_sweeps, 0, none_ok=True)
-        for name in ("max_iter", "eval_sweeps"):
-            if (getattr(self, name) or 0) > MAX_ITER:
-                raise ValueError(f"{name} must be at most {MAX_ITER} (the loop counts in int32), "
-                                 f"got {getattr(self, name)!r}")
+        loop_count("eval_sweeps", self.eval_sweeps, 0, none_ok=True)
         if not isinstance(self.policy_iteration, bool):
             raise TypeError(f"policy_iteration must be True or False, got {self.policy_iteration!r}")
         integer("devices", self.devices, 1, none_ok=True)
