@@ -265,7 +265,7 @@ def expected(pairs: list, c: jax.Array) -> jax.Array:
     entry: XLA fuses it into one loop, with no ``[..., K]`` temporaries."""
     out = 0.0
     for idx, p in pairs:
-        out = out + p * c.at[idx].get(mode="promise_in_bounds")
+        out = out + p * c.at[idx].get(mode="promise_in_bounds", wrap_negative_indices=False)
     return out
 
 

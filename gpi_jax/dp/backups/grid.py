@@ -47,7 +47,7 @@ def _q_rows(succ, prob, cost, c):
     ``[S, A, K]`` rows as one reduction, a policy's ``[S, K]`` column by column in one fused loop (the
     fastest of each measured by ``benchmarks/sweep_rate.py``, ``docs/performance.md``)."""
     if succ.ndim >= 3:
-        return cost + (prob * c.at[succ].get(mode="promise_in_bounds")).sum(-1)
+        return cost + (prob * c.at[succ].get(mode="promise_in_bounds", wrap_negative_indices=False)).sum(-1)
     return cost + expected([(succ[:, j], prob[:, j]) for j in range(succ.shape[-1])], c)
 
 
