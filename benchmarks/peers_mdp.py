@@ -80,7 +80,7 @@ def _model_file(problem: str, folder: Path) -> Path:
         from pendulum import pendulum
 
         jax.config.update("jax_enable_x64", True)
-        from gpi_jax.dp.grid_mdp import to_sa_pairs
+        from gpi_jax.io.csr import to_sa_pairs
 
         mdp = pendulum(int(size))
         cost, Q, s, a = to_sa_pairs(mdp)

@@ -2,7 +2,7 @@
 
 101 x 101 states (angle periodic, 0 upright; angular velocity in [-8, 8] rad/s), 11 torques in
 [-2, 2] (below gravity's 9.81: the policy must pump), noise on the velocity, gamma 0.98. QuantEcon
-gets our exported state-action-pair form (``gpi_jax.dp.grid_mdp.to_sa_pairs``); both stop at a
+gets our exported state-action-pair form (``gpi_jax.to_sa_pairs``); both stop at a
 Bellman residual of ``tol`` (QuantEcon's ``epsilon`` chosen to match, :func:`_epsilon`); V is
 compared (relative to max |V|) and the greedy controls (ties counted apart).
 
@@ -131,7 +131,7 @@ def main() -> None:
         return _worker(args)
     import quantecon
 
-    from gpi_jax.dp.grid_mdp import to_sa_pairs
+    from gpi_jax.io.csr import to_sa_pairs
 
     mdp = pendulum()
     R, Q, s_idx, a_idx = to_sa_pairs(mdp)

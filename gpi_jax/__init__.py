@@ -22,7 +22,7 @@ _EXPORTS = {
     "Problem": "problem", "read_track": "problem",
     "TransitionModel": "dp.transitions", "build_model": "dp.transitions",
     "SolveResult": "dp.solver", "SolverSettings": "dp.settings", "solve_model": "dp.solver",
-    "MDPMatrices": "io.csr", "csr_blocks": "io.csr", "to_csr": "io.csr",
+    "MDPMatrices": "io.csr", "csr_blocks": "io.csr", "to_csr": "io.csr", "to_sa_pairs": "io.csr",
     "Table": "io.tables", "TableError": "io.tables", "load_table": "io.tables", "save_table": "io.tables",
     "TablePolicy": "control.policy", "load_policy": "control.policy",
     "p_controller": "control.simulate", "run_course": "control.simulate", "run_seeds": "control.simulate",

@@ -17,7 +17,7 @@ With the free-space test ``free(k, x, xp)``, a successor node outside the free s
 .. math:: Q_k(x, u) = \ell_k(x, u)
           + \sum_j p_j \big(\lambda\, \mathbb{1}[x_j \notin F_{k+1}] + \gamma V_{k+1}(x_j)\big).
 
-:func:`to_sa_pairs` writes the same MDP in QuantEcon's state-action-pair form ``(R, Q)``.
+:func:`gpi_jax.io.csr.to_sa_pairs` writes the same MDP in QuantEcon's state-action-pair form ``(R, Q)``.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from gpi_jax.dp.settings import loop_count
 from gpi_jax.problem.inputs import discount, integer
 
 __all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
-           "check_horizon", "stored_model", "successors", "terminal_values", "to_sa_pairs", "wrapped"]
+           "check_horizon", "stored_model", "successors", "terminal_values", "wrapped"]
 
 
 def _axis(a, i: int) -> tuple[float, ...]:
@@ -342,49 +342,50 @@ def chunked_states(mdp: GridMDP, chunk: int, dtype=jnp.float32, *, multiple: int
     return jnp.asarray(x, dtype)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 3))
-def _stored_step(mdp: GridMDP, k: int, x_chunks, dtype):
-    """Step ``k``'s ``(succ [K, S, A], prob [K, S, A], cost [S, A])``, built chunk by chunk on the device."""
+def _build_chunks(mdp: GridMDP, chunk: int, dtype) -> tuple[jax.Array, jax.Array]:
+    """``(x [C, B, N], start [C])``: the nodes in ``C = ceil(S / B)`` batches of ``B = min(chunk, S)``, the
+    last one ending at node ``S - 1`` (it overlaps the one before: those rows are computed twice, alike)."""
+    x = node_states(mdp, np)
+    B = min(chunk, mdp.n_states)
+    start = np.minimum(np.arange(-(-mdp.n_states // B)) * B, mdp.n_states - B)
+    return jnp.asarray(x[start[:, None] + np.arange(B)], dtype), jnp.asarray(start, jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=5)
+def _stored_step(mdp: GridMDP, k: int, dtype, x_chunks, start, model: tuple) -> tuple:
+    """Step ``k``'s entries written chunk by chunk into ``model = (succ [T, K, S, A], prob [T, K, S, A],
+    cost [T, S, A])``, in place (the buffers are donated): the build holds the model once, not a
+    stacked copy beside it."""
     u = jnp.asarray(mdp.controls, dtype)
 
-    def per_chunk(xc):
-        pairs, cost = entries(mdp, k, *all_pairs(xc, u), dtype)
-        return jnp.stack([e[0] for e in pairs]), jnp.stack([e[1] for e in pairs]), cost
+    def per_chunk(c, m):
+        pairs, cost = entries(mdp, k, *all_pairs(x_chunks[c], u), dtype)
+        at, zero = start[c], jnp.int32(0)
+        put = lambda a, b, *pos: lax.dynamic_update_slice(a, b[None], (jnp.int32(k), *pos))  # noqa: E731
+        return (put(m[0], jnp.stack([e[0] for e in pairs]), zero, at, zero),
+                put(m[1], jnp.stack([e[1] for e in pairs]), zero, at, zero), put(m[2], cost, at, zero))
 
-    succ, prob, cost = lax.map(per_chunk, x_chunks)  # [C, K, B, A] / [C, B, A]
-    slabs = lambda a: jnp.moveaxis(a, 0, 1).reshape(a.shape[1], -1, a.shape[-1])[:, : mdp.n_states]  # noqa: E731
-    return slabs(succ), slabs(prob), cost.reshape(-1, cost.shape[-1])[: mdp.n_states]
+    return lax.fori_loop(0, x_chunks.shape[0], per_chunk, model)
+
+
+@jax.jit
+def _all_finite(*arrays) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in arrays]))
 
 
 def stored_model(mdp: GridMDP, dtype=jnp.float32, chunk: int = 16384) -> StoredModel:
     """Every successor entry computed once, in state chunks of ``chunk``; refuses non-finite ones.
 
-    The build is compiled once per ``mdp`` object (JAX's cache), so solving the same MDP again reuses it.
+    The build is compiled once per ``mdp`` object and step (JAX's cache), so solving the same MDP again
+    reuses it.
     """
-    x_chunks = chunked_states(mdp, min(chunk, mdp.n_states), dtype)
-    per_k = [_stored_step(mdp, k, x_chunks, jnp.dtype(dtype)) for k in range(mdp.steps)]
-    succ, prob, cost = (jnp.stack(a) for a in zip(*per_k, strict=True))
-    if not (bool(jnp.all(jnp.isfinite(prob))) and bool(jnp.all(jnp.isfinite(cost)))):
+    dt = jnp.dtype(dtype)
+    x_chunks, start = _build_chunks(mdp, chunk, dt)
+    T, K, S, A = mdp.steps, mdp.n_successors, mdp.n_states, mdp.n_controls
+    model = (jnp.zeros((T, K, S, A), jnp.int32), jnp.zeros((T, K, S, A), dt), jnp.zeros((T, S, A), dt))
+    for k in range(T):
+        model = _stored_step(mdp, k, dt, x_chunks, start, model)
+    succ, prob, cost = model
+    if not bool(_all_finite(prob, cost)):
         raise ValueError("step, sigma or cost returned non-finite values on the grid's nodes (check them)")
     return StoredModel(succ=succ, prob=prob, cost=cost, occupied=occupied_nodes(mdp, dtype))
-
-
-def to_sa_pairs(mdp: GridMDP):
-    """The stationary MDP in QuantEcon's state-action-pair form.
-
-    Returns:
-        ``(R [L], Q [L, S] scipy CSR, s_indices [L], a_indices [L])`` with ``L = S A``, ``R`` the
-        stage cost plus the expected collision charge (QuantEcon maximises: pass ``-R``).
-    """
-    import scipy.sparse as sp
-
-    if mdp.steps != 1:
-        raise ValueError(f"the state-action-pair form is for stationary MDPs (steps == 1), got steps={mdp.steps}")
-    m = stored_model(mdp, jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32)
-    S, A = mdp.n_states, mdp.n_controls
-    P = m.as_bcoo()
-    succ, prob = np.asarray(P.indices[0, ..., 0]), np.asarray(P.data[0], dtype=float)  # [S A, K]
-    rows = np.repeat(np.arange(S * A), succ.shape[1])
-    Q = sp.csr_matrix((prob.ravel(), (rows, succ.ravel())), shape=(S * A, S))
-    R = np.asarray(m.cost[0], dtype=float).reshape(-1) + mdp.collision_cost * (Q @ np.asarray(m.occupied[0], float))
-    return R, Q, np.repeat(np.arange(S), A), np.tile(np.arange(A), S)

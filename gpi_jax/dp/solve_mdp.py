@@ -34,19 +34,18 @@ MDPResult = SolveResult
 
 def peak_bytes(mdp: GridMDP, path: str, *, itemsize: int = 4, chunk: int = 16384) -> int:
     """Upper estimate of a solve's peak memory [bytes]: the JAX runtime, the value tables, the state-action
-    values of one iteration and either the stored entries or one matrix-free chunk's temporaries and the
-    policy's entries (``[T, K, S]``, what its evaluation sweeps read)."""
+    values of one iteration, the policy's entries (``[T, K, S]``, what its evaluation sweeps read), one
+    chunk's temporaries (the build's, or every matrix-free backup's) and, stored, the entries."""
     from gpi_jax.dp.memory import RUNTIME_BYTES
 
     T, S, A, K, N = mdp.steps, mdp.n_states, mdp.n_controls, mdp.n_successors, len(mdp.axes)
     P = mdp.quad_nodes ** len(mdp.noisy_axes())  # quadrature points per pair
     tables = T * S * (5 * itemsize + 8) + T * S * A * 2 * itemsize  # V, TV, occ, cont, history; q and argmin
-    if path == "stored":
-        # built chunk by chunk on the device, laid out per step, then stacked: three copies at the peak
-        return RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) * 3
     B = min(chunk, S)
     per_chunk = B * A * (P * N * 3 * itemsize + K * (8 + 3 * itemsize) + 4 * itemsize)  # points, corners, gathers
     policy_entries = T * S * (K * (4 + itemsize) + itemsize)
+    if path == "stored":  # built chunk by chunk into its place (grid_mdp.stored_model): one copy
+        return RUNTIME_BYTES + tables + stored_bytes(mdp, itemsize) + 2 * per_chunk + policy_entries
     return RUNTIME_BYTES + tables + 2 * per_chunk + T * S * N * itemsize + policy_entries
 
 

@@ -1,4 +1,5 @@
-"""The transition model as explicit sparse matrices (state-action pairs), for other MDP solvers.
+"""The transition model as explicit sparse matrices (state-action pairs), for other MDP solvers:
+the tracking model's (:func:`to_csr`) and a grid MDP's (:func:`to_sa_pairs`).
 
 QuantEcon's ``DiscreteDP``, pymdptoolbox and the tests' brute-force references read the model in
 this form; the solver never builds it.
@@ -8,12 +9,15 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.dp.grid import Grid
+from gpi_jax.dp.grid_mdp import GridMDP, stored_model
 from gpi_jax.dp.transitions import TransitionModel, edge_padded
 
-__all__ = ["MDPMatrices", "csr_blocks", "to_csr"]
+__all__ = ["MDPMatrices", "csr_blocks", "to_csr", "to_sa_pairs"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,3 +89,24 @@ def to_csr(grid: Grid, model: TransitionModel, *, max_states: int = 2_000_000) -
     ((P, cost),) = csr_blocks(grid, model, k_block=T)
     pair = np.arange(S * A)
     return MDPMatrices(P=P, cost=cost, s_indices=pair // A, a_indices=pair % A, gamma=model.gamma)
+
+
+def to_sa_pairs(mdp: GridMDP):
+    """A stationary :class:`~gpi_jax.dp.grid_mdp.GridMDP` in QuantEcon's state-action-pair form.
+
+    Returns:
+        ``(R [L], Q [L, S] scipy CSR, s_indices [L], a_indices [L])`` with ``L = S A``, ``R`` the
+        stage cost plus the expected collision charge (QuantEcon maximises: pass ``-R``).
+    """
+    import scipy.sparse as sp
+
+    if mdp.steps != 1:
+        raise ValueError(f"the state-action-pair form is for stationary MDPs (steps == 1), got steps={mdp.steps}")
+    m = stored_model(mdp, jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32)
+    S, A = mdp.n_states, mdp.n_controls
+    P = m.as_bcoo()
+    succ, prob = np.asarray(P.indices[0, ..., 0]), np.asarray(P.data[0], dtype=float)  # [S A, K]
+    rows = np.repeat(np.arange(S * A), succ.shape[1])
+    Q = sp.csr_matrix((prob.ravel(), (rows, succ.ravel())), shape=(S * A, S))
+    R = np.asarray(m.cost[0], dtype=float).reshape(-1) + mdp.collision_cost * (Q @ np.asarray(m.occupied[0], float))
+    return R, Q, np.repeat(np.arange(S), A), np.tile(np.arange(A), S)

@@ -12,7 +12,8 @@ import pytest
 
 from gpi_jax import GridMDP, SolverSettings, solve_mdp
 from gpi_jax.dp.grid_mdp import _window as grid_mdp_window
-from gpi_jax.dp.grid_mdp import node_states, stored_model, to_sa_pairs
+from gpi_jax.dp.grid_mdp import node_states, stored_model
+from gpi_jax.io.csr import to_sa_pairs
 
 TIGHT = SolverSettings(tol=1e-7, max_iter=5000, eval_sweeps=0)
 
@@ -250,6 +251,30 @@ def test_successor_probabilities_sum_to_one_and_keep_the_mean():
     v_nodes = np.asarray(spec["axes"][1])
     mean_v = float((prob * v_nodes[succ % 5]).sum())
     assert mean_v == pytest.approx(float(spec["step"](0, x[k], np.array([0.0]), np)[1]), abs=1e-6)
+
+
+@pytest.mark.parametrize("chunk", [7, 16, 40])
+def test_the_stored_build_in_chunks_equals_one_chunk(chunk):
+    # 40 nodes: chunks of 7 leave a last one that overlaps the one before (computed twice, alike).
+    mdp = _mdp(_two_d_periodic(steps=2))
+    whole, parts = stored_model(mdp, jnp.float32, chunk=mdp.n_states), stored_model(mdp, jnp.float32, chunk=chunk)
+    for name in ("succ", "prob", "cost", "occupied"):
+        np.testing.assert_array_equal(getattr(whole, name), getattr(parts, name))
+
+
+def test_the_stored_build_writes_the_entries_in_place():
+    from gpi_jax.dp import grid_mdp
+
+    spec = _two_d_periodic()
+    spec["axes"] = [-np.pi + 2 * np.pi * np.arange(64) / 64, np.linspace(-1.0, 1.0, 41)]
+    mdp = _mdp(spec)
+    m = stored_model(mdp, jnp.float32, chunk=128)
+    x, start = grid_mdp._build_chunks(mdp, 128, jnp.float32)
+    model = (m.succ, m.prob, m.cost)
+    mem = grid_mdp._stored_step.lower(mdp, 0, jnp.dtype(jnp.float32), x, start, model).compile().memory_analysis()
+    model_bytes = sum(a.nbytes for a in model)
+    assert mem.alias_size_in_bytes == model_bytes  # the donated model is the output: no second copy
+    assert mem.temp_size_in_bytes < model_bytes / 4  # one chunk's temporaries
 
 
 def test_the_quadrature_matches_monte_carlo_moments():
