@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.control.controller import BatchController, ReportsFallback
-from gpi_jax.dp.memory import available_bytes
+from gpi_jax.dp.memory import require_bytes
 
 __all__ = ["ROLLOUT_COPIES", "HostRun", "host_rollout", "is_batched", "noise_draws", "scan_rollout", "timing"]
 
@@ -42,11 +42,8 @@ def noise_draws(seeds: Sequence[int], steps: int, n: int) -> np.ndarray:
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must not be empty")
-    need, avail = ROLLOUT_COPIES * 8 * len(seeds) * int(steps) * n, available_bytes()
-    if need > avail:  # before the draws: numpy would fail only after taking what it could
-        raise ValueError(f"{len(seeds)} seeds of {steps} steps need about {need / 2**30:.3g} GiB for their draws "
-                         f"and the runs they drive, more than the {avail / 2**30:.3g} GiB available; run fewer "
-                         "seeds or steps at a time")
+    require_bytes(ROLLOUT_COPIES * 8 * len(seeds) * int(steps) * n, f"{len(seeds)} seeds of {steps} steps need about",
+                  " for their draws and the runs they drive", "; run fewer seeds or steps at a time")
     return np.stack([np.random.RandomState(s).standard_normal((int(steps), n)) for s in seeds])
 
 

@@ -176,7 +176,7 @@ class ExplicitMDP:
         Raises:
             ValueError: naming ``S``, ``A``, ``K``, the listed pairs and the bytes.
         """
-        from gpi_jax.dp.memory import available_bytes
+        from gpi_jax.dp.memory import require_bytes
 
         _, _, s, _ = self._pairs
         S, A, K, L = self.n_states, self.n_controls, self.n_successors, s.size
@@ -185,11 +185,8 @@ class ExplicitMDP:
             raise ValueError(f"a_indices reach {A - 1}: the dense layout [S, A] = [{S}, {A}] would hold {S * A} slots "
                              f"for {L} listed pairs; number each state's actions 0, 1, ... (then A = {most}, the "
                              "most actions of one state) and map the policy's indices back")
-        need, avail = copies * self.model_bytes(itemsize), available_bytes()
-        if need > avail:
-            raise ValueError(f"the dense entries [S, A, K] = [{S}, {A}, {K}] take {need / 2**30:.3g} GiB "
-                             f"({copies} cop{'y' if copies == 1 else 'ies'}, {itemsize}-byte floats), more than the "
-                             f"{avail / 2**30:.3g} GiB available")
+        require_bytes(copies * self.model_bytes(itemsize), f"the dense entries [S, A, K] = [{S}, {A}, {K}] take",
+                      f" ({copies} cop{'y' if copies == 1 else 'ies'}, {itemsize}-byte floats)")
 
     def stored_model(self, dtype=jnp.float32) -> StoredModel:
         """The entries in the solver's layout ``[1, S', A, K]``, built on the device; infeasible pairs cost ``+inf``.

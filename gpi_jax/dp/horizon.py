@@ -31,7 +31,7 @@ from jax import lax
 
 from gpi_jax.dp.gpi import SolveResult
 from gpi_jax.dp.loop import rounding
-from gpi_jax.dp.memory import available_bytes
+from gpi_jax.dp.memory import require_bytes
 from gpi_jax.dp.settings import SolverSettings, discount_sum
 
 __all__ = ["induction", "solve_horizon"]
@@ -74,11 +74,8 @@ def _check_tables(backup, horizon: int) -> None:
     host) would not fit the memory available, before anything is allocated."""
     S = math.prod(backup.state_shape)
     need = 2 * S * ((horizon + 1) * np.dtype(backup.dtype).itemsize + horizon * 4)
-    avail = available_bytes()
-    if need > avail:
-        raise ValueError(f"a horizon of {horizon} stages over {S} states needs {need / 2**30:.3g} GiB for its "
-                         f"value [H + 1, S] and policy [H, S] (device and host), more than the "
-                         f"{avail / 2**30:.3g} GiB available; shorten the horizon")
+    require_bytes(need, f"a horizon of {horizon} stages over {S} states needs",
+                  " for its value [H + 1, S] and policy [H, S] (device and host)", "; shorten the horizon")
 
 
 def solve_horizon(backup, data, terminal, settings: SolverSettings | None = None, *, horizon: int) -> SolveResult:

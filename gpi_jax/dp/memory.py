@@ -15,7 +15,7 @@ from gpi_jax.dp.kernels import QUAD_NODES, kernel_width
 from gpi_jax.problem import Problem
 
 __all__ = ["MemoryEstimate", "RUNTIME_BYTES", "available_bytes", "device_memory_bytes", "estimate_memory",
-           "estimate_solve_bytes", "padding_bound", "peak_rss_bytes"]
+           "estimate_solve_bytes", "padding_bound", "peak_rss_bytes", "require_bytes"]
 
 RUNTIME_BYTES = 480 * 2**20  # the JAX/XLA runtime, compiled code, Python
 
@@ -132,6 +132,24 @@ def available_bytes() -> int:
     """Memory available to this process now (MemAvailable, else physical memory) [bytes]."""
     avail = _proc_bytes("/proc/meminfo", "MemAvailable")
     return avail if avail is not None else os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def require_bytes(need: int, what: str, detail: str = "", advice: str = "", available: int | None = None) -> None:
+    """Refuses ``need`` bytes the memory cannot hold, before anything is allocated (numpy and XLA fail
+    only after taking what they could).
+
+    Args:
+        what: the message's subject and verb (``"a horizon of 9 stages over 4 states needs"``).
+        detail: what the bytes are, after the size; advice: what to do instead, after the figures.
+        available: the memory to fit [bytes] (default :func:`available_bytes`).
+
+    Raises:
+        ValueError: ``"{what} X GiB{detail}, more than the Y GiB available{advice}"``.
+    """
+    avail = available_bytes() if available is None else available
+    if need > avail:
+        raise ValueError(f"{what} {need / 2**30:.3g} GiB{detail}, more than the {avail / 2**30:.3g} GiB "
+                         f"available{advice}")
 
 
 def peak_rss_bytes() -> int:

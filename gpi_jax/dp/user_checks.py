@@ -19,6 +19,7 @@ import numpy as np
 from jax import lax
 
 from gpi_jax.dp.grid_mdp import GridMDP, all_pairs, chunked_states
+from gpi_jax.dp.memory import require_bytes
 from gpi_jax.dp.settings import discount_sum
 from gpi_jax.problem.inputs import integer
 
@@ -83,17 +84,14 @@ def check_sizes(mdp: GridMDP, itemsize: int = 4, available: int | None = None, *
     if mdp.n_states >= _INDEX_LIMIT:
         raise ValueError(f"the grid has {mdp.n_states} states; node indices are int32, so at most {_INDEX_LIMIT - 1}")
     if available is None:
-        from gpi_jax.dp.memory import available_bytes, device_memory_bytes
+        from gpi_jax.dp.memory import available_bytes, device_memory_bytes  # looked up now: tests patch them
 
         available = min(available_bytes(), device_memory_bytes(jax.devices()[0]) or math.inf)
     need = min_working_bytes(mdp, itemsize, chunk)
-    if need > available:
-        T, S, A, K = mdp.steps, mdp.n_states, mdp.n_controls, mdp.n_successors
-        tables = min_working_bytes(mdp, itemsize, 0)
-        hint = "; a smaller chunk would fit" if tables < available else ""
-        raise ValueError(f"a solve needs at least {need / 2**30:.3g} GiB (tables [T, S] = [{T}, {S}] and a chunk of "
-                         f"{min(chunk, S)} states x {A} controls x {K} successors, {itemsize}-byte floats), "
-                         f"more than the {available / 2**30:.3g} GiB available{hint}")
+    T, S, A, K = mdp.steps, mdp.n_states, mdp.n_controls, mdp.n_successors
+    hint = "; a smaller chunk would fit" if min_working_bytes(mdp, itemsize, 0) < available else ""
+    require_bytes(need, "a solve needs at least", f" (tables [T, S] = [{T}, {S}] and a chunk of {min(chunk, S)} "
+                  f"states x {A} controls x {K} successors, {itemsize}-byte floats)", hint, available)
     return need
 
 

@@ -116,8 +116,9 @@ def test_the_noise_stream_is_numpys_legacy_standard_normal_per_seed():
 
 def test_a_rollout_too_large_for_memory_is_refused_before_its_draws(monkeypatch):
     from gpi_jax.control import rollout
+    from gpi_jax.dp import memory
 
-    monkeypatch.setattr(rollout, "available_bytes", lambda: 10**6)
+    monkeypatch.setattr(memory, "available_bytes", lambda: 10**6)
     monkeypatch.setattr(rollout.np.random, "RandomState", None)  # reached only if the check let it through
     with pytest.raises(ValueError, match=r"100 seeds of 1000 steps need about .* GiB .*fewer seeds or steps"):
         noise_draws(range(100), 1000, 3)

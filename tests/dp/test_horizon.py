@@ -155,13 +155,13 @@ def test_a_tracking_problems_horizon_is_checked_and_recorded_only_when_given():
 
 
 def test_a_horizon_too_long_for_int32_or_for_memory_is_refused_before_anything_is_allocated(monkeypatch):
-    from gpi_jax.dp import horizon
+    from gpi_jax.dp import horizon, memory
 
     R, Q = np.zeros((2, 1)), np.full((2, 1, 2), 0.5)
     with pytest.raises(ValueError, match="horizon must be at most 2147483647 .*got 10000000000"):
         ExplicitMDP(R, Q, 0.9, horizon=10**10)  # an OverflowError from inside the compiled scan before
     mdp = ExplicitMDP(R, Q, 0.9, horizon=10**5)  # tables of 2e5 floats and 1e5 ints each, twice
-    monkeypatch.setattr(horizon, "available_bytes", lambda: 10**6)
+    monkeypatch.setattr(memory, "available_bytes", lambda: 10**6)
     monkeypatch.setattr(horizon, "induction", None)  # reached only if the check let it through
     with pytest.raises(ValueError, match=r"a horizon of 100000 stages over 2 states needs .* GiB .*shorten"):
         solve_mdp(mdp)
