@@ -36,6 +36,9 @@ class MDPPolicy(TablePolicy):
     def __init__(self, mdp: GridMDP, policy_index, mode: str = "lookup", *, value=None) -> None:
         if not isinstance(mdp, GridMDP):
             raise TypeError(f"mdp must be a GridMDP, got {type(mdp).__name__}")
+        if hasattr(policy_index, "policy_index"):  # the solve's result itself
+            raise TypeError(f"policy_index must be an array, got a {type(policy_index).__name__}: pass "
+                            "MDPPolicy(mdp, result.policy_index, value=result.value)")
         shape = (mdp.steps + (mdp.horizon is not None), *mdp.shape[1:])  # a horizon's value: H + 1 stages
         idx = stage_policy(policy_index, mdp.horizon)
         if idx.shape != shape:

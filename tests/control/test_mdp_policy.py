@@ -68,6 +68,8 @@ def test_lookup_returns_the_node_control_on_nodes_and_clamps_outside_the_box(sol
         pol(0, (0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="policy_index has shape"):
         MDPPolicy(mdp, res.policy_index[:, :5])
+    with pytest.raises(TypeError, match=r"got a SolveResult: pass MDPPolicy\(mdp, result.policy_index"):
+        MDPPolicy(mdp, res)
     with pytest.raises(ValueError, match="mode"):
         MDPPolicy(mdp, res.policy_index, "cubic")
 
