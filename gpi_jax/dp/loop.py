@@ -144,28 +144,24 @@ def _evaluations(cfg: Config, data, V, pol, r):
     if not cfg.exact and not cfg.rule.midpoint:
         return lax.fori_loop(0, cfg.eval_sweeps, lambda _, v: _evaluation_sweep(cfg, data, pdata, v), V), \
             jnp.int32(cfg.eval_sweeps)
-    if not cfg.exact:
-        def sweep(c):
-            v, n, _ = c
-            d = _evaluation_sweep(cfg, data, pdata, v)
-            return d, n + 1, (d - v).max() - (d - v).min()
+    if not cfg.exact:  # a change of small span only shifts V: the next improvement sees through a shift
+        return _sweeps_while(cfg, data, pdata, V, cfg.eval_sweeps, lambda ch: ch.max() - ch.min() > 2 * EVAL_SHARE * r)
+    return _sweeps_while(cfg, data, pdata, V, _MAX_EVAL_SWEEPS, lambda ch: jnp.abs(ch).max() > cfg.eval_tol)
 
-        def more(c):  # a change of small span only shifts V: the next improvement sees through a shift
-            return (c[1] < cfg.eval_sweeps) & (c[2] > 2 * EVAL_SHARE * r)
 
-        v, n, _ = lax.while_loop(more, sweep, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))
-        return v, n
-    eval_tol = cfg.eval_tol
+def _sweeps_while(cfg: Config, data, pdata, V, limit: int, go):
+    """``(V, n)``: sweeps of ``T_pi`` from ``V``, at least one and at most ``limit``, while ``go(change)`` of
+    the last one's change. The change is measured in the loop's condition, apart from the sweep: measured
+    beside it, XLA recomputes the sweep in the measure's fusion and lays out its gathers for both."""
+    def body(c):
+        _, d, n = c
+        return d, _evaluation_sweep(cfg, data, pdata, d), n + 1
 
-    def one(c):
-        v, n, _ = c
-        vn = _evaluation_sweep(cfg, data, pdata, v)
-        return vn, n + 1, jnp.abs(vn - v).max()
+    def cond(c):
+        v, d, n = c
+        return (n < limit) & go(d - v)
 
-    def go(c):
-        return (c[2] > eval_tol) & (c[1] < _MAX_EVAL_SWEEPS)
-
-    v, n, _ = lax.while_loop(go, one, (V, jnp.int32(0), jnp.asarray(jnp.inf, V.dtype)))
+    _, v, n = lax.while_loop(cond, body, (V, _evaluation_sweep(cfg, data, pdata, V), jnp.int32(1)))
     return v, n
 
 
