@@ -159,9 +159,10 @@ def _sweeps_while(cfg: Config, data, pdata, V, limit: int, go):
 
     def cond(c):
         v, d, n = c
-        return (n < limit) & go(d - v)
+        return (n == 0) | ((n < limit) & go(d - v))
 
-    _, v, n = lax.while_loop(cond, body, (V, _evaluation_sweep(cfg, data, pdata, V), jnp.int32(1)))
+    # The first sweep inside the loop too: one made before it would have XLA copy the policy's entries.
+    _, v, n = lax.while_loop(cond, body, (V, V, jnp.int32(0)))
     return v, n
 
 
