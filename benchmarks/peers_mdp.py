@@ -118,12 +118,13 @@ def _ours(problem: str, path: Path, delta: float, reference: bool = False):
     import jax
 
     kind, size = problem.split(":")
-    R, Q, s, a, gamma = _load(path)
-    K = int(np.diff(Q.indptr).max())
-    dtype, tol = ("float64", 1e-10 * (1 - gamma) / gamma) if reference else _ours_tol(R, gamma, delta, K)
+    z = np.load(path)  # only what the tol needs: a grid MDP is built from its functions, not from the export
+    gamma, K = float(z["gamma"]), int(np.diff(z["indptr"]).max())
+    dtype, tol = ("float64", 1e-10 * (1 - gamma) / gamma) if reference else _ours_tol(z["R"], gamma, delta, K)
     jax.config.update("jax_enable_x64", dtype == "float64")
     from gpi_jax import ExplicitMDP, SolverSettings, prepare, solve_mdp
 
+    R, Q, s, a, _ = _load(path) if kind == "random" else (None,) * 5
     t0 = time.perf_counter()
     if kind == "random":
         mdp = ExplicitMDP(R=R, Q=Q, gamma=gamma, s_indices=s, a_indices=a)
