@@ -291,13 +291,13 @@ def successors(mdp: GridMDP, k, x, dtype=jnp.float32):
 class StoredModel:
     """The successor entries of every step, state and control, kept (the stored path).
 
-    Entry-major: entry ``j`` of every pair is one contiguous ``[S, A]`` slab, so that a backup
-    gathers and accumulates slab by slab in one fused loop (:func:`expected`), the same arithmetic
-    as the matrix-free path. :meth:`as_bcoo` gives the same entries as JAX's sparse matrix.
+    Row-major: a pair's ``K`` entries lie together, so that a policy's rows are picked as contiguous
+    runs; a grid MDP's backup sums them one after another (:func:`expected`), the same arithmetic as
+    the matrix-free path. :meth:`as_bcoo` gives the same entries as JAX's sparse matrix.
     """
 
-    succ: jax.Array  # [T, K, S, A] int32 successor nodes (an explicit MDP's: [T, S, A, K], rows)
-    prob: jax.Array  # [T, K, S, A] their probabilities (summing to 1 over K)
+    succ: jax.Array  # [T, S, A, K] int32 successor nodes
+    prob: jax.Array  # [T, S, A, K] their probabilities (summing to 1 over K)
     cost: jax.Array  # [T, S, A]
     occupied: jax.Array  # [T, S]: 1 where the node is outside the free space
 
@@ -305,8 +305,8 @@ class StoredModel:
         """``P [T, S A, S]`` as a BCOO matrix, its steps and state-action rows batch dimensions (each
         row ``K`` entries, duplicates not summed): ``jax.vmap(lambda p, v: p @ v)(P, V)`` is the
         expected next value of every pair."""
-        T, K, S, A = self.succ.shape
-        rows = lambda a: jnp.moveaxis(a, 1, -1).reshape(T, S * A, K)  # noqa: E731
+        T, S, A, K = self.succ.shape
+        rows = lambda a: a.reshape(T, S * A, K)  # noqa: E731
         return sparse.BCOO((rows(self.prob), rows(self.succ)[..., None]), shape=(T, S * A, S))
 
 
@@ -353,7 +353,7 @@ def _build_chunks(mdp: GridMDP, chunk: int, dtype) -> tuple[jax.Array, jax.Array
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2), donate_argnums=5)
 def _stored_step(mdp: GridMDP, k: int, dtype, x_chunks, start, model: tuple) -> tuple:
-    """Step ``k``'s entries written chunk by chunk into ``model = (succ [T, K, S, A], prob [T, K, S, A],
+    """Step ``k``'s entries written chunk by chunk into ``model = (succ [T, S, A, K], prob [T, S, A, K],
     cost [T, S, A])``, in place (the buffers are donated): the build holds the model once, not a
     stacked copy beside it."""
     u = jnp.asarray(mdp.controls, dtype)
@@ -362,8 +362,8 @@ def _stored_step(mdp: GridMDP, k: int, dtype, x_chunks, start, model: tuple) -> 
         pairs, cost = entries(mdp, k, *all_pairs(x_chunks[c], u), dtype)
         at, zero = start[c], jnp.int32(0)
         put = lambda a, b, *pos: lax.dynamic_update_slice(a, b[None], (jnp.int32(k), *pos))  # noqa: E731
-        return (put(m[0], jnp.stack([e[0] for e in pairs]), zero, at, zero),
-                put(m[1], jnp.stack([e[1] for e in pairs]), zero, at, zero), put(m[2], cost, at, zero))
+        return (put(m[0], jnp.stack([e[0] for e in pairs], -1), at, zero, zero),
+                put(m[1], jnp.stack([e[1] for e in pairs], -1), at, zero, zero), put(m[2], cost, at, zero))
 
     return lax.fori_loop(0, x_chunks.shape[0], per_chunk, model)
 
@@ -382,7 +382,7 @@ def stored_model(mdp: GridMDP, dtype=jnp.float32, chunk: int = 16384) -> StoredM
     dt = jnp.dtype(dtype)
     x_chunks, start = _build_chunks(mdp, chunk, dt)
     T, K, S, A = mdp.steps, mdp.n_successors, mdp.n_states, mdp.n_controls
-    model = (jnp.zeros((T, K, S, A), jnp.int32), jnp.zeros((T, K, S, A), dt), jnp.zeros((T, S, A), dt))
+    model = (jnp.zeros((T, S, A, K), jnp.int32), jnp.zeros((T, S, A, K), dt), jnp.zeros((T, S, A), dt))
     for k in range(T):
         model = _stored_step(mdp, k, dt, x_chunks, start, model)
     succ, prob, cost = model

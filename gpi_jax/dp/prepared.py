@@ -78,7 +78,7 @@ def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
     """The loop's data: the stored entries (split along the states over the mesh: XLA partitions the
     loop), or the matrix-free path's state chunks (their count a multiple of the mesh's devices) and
     the occupancy."""
-    from gpi_jax.dp.backups.grid import ENTRIES, ROWS, stored_sharding
+    from gpi_jax.dp.backups.grid import stored_sharding
 
     occ = occupied_nodes(mdp, jdt) if not isinstance(mdp, ExplicitMDP) else None
     if path == "matrix-free":
@@ -86,7 +86,6 @@ def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
         x_chunks = grid_mdp.chunked_states(mdp, min(chunk, -(-mdp.n_states // n)), jdt, multiple=n)
         return x_chunks, occ
     model = mdp.stored_model(jdt) if isinstance(mdp, ExplicitMDP) else stored_model(mdp, jdt)
-    layout = ROWS if isinstance(mdp, ExplicitMDP) else ENTRIES
     if mesh is None:
         return model
     pad = -model.cost.shape[1] % mesh.size  # rows of state 0's successors, never read back: the mesh splits evenly
@@ -94,9 +93,9 @@ def _placed(mdp, path: str, jdt, chunk: int, mesh: Mesh | None):
         def padded(a, axis):
             return jnp.pad(a, [(0, pad) if i == axis else (0, 0) for i in range(a.ndim)])
 
-        model = dataclasses.replace(model, succ=padded(model.succ, layout.state_axis),
-                                    prob=padded(model.prob, layout.state_axis), cost=padded(model.cost, 1))
-    return jax.device_put(model, stored_sharding(mesh, layout))
+        model = dataclasses.replace(model, succ=padded(model.succ, 1), prob=padded(model.prob, 1),
+                                    cost=padded(model.cost, 1))
+    return jax.device_put(model, stored_sharding(mesh))
 
 
 @functools.lru_cache(maxsize=32)

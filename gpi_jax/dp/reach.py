@@ -137,7 +137,7 @@ def _grid_setup(mdp: GridMDP, target, avoid, horizon: int, dtype: str):
     check_functions(dataclasses.replace(mdp, cost=_zero_cost, free=None, collision_cost=0.0), jnp.dtype(dtype))
     data = point_model(mdp, target, avoid, horizon, jnp.dtype(dtype))
     backup = GridBackup(mdp=mdp, path="stored", dtype_name=jnp.dtype(dtype).name, discount=1.0,
-                        entries=int(data.succ.shape[1]), stages=int(data.succ.shape[0]))
+                        entries=int(data.succ.shape[-1]), stages=int(data.succ.shape[0]))
     shape = (horizon + 1, *backup.state_shape)
     tgt, avd = tgt.reshape(shape), avd.reshape(shape)
 

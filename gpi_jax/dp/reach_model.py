@@ -14,7 +14,7 @@ not nodes, removes the bias of a spread: a point just outside the avoid set no l
 mass on a node inside it. It converges as ``quad_nodes`` grows (the sets' membership is integrated over
 the Gaussian by the rule).
 
-The model is a :class:`~gpi_jax.dp.grid_mdp.StoredModel` for the grid backup: entries ``[T, K, S, A]``
+The model is a :class:`~gpi_jax.dp.grid_mdp.StoredModel` for the grid backup: entries ``[T, S, A, K]``
 (``K = P 2^N``), the cost ``-won`` (the backup minimises ``-P``), no occupancy. Its stages: one where the
 sets' point tests and the dynamics are the same at every stage, else one per stage.
 """
@@ -78,9 +78,8 @@ def point_terms(mdp: GridMDP, k, x, u, target, avoid, dtype=jnp.float32):
 
 
 def _stage(mdp: GridMDP, k: int, target, avoid, dtype):
-    """Stage ``k``'s ``(succ [K, S, A], prob [K, S, A], won [S, A])``."""
-    idx, prob, won = point_terms(mdp, k, node_states(mdp, jnp), mdp.controls, target, avoid, dtype)
-    return jnp.moveaxis(idx, -1, 0), jnp.moveaxis(prob, -1, 0), won
+    """Stage ``k``'s ``(succ [S, A, K], prob [S, A, K], won [S, A])``."""
+    return point_terms(mdp, k, node_states(mdp, jnp), mdp.controls, target, avoid, dtype)
 
 
 def point_model(mdp: GridMDP, target, avoid, horizon: int, dtype=jnp.float32) -> StoredModel:

@@ -235,19 +235,19 @@ def test_narrow_noise_takes_a_window_of_nodes_and_wide_noise_two_corners_per_poi
     assert grid_mdp_window(mdp, 0) == window
     assert mdp.n_successors == (window or 6)
     m = stored_model(mdp, jnp.float32)
-    assert m.succ.shape == (1, mdp.n_successors, mdp.n_states, mdp.n_controls)
-    np.testing.assert_allclose(np.asarray(m.prob).sum(1), 1.0, atol=1e-6)
+    assert m.succ.shape == (1, mdp.n_states, mdp.n_controls, mdp.n_successors)
+    np.testing.assert_allclose(np.asarray(m.prob).sum(-1), 1.0, atol=1e-6)
 
 
 def test_successor_probabilities_sum_to_one_and_keep_the_mean():
     spec = _two_d_periodic()
     mdp = _mdp(spec)
     m = stored_model(mdp, jnp.float32)
-    np.testing.assert_allclose(np.asarray(m.prob).sum(1), 1.0, atol=1e-5)  # [T, K, S, A]
+    np.testing.assert_allclose(np.asarray(m.prob).sum(-1), 1.0, atol=1e-5)  # [T, S, A, K]
     # The mean of the discrete successor law is the noise-free step (interior, non-periodic axis).
     x = node_states(mdp)
     k = 2 * 5 + 2  # theta node 2, v node 2 (v = 0): the step stays inside the v box
-    succ, prob = np.asarray(m.succ[0, :, k, 1]), np.asarray(m.prob[0, :, k, 1])
+    succ, prob = np.asarray(m.succ[0, k, 1]), np.asarray(m.prob[0, k, 1])
     v_nodes = np.asarray(spec["axes"][1])
     mean_v = float((prob * v_nodes[succ % 5]).sum())
     assert mean_v == pytest.approx(float(spec["step"](0, x[k], np.array([0.0]), np)[1]), abs=1e-6)
@@ -285,7 +285,7 @@ def test_the_quadrature_matches_monte_carlo_moments():
     m = stored_model(mdp, jnp.float32)
     nodes = np.asarray(spec["axes"][0])
     s, a = 4, 2  # x = 0, u = 1: mean 0.2
-    succ, prob = np.asarray(m.succ[0, :, s, a]), np.asarray(m.prob[0, :, s, a])
+    succ, prob = np.asarray(m.succ[0, s, a]), np.asarray(m.prob[0, s, a])
     mean = float((prob * nodes[succ]).sum())
     var = float((prob * (nodes[succ] - mean) ** 2).sum())
     samples = 0.2 + 0.15 * np.random.default_rng(0).standard_normal(200_000)

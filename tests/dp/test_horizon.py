@@ -70,7 +70,7 @@ def test_grid_backward_induction_matches_the_dense_law_of_the_same_model(path):
     with jax.enable_x64(True):
         r = solve_mdp(mdp, dtype="float64", path=path)
         m = stored_model(mdp, np.float64)
-    succ, prob, cost = (np.asarray(a) for a in (m.succ, m.prob, m.cost))  # [H, K, S, A]
+    succ, prob, cost = (np.asarray(a) for a in (m.succ, m.prob, m.cost))  # [H, S, A, K]
     S, A = cost.shape[1:]
     x = np.linspace(-1, 1, 17)
     occ = np.stack([(x >= 0.8 - 0.05 * k).astype(float) for k in range(H + 1)])
@@ -78,8 +78,8 @@ def test_grid_backward_induction_matches_the_dense_law_of_the_same_model(path):
     values, policies = [V], []
     for k in reversed(range(H)):
         P = np.zeros((S, A, S))
-        for j in range(succ.shape[1]):
-            np.add.at(P, (np.arange(S)[:, None], np.arange(A)[None], succ[k, j]), prob[k, j])
+        for j in range(succ.shape[-1]):
+            np.add.at(P, (np.arange(S)[:, None], np.arange(A)[None], succ[k, ..., j]), prob[k, ..., j])
         q = cost[k] + P @ (3.0 * occ[k + 1] + gamma * V)
         V = q.min(-1)
         values.insert(0, V)

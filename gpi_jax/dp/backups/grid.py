@@ -26,7 +26,7 @@ from gpi_jax.dp import grid_mdp
 from gpi_jax.dp.grid_mdp import StoredModel, entries, expected
 from gpi_jax.dp.settings import MDP_DEFAULTS
 
-__all__ = ["ENTRIES", "ROWS", "ROW_CHUNK", "GridBackup", "Layout", "mdp_record", "stored_sharding"]
+__all__ = ["IN_ORDER", "ROWS", "ROW_CHUNK", "GridBackup", "Layout", "mdp_record", "stored_sharding"]
 
 _SAMPLE = 512  # nodes the fingerprints evaluate the user's functions on (evenly spread)
 
@@ -42,46 +42,53 @@ def _q(succ, prob, cost, c):
     return cost + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
 
 
-def _q_rows(succ, prob, cost, c):
-    """``cost + sum_j prob[..., j] c[succ[..., j]]`` over row-major entries ``[..., K]``: a pair's
-    ``[S, A, K]`` rows as one reduction, a policy's ``[S, K]`` column by column in one fused loop (the
+def _q_rows(succ, prob, cost, c, *, in_order: bool):
+    """``cost + sum_j prob[..., j] c[succ[..., j]]`` over row-major entries ``[..., K]``: entry by entry
+    (``in_order``: a grid MDP's, the arithmetic of its matrix-free path; and any policy's ``[S, K]``, column
+    by column in one fused loop) or, for an explicit MDP's pairs ``[S, A, K]``, as one reduction (the
     fastest of each measured by ``benchmarks/sweep_rate.py``, ``docs/performance.md``)."""
-    if succ.ndim >= 3:
-        return cost + (prob * c.at[succ].get(mode="promise_in_bounds", wrap_negative_indices=False)).sum(-1)
-    return cost + expected([(succ[:, j], prob[:, j]) for j in range(succ.shape[-1])], c)
+    if in_order or succ.ndim < 3:
+        return cost + expected([(succ[..., j], prob[..., j]) for j in range(succ.shape[-1])], c)
+    return cost + (prob * c.at[succ].get(mode="promise_in_bounds", wrap_negative_indices=False)).sum(-1)
 
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """How stored entries lie, and the sum that reads them (a value the backup picks by a rule).
+    """How stored entries are summed (a value the backup picks by a rule; both lie row-major,
+    ``[T, S, A, K]``, so that a policy's rows are picked as contiguous runs).
 
     Attributes:
-        name: what the result and the table record (``"entries"`` or ``"rows"``).
-        state_axis: the states' axis of ``succ`` and ``prob`` (``[T, K, S, A]`` or ``[T, S, A, K]``).
+        name: what the result and the table record (``"in-order"`` or ``"rows"``).
+        in_order: the ``K`` entries of a pair summed one after another, as the matrix-free path sums
+            them (a grid MDP's: the two paths agree bit for bit); else as one reduction per row, in
+            chunks of :data:`ROW_CHUNK` states (an explicit MDP's, the faster on its random successors).
     """
 
     name: str
-    state_axis: int
+    in_order: bool
 
     def q(self, succ, prob, cost, c):
-        return (_q_rows if self.state_axis == 1 else _q)(succ, prob, cost, c)
+        return _q_rows(succ, prob, cost, c, in_order=self.in_order)
 
-    def pick(self, a, pol):
-        """A policy's entries ``[T, (K,) S]`` / ``[T, S(, K)]`` from ``[T, (K,) S, A]`` / ``[T, S, A(, K)]``."""
-        if self.state_axis == 1:
-            return jnp.take_along_axis(a, pol.reshape(pol.shape + (1,) * (a.ndim - 2)), 2)[:, :, 0]
-        idx = pol.reshape(pol.shape[:1] + (1,) * (a.ndim - 3) + pol.shape[1:] + (1,))
-        return jnp.take_along_axis(a, idx, -1)[..., 0]
+    @staticmethod
+    def pick(a, pol):
+        """A policy's entries ``[T, S(, K)]`` from ``[T, S, A(, K)]`` (``pol [T, S]``): whole rows gathered,
+        with no bounds handling (``take_along_axis``'s fill laid its output out twice); the indices are
+        clipped to the controls instead, which costs ``[T, S]`` integers."""
+        T, S, A = a.shape[:3]
+        rows = (jnp.arange(T, dtype=jnp.int32)[:, None] * S + jnp.arange(S, dtype=jnp.int32)) * A \
+            + jnp.clip(pol, 0, A - 1).astype(jnp.int32)
+        flat = a.reshape((T * S * A,) + a.shape[3:])
+        return flat.at[rows].get(mode="promise_in_bounds", wrap_negative_indices=False)
 
 
-#: States per chunk of a row-major improvement (``benchmarks/sweep_rate.py``; an explicit MDP's rows are
-#: padded to a multiple of it).
+#: States per chunk of a reduced row-major improvement (``benchmarks/sweep_rate.py``; an explicit MDP's
+#: rows are padded to a multiple of it).
 ROW_CHUNK = 2048
-#: Entry-major planes ``[T, K, S, A]``, summed entry by entry: a grid MDP's, whose matrix-free path lays
-#: its chunks out alike, so that the two paths agree bit for bit.
-ENTRIES = Layout("entries", state_axis=2)
-#: Row-major ``[T, S, A, K]``: an explicit MDP's (it has no matrix-free twin), the faster on a CPU.
-ROWS = Layout("rows", state_axis=1)
+#: A grid MDP's: entries summed in order, the matrix-free path's arithmetic.
+IN_ORDER = Layout("in-order", in_order=True)
+#: An explicit MDP's (it has no matrix-free twin): one reduction per row, the faster on a CPU.
+ROWS = Layout("rows", in_order=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,7 +129,7 @@ class GridBackup:
 
     @property
     def layout(self) -> Layout:
-        return ROWS if self.explicit else ENTRIES
+        return ROWS if self.explicit else IN_ORDER
 
     @property
     def state_shape(self) -> tuple[int, ...]:
@@ -209,7 +216,7 @@ class GridBackup:
         return lax.switch(k, [functools.partial(at, kk) for kk in range(self.steps)], c)
 
     def _free_policy(self, data, pol) -> StoredModel:
-        """The policy's entries ``[T, K, S]`` (and costs ``[T, S]``), computed as an improvement computes them."""
+        """The policy's entries ``[T, S, K]`` (and costs ``[T, S]``), computed as an improvement computes them."""
         x_chunks, occ = data
         C, B = x_chunks.shape[:2]
         pol_chunks = jnp.pad(pol, ((0, 0), (0, C * B - pol.shape[1])), mode="edge").reshape(self.steps, C, B)
@@ -217,7 +224,7 @@ class GridBackup:
         parts = [self._chunked(lambda xc, pc, _, kk=kk: self._picked(kk, xc, pc), x_chunks, pol_chunks[kk])
                  for kk in range(self.steps)]
         succ, prob, cost = (jnp.stack(a) for a in zip(*parts, strict=True))
-        return StoredModel(succ=jnp.moveaxis(succ, 1, 2), prob=jnp.moveaxis(prob, 1, 2), cost=cost, occupied=occ)
+        return StoredModel(succ=succ, prob=prob, cost=cost, occupied=occ)
 
     def _picked(self, k: int, xc, pc):
         """``(succ [B, K], prob [B, K], cost [B])`` of the states ``xc`` under their controls ``pc [B]``."""
@@ -241,7 +248,7 @@ class GridBackup:
         n = succ.shape[0] // ROW_CHUNK if succ.shape[0] % ROW_CHUNK == 0 else 1
 
         def chunk(t):
-            q = _q_rows(*t, c)
+            q = _q_rows(*t, c, in_order=False)
             return q.min(-1), q.argmin(-1).astype(jnp.int32)
 
         split = lambda a: a.reshape((n, -1) + a.shape[1:])  # noqa: E731
@@ -251,7 +258,7 @@ class GridBackup:
     def policy_data(self, data, policy):
         """The policy's entries picked once per improvement (a sweep then costs ``1 / A`` of an
         improvement): from the stored ones, or (matrix-free) computed as an improvement computes them,
-        so that both paths evaluate the same numbers; ``[T, K, S]`` fits where ``[T, K, S, A]`` did not."""
+        so that both paths evaluate the same numbers; ``[T, S, K]`` fits where ``[T, S, A, K]`` did not."""
         pol = policy.reshape(self.steps, -1)  # [T, S]
         if self.path != "stored":
             return self._free_policy(data, pol)
@@ -274,11 +281,10 @@ class GridBackup:
         return {**mdp_record(self.mdp), "gamma": self.gamma}
 
 
-def stored_sharding(mesh: Mesh, layout: Layout = ENTRIES) -> StoredModel:
-    """The stored entries split along the states over ``mesh`` (XLA partitions the loop)."""
+def stored_sharding(mesh: Mesh) -> StoredModel:
+    """The stored entries split along the states (axis 1 of each) over ``mesh`` (XLA partitions the loop)."""
     split = NamedSharding(mesh, PartitionSpec(None, "states"))
-    entry_split = NamedSharding(mesh, PartitionSpec(*(None,) * layout.state_axis, "states"))
-    return StoredModel(succ=entry_split, prob=entry_split, cost=split, occupied=NamedSharding(mesh, PartitionSpec()))
+    return StoredModel(succ=split, prob=split, cost=split, occupied=NamedSharding(mesh, PartitionSpec()))
 
 
 def _digest(*arrays) -> str:
