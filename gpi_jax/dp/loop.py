@@ -145,25 +145,34 @@ def _evaluations(cfg: Config, data, V, pol, r):
         return lax.fori_loop(0, cfg.eval_sweeps, lambda _, v: _evaluation_sweep(cfg, data, pdata, v), V), \
             jnp.int32(cfg.eval_sweeps)
     if not cfg.exact:  # a change of small span only shifts V: the next improvement sees through a shift
-        return _sweeps_while(cfg, data, pdata, V, cfg.eval_sweeps, lambda ch: ch.max() - ch.min() > 2 * EVAL_SHARE * r)
-    return _sweeps_while(cfg, data, pdata, V, _MAX_EVAL_SWEEPS, lambda ch: jnp.abs(ch).max() > cfg.eval_tol)
+        return _sweeps_while(cfg, data, pdata, V, cfg.eval_sweeps, lambda lo, hi: hi - lo > 2 * EVAL_SHARE * r)
+    return _sweeps_while(cfg, data, pdata, V, _MAX_EVAL_SWEEPS,
+                         lambda lo, hi: jnp.maximum(-lo, hi) > cfg.eval_tol)
 
 
 def _sweeps_while(cfg: Config, data, pdata, V, limit: int, go):
-    """``(V, n)``: sweeps of ``T_pi`` from ``V``, at least one and at most ``limit``, while ``go(change)`` of
-    the last one's change. The change is measured in the loop's condition, apart from the sweep: measured
-    beside it, XLA recomputes the sweep in the measure's fusion and lays out its gathers for both."""
+    """``(V, n)``: sweeps of ``T_pi`` from ``V``, at least one and at most ``limit``, while ``go(lo, hi)`` of
+    the last one's change (its least and greatest entry, :func:`_extremes`). The change is measured in the
+    loop's condition, apart from the sweep: measured beside it, XLA recomputes the sweep in the measure's
+    fusion and lays out its gathers for both."""
     def body(c):
         _, d, n = c
         return d, _evaluation_sweep(cfg, data, pdata, d), n + 1
 
     def cond(c):
         v, d, n = c
-        return (n == 0) | ((n < limit) & go(d - v))
+        return (n == 0) | ((n < limit) & go(*_extremes(d, v)))
 
     # The first sweep inside the loop too: one made before it would have XLA copy the policy's entries.
     _, v, n = lax.while_loop(cond, body, (V, V, jnp.int32(0)))
     return v, n
+
+
+def _extremes(d, v):
+    """``(min, max)`` of ``d - v`` in one pass (one variadic reduction: two would lay ``d - v`` out first)."""
+    x = (d - v).reshape(-1)
+    inf = jnp.asarray(jnp.inf, x.dtype)
+    return lax.reduce((x, x), (inf, -inf), lambda a, b: (jnp.minimum(a[0], b[0]), jnp.maximum(a[1], b[1])), (0,))
 
 
 def _krylov(cfg: Config, data, pdata, V, r):
