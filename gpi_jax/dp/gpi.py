@@ -47,6 +47,7 @@ is written.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 import warnings
@@ -160,9 +161,8 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     ident = _identity(record, settings, cfg, identity)
     st, hist = _resumed(checkpoint, ident, backup, cfg) if resume else (start_state(backup, cfg.max_iter), [])
     st = backup.place(st)
-    run = runner(tuple(getattr(backup, "compiler_options", ())))
     t0 = time.perf_counter()
-    run.lower(cfg, st, jnp.int32(0), data, cfg.tolerances()).compile()  # JAX's cache: nearly free the second time
+    run = executable(runner(tuple(getattr(backup, "compiler_options", ()))), cfg, st, data)
     t1, c1 = time.perf_counter(), time.process_time()
     blocks = progress or checkpoint is not None
     with tqdm(total=cfg.max_iter, initial=int(st.iteration), unit="it", desc=f"{settings.method}, {backup.name}",
@@ -170,6 +170,20 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
         st = _run_blocks(run, cfg, st, hist, data, bar, blocks, block_seconds, checkpoint, checkpoint_every, ident)
     t2, c2 = time.perf_counter(), time.process_time()
     return _result(backup, record, cfg, settings, st, hist, t1 - t0, t2 - t1, c2 - c1)
+
+
+def executable(run, cfg: Config, st: LoopState, data):
+    """The compiled loop ``run`` for ``cfg`` and the arrays' shapes, dtypes and placements: compiled on the
+    first solve of them, then kept (a second solve skips tracing and lowering as well as compiling)."""
+    leaves, treedef = jax.tree_util.tree_flatten((st, np.int32(0), data, cfg.tolerances()))
+    sig = tuple(jax.ShapeDtypeStruct(np.shape(a), a.dtype, sharding=a.sharding if getattr(a, "committed", False)
+                                     else None) for a in leaves)  # an uncommitted array goes where jit puts it
+    return _compiled(run, cfg, sig, treedef)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(run, cfg: Config, sig: tuple, treedef):
+    return run.lower(cfg, *jax.tree_util.tree_unflatten(treedef, sig)).compile()
 
 
 def _run_blocks(run, cfg: Config, st: LoopState, hist: list, data, bar, blocks: bool, block_seconds: float,
@@ -181,7 +195,7 @@ def _run_blocks(run, cfg: Config, st: LoopState, hist: list, data, bar, blocks: 
         it = int(st.iteration)
         stop = min(it + n if blocks else cfg.max_iter, it + ring, cfg.max_iter)
         t = time.perf_counter()
-        st = jax.block_until_ready(run(cfg, st, jnp.int32(stop), data, cfg.tolerances()))
+        st = jax.block_until_ready(run(st, np.int32(stop), data, cfg.tolerances()))
         n = n * 2 if time.perf_counter() - t < block_seconds / 2 else n
         done_it = int(st.iteration)
         last = _host(st.history)

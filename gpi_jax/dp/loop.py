@@ -62,7 +62,7 @@ class Config:
     def tolerances(self):
         """``[tol, eval_tol]`` in the backup's dtype: arguments of the compiled loop, so that another
         ``tol`` reuses it."""
-        return jnp.asarray([self.tol, self.tol * (1.0 - self.backup.gamma)], self.backup.dtype)
+        return np.asarray([self.tol, self.tol * (1.0 - self.backup.gamma)], np.dtype(self.backup.dtype))
 
 
 def _at(V, k):

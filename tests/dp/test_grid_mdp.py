@@ -196,18 +196,21 @@ def test_the_paths_stay_equal_on_a_grid_where_xla_rounded_them_apart(sweeps):
 
 
 def test_a_second_solve_of_the_same_mdp_reuses_the_compiled_loop():
-    from gpi_jax.dp import grid_mdp, loop
+    from gpi_jax.dp import gpi, grid_mdp
+
+    def compiled():
+        return gpi._compiled.cache_info().misses, grid_mdp._stored_step._cache_size()
 
     mdp, settings = _mdp(_two_d_periodic()), SolverSettings(tol=1e-5, max_iter=3000)
     first = solve_mdp(mdp, settings)
-    sizes = loop.runner(())._cache_size(), grid_mdp._stored_step._cache_size()
+    sizes = compiled()
     again = solve_mdp(mdp, settings)
-    assert (loop.runner(())._cache_size(), grid_mdp._stored_step._cache_size()) == sizes
+    assert compiled() == sizes
     np.testing.assert_array_equal(first.value, again.value)
     solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=3000))  # another tol: the same compiled loop
-    assert loop.runner(())._cache_size() == sizes[0]
+    assert compiled()[0] == sizes[0]
     solve_mdp(mdp, SolverSettings(tol=1e-4, max_iter=3000, eval_sweeps=3))  # another method: one more
-    assert loop.runner(())._cache_size() == sizes[0] + 1
+    assert compiled()[0] == sizes[0] + 1
 
 
 @pytest.mark.parametrize("periodic", [False, True])

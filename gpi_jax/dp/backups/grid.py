@@ -296,7 +296,13 @@ def _digest(*arrays) -> str:
 
 def mdp_record(mdp: grid_mdp.GridMDP) -> dict[str, Any]:
     """What a table and a checkpoint record of ``mdp``: its parameters, and fingerprints of its functions
-    (numpy evaluations on a fixed sample of nodes and every control)."""
+    (numpy evaluations on a fixed sample of nodes and every control), computed once per MDP object (it is
+    frozen; each solve asks again)."""
+    return dict(_record(mdp))
+
+
+@functools.lru_cache(maxsize=32)
+def _record(mdp: grid_mdp.GridMDP) -> dict[str, Any]:
     x = grid_mdp.node_states(mdp)
     x = x[np.linspace(0, len(x) - 1, min(_SAMPLE, len(x))).astype(int)]  # [B, N]
     u = mdp.controls
