@@ -17,8 +17,11 @@ Every solver is set so that its documented guarantee gives ``||V - V*|| <= delta
   400: float32 cannot guarantee 1e-3 there); the run is refused unless the reported bound is ``<= delta``;
 * QuantEcon ``DiscreteDP``: modified policy iteration (``k = 20``) and value iteration both return
   an ``epsilon / 2``-approximation, so ``epsilon = 2 delta`` (float64);
-* mdpsolver: ``solve(algorithm="mpi", tolerance=delta)`` (its docs' epsilon-optimality); its model is
-  given as nested Python lists, its only in-memory form, so its build time and memory include them.
+* mdpsolver: ``solve(algorithm="mpi", tolerance=delta)`` (its docs' epsilon-optimality), every solve from
+  its own default start (Puterman's ``v0 = max_a r + gamma / (1 - gamma) min_s max_a r`` and its greedy
+  policy, passed in: left alone, a second solve starts from the first one's answer, one iteration); its
+  model is given as nested Python lists, its only in-memory form, so its build time and memory include
+  them.
 
 Every answer's V is checked against a float64 reference (ours, float64, span rule, bound ``<= 1e-10``;
 ``1e-9`` with float64 rounding;
@@ -27,8 +30,9 @@ optimal to ``2 gamma delta``: ``V*(s) - Q*(s, pi(s)) <= 2 gamma delta``.
 
 Each measurement is a fresh process (``subprocess``): it reads the model from disk, builds the
 solver's model, solves once (*fresh*: interpreter start to answer, timed by the parent), then solves
-again in the same process (*warm*: the solve call alone; ours on the prepared model, QuantEcon on its
-``DiscreteDP``, mdpsolver on its model), and reports its peak resident memory. ``--compile-cache DIR``
+``--warm-solves`` times more in the same process (*warm*: the median of those solve calls alone; ours on
+the prepared model, QuantEcon on its ``DiscreteDP``, mdpsolver on its model: one sample of a solve of a
+few milliseconds is mostly the host's noise), and reports its peak resident memory. ``--compile-cache DIR``
 gives ours JAX's persistent compilation cache (``gpi_jax.dp.cache.enable_compile_cache``), filled by
 an untimed first run: the fresh time of a user's second run of a script. The solvers take turns,
 ``--rounds`` rounds; ratios are peer / ours within a round, min and median over rounds.
@@ -179,8 +183,12 @@ def _mdpsolver(path: Path, delta: float):
     del probs, cols
     build = time.perf_counter() - t0
 
+    r = R.reshape(S, A)
+    best = r.max(1)
+    start = {"initValueVector": (best + gamma / (1 - gamma) * best.min()).tolist(), "initPolicy": r.argmax(1).tolist()}
+
     def solve():
-        model.solve(algorithm="mpi", tolerance=delta, verbose=False)
+        model.solve(algorithm="mpi", tolerance=delta, verbose=False, **start)
         return np.asarray(model.getValueVector(), np.float64), np.asarray(model.getPolicy()), delta, "float64"
 
     return build, solve
@@ -201,12 +209,14 @@ def _worker(args) -> None:
     else:
         build, solve = _mdpsolver(path, args.delta)
     v, pol, bound, dtype = solve()
-    t0 = time.perf_counter()
-    v, pol, bound, dtype = solve() if args.worker != "reference" else (v, pol, bound, dtype)
-    warm = time.perf_counter() - t0
+    warm = []
+    for _ in range(args.warm_solves if args.worker != "reference" else 0):
+        t0 = time.perf_counter()
+        v, pol, bound, dtype = solve()
+        warm.append(time.perf_counter() - t0)
     np.savez(args.answer, v=v, pol=pol)
-    print(json.dumps({"build_s": build, "warm_s": warm, "bound": float(bound), "dtype": dtype,
-                      "peak_gib": _peak_gib()}))
+    print(json.dumps({"build_s": build, "warm_s": float(np.median(warm)) if warm else 0.0,
+                      "warm_total_s": sum(warm), "bound": float(bound), "dtype": dtype, "peak_gib": _peak_gib()}))
 
 
 def _peak_gib() -> float:
@@ -219,18 +229,18 @@ def _peak_gib() -> float:
 
 
 def _run(solver: str, problem: str, model: Path, answer: Path, delta: float, timeout: float,
-         cache: Path | None = None) -> dict:
+         cache: Path | None = None, warm_solves: int = 3) -> dict:
     flags = ["--compile-cache", str(cache)] if cache and solver == "ours" else []
     t0 = time.perf_counter()
     done = subprocess.run([sys.executable, __file__, "--worker", solver, "--problem", problem, "--model", str(model),
-                           "--answer", str(answer), "--delta", str(delta), *flags], capture_output=True, text=True,
-                          timeout=timeout)
+                           "--answer", str(answer), "--delta", str(delta), "--warm-solves", str(warm_solves), *flags],
+                          capture_output=True, text=True, timeout=timeout)
     wall = time.perf_counter() - t0
     if done.returncode:
         return {"error": (done.stderr.strip().splitlines() or ["?"])[-1]}
     row = json.loads(done.stdout.strip().splitlines()[-1])
-    # fresh: the first answer, from the interpreter's start (the second, warm solve is taken out)
-    return dict(row, fresh_s=wall - row["warm_s"])
+    # fresh: the first answer, from the interpreter's start (the warm solves after it are taken out)
+    return dict(row, fresh_s=wall - row["warm_total_s"])
 
 
 def _check(answer: Path, reference: Path, model: Path, delta: float) -> dict:
@@ -286,6 +296,7 @@ def main() -> None:
     ap.add_argument("--solvers", default=",".join(SOLVERS))
     ap.add_argument("--delta", type=float, default=1e-3)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--warm-solves", type=int, default=3, help="solves after the first in each process")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds one process may take")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--table", type=Path, default=None, help="print the markdown table of a written JSON and exit")
@@ -321,7 +332,8 @@ def main() -> None:
                 row = {}
                 for solver in solvers:
                     ans = folder / f"{solver}.npz"
-                    row[solver] = _run(solver, problem, model, ans, args.delta, args.timeout, args.compile_cache)
+                    row[solver] = _run(solver, problem, model, ans, args.delta, args.timeout, args.compile_cache,
+                                       args.warm_solves)
                     if "error" not in row[solver]:
                         row[solver].update(_check(ans, ref, model, args.delta))
                 entry["rounds"].append(row)
