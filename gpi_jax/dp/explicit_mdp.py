@@ -21,13 +21,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpi_jax.dp.backups.grid import ROW_CHUNK
 from gpi_jax.dp.grid_mdp import StoredModel, check_horizon
 from gpi_jax.dp.settings import discount_sum
 
@@ -189,10 +187,7 @@ class ExplicitMDP:
                       f" ({copies} cop{'y' if copies == 1 else 'ies'}, {itemsize}-byte floats)")
 
     def stored_model(self, dtype=jnp.float32) -> StoredModel:
-        """The entries in the solver's layout ``[1, S', A, K]``, built on the device; infeasible pairs cost ``+inf``.
-
-        ``S'`` is ``S`` rounded up to a multiple of :data:`~gpi_jax.dp.backups.grid.ROW_CHUNK`: the rows
-        past ``S`` have no successor and cost ``+inf``, and no backup reads them back.
+        """The entries in the solver's layout ``[1, S, A, K]``, built on the device; infeasible pairs cost ``+inf``.
 
         Where every pair is listed once in order (``s = 0, 0, ..., a = 0, 1, ...``) with ``K`` entries,
         the CSR arrays are that layout already and each is copied once, converted as it is copied
@@ -209,14 +204,13 @@ class ExplicitMDP:
         R, Q, s, a = self._pairs
         S, A, K = self.n_states, self.n_controls, self.n_successors
         cost = -R if self.maximize else R
-        rows = -(-S // ROW_CHUNK) * ROW_CHUNK  # padded: states of no successor, costing inf, never read back
         if self._regular:  # the CSR arrays are the layout: one copy each, no temporary
-            succ = _placed(Q.indices.reshape(S, A, K), np.int32, rows)
-            prob, cost = _placed(Q.data.reshape(S, A, K), dt, rows), _placed(cost.reshape(S, A), dt, rows, math.inf)
+            succ = _placed(Q.indices.reshape(S, A, K), np.int32)
+            prob, cost = _placed(Q.data.reshape(S, A, K), dt), _placed(cost.reshape(S, A), dt)
         else:
             succ, prob, cost = _scatter(
                 jnp.asarray(Q.data, dt), jnp.asarray(Q.indices, jnp.int32), jnp.asarray(Q.indptr, jnp.int32),
-                jnp.asarray(s, jnp.int32), jnp.asarray(a, jnp.int32), jnp.asarray(cost, dt), S=rows, A=A, K=K)
+                jnp.asarray(s, jnp.int32), jnp.asarray(a, jnp.int32), jnp.asarray(cost, dt), S=S, A=A, K=K)
         return StoredModel(succ=succ, prob=prob, cost=cost, occupied=jnp.zeros((1, S), dt))
 
     def terminal_values(self, dtype) -> jax.Array:
@@ -236,16 +230,14 @@ class ExplicitMDP:
                              f"{np.dtype(dtype).name}'s largest {limit:.3g}; scale R down or solve in float64")
 
 
-def _placed(a: np.ndarray, dtype, rows: int, fill=0) -> jax.Array:
-    """``a`` padded with ``fill`` to ``rows`` rows, as a ``[1, rows, ...]`` device array of ``dtype``: converted
-    into one 64-byte-aligned host buffer, which a CPU device takes without a copy (an unaligned one it copies)."""
-    shape = (rows,) + a.shape[1:]
-    n = math.prod(shape) * np.dtype(dtype).itemsize
+def _placed(a: np.ndarray, dtype) -> jax.Array:
+    """``a`` as a ``[1, ...]`` device array of ``dtype``: converted into one 64-byte-aligned host buffer, which a
+    CPU device takes without a copy (an unaligned one it copies)."""
+    n = a.size * np.dtype(dtype).itemsize
     raw = np.empty(n + 64, np.uint8)
     off = -raw.ctypes.data % 64
-    buf = raw[off:off + n].view(dtype).reshape(shape)
-    np.copyto(buf[: a.shape[0]], a, casting="unsafe")
-    buf[a.shape[0]:] = fill
+    buf = raw[off:off + n].view(dtype).reshape(a.shape)
+    np.copyto(buf, a, casting="unsafe")
     return jax.device_put(buf[None])  # the step axis, as a view: x[None] on the device would copy
 
 

@@ -41,7 +41,7 @@ def test_the_compiled_build_places_every_entry_where_the_dense_form_has_it(seed)
     m = mdp.stored_model()
     S, A = mdp.n_states, mdp.n_controls
     succ, prob, cost = (np.asarray(x[0, :S]) for x in (m.succ, m.prob, m.cost))  # [S, A, K], [S, A]
-    assert m.succ.shape[1] % 2048 == 0 and np.isinf(np.asarray(m.cost[0, S:])).all()  # padded rows: never chosen
+    assert m.succ.shape == (1, S, A, mdp.n_successors)  # one row per state, none padded
     Rd, P = _dense_reference(R, Q, s, a, S, A)
     rebuilt = np.zeros((S, A, S))
     np.add.at(rebuilt, (np.arange(S)[:, None, None], np.arange(A)[None, :, None], succ), prob)

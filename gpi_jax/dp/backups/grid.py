@@ -26,7 +26,7 @@ from gpi_jax.dp import grid_mdp
 from gpi_jax.dp.grid_mdp import StoredModel, entries, expected
 from gpi_jax.dp.settings import MDP_DEFAULTS
 
-__all__ = ["IN_ORDER", "ROWS", "ROW_CHUNK", "GridBackup", "Layout", "mdp_record", "stored_sharding"]
+__all__ = ["GridBackup", "mdp_record", "stored_sharding"]
 
 _SAMPLE = 512  # nodes the fingerprints evaluate the user's functions on (evenly spread)
 
@@ -42,53 +42,23 @@ def _q(succ, prob, cost, c):
     return cost + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
 
 
-def _q_rows(succ, prob, cost, c, *, in_order: bool):
-    """``cost + sum_j prob[..., j] c[succ[..., j]]`` over row-major entries ``[..., K]``: entry by entry
-    (``in_order``: a grid MDP's, the arithmetic of its matrix-free path; and any policy's ``[S, K]``, column
-    by column in one fused loop) or, for an explicit MDP's pairs ``[S, A, K]``, as one reduction (the
-    fastest of each measured by ``benchmarks/sweep_rate.py``, ``docs/performance.md``)."""
-    if in_order or succ.ndim < 3:
-        return cost + expected([(succ[..., j], prob[..., j]) for j in range(succ.shape[-1])], c)
-    return cost + (prob * c.at[succ].get(mode="promise_in_bounds", wrap_negative_indices=False)).sum(-1)
+def _q_rows(succ, prob, cost, c):
+    """``cost + sum_j prob[..., j] c[succ[..., j]]`` over row-major entries ``[..., K]`` (a step's pairs
+    ``[S, A, K]``, a policy's ``[S, K]``), summed entry by entry in one fused loop: the matrix-free path's
+    arithmetic, and faster than a reduction over ``K`` in chunks of states on the grid MDPs and the
+    explicit ones measured (``docs/performance.md``)."""
+    return cost + expected([(succ[..., j], prob[..., j]) for j in range(succ.shape[-1])], c)
 
 
-@dataclasses.dataclass(frozen=True)
-class Layout:
-    """How stored entries are summed (a value the backup picks by a rule; both lie row-major,
-    ``[T, S, A, K]``, so that a policy's rows are picked as contiguous runs).
-
-    Attributes:
-        name: what the result and the table record (``"in-order"`` or ``"rows"``).
-        in_order: the ``K`` entries of a pair summed one after another, as the matrix-free path sums
-            them (a grid MDP's: the two paths agree bit for bit); else as one reduction per row, in
-            chunks of :data:`ROW_CHUNK` states (an explicit MDP's, the faster on its random successors).
-    """
-
-    name: str
-    in_order: bool
-
-    def q(self, succ, prob, cost, c):
-        return _q_rows(succ, prob, cost, c, in_order=self.in_order)
-
-    @staticmethod
-    def pick(a, pol):
-        """A policy's entries ``[T, S(, K)]`` from ``[T, S, A(, K)]`` (``pol [T, S]``): whole rows gathered,
-        with no bounds handling (``take_along_axis``'s fill laid its output out twice); the indices are
-        clipped to the controls instead, which costs ``[T, S]`` integers."""
-        T, S, A = a.shape[:3]
-        rows = (jnp.arange(T, dtype=jnp.int32)[:, None] * S + jnp.arange(S, dtype=jnp.int32)) * A \
-            + jnp.clip(pol, 0, A - 1).astype(jnp.int32)
-        flat = a.reshape((T * S * A,) + a.shape[3:])
-        return flat.at[rows].get(mode="promise_in_bounds", wrap_negative_indices=False)
-
-
-#: States per chunk of a reduced row-major improvement (``benchmarks/sweep_rate.py``; an explicit MDP's
-#: rows are padded to a multiple of it).
-ROW_CHUNK = 2048
-#: A grid MDP's: entries summed in order, the matrix-free path's arithmetic.
-IN_ORDER = Layout("in-order", in_order=True)
-#: An explicit MDP's (it has no matrix-free twin): one reduction per row, the faster on a CPU.
-ROWS = Layout("rows", in_order=False)
+def _pick(a, pol):
+    """A policy's entries ``[T, S(, K)]`` from ``[T, S, A(, K)]`` (``pol [T, S]``): whole rows gathered,
+    with no bounds handling (``take_along_axis``'s fill laid its output out twice); the indices are
+    clipped to the controls instead, which costs ``[T, S]`` integers."""
+    T, S, A = a.shape[:3]
+    rows = (jnp.arange(T, dtype=jnp.int32)[:, None] * S + jnp.arange(S, dtype=jnp.int32)) * A \
+        + jnp.clip(pol, 0, A - 1).astype(jnp.int32)
+    flat = a.reshape((T * S * A,) + a.shape[3:])
+    return flat.at[rows].get(mode="promise_in_bounds", wrap_negative_indices=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +70,7 @@ class GridBackup:
         path: ``"stored"`` or ``"matrix-free"``.
         dtype_name: ``"float32"`` or ``"float64"``.
         mesh: matrix-free: the devices the state chunks are split over (``None``: one device).
-        explicit: ``mdp`` is an :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP` (stored as :data:`ROWS`).
+        explicit: ``mdp`` is an :class:`~gpi_jax.dp.explicit_mdp.ExplicitMDP` (stored, no matrix-free twin).
         discount: a ``gamma`` in place of the MDP's (``None``: its own).
         entries, stages: a stored model's entries per pair and steps where they are not the MDP's (the
             reach-avoid model of :mod:`gpi_jax.dp.reach_model`); ``None``: the MDP's.
@@ -126,10 +96,6 @@ class GridBackup:
     @property
     def gamma(self) -> float:
         return float(self.mdp.gamma if self.discount is None else self.discount)
-
-    @property
-    def layout(self) -> Layout:
-        return ROWS if self.explicit else IN_ORDER
 
     @property
     def state_shape(self) -> tuple[int, ...]:
@@ -170,7 +136,7 @@ class GridBackup:
     # -- the stored path: data is a StoredModel -------------------------------------------------------
     def _stored_q(self, m: StoredModel, v_next, k):
         c = self._continuation(m.occupied, v_next, k)
-        return self.layout.q(_row(m.succ, k), _row(m.prob, k), _row(m.cost, k), c)
+        return _q_rows(_row(m.succ, k), _row(m.prob, k), _row(m.cost, k), c)
 
     # -- the matrix-free path: data is (x_chunks [C, B, N], occupied [T, S]) --------------------------
     def _chunk_entries(self, k: int, xc):
@@ -235,25 +201,8 @@ class GridBackup:
 
     # -- the protocol ---------------------------------------------------------------------------------
     def improve(self, data, v_next, k):
-        if self.layout is ROWS:
-            return self._rows_improve(data, v_next, k)
         q = self._stored_q(data, v_next, k) if self.path == "stored" else self._free_q(data, v_next, k)
         return self._out(q.min(-1)), self._out(q.argmin(-1).astype(jnp.int32))
-
-    def _rows_improve(self, m: StoredModel, v_next, k):
-        """The row-major improvement, :data:`ROW_CHUNK` states at a time: each chunk's gathered rows stay
-        in cache and are never laid out whole (XLA would keep them as an ``[S, A, K]`` temporary)."""
-        c = self._continuation(m.occupied, v_next, k)
-        succ, prob, cost = _row(m.succ, k), _row(m.prob, k), _row(m.cost, k)  # [S', A, K], [S', A]
-        n = succ.shape[0] // ROW_CHUNK if succ.shape[0] % ROW_CHUNK == 0 else 1
-
-        def chunk(t):
-            q = _q_rows(*t, c, in_order=False)
-            return q.min(-1), q.argmin(-1).astype(jnp.int32)
-
-        split = lambda a: a.reshape((n, -1) + a.shape[1:])  # noqa: E731
-        v, p = lax.map(chunk, (split(succ), split(prob), split(cost)))
-        return self._out(v.reshape(-1)), self._out(p.reshape(-1))
 
     def policy_data(self, data, policy):
         """The policy's entries picked once per improvement (a sweep then costs ``1 / A`` of an
@@ -265,13 +214,12 @@ class GridBackup:
         if data.cost.shape[1] != pol.shape[1]:  # a model padded for a mesh: its extra rows take control 0
             pol = jnp.pad(pol, ((0, 0), (0, data.cost.shape[1] - pol.shape[1])))
 
-        pick = self.layout.pick
-        return StoredModel(succ=pick(data.succ, pol), prob=pick(data.prob, pol), cost=pick(data.cost, pol),
+        return StoredModel(succ=_pick(data.succ, pol), prob=_pick(data.prob, pol), cost=_pick(data.cost, pol),
                            occupied=data.occupied)
 
     def evaluate(self, data, pdata, v_next, k):  # noqa: ARG002 - the protocol's signature
         c = self._continuation(pdata.occupied, v_next, k)
-        return self._out(self.layout.q(_row(pdata.succ, k), _row(pdata.prob, k), _row(pdata.cost, k), c))
+        return self._out(_q_rows(_row(pdata.succ, k), _row(pdata.prob, k), _row(pdata.cost, k), c))
 
     def record(self) -> dict[str, Any]:
         if self.explicit:
