@@ -162,7 +162,7 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     st, hist = _resumed(checkpoint, ident, backup, cfg) if resume else (start_state(backup, cfg.max_iter), [])
     st = backup.place(st)
     t0 = time.perf_counter()
-    run = executable(runner(tuple(getattr(backup, "compiler_options", ()))), cfg, st, data)
+    run = _executable(runner(tuple(getattr(backup, "compiler_options", ()))), cfg, st, data)
     t1, c1 = time.perf_counter(), time.process_time()
     blocks = progress or checkpoint is not None
     with tqdm(total=cfg.max_iter, initial=int(st.iteration), unit="it", desc=f"{settings.method}, {backup.name}",
@@ -172,7 +172,7 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     return _result(backup, record, cfg, settings, st, hist, t1 - t0, t2 - t1, c2 - c1)
 
 
-def executable(run, cfg: Config, st: LoopState, data):
+def _executable(run, cfg: Config, st: LoopState, data):
     """The compiled loop ``run`` for ``cfg`` and the arrays' shapes, dtypes and placements: compiled on the
     first solve of them, then kept (a second solve skips tracing and lowering as well as compiling)."""
     leaves, treedef = jax.tree_util.tree_flatten((st, np.int32(0), data, cfg.tolerances()))

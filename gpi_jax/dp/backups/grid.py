@@ -142,7 +142,7 @@ class GridBackup:
     def _chunk_entries(self, k: int, xc):
         """``(succ [K, B, A], prob [K, B, A], cost [B, A])`` of the states ``xc [B, N]`` under every control.
 
-        The probabilities and costs are laid out whole (``[K, B, A]``, as the stored build lays them)
+        The probabilities and costs are laid out whole (as the stored build lays its ``[S, A, K]``)
         before anything sums them: computed inside the sum (or for one control per state), XLA rounds
         some of them otherwise (it contracts products into sums as its fusion allows), and the paths
         would part. That costs the matrix-free path about half its fused throughput
