@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.experimental import sparse
 
 from gpi_jax.dp import interp
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
@@ -301,10 +300,12 @@ class StoredModel:
     cost: jax.Array  # [T, S, A]
     occupied: jax.Array  # [T, S]: 1 where the node is outside the free space
 
-    def as_bcoo(self) -> sparse.BCOO:
+    def as_bcoo(self) -> jax.experimental.sparse.BCOO:
         """``P [T, S A, S]`` as a BCOO matrix, its steps and state-action rows batch dimensions (each
         row ``K`` entries, duplicates not summed): ``jax.vmap(lambda p, v: p @ v)(P, V)`` is the
         expected next value of every pair."""
+        from jax.experimental import sparse  # imported here: it costs a fresh process half a second
+
         T, S, A, K = self.succ.shape
         rows = lambda a: a.reshape(T, S * A, K)  # noqa: E731
         return sparse.BCOO((rows(self.prob), rows(self.succ)[..., None]), shape=(T, S * A, S))
