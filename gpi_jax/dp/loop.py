@@ -92,7 +92,7 @@ def _backward_pass(cfg: Config, data, V, pol, may_end):
         vk = vk.astype(V.dtype)
         V, pol = _put(V, vk, k), _put(pol, pk, k)
         d = vk - _at(old, jnp.minimum(i // n, len(checked) - 1))
-        lo, hi = d.min(), d.max()
+        lo, hi = _extremes(d)
         check = may_end & ((i + 1) % n == 0) & (k >= 1)
         small = g * jnp.maximum(jnp.abs(lo), jnp.abs(hi)) <= tol
         end = check & (small | (g * (hi - lo) / 2 <= tol))
@@ -161,16 +161,16 @@ def _sweeps_while(cfg: Config, data, pdata, V, limit: int, go):
 
     def cond(c):
         v, d, n = c
-        return (n == 0) | ((n < limit) & go(*_extremes(d, v)))
+        return (n == 0) | ((n < limit) & go(*_extremes(d - v)))
 
     # The first sweep inside the loop too: one made before it would have XLA copy the policy's entries.
     _, v, n = lax.while_loop(cond, body, (V, V, jnp.int32(0)))
     return v, n
 
 
-def _extremes(d, v):
-    """``(min, max)`` of ``d - v`` in one pass (one variadic reduction: two would lay ``d - v`` out first)."""
-    x = (d - v).reshape(-1)
+def _extremes(x):
+    """``(min, max)`` of ``x`` in one pass (one variadic reduction: two would lay a fused ``x`` out first)."""
+    x = x.reshape(-1)
     inf = jnp.asarray(jnp.inf, x.dtype)
     return lax.reduce((x, x), (inf, -inf), lambda a, b: (jnp.minimum(a[0], b[0]), jnp.maximum(a[1], b[1])), (0,))
 
@@ -200,7 +200,7 @@ def _measure(rule, d):
     """``(r, mid)``: the rule's measure of ``d = T V - V`` and the midrange ``(lo + hi) / 2``."""
     if not rule.midpoint:
         return jnp.abs(d).max(), None
-    lo, hi = d.min(), d.max()
+    lo, hi = _extremes(d)
     return (hi - lo) / 2, (lo + hi) / 2
 
 

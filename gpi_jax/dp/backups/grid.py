@@ -23,7 +23,7 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gpi_jax.dp import grid_mdp
-from gpi_jax.dp.grid_mdp import StoredModel, entries, expected
+from gpi_jax.dp.grid_mdp import StoredModel, expected
 from gpi_jax.dp.settings import MDP_DEFAULTS
 
 __all__ = ["GridBackup", "mdp_record", "stored_sharding"]
@@ -36,18 +36,14 @@ def _row(a, k):
     return a[k] if isinstance(k, int) else lax.dynamic_index_in_dim(a, k, 0, keepdims=False)
 
 
-def _q(succ, prob, cost, c):
-    """``cost + sum_j prob[j] c[succ[j]]`` over the leading entry axis (``succ, prob [K, ...]``): the one
-    sum every backup of both paths makes, so that they round alike."""
-    return cost + expected([(succ[j], prob[j]) for j in range(succ.shape[0])], c)
-
-
 def _q_rows(succ, prob, cost, c):
     """``cost + sum_j prob[..., j] c[succ[..., j]]`` over row-major entries ``[..., K]`` (a step's pairs
-    ``[S, A, K]``, a policy's ``[S, K]``), summed entry by entry in one fused loop: the matrix-free path's
-    arithmetic, and faster than a reduction over ``K`` in chunks of states on the grid MDPs and the
-    explicit ones measured (``docs/performance.md``)."""
-    return cost + expected([(succ[..., j], prob[..., j]) for j in range(succ.shape[-1])], c)
+    ``[S, A, K]``, a chunk's ``[B, A, K]``, a policy's ``[S, K]``), summed entry by entry in one fused
+    loop: the one sum every backup of both paths makes, so that they round alike, and faster than a
+    reduction over ``K`` in chunks of states on the grid MDPs and the explicit ones measured
+    (``docs/performance.md``)."""
+    # unstack: one split where K indexings took a fresh process twice as long to trace (same program)
+    return cost + expected(list(zip(jnp.unstack(succ, axis=-1), jnp.unstack(prob, axis=-1), strict=True)), c)
 
 
 def _pick(a, pol):
@@ -140,7 +136,7 @@ class GridBackup:
 
     # -- the matrix-free path: data is (x_chunks [C, B, N], occupied [T, S]) --------------------------
     def _chunk_entries(self, k: int, xc):
-        """``(succ [K, B, A], prob [K, B, A], cost [B, A])`` of the states ``xc [B, N]`` under every control.
+        """``(succ [B, A, K], prob [B, A, K], cost [B, A])`` of the states ``xc [B, N]`` under every control.
 
         The probabilities and costs are laid out whole (as the stored build lays its ``[S, A, K]``)
         before anything sums them: computed inside the sum (or for one control per state), XLA rounds
@@ -148,10 +144,8 @@ class GridBackup:
         would part. That costs the matrix-free path about half its fused throughput
         (``docs/performance.md``); the indices are integers, exact in any fusion.
         """
-        dt = jnp.dtype(self.dtype_name)
-        pairs, cost = entries(self.mdp, k, *grid_mdp.all_pairs(xc, jnp.asarray(self.mdp.controls, dt)), dt)
-        prob, cost = lax.optimization_barrier((jnp.stack([p for _, p in pairs]), cost))
-        return jnp.stack([i for i, _ in pairs]), prob, cost
+        succ, prob, cost = grid_mdp.successors(self.mdp, k, xc, jnp.dtype(self.dtype_name))
+        return (succ, *lax.optimization_barrier((prob, cost)))
 
     def _chunked(self, per_chunk, x_chunks, mapped=None, shared=None):
         """``per_chunk(xc, mapped_c, shared)`` over the state chunks (each device of the mesh its share of
@@ -172,7 +166,7 @@ class GridBackup:
 
         def at(kk: int, c):
             def per_chunk(xc, _, c):
-                return _q(*self._chunk_entries(kk, xc), c)
+                return _q_rows(*self._chunk_entries(kk, xc), c)
 
             return self._chunked(per_chunk, x_chunks, shared=c)
 
@@ -195,9 +189,9 @@ class GridBackup:
     def _picked(self, k: int, xc, pc):
         """``(succ [B, K], prob [B, K], cost [B])`` of the states ``xc`` under their controls ``pc [B]``."""
         succ, prob, cost = self._chunk_entries(k, xc)
-        idx = pc[None, :, None]
-        return (jnp.take_along_axis(succ, idx, -1)[..., 0].T, jnp.take_along_axis(prob, idx, -1)[..., 0].T,
-                jnp.take_along_axis(cost, pc[:, None], -1)[:, 0])
+        idx = pc[:, None, None]
+        return (jnp.take_along_axis(succ, idx, 1)[:, 0], jnp.take_along_axis(prob, idx, 1)[:, 0],
+                jnp.take_along_axis(cost, pc[:, None], 1)[:, 0])
 
     # -- the protocol ---------------------------------------------------------------------------------
     def improve(self, data, v_next, k):
