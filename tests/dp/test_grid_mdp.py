@@ -256,6 +256,17 @@ def test_successor_probabilities_sum_to_one_and_keep_the_mean():
     assert mean_v == pytest.approx(float(spec["step"](0, x[k], np.array([0.0]), np)[1]), abs=1e-6)
 
 
+
+def test_the_entries_as_a_bcoo_matrix_give_every_pairs_expected_next_value():
+    mdp = _mdp(_IN_TIME)  # several steps: the BCOO's batch dimension
+    m = stored_model(mdp, jnp.float32)
+    T, S, A, K = m.succ.shape
+    v = np.random.default_rng(0).random((T, S)).astype(np.float32)
+    got = np.asarray(jax.vmap(lambda p, x: p @ x)(m.as_bcoo(), jnp.asarray(v)))  # [T, S A]
+    succ, prob = np.asarray(m.succ), np.asarray(m.prob)
+    want = (prob * v[np.arange(T)[:, None, None, None], succ]).sum(-1)  # [T, S, A]
+    np.testing.assert_allclose(got, want.reshape(T, S * A), rtol=1e-5, atol=1e-6)
+
 @pytest.mark.parametrize("chunk", [7, 16, 40])
 def test_the_stored_build_in_chunks_equals_one_chunk(chunk):
     # 40 nodes: chunks of 7 leave a last one that overlaps the one before (computed twice, alike).
