@@ -18,13 +18,38 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CheckpointError", "load_checkpoint", "model_fingerprint", "save_checkpoint"]
+__all__ = ["CheckpointError", "check_checkpoint_args", "load_checkpoint", "model_fingerprint", "save_checkpoint"]
 
 _VERSION = 2
 
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be resumed: unreadable, or from another problem, grid, model or solver."""
+
+
+def check_checkpoint_args(path, every: Any) -> float:
+    """``every`` as seconds ``>= 0``, after refusing a checkpoint ``path`` that could never be written (a
+    folder, a name under a file, a name the system refuses): checked before a solve starts, not at its
+    first write.
+
+    Raises:
+        ValueError: naming the path or ``checkpoint_every``.
+    """
+    from gpi_jax.problem.inputs import finite_number
+
+    seconds = finite_number("checkpoint_every", every, False)  # 0: a write between every two blocks
+    if path is None:
+        return seconds
+    try:
+        p = Path(path)
+        if p.is_dir():
+            raise ValueError(f"checkpoint {str(path)!r} is a directory; give a file name")
+        parent = next((q for q in p.parents if q.exists()), Path("."))
+        if not parent.is_dir():
+            raise ValueError(f"checkpoint {str(path)!r} lies under {str(parent)!r}, which is not a directory")
+    except OSError as exc:  # a name too long, a loop of links
+        raise ValueError(f"checkpoint {str(path)!r} cannot be written: {exc.strerror or exc}") from None
+    return seconds
 
 
 def model_fingerprint(model) -> str:

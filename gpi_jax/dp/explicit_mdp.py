@@ -28,6 +28,7 @@ import numpy as np
 
 from gpi_jax.dp.grid_mdp import StoredModel, check_horizon
 from gpi_jax.dp.settings import discount_sum
+from gpi_jax.problem.inputs import real_array
 
 __all__ = ["ExplicitMDP"]
 
@@ -38,19 +39,29 @@ _PADDED_SLOTS = 2**24
 _MAX_PADDING = 64
 
 
-def _pair_form(R, Q, s_indices, a_indices):
+def _pair_form(R, Q, s_indices, a_indices, maximize: bool):
     """``(R [L], Q [L, S] scipy CSR, s [L], a [L])`` from either form, infeasible product pairs dropped."""
     import scipy.sparse as sp
 
-    R = np.asarray(R, dtype=float)
+    R = real_array("R", R)
+    if sp.issparse(Q) and Q.dtype.kind not in ("i", "u", "f"):
+        raise TypeError(f"Q must hold real probabilities, got {Q.dtype} values")
     if R.ndim == 2:
         if s_indices is not None or a_indices is not None:
             raise ValueError("s_indices and a_indices belong to the state-action-pair form (R [L]), not R [S, A]")
+        if sp.issparse(Q):
+            raise ValueError("with R [S, A], Q is a dense [S, A, S] array; a sparse Q [L, S] goes with the "
+                             "state-action-pair form (R [L], s_indices, a_indices)")
         S, A = R.shape
-        Q = np.asarray(Q, dtype=float)
+        Q = real_array("Q", Q)
         if Q.shape != (S, A, S):
             raise ValueError(f"Q must have shape (S, A, S) = {(S, A, S)} for R of shape {R.shape}, got {Q.shape}")
-        keep = ~np.isinf(R.ravel())  # QuantEcon's mark of an infeasible action
+        wrong = np.flatnonzero(R.ravel() == (np.inf if maximize else -np.inf))
+        if wrong.size:  # QuantEcon marks an infeasible action by the reward -inf (here also the cost +inf)
+            s0, a0 = divmod(int(wrong[0]), A)
+            raise ValueError(f"R[{s0}, {a0}] is {R.ravel()[wrong[0]]}: an infeasible action is marked by "
+                             f"{'-inf (a reward to maximise)' if maximize else '+inf (a cost to minimise)'}")
+        keep = ~np.isinf(R.ravel())
         s, a = np.repeat(np.arange(S), A)[keep], np.tile(np.arange(A), S)[keep]
         return R.ravel()[keep], sp.csr_matrix(Q.reshape(S * A, S)[keep]), s, a
     if R.ndim != 1:
@@ -62,7 +73,9 @@ def _pair_form(R, Q, s_indices, a_indices):
                                                         and np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"s_indices and a_indices must be integer arrays of R's length {R.size}, "
                          f"got shapes {s.shape} and {a.shape}")
-    Q = sp.csr_matrix(Q, dtype=float)
+    if not sp.issparse(Q) and np.ndim(Q) != 2:
+        raise ValueError(f"Q must be [L, S] (one row per pair) in the state-action-pair form, got shape {np.shape(Q)}")
+    Q = sp.csr_matrix(Q if sp.issparse(Q) else real_array("Q", Q), dtype=float)
     if Q.shape[0] != R.size:
         raise ValueError(f"Q must have one row per pair: {R.size} rows, got {Q.shape[0]}")
     return R, Q, s, a
@@ -86,8 +99,10 @@ def _check(R, Q, s, a, S: int, in_order: bool) -> None:
     order = None if in_order else np.lexsort((a, s))  # not s (max a + 1) + a: that overflows int64
     if order is not None and np.any((np.diff(s[order]) == 0) & (np.diff(a[order]) == 0)):
         raise ValueError("a state-action pair is listed twice in s_indices / a_indices")
-    if np.unique(s).size != S:
-        raise ValueError(f"state {np.setdiff1d(np.arange(S), s)[0]} has no feasible action")
+    listed = np.unique(s)
+    if listed.size != S:  # the first state missing, found without an [S] array (S may be huge)
+        gap = np.flatnonzero(listed != np.arange(listed.size, dtype=listed.dtype))
+        raise ValueError(f"state {int(gap[0]) if gap.size else listed.size} has no feasible action")
 
 
 def _in_order(s, a, S: int) -> bool:
@@ -124,13 +139,14 @@ class ExplicitMDP:
     def __post_init__(self) -> None:
         set_ = lambda name, val: object.__setattr__(self, name, val)  # noqa: E731 - frozen
         check_horizon(self, set_)
-        if not isinstance(self.maximize, bool):
+        if not isinstance(self.maximize, (bool, np.bool_)):
             raise TypeError(f"maximize must be True or False, got {self.maximize!r}")
-        R, Q, s, a = _pair_form(self.R, self.Q, self.s_indices, self.a_indices)
+        set_("maximize", bool(self.maximize))
+        R, Q, s, a = _pair_form(self.R, self.Q, self.s_indices, self.a_indices, self.maximize)
         in_order = _in_order(s, a, Q.shape[1])
         _check(R, Q, s, a, Q.shape[1], in_order)
         if self.terminal is not None:
-            term = np.asarray(self.terminal, dtype=float)
+            term = real_array("terminal", self.terminal)
             if term.shape != (Q.shape[1],) or not np.all(np.isfinite(term)):
                 raise ValueError(f"terminal must hold {Q.shape[1]} finite values (one per state), "
                                  f"got shape {term.shape}")

@@ -35,16 +35,17 @@ from jax import lax
 from gpi_jax.dp import interp
 from gpi_jax.dp.kernels import MAX_QUAD_NODES, QUAD_NODES, gauss_hermite, interp_kernel
 from gpi_jax.dp.settings import loop_count
-from gpi_jax.problem.inputs import discount, integer
+from gpi_jax.problem.inputs import discount, integer, real_array, real_number
 
 __all__ = ["GridMDP", "StoredModel", "all_pairs", "chunked_states", "entries", "expected", "node_states",
-           "check_horizon", "stored_model", "successors", "terminal_values", "wrapped"]
+           "check_horizon", "stored_model", "successors", "wrapped"]
 
 
 def _axis(a, i: int) -> tuple[float, ...]:
-    arr = np.ravel(np.asarray(a, dtype=float))
-    if arr.size < 2 or not np.all(np.isfinite(arr)) or not np.all(np.diff(arr) > 0):
-        raise ValueError(f"axes[{i}] must hold at least 2 finite, strictly increasing nodes, got {arr.size} nodes")
+    arr = real_array(f"axes[{i}]", a)
+    if arr.ndim != 1 or arr.size < 2 or not np.all(np.isfinite(arr)) or not np.all(np.diff(arr) > 0):
+        raise ValueError(f"axes[{i}] must be 1-D, at least 2 finite, strictly increasing nodes, got {arr.size} "
+                         f"nodes of shape {arr.shape}")
     return tuple(float(v) for v in arr)
 
 
@@ -100,17 +101,20 @@ class GridMDP:
         if not 1 <= len(axes) <= 4:
             raise ValueError(f"a grid MDP has 1 to 4 axes, got {len(axes)}")
         set_("axes", axes)
-        controls = np.asarray(self.controls, dtype=float)
+        controls = real_array("controls", self.controls)
         controls = controls[:, None] if controls.ndim == 1 else controls
         if controls.ndim != 2 or controls.shape[0] < 1 or not np.all(np.isfinite(controls)):
             raise ValueError(f"controls must be [A >= 1, m] finite values, got shape {controls.shape}")
         set_("controls", controls)
         safe = controls[int(np.argmin(np.linalg.norm(controls, axis=1)))] if self.safe_control is None else \
-            np.ravel(np.asarray(self.safe_control, dtype=float))
+            np.ravel(real_array("safe_control", self.safe_control))
         if safe.shape != (controls.shape[1],) or not np.all(np.isfinite(safe)):
             raise ValueError(f"safe_control must hold {controls.shape[1]} finite values, got {self.safe_control!r}")
         set_("safe_control", tuple(float(v) for v in safe))
-        periodic = tuple(bool(p) for p in (self.periodic or (False,) * len(axes)))
+        flags = np.ravel(np.asarray((False,) * len(axes) if self.periodic is None else self.periodic, dtype=object))
+        if isinstance(self.periodic, (bool, np.bool_, str)) or not all(isinstance(p, (bool, np.bool_)) for p in flags):
+            raise TypeError(f"periodic must hold one bool per axis (True where it wraps), got {self.periodic!r}")
+        periodic = tuple(bool(p) for p in flags)
         if len(periodic) != len(axes):
             raise ValueError(f"periodic holds {len(periodic)} flags for {len(axes)} axes")
         for i, (ax, per) in enumerate(zip(axes, periodic, strict=True)):
@@ -118,7 +122,7 @@ class GridMDP:
                 raise ValueError(f"periodic axis {i} must have uniform nodes")
         set_("periodic", periodic)
         if not callable(self.sigma):
-            sigma = tuple(float(s) for s in np.ravel(np.asarray(self.sigma, dtype=float)))
+            sigma = tuple(float(s) for s in np.ravel(real_array("sigma", self.sigma)))
             if len(sigma) != len(axes) or not all(math.isfinite(s) and s >= 0 for s in sigma):
                 raise ValueError(f"sigma must hold {len(axes)} finite standard deviations >= 0, got {self.sigma}")
             set_("sigma", sigma)
@@ -127,8 +131,10 @@ class GridMDP:
         set_("quad_nodes", integer("quad_nodes", self.quad_nodes, 1))
         if self.quad_nodes > MAX_QUAD_NODES:
             raise ValueError(f"quad_nodes must be <= {MAX_QUAD_NODES}, got {self.quad_nodes}")
-        if not (math.isfinite(float(self.collision_cost)) and self.collision_cost >= 0):
+        lam = real_number("collision_cost", self.collision_cost)
+        if not (math.isfinite(lam) and lam >= 0):
             raise ValueError(f"collision_cost must be a finite number >= 0, got {self.collision_cost}")
+        set_("collision_cost", lam)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -217,7 +223,9 @@ def _window(mdp: GridMDP, i: int) -> int:
     if callable(mdp.sigma) or mdp.sigma[i] == 0 or h is None:
         return 0
     z, _ = gauss_hermite(1.0, mdp.quad_nodes)
-    width = int(np.ceil(mdp.sigma[i] / h * (z.max() - z.min()) + 1e-3)) + 2
+    with np.errstate(over="ignore"):  # a deviation of many spans (even inf): the per-point form
+        span = mdp.sigma[i] / h * (z.max() - z.min()) + 1e-3
+    width = int(np.ceil(span)) + 2 if span < 2 * len(z) else 0
     return width if width < 2 * len(z) else 0
 
 
@@ -319,18 +327,6 @@ def occupied_nodes(mdp: GridMDP, dtype=jnp.float32) -> jax.Array:
         return jnp.zeros((stages, mdp.n_states), dtype)
     x = node_states(mdp, jnp)
     return jnp.stack([1.0 - jnp.asarray(mdp.free(k, x, jnp), dtype) for k in range(stages)])
-
-
-def terminal_values(mdp: GridMDP, dtype=jnp.float32) -> jax.Array:
-    """``[n1, ..., nN]``: the terminal cost on every node (0 without ``terminal``); refuses non-finite ones."""
-    shape = mdp.shape[1:]
-    if mdp.terminal is None:
-        return jnp.zeros(shape, dtype)
-    x = node_states(mdp, jnp)
-    v = jnp.broadcast_to(jnp.asarray(mdp.terminal(x, jnp), dtype), x.shape[:1])
-    if not bool(jnp.all(jnp.isfinite(v))):
-        raise ValueError(f"terminal returned non-finite values on {int((~jnp.isfinite(v)).sum())} nodes")
-    return v.reshape(shape)
 
 
 def chunked_states(mdp: GridMDP, chunk: int, dtype=jnp.float32, *, multiple: int = 1) -> jax.Array:

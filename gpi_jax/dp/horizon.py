@@ -30,11 +30,12 @@ import numpy as np
 from jax import lax
 
 from gpi_jax.dp.gpi import SolveResult
+from gpi_jax.dp.grid_mdp import node_states
 from gpi_jax.dp.loop import rounding
 from gpi_jax.dp.memory import require_bytes
 from gpi_jax.dp.settings import SolverSettings, discount_sum
 
-__all__ = ["induction", "solve_horizon"]
+__all__ = ["induction", "solve_horizon", "terminal_values"]
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
@@ -108,3 +109,29 @@ def solve_horizon(backup, data, terminal, settings: SolverSettings | None = None
                        backup=backup.name, improvement_steps=horizon, evaluation_sweeps=0, shifted_passes=0,
                        compile_seconds=t1 - t0, solve_seconds=t2 - t1, cpu_seconds=c2 - c1, settings=settings,
                        record=backup.record())
+
+
+def terminal_values(mdp, dtype=jnp.float32) -> jax.Array:
+    """``[n1, ..., nN]``: a grid MDP's terminal cost on every node (0 without ``terminal``).
+
+    Raises:
+        TypeError: ``terminal`` returned complex values.
+        ValueError: it failed (naming its error), gave a shape that does not broadcast to the nodes', or
+            non-finite values.
+    """
+    shape = mdp.shape[1:]
+    if mdp.terminal is None:
+        return jnp.zeros(shape, dtype)
+    x = node_states(mdp, jnp)
+    try:
+        raw = jnp.asarray(mdp.terminal(x, jnp))
+        v = jnp.broadcast_to(raw, x.shape[:1])
+    except Exception as exc:  # noqa: BLE001 - any failure is the user's function's
+        raise ValueError(f"terminal(x, xp) failed on the nodes x {tuple(x.shape)}: {type(exc).__name__}: "
+                         f"{exc}") from None
+    if jnp.iscomplexobj(raw):
+        raise TypeError(f"terminal returned complex values ({raw.dtype}); a cost is real")
+    v = v.astype(dtype)
+    if not bool(jnp.all(jnp.isfinite(v))):
+        raise ValueError(f"terminal returned non-finite values on {int((~jnp.isfinite(v)).sum())} nodes")
+    return v.reshape(shape)

@@ -82,7 +82,10 @@ def _sets(mdp, fn: Callable | None, stages: int, name: str) -> np.ndarray:
 
 def marks(fn: Callable, k: int, x: np.ndarray, name: str) -> np.ndarray:
     """``[...]`` bool: the set ``fn(k, x [..., N], np)`` on the points ``x``, refused unless boolean (or 0 and 1)."""
-    v = np.broadcast_to(np.asarray(fn(k, x, np)), x.shape[:-1] if x.ndim > 1 else x.shape)
+    try:
+        v = np.broadcast_to(np.asarray(fn(k, x, np)), x.shape[:-1] if x.ndim > 1 else x.shape)
+    except Exception as exc:  # noqa: BLE001 - any failure (or a wrong shape) is the user's function's
+        raise ValueError(f"{name}(k={k}, x, xp) failed on x {x.shape}: {type(exc).__name__}: {exc}") from None
     if v.dtype != bool and not np.all((v == 0) | (v == 1)):
         raise ValueError(f"{name}(k={k}, ...) must return booleans (or 0 and 1), got values like "
                          f"{v[(v != 0) & (v != 1)][:3].tolist()}")

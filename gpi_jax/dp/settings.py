@@ -15,7 +15,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 
-from gpi_jax.problem.inputs import integer
+from gpi_jax.problem.inputs import integer, real_number
 
 __all__ = ["KRYLOV", "MAX_ITER", "MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "Krylov",
            "SolverSettings", "StoppingRule", "discount_sum", "loop_count", "step_name"]
@@ -91,7 +91,7 @@ class Krylov:
     def __post_init__(self) -> None:
         if self.solver is not None and not callable(self.solver):
             raise TypeError(f"solver must be a Krylov solver function or None, got {self.solver!r}")
-        if not (isinstance(self.forcing, (int, float)) and 0 < self.forcing < 1):
+        if not 0 < real_number("forcing", self.forcing) < 1:
             raise ValueError(f"forcing must lie in (0, 1), got {self.forcing!r}")
         loop_count("max_iter", self.max_iter, 1)
 
@@ -155,8 +155,10 @@ class SolverSettings:
     krylov: Krylov | None = None
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
+        tol = real_number("tol", self.tol)  # a bool or a string is no tolerance; a numpy float is one
+        if not (math.isfinite(tol) and tol > 0):
             raise ValueError(f"tol must be a finite number > 0, got {self.tol!r}")
+        object.__setattr__(self, "tol", tol)
         loop_count("max_iter", self.max_iter, 1, none_ok=True)
         integer("chunk", self.chunk, 1)
         loop_count("eval_sweeps", self.eval_sweeps, 0, none_ok=True)

@@ -17,10 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpi_jax.dp.backups.grid import GridBackup
+from gpi_jax.dp.checkpoint import check_checkpoint_args
 from gpi_jax.dp.explicit_mdp import ExplicitMDP
 from gpi_jax.dp.gpi import SolveResult, solve
-from gpi_jax.dp.grid_mdp import GridMDP, terminal_values
-from gpi_jax.dp.horizon import solve_horizon
+from gpi_jax.dp.grid_mdp import GridMDP
+from gpi_jax.dp.horizon import solve_horizon, terminal_values
 from gpi_jax.dp.prepared import PATHS, PreparedMDP, choose_path, prepare, stored_bytes
 from gpi_jax.dp.settings import SolverSettings
 from gpi_jax.problem.inputs import discount
@@ -115,7 +116,10 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP | PreparedMDP, settings: SolverSettings
             :func:`gpi_jax.dp.user_checks.check_functions` on the nodes (checked once per MDP object).
         FloatingPointError: the value became non-finite.
     """
+    if settings is not None and not isinstance(settings, SolverSettings):
+        raise TypeError(f"settings must be a SolverSettings or None, got {type(settings).__name__}")
     settings = settings or SolverSettings()
+    check_checkpoint_args(checkpoint, checkpoint_every)  # before the build, not at the first write
     gamma = _checked(getattr(mdp, "mdp", mdp), gamma, checkpoint)
     prepared, built = _prepared(mdp, path, dtype, chunk, settings.devices)
     raw = prepared.mdp

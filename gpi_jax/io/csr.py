@@ -100,6 +100,8 @@ def to_sa_pairs(mdp: GridMDP):
     """
     import scipy.sparse as sp
 
+    if not isinstance(mdp, GridMDP):
+        raise TypeError(f"mdp must be a GridMDP (an ExplicitMDP is in this form already), got {type(mdp).__name__}")
     if mdp.steps != 1:
         raise ValueError(f"the state-action-pair form is for stationary MDPs (steps == 1), got steps={mdp.steps}")
     m = stored_model(mdp, jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32)

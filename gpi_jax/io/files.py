@@ -66,8 +66,15 @@ def check_target(path: Path, *, force: bool = False) -> None:
     A non-regular file (a device, a FIFO, a folder, a link to one) is never replaced; an existing
     file that is not a gpi_jax table only with ``force``; the temporary's name must fit the folder.
     """
-    if path.is_symlink() or (path.exists() and not path.is_file()):
+    try:
+        odd = path.is_symlink() or (path.exists() and not path.is_file())
+        folder = next((q for q in path.parents if q.exists()), Path("."))
+    except OSError as exc:  # a name too long, a loop of links
+        raise ValueError(f"{path} cannot be written: {exc.strerror or exc}") from None
+    if odd:
         raise ValueError(f"{path} exists and is not a regular file; a table never replaces it")
+    if not folder.is_dir():
+        raise ValueError(f"{path} lies under {folder}, which is not a directory")
     if path.exists() and not force and not is_sealed(path):
         raise ValueError(f"{path} exists and is not a gpi_jax table; pass force=True (--force) to replace it")
     folder = path.parent if path.parent.exists() else Path(".")

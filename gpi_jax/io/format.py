@@ -8,13 +8,12 @@ the tracking problem's ``problem``, ``cost``, ``grid``, ``model``; a grid MDP's 
 holds ``format_version`` (:data:`FORMAT_VERSION`), ``kind``, ``created`` and ``digest``.
 ``docs/table-format.md`` specifies it.
 
-:func:`read_table` makes every check for every kind, in this order, and raises only
-:class:`TableError`: the seal (before HDF5 parses a byte), that every object is stored in the file
-itself (links refused before they are followed), the format and kind, the solver record
-(``converged`` against ``residual <= tol``), every dataset's declared dtype and shape against the
-axes, and its bytes against the file's size, all before any array is read; the kind's records
-against the shape; then finite values, strictly increasing axes, indices in range and the kind's
-own checks of the arrays.
+:func:`read_table` makes every check for every kind, in this order, and raises only :class:`TableError`: the seal
+(before HDF5 parses a byte), that every object is stored in the file itself (links refused before they are
+followed), the format and kind, the solver record (``converged`` against ``residual <= tol``), every dataset's
+declared dtype and shape against the axes, and its bytes against the file's size, all before any array is read; the
+kind's records against the shape; then finite values, strictly increasing axes, indices in range and the kind's own
+checks of the arrays.
 """
 
 from __future__ import annotations
@@ -139,7 +138,6 @@ class TableKind:
 def versions() -> dict[str, str]:
     """The versions of the packages that write a table."""
     from importlib.metadata import version
-
     return {name: version(dist) for name, dist in
             (("gpi_jax", "gpi-jax"), ("jax", "jax"), ("numpy", "numpy"), ("h5py", "h5py"))}
 
@@ -388,11 +386,15 @@ def read_table(path: str | os.PathLike, kinds: Mapping[str, TableKind], *, allow
     Raises:
         TableError: naming what is wrong with the file, the only error a bad file raises.
     """
+    if not isinstance(allow_unconverged, (bool, np.bool_)):
+        raise TypeError(f"allow_unconverged must be True or False, got {allow_unconverged!r}")
     path = Path(path)
     where = f"table file {str(path)!r}"
-    if path.exists() and not path.is_file():
-        raise TableError(f"{where} is not a regular file")
-    if not path.is_file():
-        raise TableError(f"{where} does not exist")
+    try:  # a name too long, a loop of links: OSError
+        exists, regular = path.exists(), path.is_file()
+    except OSError as exc:
+        raise TableError(f"{where} cannot be read: {exc.strerror or exc}") from None
+    if not regular:
+        raise TableError(f"{where} {'is not a regular file' if exists else 'does not exist'}")
     check_seal(path, TableError)
     return read_hdf5(path, where, lambda f: _read(f, path, where, kinds, allow_unconverged), TableError)

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from gpi_jax.dp.backups.grid import mdp_record
+from gpi_jax.dp.gpi import SolveResult
 from gpi_jax.dp.grid_mdp import GridMDP
 from gpi_jax.io.format import Table, TableError, TableKind, read_table, solver_record, stage_policy, write_table
 from gpi_jax.io.records import records_digest
@@ -40,6 +41,8 @@ def save_mdp_table(path: str | os.PathLike, mdp: GridMDP, result, *, force: bool
     """
     if not isinstance(mdp, GridMDP):
         raise TypeError(f"mdp must be a GridMDP, got {type(mdp).__name__}")
+    if not isinstance(result, SolveResult):
+        raise TypeError(f"result must be the SolveResult of solve_mdp(mdp), got {type(result).__name__}")
     solved = (getattr(result, "record", None) or {}).get("gamma", mdp.gamma)
     if float(solved) != float(mdp.gamma):  # solve_mdp(..., gamma=) on a prepared MDP: the table must say so
         raise ValueError(f"the result was solved at gamma={solved}, the MDP's is {mdp.gamma}: save it with "

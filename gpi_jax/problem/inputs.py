@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["NotAnInteger", "as_matrix", "check_user_cost", "checked_state", "checked_track", "discount",
-           "finite_number", "finite_tuple", "integer", "parse_obstacles", "read_track"]
+           "finite_number", "finite_tuple", "integer", "parse_obstacles", "read_track", "real_array", "real_number"]
 
 Pair = tuple[float, float]
 
@@ -129,13 +129,45 @@ class NotAnInteger(TypeError, ValueError):
     """A count that is not an integer: a wrong kind (TypeError) of a bad value (ValueError), caught as either."""
 
 
+def real_number(name: str, value: Any) -> float:
+    """``value`` as a float: one real number (a bool, a string, a complex number or an array is refused).
+
+    Raises:
+        TypeError: naming ``name`` and the value.
+    """
+    try:
+        kind = np.asarray(value).dtype.kind if np.ndim(value) == 0 else "array"
+    except (TypeError, ValueError):
+        kind = "?"
+    if isinstance(value, (bool, np.bool_)) or kind not in ("i", "u", "f"):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    return float(value)
+
+
+def real_array(name: str, value: Any) -> np.ndarray:
+    """``value`` as a float64 array of real numbers (a cast would drop a complex part, or take a bool for 0/1).
+
+    Raises:
+        TypeError: complex, boolean, string or ragged entries, naming ``name``.
+    """
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:  # ragged nesting
+        raise TypeError(f"{name} must be an array of real numbers: {exc}") from None
+    if arr.dtype.kind not in ("i", "u", "f"):
+        what = {"c": "complex", "b": "boolean", "U": "string", "S": "string"}.get(arr.dtype.kind, arr.dtype.name)
+        raise TypeError(f"{name} must be real numbers, got {what} values (dtype {arr.dtype})")
+    return arr.astype(float, copy=False)
+
+
 def discount(gamma: Any, horizon: int | None) -> float:
     """``gamma`` as a float in ``(0, 1)``, or 1 as well where there is a finite ``horizon`` (an undiscounted sum).
 
     Raises:
+        TypeError: ``gamma`` is not a real number (a bool or a string is not).
         ValueError: naming the range and the value.
     """
-    g = float(gamma)
+    g = real_number("gamma", gamma)
     if not (0.0 < g < 1.0 or (horizon is not None and g == 1.0)):
         raise ValueError(f"gamma must lie in (0, 1){' or be 1' if horizon is not None else ''}, got {gamma}")
     return g
@@ -163,10 +195,7 @@ def integer(name: str, value: Any, minimum: int, *, none_ok: bool = False) -> in
 
 def finite_number(name: str, value: Any, positive: bool | None) -> float:
     """``value`` as a float; finite, and ``> 0`` (``positive``), ``>= 0`` (``False``) or any (``None``)."""
-    try:
-        val = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number, got {value!r}") from None
+    val = real_number(name, value)
     if not math.isfinite(val) or (positive and val <= 0) or (positive is False and val < 0):
         need = {True: " > 0", False: " >= 0", None: ""}[positive]
         raise ValueError(f"{name} must be a finite number{need}, got {value!r}")

@@ -199,3 +199,46 @@ def test_rewards_that_overflow_float32_once_discounted_are_refused():
         ExplicitMDP(R=R, Q=Q, gamma=0.9).stored_model()
     with jax.enable_x64(True):
         assert np.isfinite(ExplicitMDP(R=R, Q=Q, gamma=0.9).stored_model(np.float64).cost[:, :7]).all()
+
+
+@pytest.mark.parametrize("change, error, match", [
+    (lambda kw: dict(kw, R=kw["R"] + 1j), TypeError, "R must be real numbers, got complex"),
+    (lambda kw: dict(kw, Q=kw["Q"] + 0.5j), TypeError, "Q must be real numbers, got complex"),
+    (lambda kw: dict(kw, Q=sp.csr_matrix(kw["Q"] + 0.5j)), TypeError, "Q must hold real probabilities"),
+    (lambda kw: dict(kw, R=kw["R"] > 0.5), TypeError, "got boolean"),
+    (lambda kw: dict(kw, R=kw["R"].astype(str)), TypeError, "got string"),
+    (lambda kw: dict(kw, Q=kw["Q"].reshape(21, 7, 1)), ValueError, r"Q must be \[L, S\]"),
+    (lambda kw: dict(kw, gamma="0.9"), TypeError, "gamma must be a real number"),
+    (lambda kw: dict(kw, gamma=True, horizon=2), TypeError, "gamma must be a real number"),
+    (lambda kw: dict(kw, horizon=2, terminal=np.zeros(7) + 1j), TypeError, "terminal must be real"),
+])
+def test_values_a_cast_would_bend_are_refused(change, error, match):
+    with pytest.raises(error, match=match):
+        ExplicitMDP(**{"gamma": 0.9, **change(_pair_kw())})
+
+
+@pytest.mark.parametrize("maximize, wrong", [(True, np.inf), (False, -np.inf)])
+def test_an_infinity_of_the_wrong_sign_is_refused_not_dropped_as_infeasible(maximize, wrong):
+    R, Q = _random_mdp(infeasible=0)
+    R[3, 1] = wrong
+    with pytest.raises(ValueError, match=r"R\[3, 1\] is .*inf: an infeasible action is marked by"):
+        ExplicitMDP(R=R, Q=Q, gamma=0.9, maximize=maximize)
+    R[3, 1] = -wrong  # the mark of an infeasible action in this sense: dropped
+    assert ExplicitMDP(R=R, Q=Q, gamma=0.9, maximize=maximize).n_states == 7
+
+
+def test_a_sparse_q_with_a_product_form_r_is_refused_with_the_form_it_needs():
+    R, Q = _random_mdp(infeasible=0)
+    with pytest.raises(ValueError, match="a sparse Q"):
+        ExplicitMDP(R=R, Q=sp.csr_matrix(Q.reshape(21, 7)), gamma=0.9)
+
+
+def test_a_missing_state_among_very_many_is_named_without_an_array_of_every_state():
+    Q = sp.csr_matrix(([1.0], ([0], [0])), shape=(1, 10**10))
+    with pytest.raises(ValueError, match="state 1 has no feasible action"):
+        ExplicitMDP(R=np.ones(1), Q=Q, s_indices=[0], a_indices=[0], gamma=0.9)
+
+
+def test_a_numpy_bool_maximize_is_a_bool():
+    R, Q = _random_mdp(infeasible=0)
+    assert ExplicitMDP(R=R, Q=Q, gamma=0.9, maximize=np.bool_(False)).maximize is False

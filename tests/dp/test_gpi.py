@@ -147,3 +147,39 @@ def test_a_huge_max_iter_allocates_nothing_in_proportion():
             SolverSettings(**{name: 10**11})
     with pytest.raises(ValueError, match=r"max_iter must be at most 2147483647 .*got 100000000000"):
         Krylov(max_iter=10**11)
+
+
+def _grid_mdp():
+    from gpi_jax import GridMDP
+
+    return GridMDP(step=lambda k, x, u, xp: xp.clip(x + 0.1 * u, -1, 1), cost=lambda k, x, u, xp: x[..., 0] ** 2,
+                   axes=[np.linspace(-1, 1, 11)], controls=np.linspace(-1, 1, 3)[:, None], sigma=(0.05,), gamma=0.9)
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    (dict(settings="fast"), TypeError, "settings must be a SolverSettings or None, got str"),
+    (dict(settings={"tol": 1e-3}), TypeError, "settings must be a SolverSettings or None, got dict"),
+    (dict(settings=0.001), TypeError, "settings must be a SolverSettings"),
+    (dict(checkpoint="ckpt.npz", checkpoint_every=-1), ValueError, "checkpoint_every must be a finite number >= 0"),
+    (dict(checkpoint="ckpt.npz", checkpoint_every=float("nan")), ValueError, "checkpoint_every"),
+    (dict(checkpoint="."), ValueError, "is a directory"),
+    (dict(checkpoint=__file__ + "/ckpt.npz"), ValueError, "which is not a directory"),
+    (dict(checkpoint="c" * 5000 + ".npz"), ValueError, "cannot be written"),
+])
+def test_bad_solve_arguments_are_refused_before_the_build(monkeypatch, tmp_path, kwargs, error, match):
+    import gpi_jax.dp.solve_mdp as solve_module
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(solve_module, "_prepared", lambda *a, **k: pytest.fail("the build ran"))
+    with pytest.raises(error, match=match):
+        solve_mdp(_grid_mdp(), **kwargs)
+
+
+@pytest.mark.parametrize("tol, error", [(True, TypeError), ("1e-3", TypeError), (float("nan"), ValueError)])
+def test_a_tolerance_that_is_no_number_is_refused(tol, error):
+    with pytest.raises(error, match="tol"):
+        SolverSettings(tol=tol)
+
+
+def test_a_numpy_float_tolerance_is_taken_as_a_float():
+    assert SolverSettings(tol=np.float32(1e-3)).tol == pytest.approx(1e-3)

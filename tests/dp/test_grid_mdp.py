@@ -336,6 +336,32 @@ def test_bad_mdps_are_refused(change, match):
         _mdp(spec)
 
 
+@pytest.mark.parametrize("change, error, match", [
+    (dict(axes=[np.linspace(-1, 1, 9) + 1j]), TypeError, r"axes\[0\] must be real numbers, got complex"),
+    (dict(axes=[np.stack([np.linspace(-1, 1, 9)] * 2)]), ValueError, r"axes\[0\] must be 1-D"),
+    (dict(axes=[[False, True]]), TypeError, "got boolean"),
+    (dict(controls=np.array([[-1.0], [1.0]]) + 1j), TypeError, "controls must be real"),
+    (dict(sigma=(True,)), TypeError, "sigma must be real"),
+    (dict(periodic=["no"]), TypeError, "periodic must hold one bool per axis"),
+    (dict(periodic=[2]), TypeError, "periodic must hold one bool per axis"),
+    (dict(periodic=True), TypeError, "periodic must hold one bool per axis"),
+    (dict(gamma="0.9"), TypeError, "gamma must be a real number"),
+    (dict(gamma=None), TypeError, "gamma must be a real number"),
+    (dict(lam=True), TypeError, "collision_cost must be a real number"),
+    (dict(lam="5"), TypeError, "collision_cost must be a real number"),
+])
+def test_values_a_cast_would_bend_are_refused_by_name(change, error, match):
+    with pytest.raises(error, match=match):
+        _mdp({**_one_d(), **change})
+
+
+def test_a_deviation_of_many_spans_takes_the_per_point_form_instead_of_overflowing():
+    mdp = _mdp({**_one_d(), "sigma": (1e308,)})
+    assert mdp.n_successors == 2 * mdp.quad_nodes  # two corners per point: no window to count
+    tiny = _mdp({**_one_d(), "axes": [np.array([0.0, 1e-309, 2e-309])], "sigma": (0.1,)})
+    assert tiny.n_successors == 2 * tiny.quad_nodes
+
+
 @pytest.mark.parametrize("path", ["stored", "matrix-free"])
 def test_a_step_with_non_finite_outputs_is_refused_before_the_solve(path):
     spec = _one_d()

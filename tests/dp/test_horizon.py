@@ -165,3 +165,14 @@ def test_a_horizon_too_long_for_int32_or_for_memory_is_refused_before_anything_i
     monkeypatch.setattr(horizon, "induction", None)  # reached only if the check let it through
     with pytest.raises(ValueError, match=r"a horizon of 100000 stages over 2 states needs .* GiB .*shorten"):
         solve_mdp(mdp)
+
+
+@pytest.mark.parametrize("terminal, error, match", [
+    (lambda x, xp: 1 / 0, ValueError, r"terminal\(x, xp\) failed on the nodes x \(17, 1\): ZeroDivisionError"),
+    (lambda x, xp: xp.zeros(7), ValueError, r"terminal\(x, xp\) failed"),
+    (lambda x, xp: x[..., 0] * 1j, TypeError, "terminal returned complex values"),
+    (lambda x, xp: xp.log(x[..., 0]), ValueError, "terminal returned non-finite values"),
+])
+def test_a_bad_terminal_cost_is_refused_by_name(terminal, error, match):
+    with pytest.raises(error, match=match):
+        solve_mdp(_moving_wall_mdp(horizon=4, gamma=1.0, terminal=terminal))

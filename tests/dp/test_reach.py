@@ -197,3 +197,11 @@ def test_wilsons_interval_holds_its_estimate_inside_0_1(runs, k):
     e = wilson(k, runs)
     assert 0.0 <= e.low <= e.probability <= e.high <= 1.0
     assert e.high - e.low <= 2 * 1.96 / np.sqrt(runs) + 1e-12
+
+
+def test_a_target_that_fails_is_named():
+    def broken(k, x, xp):
+        raise ZeroDivisionError("no")
+
+    with pytest.raises(ValueError, match=r"target\(k=0, x, xp\) failed .*ZeroDivisionError: no"):
+        reach_avoid(_walk(0.5), target=broken, horizon=3)

@@ -184,3 +184,27 @@ def test_a_finite_horizon_table_keeps_its_terminal_stage_and_its_policy_its_stag
                        "gamma": 1.0, "horizon": 5})
     with pytest.raises(TableError, match="horizon"):
         load_mdp_table(path, other)
+
+
+def test_bad_paths_and_arguments_are_refused_by_the_documented_errors(saved, tmp_path):
+    mdp, res, path = saved
+    with pytest.raises(TypeError, match="result must be the SolveResult"):
+        save_mdp_table(tmp_path / "t.h5", mdp, None)
+    with pytest.raises(ValueError, match="cannot be written"):
+        save_mdp_table(tmp_path / ("y" * 300 + ".h5"), mdp, res)
+    afile = tmp_path / "a_file"
+    afile.write_text("not a folder")
+    with pytest.raises(ValueError, match="which is not a directory"):
+        save_mdp_table(afile / "t.h5", mdp, res)
+    assert afile.read_text() == "not a folder"
+    with pytest.raises(TableError, match="cannot be read"):
+        load_mdp_table(tmp_path / ("x" * 5000 + ".h5"))
+    with pytest.raises(TypeError, match="allow_unconverged must be True or False"):
+        load_mdp_table(path, allow_unconverged="no")
+
+
+def test_the_pair_export_refuses_what_is_not_a_grid_mdp():
+    from gpi_jax.io.csr import to_sa_pairs
+
+    with pytest.raises(TypeError, match="mdp must be a GridMDP"):
+        to_sa_pairs(None)
