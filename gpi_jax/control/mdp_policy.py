@@ -50,6 +50,8 @@ class MDPPolicy(TablePolicy):
         value = np.zeros(shape, np.float32) if value is None else np.asarray(value, np.float32)
         if value.shape != shape:
             raise ValueError(f"value has shape {value.shape}, expected {shape} for this MDP")
+        if not np.all(np.isfinite(value)):
+            raise ValueError("value must be finite (the solved result.value); it holds NaN or inf")
         table = Table(value=value, policy_index=idx, controls=mdp.controls, residual_history=np.zeros(0),
                       axes=(np.arange(shape[0], dtype=float), *(np.asarray(a) for a in mdp.axes)), kind="grid_mdp",
                       records={"mdp": mdp_record(mdp)}, solver={}, versions={}, created="", digest="",

@@ -20,6 +20,8 @@ policy is pure JAX too (:meth:`TablePolicy.batch`), so many closed loops run at 
 
 from __future__ import annotations
 
+import operator
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -182,8 +184,14 @@ class TablePolicy:
         if x is None:
             self.n_bad_states += 1
             return self.safe_control
+        try:
+            step = None if isinstance(k, (bool, np.bool_)) else operator.index(k)  # 1.5 is no step
+        except TypeError:
+            step = None
+        if step is None or (self._hold and step < 0):
+            raise ValueError(f"k must be an integer step{' >= 0' if self._hold else ''}, got {k!r}")
         # numpy arguments take jit's C++ dispatch path: a jnp.asarray per call cost 0.1-0.15 ms.
-        t = min(int(k), self._T - 1) if self._hold else int(k) % self._T
+        t = min(step, self._T - 1) if self._hold else step % self._T
         out = np.asarray(self._single(np.int32(t), x.astype(np.float32))).tolist()
         self.n_clamped += out[-1] > 0
         return tuple(out[:-1])

@@ -27,6 +27,7 @@ import numpy as np
 
 from gpi_jax.control.controller import BatchController, ReportsFallback
 from gpi_jax.dp.memory import require_bytes
+from gpi_jax.problem.inputs import integer
 
 __all__ = ["ROLLOUT_COPIES", "HostRun", "host_rollout", "is_batched", "noise_draws", "scan_rollout", "timing"]
 
@@ -37,9 +38,10 @@ ROLLOUT_COPIES = 4
 
 def noise_draws(seeds: Sequence[int], steps: int, n: int) -> np.ndarray:
     """``[S, steps, n]`` standard normal draws, one stream per seed (module docstring)."""
-    if isinstance(steps, bool) or int(steps) != steps or steps < 1:
-        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
-    seeds = [int(s) for s in seeds]
+    steps = integer("steps", steps, 1)
+    seeds = [integer(f"seeds[{i}]", s, 0) for i, s in enumerate(seeds)]  # 1.5 is no seed (int() truncates)
+    if any(s >= 2**32 for s in seeds):
+        raise ValueError(f"seeds must lie in [0, 2**32), got {max(seeds)}")
     if not seeds:
         raise ValueError("seeds must not be empty")
     require_bytes(ROLLOUT_COPIES * 8 * len(seeds) * int(steps) * n, f"{len(seeds)} seeds of {steps} steps need about",

@@ -20,6 +20,7 @@ import numpy as np
 
 from gpi_jax.control.rollout import host_rollout, is_batched, noise_draws, scan_rollout
 from gpi_jax.dp.grid_mdp import GridMDP, wrapped
+from gpi_jax.problem.inputs import integer, real_array
 
 __all__ = ["MDPRuns", "simulate_mdp"]
 
@@ -53,14 +54,17 @@ def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[in
         metric: ``metric(states [steps + 1, N], controls [steps, m]) -> float``, per run.
     """
     N, m = len(mdp.axes), mdp.controls.shape[1]
+    steps = integer("steps", steps, 1)
     if mdp.horizon is not None and steps > mdp.horizon:
         raise ValueError(f"a finite-horizon MDP's dynamics end at stage {mdp.horizon}: steps must be at most "
                          f"{mdp.horizon}, got {steps}")
+    if not (callable(controller) or is_batched(controller)):
+        raise TypeError(f"controller must be callable controller(k, x) or have batch(k, x), got {controller!r}")
+    z = noise_draws(list(seeds), steps, N)  # [S, steps, N]; checks steps and seeds
     seeds = np.asarray(list(seeds), dtype=int)
-    z = noise_draws(seeds, steps, N)  # [S, steps, N]; checks steps and seeds
-    x0 = np.asarray(x0, dtype=float)
-    if x0.shape != (N,):
-        raise ValueError(f"x0 must have shape ({N},), got {x0.shape}")
+    x0 = real_array("x0", x0)
+    if x0.shape != (N,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0 must have shape ({N},) and be finite, got {x0.tolist()}")
 
     def one_step(t, x, u, zt):
         k = t % mdp.steps
@@ -85,6 +89,14 @@ def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[in
         controls = np.full((len(seeds), steps, m), np.nan)
         for i, r in enumerate(runs):
             states[i, :len(r.states)], controls[i, :len(r.controls)] = r.states, r.controls
-    scores = None if metric is None else np.array([float(metric(s, c)) if e is None else math.nan
-                                                   for s, c, e in zip(states, controls, errors, strict=True)])
+    scores = None if metric is None else _scores(metric, states, controls, errors)
     return MDPRuns(seeds=seeds, states=states, controls=controls, metric=scores, errors=errors)
+
+
+def _scores(metric: Callable, states, controls, errors) -> np.ndarray:
+    """``[S]``: the user's metric of each run (NaN for a run cut short); its failure is named."""
+    try:
+        return np.array([float(metric(s, c)) if e is None else math.nan
+                         for s, c, e in zip(states, controls, errors, strict=True)])
+    except Exception as exc:  # noqa: BLE001 - any failure is the user's function's
+        raise ValueError(f"metric(states, controls) failed: {type(exc).__name__}: {exc}") from None

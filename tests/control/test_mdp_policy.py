@@ -127,3 +127,34 @@ def test_a_noise_function_of_one_row_scales_every_axis_as_it_says():
     runs = simulate_mdp(mdp, lambda k, x: (0.0,), (0.0, 0.0), steps=3, seeds=[4])
     z = np.random.RandomState(4).standard_normal((3, 2))
     np.testing.assert_allclose(runs.states[0, 1:], np.cumsum(z * [0.1, 0.3], axis=0), atol=1e-6)
+
+
+def test_bad_simulation_and_policy_arguments_are_refused_by_name():
+    mdp = GridMDP(step=lambda k, x, u, xp: 0.5 * x + u, cost=lambda k, x, u, xp: x[..., 0] ** 2,
+                  axes=[np.linspace(-2, 2, 9)], controls=np.array([[-0.1], [0.1]]), sigma=(0.2,), gamma=0.9,
+                  horizon=3)
+    res = solve_mdp(mdp)
+    with pytest.raises(ValueError, match=r"x0 must have shape \(1,\) and be finite"):
+        simulate_mdp(mdp, lambda k, x: np.array([0.1]), (np.nan,), steps=2, seeds=[0])
+    with pytest.raises(TypeError, match="controller must be callable"):
+        simulate_mdp(mdp, 42, (1.0,), steps=2, seeds=[0])
+    with pytest.raises(TypeError, match=r"seeds\[0\] must be an integer, got 1.5"):
+        simulate_mdp(mdp, lambda k, x: np.array([0.1]), (1.0,), steps=2, seeds=[1.5])
+    with pytest.raises(ValueError, match=r"seeds must lie in \[0, 2\*\*32\)"):
+        simulate_mdp(mdp, lambda k, x: np.array([0.1]), (1.0,), steps=2, seeds=[2**40])
+    with pytest.raises(TypeError, match="steps must be an integer"):
+        simulate_mdp(mdp, lambda k, x: np.array([0.1]), (1.0,), steps="ten", seeds=[0])
+    policy = MDPPolicy(mdp, res.policy_index)
+    assert policy(np.int64(1), np.array([0.3])) == policy(1, np.array([0.3]))
+    for k in (-1, 1.5, True, "1"):
+        with pytest.raises(ValueError, match=r"k must be an integer step >= 0"):
+            policy(k, np.array([0.3]))
+    with pytest.raises(ValueError, match="value must be finite"):
+        MDPPolicy(mdp, res.policy_index, mode="lookahead", value=np.full(res.value.shape, np.nan))
+
+
+def test_a_metric_that_fails_is_named():
+    mdp = GridMDP(step=lambda k, x, u, xp: 0.5 * x + u, cost=lambda k, x, u, xp: x[..., 0] ** 2,
+                  axes=[np.linspace(-2, 2, 9)], controls=np.array([[0.1]]), sigma=(0.2,), gamma=0.9)
+    with pytest.raises(ValueError, match=r"metric\(states, controls\) failed: ZeroDivisionError"):
+        simulate_mdp(mdp, lambda k, x: np.array([0.1]), (1.0,), steps=2, seeds=[0], metric=lambda s, c: 1 / 0)
