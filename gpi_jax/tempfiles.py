@@ -2,18 +2,47 @@
 
 A temporary is named with its writer's host, boot and PID, so that a later write can tell a dead
 writer's leftover from a live writer's file, even on a folder shared between hosts or containers.
-Tables (:mod:`gpi_jax.io.files`) and solver checkpoints (:mod:`gpi_jax.dp.checkpoint`) both use it.
+Tables (:mod:`gpi_jax.io.files`) and solver checkpoints (:mod:`gpi_jax.dp.checkpoint`) both use it,
+and :func:`unwritable` to refuse a target before the work that would write it.
 """
 
 from __future__ import annotations
 
 import os
 import socket
+import stat
 import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["owner_tag", "remove_stale_temporaries", "temporary_file", "temporary_name"]
+__all__ = ["owner_tag", "path_kind", "remove_stale_temporaries", "temporary_file", "temporary_name", "unwritable"]
+
+
+def path_kind(path) -> str:
+    """``"missing"``, ``"file"``, ``"dir"`` or ``"other"`` (a FIFO, a device) at ``path``, links followed.
+
+    Asked with ``os.stat``: its other errors are raised, where ``Path.exists`` may swallow them.
+
+    Raises:
+        OSError: the system refuses the name (too long, a loop of links, no permission).
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return "missing"
+    return "file" if stat.S_ISREG(mode) else "dir" if stat.S_ISDIR(mode) else "other"
+
+
+def unwritable(path: Path) -> str | None:
+    """Why no file could ever be written at ``path`` (a folder there, a file above it, a name the system
+    refuses), or ``None``; a folder that does not exist yet is no reason (the writers create it)."""
+    try:
+        if path_kind(path) == "dir":
+            return "is a directory; give a file name"
+        above = next(((q, k) for q, k in ((q, path_kind(q)) for q in path.parents) if k != "missing"), None)
+    except OSError as exc:
+        return f"cannot be written: {exc.strerror or exc}"
+    return None if above is None or above[1] == "dir" else f"lies under {above[0]}, which is not a directory"
 
 
 def _boot_id() -> str:

@@ -51,7 +51,8 @@ class MDPPolicy(TablePolicy):
         if value.shape != shape:
             raise ValueError(f"value has shape {value.shape}, expected {shape} for this MDP")
         if not np.all(np.isfinite(value)):
-            raise ValueError("value must be finite (the solved result.value); it holds NaN or inf")
+            raise ValueError("value must be finite in float32 (the solved result.value); it holds NaN or inf, "
+                             "or values beyond float32's range")
         table = Table(value=value, policy_index=idx, controls=mdp.controls, residual_history=np.zeros(0),
                       axes=(np.arange(shape[0], dtype=float), *(np.asarray(a) for a in mdp.axes)), kind="grid_mdp",
                       records={"mdp": mdp_record(mdp)}, solver={}, versions={}, created="", digest="",

@@ -20,7 +20,7 @@ policy is pure JAX too (:meth:`TablePolicy.batch`), so many closed loops run at 
 
 from __future__ import annotations
 
-import operator
+import math
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +32,7 @@ from gpi_jax.control.lookahead import MDPLookahead, TrackingLookahead
 from gpi_jax.dp.interp import corners
 from gpi_jax.io.format import Table, TableError
 from gpi_jax.io.tables import check_table, load_table
+from gpi_jax.problem.inputs import integer
 
 __all__ = ["TablePolicy", "load_policy", "POLICY_MODES"]
 
@@ -184,12 +185,7 @@ class TablePolicy:
         if x is None:
             self.n_bad_states += 1
             return self.safe_control
-        try:
-            step = None if isinstance(k, (bool, np.bool_)) else operator.index(k)  # 1.5 is no step
-        except TypeError:
-            step = None
-        if step is None or (self._hold and step < 0):
-            raise ValueError(f"k must be an integer step{' >= 0' if self._hold else ''}, got {k!r}")
+        step = integer("k", k, 0 if self._hold else -math.inf)  # 1.5 is no step (int() truncated it)
         # numpy arguments take jit's C++ dispatch path: a jnp.asarray per call cost 0.1-0.15 ms.
         t = min(step, self._T - 1) if self._hold else step % self._T
         out = np.asarray(self._single(np.int32(t), x.astype(np.float32))).tolist()

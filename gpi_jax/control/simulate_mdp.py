@@ -60,11 +60,12 @@ def simulate_mdp(mdp: GridMDP, controller, x0, *, steps: int, seeds: Sequence[in
                          f"{mdp.horizon}, got {steps}")
     if not (callable(controller) or is_batched(controller)):
         raise TypeError(f"controller must be callable controller(k, x) or have batch(k, x), got {controller!r}")
-    z = noise_draws(list(seeds), steps, N)  # [S, steps, N]; checks steps and seeds
-    seeds = np.asarray(list(seeds), dtype=int)
+    seeds = list(seeds)  # once: a generator is read once
+    z = noise_draws(seeds, steps, N)  # [S, steps, N]; checks steps and seeds
+    seeds = np.asarray(seeds, dtype=int)
     x0 = real_array("x0", x0)
     if x0.shape != (N,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"x0 must have shape ({N},) and be finite, got {x0.tolist()}")
+        raise ValueError(f"x0 must have shape ({N},) and be finite, got shape {x0.shape}: {x0.tolist()}")
 
     def one_step(t, x, u, zt):
         k = t % mdp.steps

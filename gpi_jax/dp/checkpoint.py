@@ -18,6 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from gpi_jax.problem.inputs import real_number
+from gpi_jax.tempfiles import unwritable
+
 __all__ = ["CheckpointError", "check_checkpoint_args", "load_checkpoint", "model_fingerprint", "save_checkpoint"]
 
 _VERSION = 2
@@ -27,28 +30,22 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be resumed: unreadable, or from another problem, grid, model or solver."""
 
 
-def check_checkpoint_args(path, every: Any) -> float:
-    """``every`` as seconds ``>= 0``, after refusing a checkpoint ``path`` that could never be written (a
-    folder, a name under a file, a name the system refuses): checked before a solve starts, not at its
-    first write.
+def check_checkpoint_args(path, every: Any):
+    """``every`` (seconds ``>= 0``; ``inf``: a write only at the end), after refusing a checkpoint ``path``
+    that could never be written (a folder, a name under a file, a name the system refuses): checked
+    before a solve starts, not at its first write. Without a checkpoint, ``every`` is returned unread.
 
     Raises:
         ValueError: naming the path or ``checkpoint_every``.
     """
-    from gpi_jax.problem.inputs import finite_number
-
-    seconds = finite_number("checkpoint_every", every, False)  # 0: a write between every two blocks
     if path is None:
-        return seconds
-    try:
-        p = Path(path)
-        if p.is_dir():
-            raise ValueError(f"checkpoint {str(path)!r} is a directory; give a file name")
-        parent = next((q for q in p.parents if q.exists()), Path("."))
-        if not parent.is_dir():
-            raise ValueError(f"checkpoint {str(path)!r} lies under {str(parent)!r}, which is not a directory")
-    except OSError as exc:  # a name too long, a loop of links
-        raise ValueError(f"checkpoint {str(path)!r} cannot be written: {exc.strerror or exc}") from None
+        return every
+    seconds = real_number("checkpoint_every", every)
+    if not seconds >= 0:
+        raise ValueError(f"checkpoint_every must be a number of seconds >= 0 (inf: at the end only), got {every!r}")
+    problem = unwritable(Path(path))
+    if problem:
+        raise ValueError(f"checkpoint {str(path)!r} {problem}")
     return seconds
 
 

@@ -44,7 +44,7 @@ def _pair_form(R, Q, s_indices, a_indices, maximize: bool):
     import scipy.sparse as sp
 
     R = real_array("R", R)
-    if sp.issparse(Q) and Q.dtype.kind not in ("i", "u", "f"):
+    if sp.issparse(Q) and Q.dtype.kind not in ("b", "i", "u", "f"):
         raise TypeError(f"Q must hold real probabilities, got {Q.dtype} values")
     if R.ndim == 2:
         if s_indices is not None or a_indices is not None:
@@ -53,7 +53,7 @@ def _pair_form(R, Q, s_indices, a_indices, maximize: bool):
             raise ValueError("with R [S, A], Q is a dense [S, A, S] array; a sparse Q [L, S] goes with the "
                              "state-action-pair form (R [L], s_indices, a_indices)")
         S, A = R.shape
-        Q = real_array("Q", Q)
+        Q = real_array("Q", Q, bools=True)
         if Q.shape != (S, A, S):
             raise ValueError(f"Q must have shape (S, A, S) = {(S, A, S)} for R of shape {R.shape}, got {Q.shape}")
         wrong = np.flatnonzero(R.ravel() == (np.inf if maximize else -np.inf))
@@ -75,7 +75,7 @@ def _pair_form(R, Q, s_indices, a_indices, maximize: bool):
                          f"got shapes {s.shape} and {a.shape}")
     if not sp.issparse(Q) and np.ndim(Q) != 2:
         raise ValueError(f"Q must be [L, S] (one row per pair) in the state-action-pair form, got shape {np.shape(Q)}")
-    Q = sp.csr_matrix(Q if sp.issparse(Q) else real_array("Q", Q), dtype=float)
+    Q = sp.csr_matrix(Q if sp.issparse(Q) else real_array("Q", Q, bools=True), dtype=float)
     if Q.shape[0] != R.size:
         raise ValueError(f"Q must have one row per pair: {R.size} rows, got {Q.shape[0]}")
     return R, Q, s, a

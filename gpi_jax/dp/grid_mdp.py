@@ -111,7 +111,8 @@ class GridMDP:
         if safe.shape != (controls.shape[1],) or not np.all(np.isfinite(safe)):
             raise ValueError(f"safe_control must hold {controls.shape[1]} finite values, got {self.safe_control!r}")
         set_("safe_control", tuple(float(v) for v in safe))
-        flags = np.ravel(np.asarray((False,) * len(axes) if self.periodic is None else self.periodic, dtype=object))
+        none = self.periodic is None or (isinstance(self.periodic, (tuple, list)) and not self.periodic)
+        flags = np.ravel(np.asarray((False,) * len(axes) if none else self.periodic, dtype=object))
         if isinstance(self.periodic, (bool, np.bool_, str)) or not all(isinstance(p, (bool, np.bool_)) for p in flags):
             raise TypeError(f"periodic must hold one bool per axis (True where it wraps), got {self.periodic!r}")
         periodic = tuple(bool(p) for p in flags)
@@ -225,8 +226,8 @@ def _window(mdp: GridMDP, i: int) -> int:
     z, _ = gauss_hermite(1.0, mdp.quad_nodes)
     with np.errstate(over="ignore"):  # a deviation of many spans (even inf): the per-point form
         span = mdp.sigma[i] / h * (z.max() - z.min()) + 1e-3
-    width = int(np.ceil(span)) + 2 if span < 2 * len(z) else 0
-    return width if width < 2 * len(z) else 0
+    width = np.ceil(span) + 2  # inf for an infinite span
+    return int(width) if width < 2 * len(z) else 0
 
 
 def _axis_entries(mdp: GridMDP, i: int, mean, sig) -> list:
@@ -312,7 +313,7 @@ class StoredModel:
         """``P [T, S A, S]`` as a BCOO matrix, its steps and state-action rows batch dimensions (each
         row ``K`` entries, duplicates not summed): ``jax.vmap(lambda p, v: p @ v)(P, V)`` is the
         expected next value of every pair."""
-        from jax.experimental import sparse  # imported here: it costs a fresh process half a second
+        from jax.experimental import sparse  # here: only this needs it, and it brings scipy's sparse linalg along
 
         T, S, A, K = self.succ.shape
         rows = lambda a: a.reshape(T, S * A, K)  # noqa: E731

@@ -91,7 +91,8 @@ class Krylov:
     def __post_init__(self) -> None:
         if self.solver is not None and not callable(self.solver):
             raise TypeError(f"solver must be a Krylov solver function or None, got {self.solver!r}")
-        if not 0 < real_number("forcing", self.forcing) < 1:
+        object.__setattr__(self, "forcing", real_number("forcing", self.forcing))  # hashable as the loop's key
+        if not 0 < self.forcing < 1:
             raise ValueError(f"forcing must lie in (0, 1), got {self.forcing!r}")
         loop_count("max_iter", self.max_iter, 1)
 

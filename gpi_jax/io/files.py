@@ -16,7 +16,7 @@ import numpy as np
 
 from gpi_jax.dp.grid import Grid
 from gpi_jax.io.seal import USERBLOCK, is_sealed, seal
-from gpi_jax.tempfiles import owner_tag, remove_stale_temporaries, temporary_file, temporary_name
+from gpi_jax.tempfiles import owner_tag, remove_stale_temporaries, temporary_file, temporary_name, unwritable
 
 __all__ = ["check_free_space", "check_target", "owner_tag", "policy_index_dtype", "remove_stale_temporaries",
            "sealed_hdf5", "table_bytes", "temporary_file", "temporary_name"]
@@ -66,18 +66,14 @@ def check_target(path: Path, *, force: bool = False) -> None:
     A non-regular file (a device, a FIFO, a folder, a link to one) is never replaced; an existing
     file that is not a gpi_jax table only with ``force``; the temporary's name must fit the folder.
     """
-    try:
-        odd = path.is_symlink() or (path.exists() and not path.is_file())
-        folder = next((q for q in path.parents if q.exists()), Path("."))
-    except OSError as exc:  # a name too long, a loop of links
-        raise ValueError(f"{path} cannot be written: {exc.strerror or exc}") from None
-    if odd:
+    problem = unwritable(path)
+    if problem and not problem.startswith("is a directory"):
+        raise ValueError(f"{path} {problem}")
+    if path.is_symlink() or (path.exists() and not path.is_file()):
         raise ValueError(f"{path} exists and is not a regular file; a table never replaces it")
-    if not folder.is_dir():
-        raise ValueError(f"{path} lies under {folder}, which is not a directory")
     if path.exists() and not force and not is_sealed(path):
         raise ValueError(f"{path} exists and is not a gpi_jax table; pass force=True (--force) to replace it")
-    folder = path.parent if path.parent.exists() else Path(".")
+    folder = next((q for q in path.parents if q.is_dir()), Path("."))  # the nearest that exists
     try:
         limit = os.pathconf(folder, "PC_NAME_MAX")
     except (OSError, ValueError):

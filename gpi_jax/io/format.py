@@ -32,6 +32,7 @@ import numpy as np
 from gpi_jax.io.files import check_free_space, check_target, policy_index_dtype, sealed_hdf5
 from gpi_jax.io.hdf5 import check_storage, plain_attrs, read_hdf5
 from gpi_jax.io.seal import check_seal
+from gpi_jax.tempfiles import path_kind
 
 __all__ = ["FORMAT_VERSION", "SOLVER_KEYS", "Table", "TableError", "TableKind", "read_table", "solver_record",
            "stage_policy", "versions", "write_table"]
@@ -138,6 +139,7 @@ class TableKind:
 def versions() -> dict[str, str]:
     """The versions of the packages that write a table."""
     from importlib.metadata import version
+
     return {name: version(dist) for name, dist in
             (("gpi_jax", "gpi-jax"), ("jax", "jax"), ("numpy", "numpy"), ("h5py", "h5py"))}
 
@@ -381,20 +383,17 @@ def _read(f, path: Path, where: str, kinds: Mapping[str, TableKind], allow_uncon
 
 
 def read_table(path: str | os.PathLike, kinds: Mapping[str, TableKind], *, allow_unconverged: bool = False) -> Table:
-    """Reads and checks a table of one of ``kinds`` (module docstring).
-
-    Raises:
-        TableError: naming what is wrong with the file, the only error a bad file raises.
-    """
+    """Reads and checks a table of one of ``kinds`` (module docstring); a bad file raises only TableError,
+    naming what is wrong with it."""
     if not isinstance(allow_unconverged, (bool, np.bool_)):
         raise TypeError(f"allow_unconverged must be True or False, got {allow_unconverged!r}")
     path = Path(path)
     where = f"table file {str(path)!r}"
     try:  # a name too long, a loop of links: OSError
-        exists, regular = path.exists(), path.is_file()
+        kind = path_kind(path)
     except OSError as exc:
         raise TableError(f"{where} cannot be read: {exc.strerror or exc}") from None
-    if not regular:
-        raise TableError(f"{where} {'is not a regular file' if exists else 'does not exist'}")
+    if kind != "file":
+        raise TableError(f"{where} {'does not exist' if kind == 'missing' else 'is not a regular file'}")
     check_seal(path, TableError)
     return read_hdf5(path, where, lambda f: _read(f, path, where, kinds, allow_unconverged), TableError)

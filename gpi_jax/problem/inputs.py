@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+import numbers
 import os
 from typing import Any
 
@@ -135,17 +136,24 @@ def real_number(name: str, value: Any) -> float:
     Raises:
         TypeError: naming ``name`` and the value.
     """
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    if isinstance(value, numbers.Real):  # int, float, numpy's, Fraction
+        return float(value)
     try:
-        kind = np.asarray(value).dtype.kind if np.ndim(value) == 0 else "array"
+        kind = np.asarray(value).dtype.kind if np.ndim(value) == 0 else "array"  # a 0-d (numpy, JAX) array
     except (TypeError, ValueError):
         kind = "?"
-    if isinstance(value, (bool, np.bool_)) or kind not in ("i", "u", "f"):
+    if kind not in ("i", "u", "f"):
         raise TypeError(f"{name} must be a real number, got {value!r}")
     return float(value)
 
 
-def real_array(name: str, value: Any) -> np.ndarray:
+def real_array(name: str, value: Any, *, bools: bool = False) -> np.ndarray:
     """``value`` as a float64 array of real numbers (a cast would drop a complex part, or take a bool for 0/1).
+
+    Args:
+        bools: booleans are numbers 0 and 1 here (a deterministic transition matrix).
 
     Raises:
         TypeError: complex, boolean, string or ragged entries, naming ``name``.
@@ -154,7 +162,10 @@ def real_array(name: str, value: Any) -> np.ndarray:
         arr = np.asarray(value)
     except (TypeError, ValueError) as exc:  # ragged nesting
         raise TypeError(f"{name} must be an array of real numbers: {exc}") from None
-    if arr.dtype.kind not in ("i", "u", "f"):
+    if arr.dtype.kind == "O" and all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+                                     for v in arr.ravel()):
+        return arr.astype(float)  # numbers held as objects (a pandas column)
+    if arr.dtype.kind not in ("i", "u", "f") + (("b",) if bools else ()):
         what = {"c": "complex", "b": "boolean", "U": "string", "S": "string"}.get(arr.dtype.kind, arr.dtype.name)
         raise TypeError(f"{name} must be real numbers, got {what} values (dtype {arr.dtype})")
     return arr.astype(float, copy=False)

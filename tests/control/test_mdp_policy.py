@@ -144,10 +144,12 @@ def test_bad_simulation_and_policy_arguments_are_refused_by_name():
         simulate_mdp(mdp, lambda k, x: np.array([0.1]), (1.0,), steps=2, seeds=[2**40])
     with pytest.raises(TypeError, match="steps must be an integer"):
         simulate_mdp(mdp, lambda k, x: np.array([0.1]), (1.0,), steps="ten", seeds=[0])
+    runs = simulate_mdp(mdp, lambda k, x: np.array([0.1]), (1.0,), steps=2, seeds=(s for s in [4, 5]))
+    assert runs.seeds.tolist() == [4, 5] and runs.states.shape[0] == 2  # a generator of seeds, read once
     policy = MDPPolicy(mdp, res.policy_index)
     assert policy(np.int64(1), np.array([0.3])) == policy(1, np.array([0.3]))
     for k in (-1, 1.5, True, "1"):
-        with pytest.raises(ValueError, match=r"k must be an integer step >= 0"):
+        with pytest.raises(ValueError, match=r"k must be (an integer|>= 0)"):
             policy(k, np.array([0.3]))
     with pytest.raises(ValueError, match="value must be finite"):
         MDPPolicy(mdp, res.policy_index, mode="lookahead", value=np.full(res.value.shape, np.nan))

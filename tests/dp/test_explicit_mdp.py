@@ -242,3 +242,13 @@ def test_a_missing_state_among_very_many_is_named_without_an_array_of_every_stat
 def test_a_numpy_bool_maximize_is_a_bool():
     R, Q = _random_mdp(infeasible=0)
     assert ExplicitMDP(R=R, Q=Q, gamma=0.9, maximize=np.bool_(False)).maximize is False
+
+
+def test_a_boolean_transition_matrix_is_a_deterministic_one():
+    R, _ = _random_mdp(infeasible=0)
+    Q = np.zeros((7, 3, 7), dtype=bool)
+    Q[np.arange(7), :, (np.arange(7) + 1) % 7] = True  # every action moves one state on
+    settings = SolverSettings(tol=1e-6, max_iter=10**4)
+    got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), settings).value
+    want = solve_mdp(ExplicitMDP(R=R, Q=Q.astype(float), gamma=0.9), settings).value
+    np.testing.assert_array_equal(got, want)

@@ -160,7 +160,8 @@ def _grid_mdp():
     (dict(settings="fast"), TypeError, "settings must be a SolverSettings or None, got str"),
     (dict(settings={"tol": 1e-3}), TypeError, "settings must be a SolverSettings or None, got dict"),
     (dict(settings=0.001), TypeError, "settings must be a SolverSettings"),
-    (dict(checkpoint="ckpt.npz", checkpoint_every=-1), ValueError, "checkpoint_every must be a finite number >= 0"),
+    (dict(checkpoint="ckpt.npz", checkpoint_every=-1), ValueError, "checkpoint_every must be a number of seconds >= 0"),
+    (dict(checkpoint="ckpt.npz", checkpoint_every="often"), TypeError, "checkpoint_every must be a real number"),
     (dict(checkpoint="ckpt.npz", checkpoint_every=float("nan")), ValueError, "checkpoint_every"),
     (dict(checkpoint="."), ValueError, "is a directory"),
     (dict(checkpoint=__file__ + "/ckpt.npz"), ValueError, "which is not a directory"),
@@ -182,4 +183,10 @@ def test_a_tolerance_that_is_no_number_is_refused(tol, error):
 
 
 def test_a_numpy_float_tolerance_is_taken_as_a_float():
-    assert SolverSettings(tol=np.float32(1e-3)).tol == pytest.approx(1e-3)
+    tol = SolverSettings(tol=np.float32(1e-3)).tol
+    assert type(tol) is float and tol == pytest.approx(1e-3)
+
+
+def test_the_loop_refuses_settings_that_are_no_solver_settings():
+    with pytest.raises(TypeError, match="settings must be a SolverSettings or None, got dict"):
+        solve(None, None, {"tol": 1e-3})

@@ -292,3 +292,22 @@ def test_the_compile_cache_refuses_an_empty_path_and_a_parent_others_may_write(t
     os.chmod(shared, 0o777)
     with pytest.raises(ValueError, match="others may write"):
         enable_compile_cache(shared / "mine")
+
+
+def test_real_numbers_are_taken_in_every_numeric_form_and_nothing_else():
+    from fractions import Fraction
+
+    import jax.numpy as jnp
+
+    from gpi_jax.problem.inputs import real_array, real_number
+
+    for ok in (0.5, 1, np.float32(0.5), np.int64(2), np.array(0.5), jnp.asarray(0.5), Fraction(1, 2), 10**20):
+        assert type(real_number("x", ok)) is float
+    for bad in (True, np.bool_(False), "0.5", None, 1j, [0.5], np.array([0.5])):
+        with pytest.raises(TypeError, match="x must be a real number"):
+            real_number("x", bad)
+    np.testing.assert_array_equal(real_array("a", np.array([0.0, 1], dtype=object)), [0.0, 1.0])
+    for bad in (np.array([0.0, 1j]), np.array([True]), np.array(["1"]), np.array([0.0, True], dtype=object)):
+        with pytest.raises(TypeError, match="a must be real numbers"):
+            real_array("a", bad)
+    assert real_array("a", np.array([True]), bools=True).tolist() == [1.0]

@@ -42,7 +42,7 @@ def _q_rows(succ, prob, cost, c):
     loop: the one sum every backup of both paths makes, so that they round alike, and faster than a
     reduction over ``K`` in chunks of states on the grid MDPs and the explicit ones measured
     (``docs/performance.md``)."""
-    # unstack: one split where K indexings took a fresh process twice as long to trace (same program)
+    # unstack: one split, where K indexings trace more slowly to the same program
     return cost + expected(list(zip(jnp.unstack(succ, axis=-1), jnp.unstack(prob, axis=-1), strict=True)), c)
 
 
