@@ -23,7 +23,7 @@ import numpy as np
 from jax import lax
 
 from gpi_jax.dp.backups.tracking import TrackingBackup
-from gpi_jax.dp.settings import SolverSettings
+from gpi_jax.dp.settings import SolverSettings, or_default
 from gpi_jax.dp.transitions import TransitionModel
 from gpi_jax.problem.inputs import integer
 
@@ -60,6 +60,6 @@ def collision_probability(model: TransitionModel, policy_index, horizon: int,
                          f" + {model.state_cost.shape}")
     counting = dataclasses.replace(model, state_cost=jnp.zeros_like(model.state_cost),
                                    control_cost=jnp.zeros_like(model.control_cost), gamma=1.0, collision_cost=1.0)
-    backup = TrackingBackup.of(counting, settings or SolverSettings())
+    backup = TrackingBackup.of(counting, or_default(settings))
     out = np.asarray(_sweeps(backup, backup.place(counting), backup.place(pol), horizon))
     return np.clip(out, 0.0, 1.0)

@@ -59,7 +59,7 @@ import numpy as np
 
 from gpi_jax.dp.checkpoint import check_checkpoint_args
 from gpi_jax.dp.loop import Config, LoopState, config, error_bound, runner, start_state
-from gpi_jax.dp.settings import SolverSettings
+from gpi_jax.dp.settings import SolverSettings, or_default
 
 __all__ = ["SolveResult", "solve"]
 
@@ -154,10 +154,8 @@ def solve(backup, data, settings: SolverSettings | None = None, *, progress: boo
     """
     from tqdm.auto import tqdm
 
-    if settings is not None and not isinstance(settings, SolverSettings):
-        raise TypeError(f"settings must be a SolverSettings or None, got {type(settings).__name__}")
     checkpoint_every = check_checkpoint_args(checkpoint, checkpoint_every)
-    settings = (settings or SolverSettings()).resolved(backup.defaults, backup.steps)
+    settings = or_default(settings).resolved(backup.defaults, backup.steps)
     cfg = config(backup, settings)
     if resume and checkpoint is None:
         raise ValueError("resume=True needs the checkpoint path")

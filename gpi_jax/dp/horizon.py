@@ -33,7 +33,7 @@ from gpi_jax.dp.gpi import SolveResult
 from gpi_jax.dp.grid_mdp import node_states
 from gpi_jax.dp.loop import rounding
 from gpi_jax.dp.memory import require_bytes
-from gpi_jax.dp.settings import SolverSettings, discount_sum
+from gpi_jax.dp.settings import SolverSettings, discount_sum, or_default
 
 __all__ = ["induction", "solve_horizon", "terminal_values"]
 
@@ -89,7 +89,7 @@ def solve_horizon(backup, data, terminal, settings: SolverSettings | None = None
         ValueError: the tables of ``horizon`` stages would not fit the memory available (checked first).
         FloatingPointError: the value became non-finite.
     """
-    settings = (settings or SolverSettings()).resolved(backup.defaults, backup.steps)
+    settings = or_default(settings).resolved(backup.defaults, backup.steps)
     _check_tables(backup, horizon)
     t0 = time.perf_counter()
     induction.lower(backup, horizon, data, terminal).compile()  # JAX's cache: nearly free the second time

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from gpi_jax.problem.inputs import integer, real_number
 
 __all__ = ["KRYLOV", "MAX_ITER", "MDP_DEFAULTS", "RESIDUAL", "SPAN", "SWEEPS", "TRACKING_DEFAULTS", "Krylov",
-           "SolverSettings", "StoppingRule", "discount_sum", "loop_count", "step_name"]
+           "SolverSettings", "StoppingRule", "discount_sum", "loop_count", "or_default", "step_name"]
 
 #: Orders of the sweep over ``k``: ``"backward"`` (Gauss-Seidel, the default) or ``"synchronous"`` (Jacobi).
 SWEEPS = ("backward", "synchronous")
@@ -203,6 +203,13 @@ class SolverSettings:
         from gpi_jax.dp import bellman, box
 
         return self.improve or box.cheaper_step(model), self.evaluate or bellman.evaluate_step
+
+
+def or_default(settings) -> SolverSettings:
+    """``settings``, or ``SolverSettings()`` for ``None``; anything else (a dict, a string) is refused."""
+    if settings is not None and not isinstance(settings, SolverSettings):
+        raise TypeError(f"settings must be a SolverSettings or None, got {type(settings).__name__}")
+    return settings or SolverSettings()
 
 
 def discount_sum(gamma: float, horizon: int | None = None) -> float:

@@ -23,7 +23,7 @@ from gpi_jax.dp.gpi import SolveResult, solve
 from gpi_jax.dp.grid_mdp import GridMDP
 from gpi_jax.dp.horizon import solve_horizon, terminal_values
 from gpi_jax.dp.prepared import PATHS, PreparedMDP, choose_path, prepare, stored_bytes
-from gpi_jax.dp.settings import SolverSettings
+from gpi_jax.dp.settings import SolverSettings, or_default
 from gpi_jax.problem.inputs import discount
 
 __all__ = ["PATHS", "MDPResult", "choose_path", "peak_bytes", "solve_mdp", "stored_bytes"]
@@ -116,9 +116,7 @@ def solve_mdp(mdp: GridMDP | ExplicitMDP | PreparedMDP, settings: SolverSettings
             :func:`gpi_jax.dp.user_checks.check_functions` on the nodes (checked once per MDP object).
         FloatingPointError: the value became non-finite.
     """
-    if settings is not None and not isinstance(settings, SolverSettings):
-        raise TypeError(f"settings must be a SolverSettings or None, got {type(settings).__name__}")
-    settings = settings or SolverSettings()
+    settings = or_default(settings)
     check_checkpoint_args(checkpoint, checkpoint_every)  # before the build, not at the first write
     gamma = _checked(getattr(mdp, "mdp", mdp), gamma, checkpoint)
     prepared, built = _prepared(mdp, path, dtype, chunk, settings.devices)

@@ -19,7 +19,7 @@ from gpi_jax.dp.backups.tracking import TrackingBackup
 from gpi_jax.dp.checkpoint import model_fingerprint
 from gpi_jax.dp.gpi import SolveResult, solve
 from gpi_jax.dp.horizon import solve_horizon
-from gpi_jax.dp.settings import SolverSettings
+from gpi_jax.dp.settings import SolverSettings, or_default
 from gpi_jax.dp.transitions import TransitionModel
 from gpi_jax.problem.inputs import integer
 
@@ -51,7 +51,7 @@ def solve_model(model: TransitionModel, settings: SolverSettings | None = None, 
         FloatingPointError: the value became non-finite (nothing is returned, so nothing is saved).
         gpi_jax.dp.checkpoint.CheckpointError: ``resume`` from a checkpoint of another solve.
     """
-    settings = settings or SolverSettings()
+    settings = or_default(settings)
     backup = TrackingBackup.of(model, settings)
     if horizon is not None:
         if checkpoint is not None or resume:
