@@ -22,7 +22,7 @@ Pair = tuple[float, float]
 
 def as_matrix(value: Any, name: str) -> tuple[Pair, Pair]:
     """Normalises a scalar (times identity), a diagonal pair or a 2x2 matrix."""
-    arr = np.asarray(value, dtype=float)
+    arr = real_array(name, value)
     if arr.ndim == 0:
         arr = float(arr) * np.eye(2)
     elif arr.shape == (2,):
@@ -162,6 +162,8 @@ def real_array(name: str, value: Any, *, bools: bool = False) -> np.ndarray:
         arr = np.asarray(value)
     except (TypeError, ValueError) as exc:  # ragged nesting
         raise TypeError(f"{name} must be an array of real numbers: {exc}") from None
+    if not bools and isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value):
+        raise TypeError(f"{name} must be real numbers, got boolean values among {value!r}")  # numpy casts them
     if arr.dtype.kind == "O" and all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
                                      for v in arr.ravel()):
         return arr.astype(float)  # numbers held as objects (a pandas column)
@@ -216,9 +218,9 @@ def finite_number(name: str, value: Any, positive: bool | None) -> float:
 def finite_tuple(name: str, value: Any, n: int) -> tuple[float, ...]:
     """``value`` as ``n`` finite floats."""
     try:
-        vals = tuple(float(v) for v in np.ravel(np.asarray(value, dtype=float)))
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must hold {n} numbers, got {value!r}") from None
+        vals = tuple(float(v) for v in np.ravel(real_array(name, value)))
+    except TypeError:
+        raise TypeError(f"{name} must hold {n} real numbers, got {value!r}") from None
     if len(vals) != n or not all(math.isfinite(v) for v in vals):
         raise ValueError(f"{name} must hold {n} finite numbers, got {value!r}")
     return vals

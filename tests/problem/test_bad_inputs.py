@@ -311,3 +311,17 @@ def test_real_numbers_are_taken_in_every_numeric_form_and_nothing_else():
         with pytest.raises(TypeError, match="a must be real numbers"):
             real_array("a", bad)
     assert real_array("a", np.array([True]), bools=True).tolist() == [1.0]
+
+
+def test_the_tracking_problems_tuples_and_matrices_take_no_bools_or_complex_numbers():
+    from gpi_jax.problem.inputs import as_matrix, finite_tuple
+
+    with pytest.raises(TypeError, match="sigma must hold 3 real numbers"):
+        finite_tuple("sigma", (True, 0.1, 0.1), 3)
+    with pytest.raises(TypeError, match="sigma must hold 3 real numbers"):
+        finite_tuple("sigma", (0.1j, 0.1, 0.1), 3)
+    with pytest.raises(TypeError, match="Q must be real numbers, got boolean"):
+        as_matrix(np.eye(2) > 0, "Q")
+    assert finite_tuple("sigma", [1, 2, 3], 3) == (1.0, 2.0, 3.0)
+    with pytest.raises(TypeError, match="sigma must hold 3 real numbers"):
+        Problem(sigma=(True, 0.1, 0.1))
