@@ -19,6 +19,7 @@ import numpy as np
 from jax import lax
 
 from gpi_jax.dp.grid_mdp import GridMDP, all_pairs, chunked_states
+from gpi_jax.dp.horizon import terminal_values
 from gpi_jax.dp.memory import require_bytes
 from gpi_jax.dp.settings import discount_sum
 from gpi_jax.problem.inputs import integer
@@ -213,23 +214,25 @@ def _refuse_bad(mdp: GridMDP, k: int, name: str, found, chunk: int) -> None:
                      f"{_where(mdp, flat, per_state)}, gives {got if values.shape[-1] == 1 else f'({got})'}")
 
 
-def _refuse_overflow(mdp: GridMDP, k: int, dtype: np.dtype, sizes, at, chunk: int) -> None:
+def _refuse_overflow(mdp: GridMDP, k: int, dtype: np.dtype, sizes, at, chunk: int, terminal: float) -> None:
     """Raises ValueError where the largest ``|cost|`` at step ``k`` could overflow ``dtype`` once discounted.
 
-    A value is at most ``(max |cost| + collision_cost) sum_k gamma^k`` in magnitude (the collision cost
-    only with ``free``), and a residual, the difference of two values, twice that: both must stay finite.
+    A value is at most ``(max |cost| + collision_cost) sum_k gamma^k + max |terminal|`` in magnitude (the
+    collision cost only with ``free``, the terminal only with a horizon), and a residual, the difference
+    of two values, twice that: both must stay finite.
     """
     sizes, at = np.asarray(sizes), np.asarray(at)
     c = int(np.argmax(sizes))
     big = float(sizes[c])
     lam = mdp.collision_cost if mdp.free is not None else 0.0
-    bound = (big + lam) * discount_sum(mdp.gamma, mdp.horizon)
+    bound = (big + lam) * discount_sum(mdp.gamma, mdp.horizon) + terminal
     limit = float(jnp.finfo(dtype).max)
     if 2.0 * bound < limit:
         return
     where = _where(mdp, c * chunk * mdp.n_controls + int(at[c]), False)
+    also = f", terminal up to {terminal:.3g}" if terminal else ""
     raise ValueError(f"cost reaches |cost| = {big:.3g} at step k={k} ({where}): with gamma={mdp.gamma} and "
-                     f"collision_cost={lam} the values reach {bound:.3g} and their differences twice "
+                     f"collision_cost={lam}{also} the values reach {bound:.3g} and their differences twice "
                      f"that, beyond {dtype.name}'s largest {limit:.3g}; scale the cost down or solve in float64")
 
 
@@ -279,8 +282,10 @@ def check_functions(mdp: GridMDP, dtype=jnp.float32, chunk: int = 16384) -> None
     valid = jnp.asarray((np.arange(x_chunks.shape[0] * B) < mdp.n_states).reshape(-1, B))
     for k in range(mdp.steps):
         _probe(mdp, k, dtype)
+    # a horizon's last cost joins the overflow bound (terminal_values refuses a bad one by name first)
+    terminal = float(jnp.abs(terminal_values(mdp, dtype)).max()) if mdp.terminal is not None else 0.0
     for k, (found, (sizes, at)) in _reports(mdp, dtype, x_chunks, valid):
         for name in ("step", "sigma", "cost", "free"):
             if name in found:
                 _refuse_bad(mdp, k, name, found[name], B)
-        _refuse_overflow(mdp, k, dtype, sizes, at, B)
+        _refuse_overflow(mdp, k, dtype, sizes, at, B, terminal)

@@ -176,3 +176,12 @@ def test_a_horizon_too_long_for_int32_or_for_memory_is_refused_before_anything_i
 def test_a_bad_terminal_cost_is_refused_by_name(terminal, error, match):
     with pytest.raises(error, match=match):
         solve_mdp(_moving_wall_mdp(horizon=4, gamma=1.0, terminal=terminal))
+
+
+def test_a_terminal_cost_that_overflows_with_the_stage_costs_is_refused_before_the_build(monkeypatch):
+    import gpi_jax.dp.prepared as prepared
+
+    monkeypatch.setattr(prepared, "stored_model", lambda *a, **k: pytest.fail("the build ran"))
+    mdp = _moving_wall_mdp(horizon=3, gamma=1.0, terminal=lambda x, xp: 3.3e38 + 0 * x[..., 0])
+    with pytest.raises(ValueError, match="terminal up to 3.3e"):
+        solve_mdp(dataclasses.replace(mdp, cost=lambda k, x, u, xp: 3e37 + 0 * x[..., 0]))
