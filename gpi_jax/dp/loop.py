@@ -25,6 +25,14 @@ _MAX_EVAL_SWEEPS = 100_000  # a cap on one policy evaluation (gamma^n below any 
 #: Under the span rule, a policy's evaluation ends once a sweep's change has a half-span at most this share
 #: of the last improvement's: what is left of the change is then mostly a constant, which the span ignores.
 EVAL_SHARE = 0.1
+#: Under the span rule, once an improvement changes the policy at no more than ``STABLE_CHANGES`` of the
+#: states (near-ties flicker to the end), that policy is likely optimal, or as good as, and improvements
+#: (a sweep's work per control each) are left mostly to confirm it: its evaluation then runs on, up to
+#: ``STABLE_SWEEPS`` times ``eval_sweeps``, until a sweep's change has a half-span of at most
+#: ``STABLE_SHARE tol``, so that the next improvement can stop (``docs/performance.md``).
+STABLE_CHANGES = 1e-3
+STABLE_SWEEPS = 10
+STABLE_SHARE = 0.5
 #: Residuals the device keeps, the last iterations' (a ring): the host reads them after each call of the
 #: compiled loop, which runs at most this many iterations, so that no state grows with ``max_iter``.
 HISTORY = 1024
@@ -134,10 +142,12 @@ def _evaluation_sweep(cfg: Config, data, pdata, V):
     return lax.fori_loop(0, T, step, (V[0], V))[1]
 
 
-def _evaluations(cfg: Config, data, V, pol, r):
+def _evaluations(cfg: Config, data, V, pol, r, stable):
     """``eval_sweeps`` sweeps of ``T_pi`` (until a sweep moves ``V`` by ``<= tol (1 - gamma)`` for
     policy iteration; under the span rule, at most ``eval_sweeps``, until a sweep's change has a
-    half-span ``<= EVAL_SHARE r`` of the improvement's ``r``); returns ``(V, sweeps run)``."""
+    half-span ``<= EVAL_SHARE r`` of the improvement's ``r``, or, where the improvement left the policy
+    as it was (``stable``), ``<= STABLE_SHARE tol`` within ``STABLE_SWEEPS eval_sweeps``); returns
+    ``(V, sweeps run)``."""
     pdata = cfg.backup.policy_data(data, pol)
     if cfg.krylov is not None:
         return _krylov(cfg, data, pdata, V, r)
@@ -145,7 +155,9 @@ def _evaluations(cfg: Config, data, V, pol, r):
         return lax.fori_loop(0, cfg.eval_sweeps, lambda _, v: _evaluation_sweep(cfg, data, pdata, v), V), \
             jnp.int32(cfg.eval_sweeps)
     if not cfg.exact:  # a change of small span only shifts V: the next improvement sees through a shift
-        return _sweeps_while(cfg, data, pdata, V, cfg.eval_sweeps, lambda lo, hi: hi - lo > 2 * EVAL_SHARE * r)
+        limit = jnp.where(stable, STABLE_SWEEPS * cfg.eval_sweeps, cfg.eval_sweeps)
+        aim = jnp.where(stable, STABLE_SHARE * cfg.tol, EVAL_SHARE * r)
+        return _sweeps_while(cfg, data, pdata, V, limit, lambda lo, hi: hi - lo > 2 * aim)
     return _sweeps_while(cfg, data, pdata, V, _MAX_EVAL_SWEEPS,
                          lambda lo, hi: jnp.maximum(-lo, hi) > cfg.eval_tol)
 
@@ -242,8 +254,10 @@ def _iteration(cfg: Config, data, st: LoopState) -> LoopState:
         measured = TV + (b.gamma / (1 - b.gamma) * mid).astype(V.dtype) if cfg.rule.midpoint else V
     stop = (r <= cfg.tol) | (st.iteration + 1 >= cfg.max_iter) | ~jnp.isfinite(r)
     work = cfg.eval_sweeps > 0 or cfg.exact or cfg.krylov is not None
+    changed = jnp.sum(pol != st.policy)
+    stable = (st.iteration > 0) & (changed <= STABLE_CHANGES * pol.size)
     V_next, n = lax.cond(stop, lambda: (measured, jnp.int32(0)),
-                         lambda: _evaluations(cfg, data, nxt, pol, r) if work else (nxt, jnp.int32(0)))
+                         lambda: _evaluations(cfg, data, nxt, pol, r, stable) if work else (nxt, jnp.int32(0)))
     return LoopState(value=V_next, policy=pol.astype(jnp.int32), residual=r, iteration=st.iteration + 1,
                      history=st.history.at[st.iteration % st.history.shape[0]].set(r), ended_early=ended,
                      steps=st.steps + steps, sweeps=st.sweeps + n, shifted=st.shifted + shifted.astype(jnp.int32))

@@ -73,3 +73,21 @@ def test_the_span_midpoint_of_a_time_periodic_mdp_is_within_its_bound(sweep):
 def test_a_stopping_rule_is_a_value_not_a_string():
     with pytest.raises(TypeError, match="stopping must be RESIDUAL, SPAN or None, got 'span'"):
         SolverSettings(stopping="span")
+
+
+def test_a_settled_policy_is_evaluated_on_until_the_next_improvement_can_stop():
+    # A ring walked one state a step mixes never: each sweep shrinks the span by gamma only, so 20 sweeps
+    # per improvement would take about seven improvements to reach tol. The policy cannot change (two
+    # actions, the second far dearer everywhere), so from the second improvement on it is settled and its
+    # evaluation runs on until the third improvement stops.
+    S, gamma = 30, 0.9
+    rng = np.random.default_rng(3)
+    R = np.stack([rng.random(S), rng.random(S) - 10.0], -1)
+    Q = np.zeros((S, 2, S))
+    Q[np.arange(S), :, (np.arange(S) + 1) % S] = 1.0
+    want = _vstar(R, Q, gamma)
+    with jax.enable_x64(True):
+        got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=gamma), SolverSettings(tol=1e-6, eval_sweeps=20))
+    assert got.converged and got.stopping == "span"
+    assert got.iterations == 3 and got.evaluation_sweeps > 40
+    assert np.abs(got.value[0] - want).max() <= got.error_bound
