@@ -155,7 +155,8 @@ def _evaluations(cfg: Config, data, V, pol, r, stable):
         return lax.fori_loop(0, cfg.eval_sweeps, lambda _, v: _evaluation_sweep(cfg, data, pdata, v), V), \
             jnp.int32(cfg.eval_sweeps)
     if not cfg.exact:  # a change of small span only shifts V: the next improvement sees through a shift
-        limit = jnp.where(stable, STABLE_SWEEPS * cfg.eval_sweeps, cfg.eval_sweeps)
+        deep = max(cfg.eval_sweeps, min(STABLE_SWEEPS * cfg.eval_sweeps, _MAX_EVAL_SWEEPS))  # within int32
+        limit = jnp.where(stable, deep, cfg.eval_sweeps)
         aim = jnp.where(stable, STABLE_SHARE * cfg.tol, EVAL_SHARE * r)
         return _sweeps_while(cfg, data, pdata, V, limit, lambda lo, hi: hi - lo > 2 * aim)
     return _sweeps_while(cfg, data, pdata, V, _MAX_EVAL_SWEEPS,

@@ -91,3 +91,12 @@ def test_a_settled_policy_is_evaluated_on_until_the_next_improvement_can_stop():
     assert got.converged and got.stopping == "span"
     assert got.iterations == 3 and got.evaluation_sweeps > 40
     assert np.abs(got.value[0] - want).max() <= got.error_bound
+
+
+@pytest.mark.parametrize("sweeps", [2**30, 2**31 - 1])
+def test_a_huge_evaluation_budget_still_solves(sweeps):
+    # A settled policy's evaluation may run on for ten times the budget: that must not overflow the
+    # loop's int32 counters (a budget of 2^30 once did, at trace time).
+    R, Q = _random(4, S=6, A=2)
+    got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), SolverSettings(tol=1e-4, eval_sweeps=sweeps))
+    assert got.converged and np.abs(got.value[0] - _vstar(R, Q, 0.9)).max() <= got.error_bound
