@@ -145,9 +145,9 @@ def _evaluation_sweep(cfg: Config, data, pdata, V):
 def _evaluations(cfg: Config, data, V, pol, r, stable):
     """``eval_sweeps`` sweeps of ``T_pi`` (until a sweep moves ``V`` by ``<= tol (1 - gamma)`` for
     policy iteration; under the span rule, at most ``eval_sweeps``, until a sweep's change has a
-    half-span ``<= EVAL_SHARE r`` of the improvement's ``r``, or, where the improvement left the policy
-    as it was (``stable``), ``<= STABLE_SHARE tol`` within ``STABLE_SWEEPS eval_sweeps``); returns
-    ``(V, sweeps run)``."""
+    half-span ``<= EVAL_SHARE r`` of the improvement's ``r``, or, where the improvement changed the
+    policy at no more than ``STABLE_CHANGES`` of the states (``stable``), ``<= STABLE_SHARE tol`` within
+    ``STABLE_SWEEPS eval_sweeps``); returns ``(V, sweeps run)``."""
     pdata = cfg.backup.policy_data(data, pol)
     if cfg.krylov is not None:
         return _krylov(cfg, data, pdata, V, r)

@@ -95,8 +95,8 @@ def test_a_settled_policy_is_evaluated_on_until_the_next_improvement_can_stop():
 
 @pytest.mark.parametrize("sweeps", [2**30, 2**31 - 1])
 def test_a_huge_evaluation_budget_still_solves(sweeps):
-    # A settled policy's evaluation may run on for ten times the budget: that must not overflow the
-    # loop's int32 counters (a budget of 2^30 once did, at trace time).
+    # A settled policy's evaluation may run on for ten times the budget, which for these budgets lies
+    # beyond the loop's int32 counters: the longer evaluation is capped instead.
     R, Q = _random(4, S=6, A=2)
     got = solve_mdp(ExplicitMDP(R=R, Q=Q, gamma=0.9), SolverSettings(tol=1e-4, eval_sweeps=sweeps))
     assert got.converged and np.abs(got.value[0] - _vstar(R, Q, 0.9)).max() <= got.error_bound
