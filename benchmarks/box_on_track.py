@@ -5,7 +5,8 @@ poses with headings along the tangent; a bicycle of wheelbase 0.4 m, steering wi
 speed in [0, 1] m/s; two boxes, one on the track; runs of 160 steps. ``--world mirrored`` puts the
 boxes at the mirror image through the origin (the box on the track then sits on the other lobe).
 For each grid the table is solved with its collision probability (``--probability-horizon``), then
-every controller runs the course stream and ``--seeds`` seeds::
+every controller runs the course stream and ``--seeds`` seeds (``table u``: the hybrid's guide kept the
+table's control; ``limit``: calls past the CEC's time limit, or that met a solver still busy with one)::
 
     python benchmarks/box_on_track.py --nx 21 31 --seeds 10 --out docs/data/box_on_track.json
     python benchmarks/box_on_track.py --world mirrored --nx 21 31 --seeds 10 --out docs/data/box_mirrored.json
@@ -76,6 +77,7 @@ def row(problem, name: str, ctrl, seeds: int, steps: int) -> dict:
                 seeds_collision_steps=int(np.sum(runs["collisions"])),
                 table_controls=sum(r.get("fallback") == "table" for r in log),
                 restarts=sum(bool(r.get("restart")) for r in log), calls=len(log),
+                past_limit=sum(bool(r.get("limit")) or str(r.get("status")).startswith("solver busy") for r in log),
                 seconds=time.perf_counter() - t0)
 
 
@@ -97,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     problem = box_problem(args.world)
     rows = []
     print(f"{'nx':>3} {'controller':>10} {'course C':>9} {'coll':>5} {'seeds mean C':>13} {'coll steps':>10} "
-          f"{'table u':>7} {'restarts':>8} {'s':>5}")
+          f"{'table u':>7} {'restarts':>8} {'limit':>5} {'s':>5}")
     with tempfile.TemporaryDirectory() as tmp:
         for nx in args.nx:
             table = solved_table(problem, nx, args.probability_horizon, Path(tmp))
@@ -111,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(r)
                 print(f"{nx:3d} {name:>10} {r['course_C']:9.2f} {r['course_collisions']:5d} {r['seeds_C_mean']:13.2f} "
                       f"{r['seeds_collision_steps']:10d} {r['table_controls']:7d} {r['restarts']:8d} "
-                      f"{r['seconds']:5.0f}", flush=True)
+                      f"{r['past_limit']:5d} {r['seconds']:5.0f}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     save_rows(args.out, rows, "box_on_track.py", argv)
     return 0

@@ -81,7 +81,8 @@ class CECController:
         nlp: the transcribed NLP and its solver (:class:`cec.nlp.NLP`).
         log: one dict per call: ``k, solve_s, iter, status, success, fallback`` (``None``,
             ``"plan"``, ``"user"``, ``"default"``, ``"table"`` or ``"bad state"``), ``cost``, ``restart``
-            (whether the guide's check sent the call to a solve from the table's rollout).
+            (whether the guide's check sent the call to a solve from the table's rollout), ``limit``
+            (whether a solve of the call ran past the time limit; it is left running, see ``time_limit``).
         n_fallbacks: number of calls that did not apply a fresh successful solution.
         n_bad_states: calls with a non-finite state (answered with ``problem.safe_control``).
         last_plan: :class:`Plan` of the last call (computed on access).
@@ -102,7 +103,9 @@ class CECController:
         self.chance = chance_of(chance_table, self.settings.chance, problem)
         self._n_tp = terminal_param_count(terminal)
         self._deadline = Deadline() if self.settings.time_limit is not None else None
+        self._solver_options = solver_options
         self._call_end = math.inf  # wall-clock time by which the current call must return
+        self._past_limit = False  # whether a solve of the current call ran past it
         self.log: list[dict[str, Any]] = []
         self.n_fallbacks = 0
         self.n_bad_states = 0
@@ -207,14 +210,14 @@ class CECController:
             self.n_bad_states += 1
             self.reset()  # the shifted plan no longer describes where the robot is
             self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "non-finite state", "success": False,
-                             "fallback": "bad state", "cost": math.nan, "restart": False})
+                             "fallback": "bad state", "cost": math.nan, "restart": False, "limit": False})
             return self.problem.safe_control
         if self.problem.far_off_map(state):  # no NLP for absurd magnitudes: its solver may not return
             self.n_fallbacks += 1
             self.reset()  # also drops the plan, so the fallback is the user's or the default
             u, fb = self._fall_back(k, state, None)
             self.log.append({"k": k, "solve_s": 0.0, "iter": 0, "status": "state far off the map", "success": False,
-                             "fallback": fb, "cost": math.nan, "restart": False})
+                             "fallback": fb, "cost": math.nan, "restart": False, "limit": False})
             return self._clipped(u)
         if self._prev_k is not None and k != self._prev_k + 1:
             self.reset()  # a new run (or a jump in k): the shifted plan belongs to another time
@@ -223,6 +226,7 @@ class CECController:
         p = self.parameters(k, state)
         t0 = time.perf_counter()
         self._call_end = t0 + self.settings.time_limit if self.settings.time_limit is not None else math.inf
+        self._past_limit = False
         status, success, iters, cost, x, lam = self._solve_with_retries(p)
         restart = False
         if success and self.guide is not None:
@@ -233,7 +237,8 @@ class CECController:
             u, fb = self._fall_back(k, state, p)
         self.n_fallbacks += fb is not None
         self.log.append({"k": k, "solve_s": time.perf_counter() - t0, "iter": iters, "status": status,
-                         "success": success, "fallback": fb, "cost": cost, "restart": restart})
+                         "success": success, "fallback": fb, "cost": cost, "restart": restart,
+                         "limit": self._past_limit})
         return self._clipped(u)
 
     def _clipped(self, u) -> tuple[float, float]:
@@ -317,26 +322,32 @@ class CECController:
         """:meth:`_solve_now`, within the call's time limit when there is one."""
         if self._deadline is None:
             return self._solve_now(x0, p, lam_x0, lam_g0)
-        busy = self._deadline.busy
-        done, out = self._deadline.run(lambda: self._solve_now(x0, p, lam_x0, lam_g0),
+        busy, call = self._deadline.busy, self.nlp.call  # bound here: a stray keeps its solver
+        done, out = self._deadline.run(lambda: self._solve_now(x0, p, lam_x0, lam_g0, call),
                                        self._call_end - time.perf_counter())
         if done:
             return out
+        stray = not busy and self._deadline.busy  # it ran, and still runs
+        self._past_limit |= stray
+        if stray and self._deadline.leave_stray():  # the stray keeps its solver: the next call gets a new one
+            self.nlp = build_nlp(self.problem, self.settings, self.terminal, self._solver_options)
         why = "solver busy (an earlier solve ran past the time limit)" if busy else \
             f"time limit {self.settings.time_limit:g} s"
         return why, False, -1, math.nan, None, None
 
-    def _solve_now(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None):
+    def _solve_now(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
+                   call: Any = None):
         """One NLP solve: ``(status, success, iterations, cost, x, (lam_x, lam_g) or None)``; never raises.
 
         ``None`` duals start from zero. The duals are returned (copied) only where the solver takes a
-        dual start.
+        dual start. ``call``: the solver (default ``nlp.call``).
         """
         status, success, iters, cost, x, lam = "", False, -1, math.nan, None, None
+        call = call if call is not None else self.nlp.call
         try:
-            out = self.nlp.call(x0=x0, p=p, lam_x0=lam_x0, lam_g0=lam_g0)
+            out = call(x0=x0, p=p, lam_x0=lam_x0, lam_g0=lam_g0)
             try:
-                st = self.nlp.call.stats()
+                st = call.stats()
             except Exception:  # noqa: BLE001 - sqpmethod can fail to report a null return status
                 st = {"return_status": "unknown (stats unavailable)", "success": False}
             status = str(st.get("unified_return_status", "")) if self.settings.solver == "fatrop" else ""

@@ -2,7 +2,8 @@
 
 CasADi releases Python's global lock while it solves, so a solve can run in a worker thread while
 the caller waits for it at most a deadline. A solve that runs past it cannot be stopped: it goes on
-in the background, and :meth:`Deadline.run` refuses new work (returns at once) until it finishes.
+in the background, and :meth:`Deadline.run` refuses new work (returns at once) until it finishes,
+unless :meth:`Deadline.leave_stray` leaves it to its worker and starts a new one.
 """
 
 from __future__ import annotations
@@ -11,11 +12,38 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["Deadline"]
+__all__ = ["MAX_STRAYS", "Deadline"]
+
+#: Jobs past their deadline that :meth:`Deadline.leave_stray` leaves running at once. Each may hold a
+#: core for as long as it runs: a fatrop solve in its restoration phase was seen not to return in minutes.
+MAX_STRAYS = 2
+
+
+class _Worker:
+    """One persistent thread that runs the jobs handed to it, one at a time."""
+
+    def __init__(self) -> None:
+        self.job: Callable[[], Any] | None = None
+        self.result: Any = None
+        self.start = threading.Event()
+        self.done = threading.Event()
+        self.done.set()
+        threading.Thread(target=self._work, name="cec-deadline", daemon=True).start()
+
+    def _work(self) -> None:
+        while True:
+            self.start.wait()
+            self.start.clear()
+            job, self.job = self.job, None
+            try:
+                self.result = (True, job())
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                self.result = (False, exc)
+            self.done.set()
 
 
 class Deadline:
-    """One persistent worker thread that runs a job and is waited for at most ``timeout`` seconds."""
+    """Runs a job on a worker thread and waits for it at most ``timeout`` seconds."""
 
     def __init__(self) -> None:
         self._setup()
@@ -27,29 +55,33 @@ class Deadline:
         self._setup()
 
     def _setup(self) -> None:
-        self._job: Callable[[], Any] | None = None
-        self._result: Any = None
-        self._start = threading.Event()
-        self._done = threading.Event()
-        self._done.set()
-        self._thread = threading.Thread(target=self._work, name="cec-deadline", daemon=True)
-        self._thread.start()
-
-    def _work(self) -> None:
-        while True:
-            self._start.wait()
-            self._start.clear()
-            job, self._job = self._job, None
-            try:
-                self._result = (True, job())
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller
-                self._result = (False, exc)
-            self._done.set()
+        self._worker = _Worker()
+        self._strays: list[_Worker] = []
 
     @property
     def busy(self) -> bool:
-        """Whether a job that ran past its deadline is still running."""
-        return not self._done.is_set()
+        """Whether a job that ran past its deadline is still running (on the current worker)."""
+        return not self._worker.done.is_set()
+
+    @property
+    def strays(self) -> int:
+        """Jobs left to their workers by :meth:`leave_stray` that are still running."""
+        return sum(not w.done.is_set() for w in self._strays)
+
+    def leave_stray(self) -> bool:
+        """Leaves a job that ran past its deadline to its worker and starts a new worker for the next.
+
+        Returns:
+            Whether it did: ``False`` while :data:`MAX_STRAYS` left earlier still run, or when the
+            current worker is idle. The caller must not share the stray's state (its solver) with
+            the jobs that follow.
+        """
+        self._strays = [w for w in self._strays if not w.done.is_set()]
+        if not self.busy or len(self._strays) >= MAX_STRAYS:
+            return False
+        self._strays.append(self._worker)
+        self._worker = _Worker()
+        return True
 
     def run(self, job: Callable[[], Any], timeout: float) -> tuple[bool, Any]:
         """``(True, job())`` if the job finished within ``timeout`` seconds, else ``(False, None)``.
@@ -60,12 +92,13 @@ class Deadline:
         if self.busy or timeout <= 0:
             return False, None
         timeout = min(timeout, threading.TIMEOUT_MAX)  # a longer wait is refused by the OS's timer
-        self._done.clear()
-        self._job = job
-        self._start.set()
-        if not self._done.wait(timeout):
+        w = self._worker
+        w.done.clear()
+        w.job = job
+        w.start.set()
+        if not w.done.wait(timeout):
             return False, None
-        ok, value = self._result
+        ok, value = w.result
         if not ok:
             raise value
         return True, value

@@ -55,10 +55,11 @@ class CECSettings:
         max_iter: solver iteration limit (``None``: 100 for ipopt and fatrop, 30 for sqpmethod).
         default_control: control applied when everything else fails.
         time_limit: wall-clock limit per call [s] (the solve and its retries), default
-            :data:`TIME_LIMIT`. A solve still running then is left to finish in the background
-            (:mod:`cec.deadline`) and the call falls back; later calls fall back at once until it has
-            finished. ``None``: no limit (each solver's iteration cap still bounds a solve, which near
-            an obstacle on the track took minutes).
+            :data:`TIME_LIMIT`. A solve still running then is left to finish in the background with
+            its solver (:mod:`cec.deadline`), the call falls back and the next call solves with a new
+            solver; with :data:`cec.deadline.MAX_STRAYS` such solves still running, calls fall back at
+            once until one has finished. ``None``: no limit (each solver's iteration cap bounds its
+            iterations, but fatrop's restoration phase near a box on the track ran for minutes inside one).
     """
 
     horizon: int = 10

@@ -196,6 +196,7 @@ def _run_all(args, names, problem, table, seed_list):
             log = getattr(ctrl, "log", [])
             course[name].metrics["table_controls"] = sum(r.get("fallback") == "table" for r in log)
             course[name].metrics["restarts"] = sum(bool(r.get("restart")) for r in log)
+            course[name].metrics["past_limit"] = sum(bool(r.get("limit")) for r in log)
     bar.close()
     return course, seeds, failures
 
@@ -260,6 +261,7 @@ def _print_rows(args, rows, failures) -> None:
             share = row["fallbacks_all"] / max(row["calls_all"], 1)
             guided = (f" ({row['table_controls']} kept the table's control, {row['restarts']} re-solved from its "
                       "rollout)") if row.get("restarts") or row.get("table_controls") else ""
+            guided += f"; {row['past_limit']} ran past the time limit" if row.get("past_limit") else ""
             print(f"{row['controller']} fell back on {row['fallbacks_all']} of {row['calls_all']} calls" + guided
                   + (": MOST of them (time limit, failed solves); its C is mostly its fallback's" if share > 0.5
                      else ""))

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from cec import SOLVERS, CECController, QuadraticTableTerminal, error_step_function
+from cec.deadline import MAX_STRAYS
 from gpi_jax import problem as pb
 from gpi_jax.control.simulate import run_course
 from gpi_jax.problem import Problem
@@ -439,6 +440,31 @@ def test_split_box_fit_adds_the_exact_norm_cost_to_a_fitted_smooth_rest(problem)
         assert float(f(e, tp)) - base == pytest.approx(exact(e), abs=0.02)  # the kink interpolated at h = 0.05
 
 
+def test_a_solve_past_the_limit_keeps_its_solver_and_the_next_call_solves(problem, monkeypatch):
+    # Only the first solve is held: while it still runs, the next call must solve with a new solver
+    # (the old code fell back on every call until the held solve ended).
+    import threading
+
+    ctrl = CECController(problem, time_limit=0.2)
+    release, real, held_nlp = threading.Event(), ctrl._solve_now, []
+
+    def first_held(*args):
+        if not held_nlp:
+            held_nlp.append(ctrl.nlp)
+            release.wait(60)
+        return real(*args)
+
+    monkeypatch.setattr(ctrl, "_solve_now", first_held)
+    x = np.array([1.5, 0.0, np.pi / 2])
+    ctrl(0, x)
+    assert ctrl.log[-1]["status"].startswith("time limit") and ctrl.nlp is not held_nlp[0]
+    ctrl(1, x)
+    still_held = not release.is_set()
+    release.set()
+    assert still_held and ctrl.log[-1]["success"] and ctrl.log[-1]["fallback"] is None
+    assert [r["limit"] for r in ctrl.log] == [True, False]
+
+
 def test_a_time_limit_falls_back_and_never_blocks(problem, monkeypatch):
     # The solve is held until the test releases it: every call must come back while it is still
     # running (a call that waited would never return, and the thread below would stay alive).
@@ -447,6 +473,7 @@ def test_a_time_limit_falls_back_and_never_blocks(problem, monkeypatch):
 
     ctrl = CECController(problem, time_limit=0.05)
     release, entered, real = threading.Event(), threading.Event(), ctrl._solve_now
+    first_nlp = ctrl.nlp
 
     def held(*args):
         entered.set()
@@ -467,6 +494,12 @@ def test_a_time_limit_falls_back_and_never_blocks(problem, monkeypatch):
     assert all(r["fallback"] is not None for r in ctrl.log)
     assert any("time limit" in r["status"] for r in ctrl.log)
     assert any("solver busy" in r["status"] for r in ctrl.log)  # later calls did not wait for it either
+    # The first MAX_STRAYS calls past the limit were left to their solvers, each next call solving with a
+    # new one; then the calls fell back at once.
+    assert [r["status"].split(" (")[0] for r in ctrl.log] == ["time limit 0.05 s"] * (MAX_STRAYS + 1) + \
+        ["solver busy"] * (4 - MAX_STRAYS)
+    assert ctrl.nlp is not first_nlp
+    assert [r["limit"] for r in ctrl.log] == [True] * (MAX_STRAYS + 1) + [False] * (4 - MAX_STRAYS)
     while ctrl._deadline.busy:
         time.sleep(0.01)
     monkeypatch.setattr(ctrl, "_solve_now", real)
