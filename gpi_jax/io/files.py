@@ -16,7 +16,7 @@ import numpy as np
 
 from gpi_jax.dp.grid import Grid
 from gpi_jax.io.seal import USERBLOCK, is_sealed, seal
-from gpi_jax.tempfiles import owner_tag, remove_stale_temporaries, temporary_file, temporary_name, unwritable
+from gpi_jax.tempfiles import owner_tag, path_kind, remove_stale_temporaries, temporary_file, temporary_name, unwritable
 
 __all__ = ["check_free_space", "check_target", "owner_tag", "policy_index_dtype", "remove_stale_temporaries",
            "sealed_hdf5", "table_bytes", "temporary_file", "temporary_name"]
@@ -66,8 +66,12 @@ def check_target(path: Path, *, force: bool = False) -> None:
     A non-regular file (a device, a FIFO, a folder, a link to one) is never replaced; an existing
     file that is not a gpi_jax table only with ``force``; the temporary's name must fit the folder.
     """
-    problem = unwritable(path)
-    if problem and not problem.startswith("is a directory"):
+    try:
+        folder_there = path_kind(path) == "dir"  # named below as what a table never replaces
+    except OSError:
+        folder_there = False  # a name the system refuses: unwritable says why
+    problem = None if folder_there else unwritable(path)
+    if problem:
         raise ValueError(f"{path} {problem}")
     if path.is_symlink() or (path.exists() and not path.is_file()):
         raise ValueError(f"{path} exists and is not a regular file; a table never replaces it")
