@@ -15,7 +15,7 @@ from typing import Any
 __all__ = ["MAX_STRAYS", "Deadline"]
 
 #: Jobs past their deadline that :meth:`Deadline.leave_stray` leaves running at once. Each may hold a
-#: core for as long as it runs: a fatrop solve in its restoration phase was seen not to return in minutes.
+#: core for as long as it runs: a fatrop solve in its restoration phase did not return within a minute.
 MAX_STRAYS = 2
 
 

@@ -59,7 +59,7 @@ class CECSettings:
             its solver (:mod:`cec.deadline`), the call falls back and the next call solves with a new
             solver; with :data:`cec.deadline.MAX_STRAYS` such solves still running, calls fall back at
             once until one has finished. ``None``: no limit (each solver's iteration cap bounds its
-            iterations, but fatrop's restoration phase near a box on the track ran for minutes inside one).
+            iterations, but fatrop's restoration phase near a box on the track ran over a minute inside one).
     """
 
     horizon: int = 10
