@@ -3,7 +3,9 @@
 CasADi releases Python's global lock while it solves, so a solve can run in a worker thread while
 the caller waits for it at most a deadline. A solve that runs past it cannot be stopped: it goes on
 in the background, and :meth:`Deadline.run` refuses new work (returns at once) until it finishes,
-unless :meth:`Deadline.leave_stray` leaves it to its worker and starts a new one.
+unless :meth:`Deadline.leave_stray` leaves it to its worker and starts a new one. The workers are
+daemon threads, not ``concurrent.futures``' (whose workers are joined at exit): a solve that never
+returns must not hold the process open.
 """
 
 from __future__ import annotations
@@ -76,11 +78,13 @@ class Deadline:
             current worker is idle. The caller must not share the stray's state (its solver) with
             the jobs that follow.
         """
-        self._strays = [w for w in self._strays if not w.done.is_set()]
-        if not self.busy or len(self._strays) >= MAX_STRAYS:
+        if not self.busy or self.strays >= MAX_STRAYS:
             return False
+        idle = next((w for w in self._strays if w.done.is_set()), None)  # a stray that has ended, reused
+        if idle is not None:
+            self._strays.remove(idle)
         self._strays.append(self._worker)
-        self._worker = _Worker()
+        self._worker = idle or _Worker()  # so at most 1 + MAX_STRAYS threads, ever
         return True
 
     def run(self, job: Callable[[], Any], timeout: float) -> tuple[bool, Any]:

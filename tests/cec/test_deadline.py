@@ -38,6 +38,19 @@ def test_a_stray_job_is_left_to_its_worker_and_the_next_runs_on_a_new_one():
     assert not d.busy and d.strays == 0
     assert d.run(lambda: 4, 5.0) == (True, 4)
     assert not d.leave_stray()  # nothing past its deadline: nothing to leave
+    threads = _deadline_threads()
+    for _ in range(3):  # strays that have ended are reused: no new thread
+        release, entered = threading.Event(), threading.Event()
+        assert d.run(_held(release, entered), 0.02) == (False, None) and d.leave_stray()
+        release.set()
+        while d.strays:
+            threading.Event().wait(0.01)
+    assert _deadline_threads() == threads
+    assert d.run(lambda: 6, 5.0) == (True, 6)
+
+
+def _deadline_threads() -> int:
+    return sum(t.name == "cec-deadline" for t in threading.enumerate())
 
 
 def test_an_idle_worker_is_never_left():
