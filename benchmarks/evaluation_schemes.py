@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from pendulum import W_MAX, pendulum  # noqa: E402
+from pendulum import pendulum  # noqa: E402
 
 
 def exported(n: int):
@@ -113,12 +113,10 @@ def interpolated(V, nc: int, n: int) -> np.ndarray:
     """The ``nc x nc`` grid's value at the ``n x n`` grid's nodes (bilinear, the angle periodic)."""
     from scipy.interpolate import RegularGridInterpolator
 
-    def axes(m):
-        return -np.pi + 2 * np.pi * np.arange(m) / m, np.linspace(-W_MAX, W_MAX, m)
-    th, w = axes(nc)
+    th, w = (np.asarray(a) for a in pendulum(nc).axes)  # the grid MDP's own axes: angle, velocity
     grid = V.reshape(nc, nc)
     f = RegularGridInterpolator((np.append(th, th[0] + 2 * np.pi), w), np.vstack([grid, grid[:1]]))
-    tf, wf = axes(n)
+    tf, wf = (np.asarray(a) for a in pendulum(n).axes)
     T, Wf = np.meshgrid(tf, wf, indexing="ij")
     return f(np.stack([T.ravel(), Wf.ravel()], -1))
 

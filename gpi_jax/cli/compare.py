@@ -259,10 +259,10 @@ def _print_rows(args, rows, failures) -> None:
     for row in rows:
         if "fallbacks_all" in row:
             share = row["fallbacks_all"] / max(row["calls_all"], 1)
-            guided = (f" ({row['table_controls']} kept the table's control, {row['restarts']} re-solved from its "
+            detail = (f" ({row['table_controls']} kept the table's control, {row['restarts']} re-solved from its "
                       "rollout)") if row.get("restarts") or row.get("table_controls") else ""
-            guided += f"; {row['past_limit']} ran past the time limit" if row.get("past_limit") else ""
-            print(f"{row['controller']} fell back on {row['fallbacks_all']} of {row['calls_all']} calls" + guided
+            detail += f"; {row['past_limit']} ran past the time limit" if row.get("past_limit") else ""
+            print(f"{row['controller']} fell back on {row['fallbacks_all']} of {row['calls_all']} calls" + detail
                   + (": MOST of them (time limit, failed solves); its C is mostly its fallback's" if share > 0.5
                      else ""))
     for name, msg in failures.items():
